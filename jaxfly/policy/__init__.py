@@ -1,0 +1,1 @@
+"""Low-level policies (RAPTOR, a cascade baseline) behind one step interface."""
