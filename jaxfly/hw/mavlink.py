@@ -1,0 +1,537 @@
+"""The MAVLink bridge to PX4: heartbeats, the offboard setpoint stream, commands, telemetry, failsafe.
+
+Usage (the whole offboard handshake; all values ENU, the bridge converts at the link)::
+
+    with MavlinkBridge("udpin:0.0.0.0:14540") as bridge:
+        bridge.wait_vehicle(timeout=10)
+        bridge.start_offboard()              # streams a hold setpoint >= 1 s, then OFFBOARD
+        bridge.arm()
+        bridge.set_setpoint(make_setpoint([0, 0, 1.5]))
+        ...
+        bridge.land()
+
+Two threads: the receive thread decodes telemetry and command acks; the transmit thread sends the
+1 Hz heartbeat and, once streaming, ``SET_POSITION_TARGET_LOCAL_NED`` at ``setpoint_hz`` (type mask
+2496: position + velocity feed-forward + yaw, ``MAV_FRAME_LOCAL_NED``), and steps the failsafe at
+the same rate. Commands (``COMMAND_LONG``) block the caller until ``COMMAND_ACK``, retried on
+timeout. Everything fails closed: no telemetry -> no stream and no OFFBOARD switch; a lost link, lost
+odometry or :meth:`MavlinkBridge.abort` -> hold at the last position, then PX4's AUTO.LAND.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from jaxfly.hw import failsafe, frames, px4
+from jaxfly.hw.endpoint import LinkCounters, MavEndpoint
+from jaxfly.hw.link import open_transport, parse_url
+from jaxfly.hw.telemetry import (
+    MAV_AUTOPILOT_INVALID,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    Setpoint,
+    Telemetry,
+    apply_message,
+    is_vehicle_heartbeat,
+    make_setpoint,
+    rotation_matrix,
+)
+
+MAV_STATE_ACTIVE = 4
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+
+
+class CommandError(RuntimeError):
+    """A command was refused by the vehicle or never acknowledged."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeConfig:
+    """Bridge settings (hashable, immutable).
+
+    Attributes:
+        source_system: Our MAVLink system id (a companion shares the vehicle's, as MAVROS does).
+        source_component: Our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
+        vehicle_system: The flight controller's system id (PX4 ``MAV_SYS_ID``); None: the first
+            autopilot heard.
+        vehicle_component: The flight controller's component id (1 = autopilot).
+        heartbeat_hz: Our heartbeat rate (MAVLink's standard 1 Hz).
+        setpoint_hz: Setpoint stream rate; PX4 needs > 2 Hz, 20-50 Hz is usual.
+        warmup_s: Streaming time before the OFFBOARD switch (PX4 wants > 1 s).
+        command_timeout_s: Wait for one COMMAND_ACK.
+        command_retries: Extra attempts after a timeout (MAVLink's command protocol retransmits
+            with an increasing ``confirmation``).
+        mode_timeout_s: Wait for the heartbeat to show a commanded mode or arming state.
+        setpoint_stale_s: An upstream setpoint older than this has its velocity zeroed (holding
+            its position): a stale moving reference must not keep pushing the vehicle.
+        geofence_min: Lower corner (ENU) of the box setpoints must stay in, or None.
+        geofence_max: Upper corner (ENU), or None.
+        failsafe: Failsafe thresholds.
+    """
+
+    source_system: int = 1
+    source_component: int = 191
+    vehicle_system: int | None = 1
+    vehicle_component: int = 1
+    heartbeat_hz: float = 1.0
+    setpoint_hz: float = 50.0
+    warmup_s: float = 1.2
+    command_timeout_s: float = 0.5
+    command_retries: int = 3
+    mode_timeout_s: float = 3.0
+    setpoint_stale_s: float = 0.5
+    geofence_min: tuple[float, float, float] | None = None
+    geofence_max: tuple[float, float, float] | None = None
+    failsafe: failsafe.FailsafeConfig = failsafe.FailsafeConfig()
+
+    def __post_init__(self) -> None:
+        if self.setpoint_hz < 20.0:
+            raise ValueError(f"setpoint_hz must be >= 20 (PX4 offboard), got {self.setpoint_hz}")
+        if not 0.2 <= self.heartbeat_hz <= 10.0:
+            raise ValueError(f"heartbeat_hz must be in [0.2, 10], got {self.heartbeat_hz}")
+        if (self.geofence_min is None) != (self.geofence_max is None):
+            raise ValueError("give both geofence_min and geofence_max, or neither")
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeEvent:
+    """A structured record of something the bridge noticed (for logs and callers)."""
+
+    time: float
+    kind: str
+    detail: str = ""
+
+
+class MavlinkBridge:
+    """A companion-side MAVLink link to a PX4 flight controller (see the module docstring)."""
+
+    def __init__(
+        self,
+        url: str,
+        config: BridgeConfig = BridgeConfig(),
+        on_event: Callable[[BridgeEvent], None] | None = None,
+    ) -> None:
+        """Opens the link (no traffic until :meth:`start`, which ``with`` calls).
+
+        Args:
+            url: Connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``, serial).
+            config: Settings.
+            on_event: Called (from the bridge threads) with every :class:`BridgeEvent`.
+        """
+        self.config = config
+        systems = None if config.vehicle_system is None else [config.vehicle_system]
+        self.endpoint = MavEndpoint(
+            open_transport(parse_url(url)),
+            config.source_system,
+            config.source_component,
+            accept_systems=systems,
+            pin_first_peer=True,
+            peer_timeout_s=max(1.0, 3.0 * config.failsafe.link_timeout_s),
+        )
+        self._on_event = on_event
+        self._lock = threading.Lock()
+        self._ack = threading.Condition(self._lock)
+        self._acks: dict[int, tuple[int, float]] = {}
+        self._command_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._t0 = time.monotonic()
+        self._tele = Telemetry()
+        self._target_system = config.vehicle_system
+        self._setpoint: Setpoint | None = None
+        self._setpoint_time = -math.inf
+        self._streaming = False
+        self._stream_since = math.inf
+        self._engaged = False
+        self._abort_reason = ""
+        self._fs = failsafe.FailsafeState()
+        self._link_up = False
+        self._land_sent_at = -math.inf
+        self.events: list[BridgeEvent] = []
+        self.setpoints_sent = 0
+
+    # ---- lifecycle -------------------------------------------------------------------------
+
+    def start(self) -> MavlinkBridge:
+        """Starts the receive and transmit threads."""
+        if self._threads:
+            return self
+        for target, name in ((self._rx_loop, "mavlink-rx"), (self._tx_loop, "mavlink-tx")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def close(self) -> None:
+        """Stops the threads and closes the link (does not land: call :meth:`land` first)."""
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self._threads.clear()
+        self.endpoint.close()
+
+    def __enter__(self) -> MavlinkBridge:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- state -----------------------------------------------------------------------------
+
+    def telemetry(self) -> Telemetry:
+        """The latest telemetry snapshot (ENU/FLU)."""
+        with self._lock:
+            return self._tele
+
+    @property
+    def counters(self) -> LinkCounters:
+        """Link counters (garbage, wrong system ids, truncated frames, ...)."""
+        return self.endpoint.counters
+
+    @property
+    def failsafe_state(self) -> failsafe.FailsafeState:
+        """The failsafe state (phase, reason, hold point)."""
+        with self._lock:
+            return self._fs
+
+    def link_alive(self) -> bool:
+        """True while messages from the vehicle arrive within the link timeout."""
+        age = time.monotonic() - self.telemetry().message_time
+        return age <= self.config.failsafe.link_timeout_s
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        event = BridgeEvent(time.monotonic(), kind, detail)
+        self.events.append(event)
+        if self._on_event is not None:
+            self._on_event(event)
+
+    # ---- receive ---------------------------------------------------------------------------
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            for msg in self.endpoint.poll(0.02):
+                self._handle(msg, time.monotonic())
+
+    def _handle(self, msg: Any, now: float) -> None:
+        if self._target_system is None and is_vehicle_heartbeat(msg):
+            self._target_system = msg.get_srcSystem()
+            self.endpoint.set_accept_systems([self._target_system])
+            self._event("vehicle", f"system {self._target_system}")
+        if self._target_system is None:
+            return
+        with self._lock:
+            before = self._tele
+            self._tele = apply_message(self._tele, msg, now)
+            if msg.get_type() == "COMMAND_ACK":
+                self._acks[msg.command] = (msg.result, now)
+                self._ack.notify_all()
+        if msg.get_type() == "HEARTBEAT" and is_vehicle_heartbeat(msg):
+            if before.mode != self._tele.mode or before.armed != self._tele.armed:
+                self._event("vehicle_state", f"{self._tele.mode_name} armed={self._tele.armed}")
+
+    # ---- transmit --------------------------------------------------------------------------
+
+    def _tx_loop(self) -> None:
+        period = 1.0 / self.config.setpoint_hz
+        heartbeat_period = 1.0 / self.config.heartbeat_hz
+        next_tick = next_heartbeat = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_heartbeat:
+                self._send_heartbeat()
+                next_heartbeat += heartbeat_period
+            self._watch_link(now)
+            self._step_failsafe(now)
+            self._send_setpoint(now)
+            next_tick += period
+            if next_tick < now:  # overrun (a stall): skip ahead instead of bursting
+                next_tick = now + period
+            self._stop.wait(max(0.0, next_tick - time.monotonic()))
+
+    def _send_heartbeat(self) -> None:
+        msg = self.endpoint.encode(
+            "heartbeat", MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+        )
+        self.endpoint.send(msg)
+
+    def _watch_link(self, now: float) -> None:
+        alive = now - self.telemetry().message_time <= self.config.failsafe.link_timeout_s
+        if alive != self._link_up:
+            self._link_up = alive
+            age = now - self.telemetry().message_time
+            self._event("link_restored" if alive else "link_lost", f"{age:.3f} s since last message")
+
+    def _step_failsafe(self, now: float) -> None:
+        tele = self.telemetry()
+        inputs = failsafe.FailsafeInputs(
+            now=now,
+            link_age_s=now - tele.message_time,
+            odometry_age_s=now - tele.position_time,
+            abort_reason=self._abort_reason,
+            engaged=self._engaged,
+            position_enu=tele.position,
+        )
+        with self._lock:
+            before = self._fs
+            self._fs = failsafe.failsafe_step(self.config.failsafe, self._fs, inputs)
+            after = self._fs
+        if after.phase != before.phase:
+            self._event(f"failsafe_{after.phase.name.lower()}", after.reason)
+        if after.phase == failsafe.Phase.LAND:
+            self._command_land(now, tele)
+
+    def _command_land(self, now: float, tele: Telemetry) -> None:
+        # Fire-and-forget from the transmit thread (it must not block on acks): repeat every
+        # 0.5 s until the heartbeat shows the landing mode (or the vehicle is already disarmed).
+        if tele.mode == px4.MODES[px4.LAND] or not tele.armed or now - self._land_sent_at < 0.5:
+            return
+        self._land_sent_at = now
+        self._send_command(px4.MAV_CMD_DO_SET_MODE, self._mode_params(px4.LAND), 0)
+
+    def current_setpoint(self, now: float | None = None) -> Setpoint | None:
+        """The setpoint the stream sends now: upstream, stale-held, failsafe hold, or None."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            fs, setpoint, set_time = self._fs, self._setpoint, self._setpoint_time
+        if fs.phase == failsafe.Phase.LAND:
+            return None
+        if fs.phase == failsafe.Phase.HOLD:
+            yaw = setpoint.yaw if setpoint is not None else self.telemetry().yaw
+            return make_setpoint(fs.hold_position, (0.0, 0.0, 0.0), yaw)
+        if setpoint is not None and now - set_time > self.config.setpoint_stale_s:
+            return setpoint._replace(velocity=np.zeros(3))
+        return setpoint
+
+    def _send_setpoint(self, now: float) -> None:
+        if not self._streaming:
+            return
+        setpoint = self.current_setpoint(now)
+        if setpoint is None:
+            return
+        x, y, z = frames.enu_to_ned(setpoint.position)
+        vx, vy, vz = frames.enu_to_ned(setpoint.velocity)
+        yaw = float(frames.yaw_enu_to_ned(setpoint.yaw))
+        msg = self.endpoint.encode(
+            "set_position_target_local_ned",
+            self._time_boot_ms(),
+            self._target_system or 0,
+            self.config.vehicle_component,
+            px4.MAV_FRAME_LOCAL_NED,
+            px4.TYPE_MASK_POS_VEL_YAW,
+            x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, yaw, 0.0,
+        )  # fmt: skip
+        if self.endpoint.send(msg):
+            self.setpoints_sent += 1
+
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000.0) & 0xFFFFFFFF
+
+    # ---- setpoints -------------------------------------------------------------------------
+
+    def set_setpoint(self, setpoint: Setpoint) -> None:
+        """Sets the tracking reference the stream sends (ENU).
+
+        Raises:
+            ValueError: If it is outside the geofence (then the previous one stays).
+        """
+        setpoint = make_setpoint(setpoint.position, setpoint.velocity, setpoint.yaw)
+        cfg = self.config
+        if cfg.geofence_min is not None and cfg.geofence_max is not None:
+            lo, hi = np.asarray(cfg.geofence_min), np.asarray(cfg.geofence_max)
+            if np.any(setpoint.position < lo) or np.any(setpoint.position > hi):
+                raise ValueError(f"setpoint {setpoint.position} outside the geofence {lo}..{hi}")
+        with self._lock:
+            self._setpoint = setpoint
+            self._setpoint_time = time.monotonic()
+
+    def send_external_pose(
+        self,
+        position: Any,
+        quaternion: Any,
+        velocity: Any | None = None,
+        angular_velocity: Any | None = None,
+        message: str = "odometry",
+        frame_id: int = px4.MAV_FRAME_LOCAL_FRD,
+    ) -> None:
+        """Sends an external pose (motion capture, VIO) to PX4's EKF2, from ENU/FLU values.
+
+        ``message="odometry"`` sends ODOMETRY (frame ``frame_id``: ``MAV_FRAME_LOCAL_FRD`` for
+        vision, whose heading need not be north; child ``MAV_FRAME_BODY_FRD``, velocity in the
+        body frame as MAVLink defines it; unknown velocity is NaN). ``"vision"`` sends
+        VISION_POSITION_ESTIMATE (position and Euler angles only). Stream it at 30-50 Hz.
+
+        Raises:
+            ValueError: For non-finite pose values or an unknown message.
+        """
+        p = frames.enu_to_ned(position)
+        q = frames.quaternion_enu_flu_to_ned_frd(quaternion)
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"external pose must be finite, got {position}")
+        usec = int(time.monotonic() * 1e6)
+        nan3 = np.full(3, np.nan)
+        if message == "vision":
+            rpy = frames.quaternion_to_euler(q)
+            msg = self.endpoint.encode("vision_position_estimate", usec, *p, *rpy)
+        elif message == "odometry":
+            v_world = nan3 if velocity is None else frames.enu_to_ned(velocity)
+            v_body = rotation_matrix(q).T @ v_world
+            w = nan3 if angular_velocity is None else frames.flu_to_frd(angular_velocity)
+            cov = [math.nan] + [0.0] * 20
+            msg = self.endpoint.encode(
+                "odometry", usec, frame_id, px4.MAV_FRAME_BODY_FRD, *p, q, *v_body, *w, cov, cov
+            )
+        else:
+            raise ValueError(f"unknown external pose message {message!r}; use odometry or vision")
+        self.endpoint.send(msg)
+
+    def abort(self, reason: str) -> None:
+        """Supervisor/operator abort: hold at the current position, then land."""
+        self._abort_reason = reason or "abort"
+
+    # ---- commands --------------------------------------------------------------------------
+
+    def _send_command(self, command: int, params: tuple[float, ...], confirmation: int) -> None:
+        p = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
+        msg = self.endpoint.encode(
+            "command_long",
+            self._target_system or 0,
+            self.config.vehicle_component,
+            command,
+            confirmation,
+            *p,
+        )
+        self.endpoint.send(msg)
+
+    def command(self, command: int, *params: float) -> int:
+        """Sends ``COMMAND_LONG`` and waits for its ``COMMAND_ACK``, retrying on timeouts.
+
+        Returns:
+            The ``MAV_RESULT`` (0 = accepted).
+
+        Raises:
+            CommandError: If no ack came after all retries.
+        """
+        cfg = self.config
+        with self._command_lock:
+            for attempt in range(cfg.command_retries + 1):
+                sent_at = time.monotonic()
+                self._send_command(command, tuple(params), attempt)
+                result = self._wait_ack(command, sent_at, cfg.command_timeout_s)
+                if result is not None:
+                    return result
+        name = px4_command_name(command)
+        raise CommandError(f"{name}: no COMMAND_ACK after {cfg.command_retries + 1} attempts")
+
+    def _wait_ack(self, command: int, sent_at: float, timeout: float) -> int | None:
+        deadline = sent_at + timeout
+        with self._ack:
+            while True:
+                ack = self._acks.get(command)
+                if ack is not None and ack[1] >= sent_at:
+                    if ack[0] != MAV_RESULT_IN_PROGRESS:
+                        return ack[0]
+                    deadline = max(deadline, ack[1] + timeout)  # still working: keep waiting
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._ack.wait(remaining)
+
+    def _require_accepted(self, command: int, *params: float) -> None:
+        result = self.command(command, *params)
+        if result != MAV_RESULT_ACCEPTED:
+            name = px4.MAV_RESULT_NAMES.get(result, str(result))
+            raise CommandError(f"{px4_command_name(command)} refused by the vehicle: {name}")
+
+    def _wait_for(self, predicate: Callable[[Telemetry], bool], what: str) -> None:
+        deadline = time.monotonic() + self.config.mode_timeout_s
+        while time.monotonic() < deadline:
+            if predicate(self.telemetry()):
+                return
+            time.sleep(0.01)
+        raise CommandError(f"timed out waiting for {what} (now {self.telemetry().mode_name})")
+
+    @staticmethod
+    def _mode_params(name: str) -> tuple[float, float, float]:
+        mode = px4.mode_from_name(name)
+        return float(px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode.main), float(mode.sub)
+
+    def set_mode(self, name: str) -> None:
+        """Switches PX4's mode (``MAV_CMD_DO_SET_MODE`` with the custom mode) and waits for it.
+
+        Raises:
+            CommandError: If refused, not acknowledged, or the heartbeat never shows it.
+        """
+        target = px4.mode_from_name(name)
+        self._require_accepted(px4.MAV_CMD_DO_SET_MODE, *self._mode_params(name))
+        self._wait_for(lambda t: t.mode == target, f"mode {px4.mode_name(target)}")
+        self._event("mode", px4.mode_name(target))
+
+    def arm(self) -> None:
+        """Arms (``MAV_CMD_COMPONENT_ARM_DISARM``) and waits for the heartbeat to show it."""
+        self._require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        self._wait_for(lambda t: t.armed, "armed")
+
+    def disarm(self, force: bool = False) -> None:
+        """Disarms; ``force`` bypasses PX4's landed check (kills the motors in the air)."""
+        magic = float(px4.ARM_FORCE_MAGIC) if force else 0.0
+        self._require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, magic)
+        self._wait_for(lambda t: not t.armed, "disarmed")
+
+    def wait_vehicle(self, timeout: float = 10.0) -> Telemetry:
+        """Waits for the vehicle's heartbeat and position telemetry.
+
+        Raises:
+            CommandError: If either has not arrived within ``timeout`` s.
+        """
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            tele = self.telemetry()
+            if tele.heartbeat_time > -math.inf and tele.position_time > -math.inf:
+                return tele
+            time.sleep(0.01)
+        raise CommandError(f"no vehicle heartbeat and position on the link within {timeout} s")
+
+    def start_offboard(self) -> None:
+        """Streams setpoints for ``warmup_s`` (holding the current pose if none was set), then
+        switches to OFFBOARD. Refuses without fresh odometry (fail closed).
+
+        Raises:
+            CommandError: On stale odometry, a refused switch, or no confirmation.
+        """
+        tele = self.telemetry()
+        age = time.monotonic() - tele.position_time
+        if age > self.config.failsafe.odometry_timeout_s:
+            raise CommandError(f"no fresh odometry ({age:.2f} s old): not switching to OFFBOARD")
+        with self._lock:
+            if self._setpoint is None:
+                self._setpoint = make_setpoint(tele.position, (0.0, 0.0, 0.0), tele.yaw)
+                self._setpoint_time = time.monotonic()
+        if not self._streaming:
+            self._stream_since = time.monotonic()
+            self._streaming = True
+            self._event("stream", f"{self.config.setpoint_hz:g} Hz")
+        wait = self._stream_since + self.config.warmup_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        self.set_mode("OFFBOARD")
+        self._engaged = True
+
+    def land(self) -> None:
+        """Commands PX4's AUTO.LAND and stops the setpoint stream."""
+        self.set_mode(px4.LAND)
+        self._streaming = False
+        self._engaged = False
+
+
+def px4_command_name(command: int) -> str:
+    """A readable name of a MAV_CMD id."""
+    names = {v: k for k, v in vars(px4).items() if k.startswith("MAV_CMD_")}
+    return names.get(command, f"MAV_CMD {command}")
+

@@ -1,0 +1,352 @@
+"""``jaxfly sitl``'s vehicle: the PX4 MAVLink subset offboard clients use, over jaxfly's physics.
+
+Like PX4 SITL, the vehicle sends to a target address (default ``127.0.0.1:14540``, where clients
+listen with ``udpin:0.0.0.0:14540``) and answers whoever talks back. One thread runs everything in
+real time: receive and handle MAVLink, step the physics every 10 ms (one jitted call per step:
+controller + dynamics + ground), run the commander's timers, stream telemetry.
+
+Spoken: HEARTBEAT (MAV_AUTOPILOT_PX4, PX4 custom modes), COMMAND_LONG/COMMAND_INT -> COMMAND_ACK
+(DO_SET_MODE, COMPONENT_ARM_DISARM with arming checks, NAV_TAKEOFF, NAV_LAND,
+SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES), SET_POSITION_TARGET_LOCAL_NED,
+the offboard-loss failsafe, LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ATTITUDE, ODOMETRY,
+GLOBAL_POSITION_INT, HOME_POSITION, SYS_STATUS, EXTENDED_SYS_STATE, AUTOPILOT_VERSION, STATUSTEXT,
+PARAM_REQUEST_LIST/READ, PARAM_SET -> PARAM_VALUE; ODOMETRY / VISION_POSITION_ESTIMATE in (the
+external pose is recorded and counted; the simulated estimator is perfect).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxfly.dynamics import get_preset, hover_state
+from jaxfly.hw import frames, px4
+from jaxfly.hw.endpoint import MavEndpoint
+from jaxfly.hw.link import Address, UdpTransport
+from jaxfly.hw.sitl import commander as cmdr
+from jaxfly.hw.sitl import offboard, params
+from jaxfly.hw.sitl.physics import Controller, Reference, make_stepper
+from jaxfly.hw.sitl.telemetry_out import TelemetryStreams
+
+MAV_CMD_HANDLERS = (
+    px4.MAV_CMD_DO_SET_MODE,
+    px4.MAV_CMD_COMPONENT_ARM_DISARM,
+    px4.MAV_CMD_NAV_TAKEOFF,
+    px4.MAV_CMD_NAV_LAND,
+    px4.MAV_CMD_SET_MESSAGE_INTERVAL,
+    px4.MAV_CMD_REQUEST_MESSAGE,
+    px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SitlConfig:
+    """Settings of the simulated vehicle.
+
+    Attributes:
+        target: Where to send (PX4 SITL's offboard link: 127.0.0.1:14540).
+        bind: Local UDP address; port 0 picks an ephemeral one.
+        system_id: MAVLink system id (PX4 MAV_SYS_ID).
+        component_id: MAVLink component id (1 = autopilot).
+        airframe: Preset name (``jaxfly.dynamics.PRESETS``).
+        dt: Physics and control step [s] (RAPTOR's native 10 ms).
+        max_catchup_steps: Most steps run in one loop pass to catch up after a stall; beyond it
+            simulated time slips (counted as overruns) rather than bursting.
+        initial_position: Start position (ENU), on the floor by default.
+    """
+
+    target: Address = ("127.0.0.1", 14540)
+    bind: Address = ("0.0.0.0", 0)
+    system_id: int = 1
+    component_id: int = 1
+    airframe: str = "x500"
+    dt: float = 0.01
+    max_catchup_steps: int = 5
+    initial_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class SitlVehicle:
+    """A MAVLink vehicle over jaxfly dynamics (see the module docstring)."""
+
+    def __init__(self, config: SitlConfig, controller: Controller) -> None:
+        """Builds the vehicle and binds its socket (traffic starts with :meth:`run`)."""
+        self.config = config
+        self.controller = controller
+        self.airframe = get_preset(config.airframe)
+        self.endpoint = MavEndpoint(
+            UdpTransport(config.bind, default_peer=config.target),
+            config.system_id,
+            config.component_id,
+        )
+        self._advance = make_stepper(controller.init_carry, controller.step, config.dt, 1)
+        self.state = hover_state(self.airframe, np.asarray(config.initial_position, np.float32))
+        self.state = self.state.replace(rotor_state=self.state.rotor_state * 0.0)
+        self.carry = controller.init_carry(controller.params, self.airframe, self.state)
+        self._warm_up()
+        self.params = params.defaults()
+        self.params["MAV_SYS_ID"] = config.system_id
+        self.commander = cmdr.Commander()
+        self._offboard_sp: offboard.OffboardSetpoint | None = None
+        self._tracked = offboard.Tracked(np.zeros(3), np.zeros(3), 0.0)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = time.monotonic()
+        self.sim_time = 0.0
+        self.steps = 0
+        self.overruns = 0
+        self.external_pose: tuple[float, Any] | None = None
+        self.external_poses = 0
+        self.unsupported = 0
+        self.statustext: list[str] = []
+        self.streams = TelemetryStreams(self)
+        self._snapshot = jax.device_get(self.state)
+
+    def _warm_up(self) -> None:
+        # Compile (or fetch from jit's cache) before any traffic: a first compile inside the
+        # real-time loop would stall telemetry long enough to look like a lost link.
+        reference = Reference(np.zeros(3, np.float32), np.zeros(3, np.float32), np.float32(0.0))
+        out = self._advance(self.airframe, self.controller.params, self.carry, self.state,
+                            reference, np.bool_(False))
+        jax.block_until_ready(out)
+
+    # ---- lifecycle -------------------------------------------------------------------------
+
+    @property
+    def local_address(self) -> Address:
+        """The bound UDP address (the real port when an ephemeral one was asked for)."""
+        return self.endpoint.transport.local_address
+
+    def start(self) -> SitlVehicle:
+        """Runs the vehicle loop in a background thread."""
+        self._thread = threading.Thread(target=self.run, name="jaxfly-sitl", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stops the loop and closes the socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.endpoint.close()
+
+    def __enter__(self) -> SitlVehicle:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def run(self, duration: float | None = None) -> None:
+        """The real-time loop; returns after ``duration`` s (None: until :meth:`stop`)."""
+        dt = self.config.dt
+        start = time.monotonic()
+        self._t0 = start
+        steps_at_start = self.steps
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - start >= duration:
+                break
+            for msg in self.endpoint.poll(0.0):
+                self._handle(msg, now)
+            due = int((now - start) / dt) - (self.steps - steps_at_start)
+            if due > self.config.max_catchup_steps:
+                self.overruns += due - self.config.max_catchup_steps
+                steps_at_start -= due - self.config.max_catchup_steps  # let sim time slip
+                due = self.config.max_catchup_steps
+            for _ in range(max(due, 0)):
+                self._physics_step(now)
+            self.streams.send_due(now)
+            next_step = start + (self.steps - steps_at_start + 1) * dt
+            wait = min(next_step - time.monotonic(), 0.005)
+            if wait > 0:
+                for msg in self.endpoint.poll(wait):
+                    self._handle(msg, time.monotonic())
+
+    # ---- physics ---------------------------------------------------------------------------
+
+    def kinematics(self) -> cmdr.Kinematics:
+        """The commander's view of the vehicle (from the last physics step)."""
+        s = self._snapshot
+        position = np.asarray(s.position, np.float64)
+        landed = position[2] <= 0.01 and float(np.linalg.norm(s.velocity)) < 0.3
+        return cmdr.Kinematics(position, float(frames.yaw_of_quaternion(s.quaternion)), landed)
+
+    def _physics_step(self, now: float) -> None:
+        kin = self.kinematics()
+        cp = params.commander_params(self.params)
+        self.commander, notes = cmdr.tick(self.commander, cp, kin, now)
+        for note in notes:
+            self.send_statustext(note)
+        if self._offboard_sp is not None:
+            self._tracked = offboard.track(self._tracked, self._offboard_sp, self.config.dt)
+        position, velocity, yaw = offboard.mode_reference(self.commander, cp, self._tracked, now)
+        active = offboard.controller_active(self.commander, kin.landed)
+        reference = Reference(
+            np.asarray(position, np.float32), np.asarray(velocity, np.float32), np.float32(yaw)
+        )
+        self.carry, self.state, _ = self._advance(
+            self.airframe, self.controller.params, self.carry, self.state, reference,
+            np.bool_(active),
+        )  # fmt: skip
+        self._snapshot = jax.device_get(self.state)
+        if not np.all(np.isfinite(self._snapshot.position)):
+            raise RuntimeError("simulated vehicle state became non-finite")
+        self.steps += 1
+        self.sim_time = self.steps * self.config.dt
+
+    # ---- receive ---------------------------------------------------------------------------
+
+    def _handle(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._handle_command(msg, now)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(msg, now)
+        elif kind == "PARAM_REQUEST_LIST":
+            for index, name in enumerate(params.PARAMS):
+                self._send_param(name, index)
+        elif kind == "PARAM_REQUEST_READ":
+            self._handle_param_read(msg)
+        elif kind == "PARAM_SET":
+            self._handle_param_set(msg)
+        elif kind in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
+            self.external_pose = (now, msg)
+            self.external_poses += 1
+        elif kind in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_GLOBAL_INT"):
+            self.unsupported += 1
+
+    def _handle_setpoint(self, msg: Any, now: float) -> None:
+        kin = self.kinematics()
+        setpoint = offboard.decode_setpoint(msg, kin.yaw)
+        if setpoint is None:
+            self.unsupported += 1
+            return
+        fresh_stream = now - self.commander.last_setpoint > cmdr.PROOF_OF_LIFE_S
+        if fresh_stream or self._offboard_sp is None:
+            # A new stream starts integrating from where the vehicle is, facing where it faces.
+            self._tracked = offboard.Tracked(kin.position, np.zeros(3), kin.yaw)
+        self._offboard_sp = setpoint
+        self._tracked = offboard.track(self._tracked, setpoint, 0.0)
+        self.commander = cmdr.on_setpoint(self.commander, now)
+
+    def _command_args(self, msg: Any) -> tuple[float, ...]:
+        if msg.get_type() == "COMMAND_INT":
+            return (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        return (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+
+    def _handle_command(self, msg: Any, now: float) -> None:
+        p = self._command_args(msg)
+        command = int(msg.command)
+        kin = self.kinematics()
+        cp = params.commander_params(self.params)
+        result, reason = cmdr.RESULT_UNSUPPORTED, ""
+        if command == px4.MAV_CMD_DO_SET_MODE:
+            if int(p[0]) & px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                mode = px4.Px4Mode(int(p[1]), int(p[2]) if int(p[1]) == px4.MAIN_AUTO else 0)
+                self.commander, result, reason = cmdr.request_mode(
+                    self.commander, cp, mode, kin, now
+                )
+            else:
+                result, reason = cmdr.RESULT_DENIED, "DO_SET_MODE needs a custom mode"
+        elif command == px4.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(round(p[1])) == px4.ARM_FORCE_MAGIC
+            self.commander, result, reason = cmdr.request_arm(
+                self.commander, cp, p[0] > 0.5, force, kin, now
+            )
+        elif command == px4.MAV_CMD_NAV_TAKEOFF:
+            self.commander, result, reason = cmdr.request_mode(
+                self.commander, cp, cmdr.TAKEOFF, kin, now
+            )
+        elif command == px4.MAV_CMD_NAV_LAND:
+            self.commander, result, reason = cmdr.request_mode(
+                self.commander, cp, cmdr.LAND, kin, now
+            )
+        elif command in MAV_CMD_HANDLERS:
+            result = self.streams.handle_command(command, p)
+        if reason:
+            self.send_statustext(reason)
+        ack = self.endpoint.encode(
+            "command_ack", command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self.endpoint.send(ack)
+        if command == px4.MAV_CMD_DO_SET_MODE or command == px4.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.streams.send_heartbeat()  # report the new state at once, as PX4 does
+
+    def _send_param(self, name: str, index: int) -> None:
+        spec = params.PARAMS[name]
+        msg = self.endpoint.encode(
+            "param_value",
+            name.encode("ascii"),
+            params.encode_value(spec, self.params[name]),
+            spec.type,
+            len(params.PARAMS),
+            index,
+        )
+        self.endpoint.send(msg)
+
+    def _handle_param_read(self, msg: Any) -> None:
+        names = list(params.PARAMS)
+        name = params.param_name(msg.param_id)
+        if msg.param_index >= 0:
+            if msg.param_index < len(names):
+                self._send_param(names[msg.param_index], msg.param_index)
+        elif name in params.PARAMS:
+            self._send_param(name, names.index(name))
+
+    def _handle_param_set(self, msg: Any) -> None:
+        name = params.param_name(msg.param_id)
+        if name not in params.PARAMS:
+            self.send_statustext(f"unknown parameter {name}")
+            return
+        try:
+            self.params[name] = params.decode_value(params.PARAMS[name], msg.param_value,
+                                                    msg.param_type)
+        except ValueError as err:
+            self.send_statustext(f"{name}: {err}")
+        self._send_param(name, list(params.PARAMS).index(name))
+
+    # ---- send ------------------------------------------------------------------------------
+
+    def send_statustext(self, text: str, severity: int = 6) -> None:
+        """Sends a STATUSTEXT (and keeps it in :attr:`statustext`)."""
+        self.statustext.append(text)
+        self.endpoint.send(self.endpoint.encode("statustext", severity, text[:50].encode()))
+
+    def time_boot_ms(self) -> int:
+        """Milliseconds since the loop started."""
+        return int((time.monotonic() - self._t0) * 1000.0) & 0xFFFFFFFF
+
+    @property
+    def snapshot(self) -> Any:
+        """The latest physics state on the host (numpy leaves)."""
+        return self._snapshot
+
+    def landed(self) -> bool:
+        """The landed flag the commander uses."""
+        return self.kinematics().landed
+
+    def custom_mode(self) -> int:
+        """HEARTBEAT custom_mode of the current mode."""
+        return px4.encode_custom_mode(self.commander.mode)
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return self.sim_time
+
+    def yaw(self) -> float:
+        """Current heading [rad] ENU."""
+        return self.kinematics().yaw
+
+    def position(self) -> np.ndarray:
+        """Current position (ENU)."""
+        return np.asarray(self._snapshot.position, np.float64)
+
+    def is_finite(self) -> bool:
+        """Whether the state is finite (a NaN controller output would break it)."""
+        return bool(math.isfinite(float(np.sum(self._snapshot.position))))
