@@ -103,6 +103,7 @@ class SitlVehicle:
         self.external_pose: tuple[float, Any] | None = None
         self.external_poses = 0
         self.unsupported = 0
+        self.peer_heartbeats = 0
         self.statustext: list[str] = []
         self.streams = TelemetryStreams(self)
         self._snapshot = jax.device_get(self.state)
@@ -203,7 +204,9 @@ class SitlVehicle:
 
     def _handle(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
-        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+        if kind == "HEARTBEAT":
+            self.peer_heartbeats += 1
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._handle_command(msg, now)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(msg, now)
@@ -333,20 +336,3 @@ class SitlVehicle:
     def custom_mode(self) -> int:
         """HEARTBEAT custom_mode of the current mode."""
         return px4.encode_custom_mode(self.commander.mode)
-
-    @property
-    def time(self) -> float:
-        """Simulated time [s]."""
-        return self.sim_time
-
-    def yaw(self) -> float:
-        """Current heading [rad] ENU."""
-        return self.kinematics().yaw
-
-    def position(self) -> np.ndarray:
-        """Current position (ENU)."""
-        return np.asarray(self._snapshot.position, np.float64)
-
-    def is_finite(self) -> bool:
-        """Whether the state is finite (a NaN controller output would break it)."""
-        return bool(math.isfinite(float(np.sum(self._snapshot.position))))

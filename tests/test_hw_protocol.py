@@ -1,0 +1,184 @@
+"""PX4 mode table, connection strings, the endpoint's garbage accounting, the failsafe FSM."""
+
+import socket
+import struct
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from jaxfly.hw import failsafe, px4
+from jaxfly.hw.endpoint import MavEndpoint, new_parser
+from jaxfly.hw.link import UdpTransport, parse_host_port, parse_url
+
+# ---- PX4 modes: pymavlink's own table is the independent reference -----------------------------
+
+
+@pytest.mark.parametrize(
+    ("ours", "theirs"),
+    [("OFFBOARD", "OFFBOARD"), ("AUTO.LOITER", "LOITER"), ("AUTO.LAND", "LAND"),
+     ("AUTO.TAKEOFF", "TAKEOFF"), ("POSCTL", "POSCTL"), ("AUTO.RTL", "RTL")],
+)  # fmt: skip
+def test_custom_modes_match_pymavlink(ours: str, theirs: str) -> None:
+    _, main, sub = mavutil.px4_map[theirs]
+    assert px4.MODES[ours] == px4.Px4Mode(main, sub)
+    custom = px4.encode_custom_mode(px4.MODES[ours])
+    assert mavutil.interpret_px4_mode(0, custom) == theirs
+    assert px4.decode_custom_mode(custom) == px4.MODES[ours]
+
+
+def test_offboard_custom_mode_value_and_mask() -> None:
+    assert px4.encode_custom_mode(px4.MODES["OFFBOARD"]) == 6 << 16 == 393216
+    assert px4.TYPE_MASK_POS_VEL_YAW == 2496 == 0x09C0
+    assert px4.mode_from_name("hold") == px4.MODES["AUTO.LOITER"]
+    with pytest.raises(ValueError, match="unknown PX4 mode"):
+        px4.mode_from_name("WARP")
+
+
+# ---- connection strings ------------------------------------------------------------------------
+
+
+def test_parse_url_forms() -> None:
+    assert parse_url("udpin:0.0.0.0:14540") == ("udpin", "0.0.0.0", 14540, "", 0)
+    assert parse_url("udp:127.0.0.1:14550").scheme == "udpin"
+    assert parse_url("udpout:10.0.0.2:14580").url() == "udpout:10.0.0.2:14580"
+    assert parse_url("/dev/ttyTHS1:921600") == ("serial", "", 0, "/dev/ttyTHS1", 921600)
+    assert parse_url("serial:/dev/ttyACM0").baud == 921600
+    assert parse_host_port("127.0.0.1:14540") == ("127.0.0.1", 14540)
+
+
+@pytest.mark.parametrize(
+    "bad", ["tcp:1.2.3.4:5", "udpin:14540", "udpin:host:notaport", "udpout:h:70000",
+            "/dev/ttyS0:fast", "serial:", "nonsense"],
+)  # fmt: skip
+def test_parse_url_rejects_with_a_message(bad: str) -> None:
+    with pytest.raises(ValueError, match=r"(udpin|port|baud|device)"):
+        parse_url(bad)
+
+
+# ---- endpoint: garbage, truncated frames, wrong system ids are counted and dropped -------------
+
+
+def _frame(msg: mavlink.MAVLink_message, sysid: int) -> bytes:
+    return bytes(msg.pack(new_parser(sysid, 1)))
+
+
+def _heartbeat(sysid: int) -> bytes:
+    return _frame(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), sysid)
+
+
+def test_endpoint_counts_and_ignores_bad_input() -> None:
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 1, 191, accept_systems=[1])
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dest = endpoint.transport.local_address
+    rng = np.random.default_rng(0)
+    good = _heartbeat(1)
+    ack_for_other = _frame(mavlink.MAVLink_command_ack_message(400, 0, 0, 0, 42, 1), 1)
+    corrupted = bytearray(good)
+    corrupted[-1] ^= 0xFF  # bad CRC
+    datagrams = [
+        bytes(rng.integers(1, 253, 64, dtype=np.uint8)),  # garbage without a start byte
+        good[: len(good) // 2],  # truncated frame
+        bytes(corrupted),
+        _heartbeat(42),  # wrong system id
+        ack_for_other,  # addressed to system 42
+        b"\xfd\x09",  # truncated header
+        good,
+    ]
+    for d in datagrams:
+        sender.sendto(d, dest)
+    accepted = []
+    for _ in range(50):
+        accepted += endpoint.poll(0.02)
+        if endpoint.counters.datagrams == len(datagrams):
+            break
+    c = endpoint.counters
+    assert c.datagrams == len(datagrams)
+    assert [m.get_type() for m in accepted] == ["HEARTBEAT"]
+    assert c.messages == 1
+    assert c.bad_data >= 2  # the garbage and the bad CRC (each at least one BAD_DATA)
+    assert c.truncated == 2
+    assert c.wrong_system == 1
+    assert c.foreign_target == 1
+    assert endpoint.peers == [("127.0.0.1", sender.getsockname()[1])]
+    sender.close()
+    endpoint.close()
+
+
+def test_endpoint_survives_random_datagrams() -> None:
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 1, 191, accept_systems=[1])
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rng = np.random.default_rng(1)
+    good = _heartbeat(1)
+    n = 300
+    accepted = []
+    for i in range(n):
+        blob = bytearray(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8))
+        if i % 3 == 0:  # random bytes behind a valid start byte and a plausible header
+            blob[:1] = b"\xfd"
+        sender.sendto(bytes(blob), endpoint.transport.local_address)
+        if i % 20 == 19:  # drain now and then: the kernel's socket buffer is finite
+            accepted += endpoint.poll(0.01)
+    sender.sendto(good, endpoint.transport.local_address)
+    for _ in range(100):
+        accepted += endpoint.poll(0.02)
+        if endpoint.counters.datagrams == n + 1:
+            break
+    assert endpoint.counters.datagrams == n + 1
+    assert endpoint.counters.messages == len(accepted)
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 for m in accepted)
+    sender.close()
+    endpoint.close()
+
+
+def test_endpoint_send_without_peer_is_counted() -> None:
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 1, 191)
+    assert not endpoint.send(endpoint.encode("heartbeat", 18, 8, 0, 0, 4))
+    assert endpoint.counters.send_failures == 1
+    endpoint.close()
+
+
+def test_bytewise_param_roundtrip() -> None:
+    from jaxfly.hw.sitl import params
+
+    spec = params.PARAMS["MAV_SYS_ID"]
+    wire = params.encode_value(spec, 7)
+    assert struct.pack("<f", wire) == struct.pack("<i", 7)
+    assert params.decode_value(spec, wire, params.MAV_PARAM_TYPE_INT32) == 7
+    assert params.decode_value(spec, 7.0, params.MAV_PARAM_TYPE_REAL32) == 7  # a casting client
+    with pytest.raises(ValueError, match="outside"):
+        params.decode_value(params.PARAMS["COM_OF_LOSS_T"], -3.0, params.MAV_PARAM_TYPE_REAL32)
+
+
+# ---- failsafe FSM ------------------------------------------------------------------------------
+
+
+def _inputs(now: float, link: float = 0.0, odom: float = 0.0, abort: str = "",
+            engaged: bool = True) -> failsafe.FailsafeInputs:  # fmt: skip
+    return failsafe.FailsafeInputs(now, link, odom, abort, engaged, np.array([1.0, 2.0, 3.0]))
+
+
+def test_failsafe_hold_then_land_and_never_back() -> None:
+    cfg = failsafe.FailsafeConfig(link_timeout_s=0.3, odometry_timeout_s=0.25, hold_s=2.0)
+    s = failsafe.FailsafeState()
+    s = failsafe.failsafe_step(cfg, s, _inputs(0.0))
+    assert s.phase == failsafe.Phase.NOMINAL
+    s = failsafe.failsafe_step(cfg, s, _inputs(1.0, odom=0.3))
+    assert s.phase == failsafe.Phase.HOLD and "odometry" in s.reason
+    np.testing.assert_array_equal(s.hold_position, [1.0, 2.0, 3.0])
+    s = failsafe.failsafe_step(cfg, s, _inputs(2.0))  # odometry back: still holding
+    assert s.phase == failsafe.Phase.HOLD
+    s = failsafe.failsafe_step(cfg, s, _inputs(3.0, link=1.0))
+    assert s.phase == failsafe.Phase.LAND
+    assert any("link" in e for e in s.events)
+    s = failsafe.failsafe_step(cfg, s, _inputs(9.0))
+    assert s.phase == failsafe.Phase.LAND
+
+
+def test_failsafe_not_engaged_ignores_stale_inputs_but_not_abort() -> None:
+    cfg = failsafe.FailsafeConfig()
+    s = failsafe.failsafe_step(cfg, failsafe.FailsafeState(), _inputs(0.0, 9.0, 9.0, "", False))
+    assert s.phase == failsafe.Phase.NOMINAL
+    s = failsafe.failsafe_step(cfg, s, _inputs(0.1, abort="operator", engaged=False))
+    assert s.phase == failsafe.Phase.HOLD and s.reason == "abort: operator"
