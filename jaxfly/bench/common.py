@@ -1,0 +1,110 @@
+"""Shared benchmark plumbing: device description, timing, tables and JSON reports."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+
+def parse_list(text: str, cast: Callable[[str], Any] = str) -> list[Any]:
+    """Parses ``"a,b,c"`` into a list, casting each item; raises ValueError on empty input."""
+    items = [cast(item.strip()) for item in text.split(",") if item.strip()]
+    if not items:
+        raise ValueError(f"expected a comma-separated list, got {text!r}")
+    return items
+
+
+def device_description() -> str:
+    """The accelerator JAX runs on, e.g. ``"gpu: NVIDIA H100 80GB HBM3"`` or ``"cpu: 2 cores"``."""
+    import jax
+
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        return f"cpu: {platform.processor() or platform.machine()}, {cores} cores usable"
+    return f"{device.platform}: {device.device_kind}"
+
+
+def block(tree: Any) -> Any:
+    """Waits for every array of a pytree (so the clock measures the work, not the dispatch)."""
+    import jax
+
+    return jax.block_until_ready(tree)
+
+
+def time_first_call(fn: Callable[[], Any]) -> float:
+    """Wall time of one blocking call [s] (for jitted functions: trace + compile + run)."""
+    start = time.perf_counter()
+    block(fn())
+    return time.perf_counter() - start
+
+
+def time_repeated(fn: Callable[[], Any], min_seconds: float = 0.5, min_calls: int = 3) -> tuple[float, int]:
+    """Calls ``fn`` until ``min_seconds`` and ``min_calls`` are both reached.
+
+    Returns:
+        ``(elapsed_seconds, calls)``.
+    """
+    calls = 0
+    start = time.perf_counter()
+    while True:
+        block(fn())
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_seconds and calls >= min_calls:
+            return elapsed, calls
+
+
+def latency_samples_us(fn: Callable[[], Any], samples: int = 50) -> list[float]:
+    """Per-call blocking latencies [us]."""
+    out = []
+    for _ in range(samples):
+        start = time.perf_counter()
+        block(fn())
+        out.append((time.perf_counter() - start) * 1e6)
+    return out
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """The q-th percentile (0..100) by linear interpolation."""
+    ordered = sorted(values)
+    if not ordered:
+        raise ValueError("percentile of an empty sequence")
+    pos = (len(ordered) - 1) * q / 100.0
+    lo, hi = int(pos), min(int(pos) + 1, len(ordered) - 1)
+    return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)
+
+
+def median(values: Sequence[float]) -> float:
+    """Median of a non-empty sequence."""
+    return statistics.median(values)
+
+
+def print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Prints rows as an aligned text table."""
+
+    def fmt(value: Any) -> str:
+        if isinstance(value, float):
+            return f"{value:.4g}"
+        return "-" if value is None else str(value)
+
+    cells = [[fmt(row.get(c)) for c in columns] for row in rows]
+    widths = [max(len(c), *(len(r[i]) for r in cells)) if cells else len(c) for i, c in enumerate(columns)]
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    for r in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(r, widths)))
+
+
+def write_report(path: str | None, report: dict[str, Any]) -> None:
+    """Writes the JSON report (creating parent folders) when a path is given."""
+    if path:
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {target}")

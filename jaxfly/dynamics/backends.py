@@ -1,0 +1,113 @@
+"""One registry of dynamics backends with a common interface.
+
+Every backend offers, for one world, ``init(params, QuadState) -> state``,
+``step(params, state, action) -> state`` and ``observe(state) -> QuadState``; ``make_params``
+builds (possibly batched) parameters from airframes once, and ``in_axes(params)`` says how to
+vmap them. :func:`vmap_step` and :func:`vmap_init` do the batching at the edge.
+
+* ``analytic``: :func:`jaxfly.dynamics.analytic.step`, the l2f model (fast path).
+* ``mjx``: :mod:`jaxfly.dynamics.mjx_backend`, MuJoCo XLA with contacts for scenes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+from flax import struct
+
+from jaxfly.dynamics import analytic
+from jaxfly.dynamics.airframe import Airframe
+from jaxfly.dynamics.scene import EMPTY_SCENE, Scene
+from jaxfly.dynamics.state import QuadState
+
+
+@struct.dataclass
+class AnalyticParams:
+    """Parameters of the analytic backend: the airframe(s) and the static step length."""
+
+    airframe: Airframe
+    dt: float = struct.field(pytree_node=False, default=analytic.DEFAULT_DT)
+
+
+class Backend(NamedTuple):
+    """A dynamics backend (see the module docstring for the contract)."""
+
+    name: str
+    make_params: Callable[[Airframe, Scene, float], Any]
+    in_axes: Callable[[Any], Any]
+    init: Callable[[Any, QuadState], Any]
+    step: Callable[[Any, Any, jax.Array], Any]
+    observe: Callable[[Any], QuadState]
+
+
+def _analytic_params(airframes: Airframe, scene: Scene, dt: float) -> AnalyticParams:
+    if scene.has_geometry:
+        raise ValueError(
+            "the analytic backend is contact-free; use --backend mjx for scenes with geometry"
+        )
+    return AnalyticParams(airframe=airframes, dt=dt)
+
+
+def _analytic_step(params: AnalyticParams, state: QuadState, action: jax.Array) -> QuadState:
+    return analytic.step(params.airframe, state, action, params.dt)
+
+
+ANALYTIC = Backend(
+    name="analytic",
+    make_params=_analytic_params,
+    in_axes=lambda params: jax.tree_util.tree_map(lambda _: 0, params),
+    init=lambda params, state: state,
+    step=_analytic_step,
+    observe=lambda state: state,
+)
+
+
+def _mjx_backend() -> Backend:
+    # Imported lazily: MuJoCo is only loaded when the MJX backend is asked for.
+    from jaxfly.dynamics import mjx_backend
+
+    return Backend(
+        name="mjx",
+        make_params=mjx_backend.make_params,
+        in_axes=mjx_backend.params_in_axes,
+        init=mjx_backend.init_state,
+        step=mjx_backend.step,
+        observe=mjx_backend.quad_state,
+    )
+
+
+BACKENDS: dict[str, Callable[[], Backend]] = {
+    "analytic": lambda: ANALYTIC,
+    "mjx": _mjx_backend,
+}
+
+
+def get_backend(name: str) -> Backend:
+    """Returns the named backend.
+
+    Raises:
+        ValueError: For an unknown name, listing the known ones.
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"unknown dynamics backend {name!r}; known: {', '.join(BACKENDS)}")
+    return BACKENDS[name]()
+
+
+def build(
+    name: str, airframes: Airframe, scene: Scene = EMPTY_SCENE, dt: float = analytic.DEFAULT_DT
+) -> tuple[Backend, Any]:
+    """Resolves a backend by name and builds its parameters once."""
+    backend = get_backend(name)
+    return backend, backend.make_params(airframes, scene, dt)
+
+
+def vmap_init(backend: Backend, params: Any, states: QuadState) -> Any:
+    """Initialises a batch of worlds (params and states with a leading axis)."""
+    return jax.vmap(backend.init, in_axes=(backend.in_axes(params), 0))(params, states)
+
+
+def vmap_step(backend: Backend, params: Any) -> Callable[[Any, Any, jax.Array], Any]:
+    """The batched step ``(params, states, actions) -> states`` for these parameters."""
+    return jax.vmap(backend.step, in_axes=(backend.in_axes(params), 0, 0))

@@ -1,0 +1,1 @@
+"""Data files shipped with jaxfly.dynamics (l2f parameter template)."""
