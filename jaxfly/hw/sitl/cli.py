@@ -24,6 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--airframe", default="x500", help="airframe preset (default: x500)")
     parser.add_argument("--controller", default="raptor",
                         help="low-level controller from the registry (default: raptor)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="RAPTOR checkpoint.h5 (default: the one foundation-policy installs)")
     parser.add_argument("--system-id", type=int, default=1, help="MAVLink system id (MAV_SYS_ID)")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: run until Ctrl-C)")
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         system_id=args.system_id,
         airframe=args.airframe,
     )
-    controller = get_controller(args.controller, get_preset(args.airframe))
+    controller = get_controller(args.controller, get_preset(args.airframe), args.checkpoint)
     vehicle = SitlVehicle(config, controller)
     host, port = vehicle.local_address
     print(

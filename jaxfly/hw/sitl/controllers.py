@@ -1,13 +1,15 @@
-"""Controllers the simulated vehicle can fly with: adapters from the policy registry.
+"""Controllers the simulated vehicle can fly with, taken from the policy registry.
 
-Each entry builds a :class:`~jaxfly.hw.sitl.physics.Controller` for an airframe. The step and
-init functions are module-level (not closures) so that :func:`~jaxfly.hw.sitl.physics.make_stepper`
-caches one compiled function per controller kind across vehicles; weights and gains travel in
-``Controller.params``.
+:func:`get_controller` turns a registry policy (``jaxfly.policy.registry``: RAPTOR, the cascade)
+into the vehicle's :class:`~jaxfly.hw.sitl.physics.Controller`: the per-airframe parameters are
+bound once, and the two pure functions are adapted to the vehicle's :class:`Reference`. The adapters
+are cached per (hashable) policy, so :func:`~jaxfly.hw.sitl.physics.make_stepper` compiles once per
+policy across vehicles; weights and gains travel in ``Controller.params``.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -18,87 +20,61 @@ from jaxfly.dynamics import Airframe, QuadState
 from jaxfly.hw.sitl.physics import Controller, Reference
 
 
-def _policy_setpoint(ref: Reference) -> Any:
+@functools.lru_cache(maxsize=16)
+def _adapters(policy: Any) -> tuple[Callable[..., Any], Callable[..., Any]]:
     from jaxfly.policy.setpoint import Setpoint  # noqa: PLC0415 - policy is imported lazily
 
-    zeros = jnp.zeros_like(ref.position)
-    return Setpoint(position=ref.position, velocity=ref.velocity, acceleration=zeros, yaw=ref.yaw)
+    def init_carry(params: Any, airframe: Airframe, state: QuadState) -> Any:
+        return policy.init(policy.config, params, airframe, state)
+
+    def step(params: Any, carry: Any, state: QuadState, ref: Reference) -> tuple[Any, jax.Array]:
+        zeros = jnp.zeros_like(ref.position)
+        setpoint = Setpoint(
+            position=ref.position, velocity=ref.velocity, acceleration=zeros, yaw=ref.yaw
+        )
+        return policy.step(policy.config, params, carry, state, setpoint)
+
+    return init_carry, step
 
 
-def _raptor_config() -> Any:
-    from jaxfly.policy import raptor  # noqa: PLC0415
-
-    return raptor.PX4_CONFIG  # 100 Hz native steps, PX4's +-0.5 m / +-1 m/s observation clips
-
-
-def _raptor_init(params: Any, airframe: Airframe, state: QuadState) -> Any:
-    from jaxfly.policy import raptor  # noqa: PLC0415
-
-    return raptor.init_carry(_raptor_config(), params, airframe, state)
-
-
-def _raptor_step(
-    params: Any, carry: Any, state: QuadState, ref: Reference
-) -> tuple[Any, jax.Array]:
-    from jaxfly.policy import raptor  # noqa: PLC0415
-
-    return raptor.control_step(_raptor_config(), params, carry, state, _policy_setpoint(ref))
+def controller_from_policy(policy: Any, shared_params: Any, airframe: Airframe) -> Controller:
+    """Adapts a registry policy (``bind``/``init``/``step``) to the vehicle's controller."""
+    if int(policy.control_rate_hz) != 100:
+        raise ValueError(
+            f"the sitl vehicle steps at 100 Hz; policy {policy.name} runs at "
+            f"{policy.control_rate_hz} Hz"
+        )
+    init_carry, step = _adapters(policy)
+    params = policy.bind(policy.config, shared_params, airframe)
+    return Controller(policy.name, params, init_carry, step)
 
 
-def raptor_controller(airframe: Airframe) -> Controller:
-    """RAPTOR with the official weights (what PX4's ``mc_raptor`` runs)."""
-    del airframe  # one policy for every airframe: that is RAPTOR's point
-    from jaxfly.policy import raptor  # noqa: PLC0415
-
-    return Controller("raptor", raptor.load_params(), _raptor_init, _raptor_step)
-
-
-def _cascade_config() -> Any:
-    from jaxfly.policy import cascade  # noqa: PLC0415
-
-    return cascade.CascadeConfig()
+def controller_names() -> list[str]:
+    """Names the registry offers (empty if the policy package is missing)."""
+    try:
+        from jaxfly.policy.registry import POLICIES  # noqa: PLC0415
+    except ImportError:
+        return []
+    return list(POLICIES)
 
 
-def _cascade_init(params: Any, airframe: Airframe, state: QuadState) -> Any:
-    from jaxfly.policy import cascade  # noqa: PLC0415
+def get_controller(name: str, airframe: Airframe, checkpoint: str | None = None) -> Controller:
+    """Builds the named registry controller for ``airframe`` at 100 Hz.
 
-    del airframe
-    return cascade.init_carry(_cascade_config(), params, state)
-
-
-def _cascade_step(
-    params: Any, carry: Any, state: QuadState, ref: Reference
-) -> tuple[Any, jax.Array]:
-    from jaxfly.policy import cascade  # noqa: PLC0415
-
-    return cascade.control_step(_cascade_config(), params, carry, state, _policy_setpoint(ref))
-
-
-def cascade_controller(airframe: Airframe) -> Controller:
-    """The PX4-style position/attitude/rate cascade with gains from the airframe."""
-    from jaxfly.policy import cascade  # noqa: PLC0415
-
-    return Controller(
-        "cascade", cascade.derive_gains(_cascade_config(), airframe), _cascade_init, _cascade_step
-    )
-
-
-# One plain registry: controller name -> factory(airframe) -> Controller.
-CONTROLLERS: dict[str, Callable[[Airframe], Controller]] = {
-    "raptor": raptor_controller,
-    "cascade": cascade_controller,
-}
-
-
-def get_controller(name: str, airframe: Airframe) -> Controller:
-    """Builds the named controller for ``airframe``.
+    Args:
+        name: A policy name (``raptor``, ``cascade``).
+        airframe: The simulated airframe (the cascade derives its gains from it).
+        checkpoint: RAPTOR checkpoint path (None: foundation-policy's).
 
     Raises:
-        ValueError: For an unknown name, or a controller whose policy module is not installed.
+        ValueError: For an unknown name, or if the policy package is not available.
     """
-    if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
     try:
-        return CONTROLLERS[name](airframe)
+        from jaxfly.policy.registry import get_policy  # noqa: PLC0415
     except ImportError as err:
-        raise ValueError(f"controller {name!r} is not available: {err}") from err
+        raise ValueError(f"no policy registry available ({err})") from err
+    options: dict[str, Any] = {"control_rate_hz": 100}
+    if checkpoint is not None:
+        options["checkpoint"] = checkpoint
+    policy, shared = get_policy(name, **options)
+    return controller_from_policy(policy, shared, airframe)
