@@ -20,6 +20,7 @@ odometry or :meth:`MavlinkBridge.abort` -> hold at the last position, then PX4's
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import threading
@@ -156,6 +157,8 @@ class MavlinkBridge:
         self._land_sent_at = -math.inf
         self.events: list[BridgeEvent] = []
         self.setpoints_sent = 0
+        # Monotonic send times of the last setpoints (stream rate and jitter diagnostics).
+        self.setpoint_times: collections.deque[float] = collections.deque(maxlen=65536)
 
     # ---- lifecycle -------------------------------------------------------------------------
 
@@ -329,6 +332,7 @@ class MavlinkBridge:
         )  # fmt: skip
         if self.endpoint.send(msg):
             self.setpoints_sent += 1
+            self.setpoint_times.append(time.monotonic())
 
     def _time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0) * 1000.0) & 0xFFFFFFFF

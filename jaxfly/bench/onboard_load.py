@@ -1,0 +1,134 @@
+"""The onboard load of ``jaxfly bench onboard``: the real planner and grounding, each in a thread.
+
+- **Planner**: EGO-Planner (``jaxfly.planner.ego.plan``, jitted) replans a mid-density forest
+  problem at ``planner_hz`` from a start that moves along the straight line, as the replan FSM
+  would while flying.
+- **Grounding**: the grounding pipeline (``jaxfly.grounding.pipeline.ground_once``) runs at
+  ``grounding_hz`` on frames from the synthetic D435i camera, with the ``oracle`` backend. The
+  oracle stands in for the VLM, whose weights cannot run here. It still does every CPU stage:
+  rendering, the cell read-out, parsing and back-projection.
+
+Each task records its latency per run and how often it fell behind its period.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+class PeriodicTask:
+    """Calls ``fn`` every ``1/hz`` s in a daemon thread and records each call's latency."""
+
+    def __init__(self, name: str, hz: float, fn: Callable[[int], None]) -> None:
+        self.name, self.period, self.fn = name, 1.0 / hz, fn
+        self.latencies: list[float] = []
+        self.overruns = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_time = time.perf_counter()
+        k = 0
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            self.fn(k)
+            self.latencies.append(time.perf_counter() - t0)
+            k += 1
+            next_time += self.period
+            if time.perf_counter() > next_time:
+                self.overruns += 1
+                next_time = time.perf_counter()
+            self._stop.wait(max(0.0, next_time - time.perf_counter()))
+
+    def stop(self) -> dict[str, Any]:
+        """Stops the thread; returns runs, achieved rate and latency percentiles [ms]."""
+        self._stop.set()
+        self._thread.join(timeout=30.0)
+        lat = np.array(self.latencies) * 1e3
+        return {
+            "runs": int(lat.size),
+            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+            "overruns": self.overruns,
+        }
+
+
+def planner_task() -> Callable[[int], None]:
+    """A jitted EGO-Planner replan on a fixed forest (compiled before it is returned)."""
+    import jax  # noqa: PLC0415
+
+    from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
+    from jaxfly.planner.ego import make_request, plan  # noqa: PLC0415
+    from jaxfly.planner.forest import DENSITIES, forest_problem  # noqa: PLC0415
+    from jaxfly.planner.occupancy import MapConfig, grid_from_scene  # noqa: PLC0415
+
+    cfg, map_cfg = EgoConfig(), MapConfig()
+    problem = forest_problem(jax.random.PRNGKey(0), DENSITIES["mid"])
+    start, goal = np.asarray(problem.start), np.asarray(problem.goal)
+    half_extent = 0.5 * np.asarray(map_cfg.shape) * map_cfg.resolution
+    grid = grid_from_scene(map_cfg, problem.scene, start - half_extent)
+    plan_jit = jax.jit(plan, static_argnums=0)
+
+    def replan(k: int) -> None:
+        progress = (k % 20) * 0.05  # the vehicle moves 5 cm per replan along the line
+        request = make_request(cfg, start + progress * (goal - start) * 0.2, goal)
+        jax.block_until_ready(plan_jit(cfg, grid, request).status)
+
+    replan(0)
+    return replan
+
+
+def grounding_task() -> Callable[[int], None]:
+    """One grounding query per call: render, oracle, parse, back-project."""
+    from jaxfly.grounding.backend_types import GroundingRequest  # noqa: PLC0415
+    from jaxfly.grounding.backends import make_backend, oracle_key  # noqa: PLC0415
+    from jaxfly.grounding.camera import d435i_intrinsics, make_camera_pose  # noqa: PLC0415
+    from jaxfly.grounding.pipeline import ground_once  # noqa: PLC0415
+    from jaxfly.grounding.project import make_projection_params  # noqa: PLC0415
+    from jaxfly.grounding.synthetic import Cylinder, Scene, render  # noqa: PLC0415
+
+    width, height = 640, 480
+    intrinsics = d435i_intrinsics(width, height)
+    scene = Scene(objects=(Cylinder(3.0, 0.3, 0.3, 0.8),))
+    backend = make_backend("oracle")
+    params = make_projection_params()
+
+    def query(k: int) -> None:
+        pose = make_camera_pose(position=(0.0, 0.02 * (k % 10), 1.0))
+        depth, label, rgb = render(scene, intrinsics, pose, width, height)
+        request = GroundingRequest(
+            image=rgb, instruction="go to the trash bin", segmentation=label == 0,
+            key=oracle_key(0, k),
+        )  # fmt: skip
+        ground_once(backend, request, np.where(np.isfinite(depth), depth, 0.0), intrinsics,
+                    pose, params)  # fmt: skip
+
+    query(0)
+    return query
+
+
+class Loads:
+    """The running load tasks."""
+
+    def __init__(self, tasks: list[PeriodicTask]) -> None:
+        self.tasks = tasks
+
+    def stop(self) -> dict[str, Any]:
+        """Stops every task; returns their statistics by name."""
+        return {task.name: task.stop() for task in self.tasks}
+
+
+def start_loads(planner_hz: float, grounding_hz: float) -> Loads:
+    """Compiles and starts the planner and grounding tasks (a rate of 0 leaves one out)."""
+    tasks = []
+    if planner_hz > 0:
+        tasks.append(PeriodicTask("planner", planner_hz, planner_task()))
+    if grounding_hz > 0:
+        tasks.append(PeriodicTask("grounding", grounding_hz, grounding_task()))
+    return Loads(tasks)
