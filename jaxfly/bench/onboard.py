@@ -45,8 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--airframe", default="x500", help="airframe preset of the closed loop")
     parser.add_argument("--rate", type=int, default=400, help="policy rate [Hz] (100 or 400)")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per phase")
-    parser.add_argument("--spin-us", type=float, default=300.0,
-                        help="busy-wait this long before each tick (sleep is coarser)")
+    parser.add_argument("--spin-us", type=float, default=0.0,
+                        help="busy-wait this long before each tick (holds the GIL: threads starve)")
+    parser.add_argument("--switch-interval-us", type=float, default=500.0,
+                        help="Python's GIL switch interval during the run (CPython default 5000)")
+    parser.add_argument("--load-in", choices=("process", "thread"), default="process",
+                        help="run planner and grounding in a child process or in threads")
     parser.add_argument("--planner-hz", type=float, default=20.0, help="replanning rate")
     parser.add_argument("--grounding-hz", type=float, default=2.0, help="grounding query rate")
     parser.add_argument("--no-vehicle", action="store_true",
@@ -137,31 +141,45 @@ def bridge_stats(times: list[float], since: float, until: float) -> dict[str, fl
             "gap_p99_ms": float(np.percentile(gaps, 99))}  # fmt: skip
 
 
-def _start_vehicle(bridge_port: int, duration: float) -> subprocess.Popen:
+def _start_vehicle(bridge_port: int) -> subprocess.Popen:
+    # Runs until terminated: the load process may take a while to compile on a busy machine.
     cmd = [sys.executable, "-m", "jaxfly", "sitl", "--udp", f"127.0.0.1:{bridge_port}",
-           "--bind", "127.0.0.1:0", "--controller", "cascade", "--duration", f"{duration:.0f}"]
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+           "--bind", "127.0.0.1:0", "--controller", "cascade"]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def run(args: argparse.Namespace) -> int:
     """Runs both phases and reports."""
-    from jaxfly.bench.onboard_load import start_loads  # noqa: PLC0415
-    from jaxfly.hw.mavlink import MavlinkBridge  # noqa: PLC0415
-    from jaxfly.hw.telemetry import make_setpoint  # noqa: PLC0415
+    from jaxfly.bench.onboard_load import ProcessLoads, start_loads  # noqa: PLC0415
 
     if args.rate not in (100, 400) or args.duration <= 0:
         raise ValueError("--rate must be 100 or 400 and --duration > 0")
+    if args.switch_interval_us <= 0:
+        raise ValueError("--switch-interval-us must be > 0")
+    previous_interval = sys.getswitchinterval()
+    sys.setswitchinterval(args.switch_interval_us * 1e-6)
+    try:
+        return _run(args, ProcessLoads if args.load_in == "process" else start_loads)
+    finally:
+        sys.setswitchinterval(previous_interval)
+
+
+def _run(args: argparse.Namespace, start_loads: Any) -> int:
+    """Both phases with the load started by ``start_loads(planner_hz, grounding_hz)``."""
+    from jaxfly.hw.mavlink import MavlinkBridge  # noqa: PLC0415
+    from jaxfly.hw.telemetry import make_setpoint  # noqa: PLC0415
+
     loop = ClosedLoop(args.policy, args.checkpoint, args.airframe, args.rate)
     bridge = vehicle = None
     if not args.no_vehicle:
         bridge = MavlinkBridge("udpin:127.0.0.1:0").start()
-        vehicle = _start_vehicle(bridge.endpoint.transport.local_address[1],
-                                 2 * args.duration + 60)  # fmt: skip
+        vehicle = _start_vehicle(bridge.endpoint.transport.local_address[1])
         bridge.wait_vehicle(timeout=60.0)
         bridge.start_offboard()
         bridge.arm()
         bridge.set_setpoint(make_setpoint([0.0, 0.0, 1.0]))
     rows, phases = [], {}
+    t_start = time.monotonic()
     try:
         for phase in ("idle", "loaded"):
             loads = start_loads(args.planner_hz, args.grounding_hz) if phase == "loaded" else None
@@ -172,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
                 result["loads"] = loads.stop()
             if bridge is not None:
                 result["bridge"] = bridge_stats(list(bridge.setpoint_times), t0, t1)
+                result["bridge"]["events"] = [e.kind for e in bridge.events if t0 <= e.time <= t1]
             phases[phase] = result
             rows.append(_row(phase, result))
     finally:
@@ -186,9 +205,13 @@ def run(args: argparse.Namespace) -> int:
         "policy": args.policy,
         "rate_hz": args.rate,
         "duration_s": args.duration,
+        "load_in": args.load_in,
+        "switch_interval_us": args.switch_interval_us,
         "phases": phases,
         "policy_p99_loaded_over_idle": loaded_p99 / idle_p99,
         "targets": {"policy_p99_us": 100.0, "miss_rate": 0.001},
+        "bridge_events": [] if bridge is None else [(round(e.time - t_start, 3), e.kind, e.detail)
+                                                    for e in bridge.events],
     }
     print_table(rows, COLUMNS)
     print(f"policy p99 loaded / idle: {report['policy_p99_loaded_over_idle']:.2f}")

@@ -114,7 +114,7 @@ def grounding_task() -> Callable[[int], None]:
 
 
 class Loads:
-    """The running load tasks."""
+    """The running load tasks (threads of this process)."""
 
     def __init__(self, tasks: list[PeriodicTask]) -> None:
         self.tasks = tasks
@@ -132,3 +132,42 @@ def start_loads(planner_hz: float, grounding_hz: float) -> Loads:
     if grounding_hz > 0:
         tasks.append(PeriodicTask("grounding", grounding_hz, grounding_task()))
     return Loads(tasks)
+
+
+def _load_process(planner_hz: float, grounding_hz: float, ready: Any, stop: Any, out: Any) -> None:
+    loads = start_loads(planner_hz, grounding_hz)
+    ready.set()
+    stop.wait(timeout=3600.0)
+    out.put(loads.stop())
+
+
+class ProcessLoads:
+    """The same tasks in a child process: they share the CPUs but not the GIL.
+
+    This is how a deployment isolates its control loop from Python-heavy stages; with threads, a
+    load thread holding the GIL delays the control loop by up to the switch interval.
+    """
+
+    def __init__(self, planner_hz: float, grounding_hz: float, timeout_s: float = 300.0) -> None:
+        import multiprocessing  # noqa: PLC0415
+
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs JAX threads
+        self._ready, self._stop, self._out = ctx.Event(), ctx.Event(), ctx.Queue()
+        self._proc = ctx.Process(
+            target=_load_process,
+            args=(planner_hz, grounding_hz, self._ready, self._stop, self._out),
+            daemon=True,
+        )
+        self._proc.start()
+        if not self._ready.wait(timeout=timeout_s):
+            self._proc.terminate()
+            raise RuntimeError(f"the load process did not start within {timeout_s} s")
+
+    def stop(self) -> dict[str, Any]:
+        """Stops the child; returns its tasks' statistics."""
+        self._stop.set()
+        try:
+            stats = self._out.get(timeout=60.0)
+        finally:
+            self._proc.join(timeout=10.0)
+        return stats
