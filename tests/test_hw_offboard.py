@@ -109,6 +109,11 @@ def test_offboard_refused_without_stream_and_arming_checks(
         time.sleep(0.4)
         bridge.start_offboard()
     assert any("Offboard is currently not available" in t for t in vehicle.statustext)
+    # Unused command parameters are NaN by convention (MAVSDK): read as 0, never a crash.
+    nan = math.nan
+    result = bridge.command(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, nan, nan, nan, nan, nan, nan)
+    assert result == 0 and wait_until(lambda: vehicle.commander.armed, 1.0)
+    assert vehicle.rejected == 0
 
 
 def test_link_loss_vehicle_failsafe_and_bridge_report(controller: Controller) -> None:

@@ -90,9 +90,12 @@ class Commander(NamedTuple):
 
 
 def offboard_available(cmd: Commander, params: CommanderParams, now: float) -> bool:
-    """True while the offboard stream is alive (> 2 Hz, within COM_OF_LOSS_T)."""
+    """True while the offboard stream is alive: a setpoint within 0.5 s (2 Hz) and COM_OF_LOSS_T.
+
+    One fresh setpoint suffices, as on PX4 (MAVSDK sends one, then switches at once).
+    """
     age = now - cmd.last_setpoint
-    return age <= min(PROOF_OF_LIFE_S, params.offboard_loss_s) and cmd.setpoints_in_stream >= 2
+    return age <= min(PROOF_OF_LIFE_S, params.offboard_loss_s) and cmd.setpoints_in_stream >= 1
 
 
 def on_setpoint(cmd: Commander, now: float) -> Commander:

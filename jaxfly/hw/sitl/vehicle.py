@@ -104,6 +104,7 @@ class SitlVehicle:
         self.external_poses = 0
         self.unsupported = 0
         self.peer_heartbeats = 0
+        self.rejected = 0
         self.statustext: list[str] = []
         self.streams = TelemetryStreams(self)
         self._snapshot = jax.device_get(self.state)
@@ -203,6 +204,14 @@ class SitlVehicle:
     # ---- receive ---------------------------------------------------------------------------
 
     def _handle(self, msg: Any, now: float) -> None:
+        try:
+            self._dispatch(msg, now)
+        except (ValueError, TypeError, OverflowError) as err:
+            # A well-formed message with values we cannot use: refuse it, never crash.
+            self.rejected += 1
+            self.send_statustext(f"rejected {msg.get_type()}: {err}"[:50])
+
+    def _dispatch(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             self.peer_heartbeats += 1
@@ -238,9 +247,13 @@ class SitlVehicle:
         self.commander = cmdr.on_setpoint(self.commander, now)
 
     def _command_args(self, msg: Any) -> tuple[float, ...]:
+        # Unused parameters are NaN by convention (MAVSDK sends them); read them as 0.
         if msg.get_type() == "COMMAND_INT":
-            return (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
-        return (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            raw = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        else:
+            raw = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                   msg.param7)  # fmt: skip
+        return tuple(float(v) if math.isfinite(v) else 0.0 for v in raw)
 
     def _handle_command(self, msg: Any, now: float) -> None:
         p = self._command_args(msg)
