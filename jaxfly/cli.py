@@ -17,6 +17,7 @@ from collections.abc import Sequence
 COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
     "sitl": "jaxfly.hw.sitl.cli",
+    "onboard": "jaxfly.hw.onboard.cli",
 }
 
 

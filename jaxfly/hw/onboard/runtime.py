@@ -1,0 +1,274 @@
+"""The onboard runtime: camera -> grounding -> supervisor -> planner -> bridge -> flight controller.
+
+Threads:
+
+- **perception** (camera rate): reads a frame, pairs it with the vehicle pose, and fuses its depth
+  into the planner's map. It keeps the newest frame for grounding.
+- **grounding** (``grounding_hz``, off the control thread, since a VLM query takes about a second):
+  grounds the newest frame and steps the supervisor with the result. A published goal is handed to
+  the control loop.
+- **control** (the caller's thread, 100 Hz): one planner tick (replan FSM plus tracking bridge)
+  from odometry. Its setpoint goes to the :class:`~jaxfly.hw.mavlink.MavlinkBridge`, and the
+  planner's reports (done, rejected, failed) go back to the supervisor.
+
+Mission: take off to ``takeoff_altitude_m`` above the start, centre the supervisor's operating box
+on the hover position, then fly to the first goal the supervisor publishes. On ``done`` it holds
+and lands.
+
+It fails closed. A supervisor abort, a camera silent for ``camera_timeout_s``, a bridge failsafe,
+the mission timeout and Ctrl-C all end in hold, then land, through the bridge's failsafe. Every
+stage writes to the run log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from jaxfly.hw import failsafe
+from jaxfly.hw.mavlink import MavlinkBridge
+from jaxfly.hw.onboard.camera import Frame, FrameRecorder
+from jaxfly.hw.onboard.runlog import RunLog
+from jaxfly.hw.onboard.stages import GroundingStage, PlannerStage
+from jaxfly.hw.telemetry import make_setpoint, rotation_matrix
+
+REPORT_NAMES = {1: "done", 2: "rejected", 3: "failed"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeConfig:
+    """Mission settings.
+
+    Attributes:
+        takeoff_altitude_m: Hover height above the start before grounding begins.
+        grounding_hz: Grounding query rate (the paper: 0.5 Hz with the 2B VLM).
+        camera_hz: Frame (and map fusion) rate.
+        camera_timeout_s: No frame for this long while flying: abort.
+        mission_timeout_s: Give up (hold, land) after this long.
+        takeoff_timeout_s: Bound on reaching the take-off height.
+        land_timeout_s: Bound on waiting for the landing to finish.
+    """
+
+    takeoff_altitude_m: float = 1.0
+    grounding_hz: float = 2.0
+    camera_hz: float = 5.0
+    camera_timeout_s: float = 2.0
+    mission_timeout_s: float = 90.0
+    takeoff_timeout_s: float = 20.0
+    land_timeout_s: float = 30.0
+
+
+@dataclasses.dataclass
+class Outcome:
+    """How a run ended."""
+
+    status: str = "running"  # done, aborted, timeout, interrupted
+    reason: str = ""
+    goal: tuple[float, float, float] | None = None
+    final_position: tuple[float, float, float] | None = None
+    goal_error_m: float | None = None
+
+
+class OnboardRuntime:
+    """Joins the stages (see the module docstring)."""
+
+    def __init__(self, config: RuntimeConfig, bridge: MavlinkBridge, camera: Any,
+                 grounding: GroundingStage, supervisor_config: Any, log: RunLog,
+                 extrinsic: tuple[np.ndarray, np.ndarray],
+                 recorder: FrameRecorder | None = None) -> None:  # fmt: skip
+        self.config, self.bridge, self.camera = config, bridge, camera
+        self.grounding, self.supervisor_config, self.log = grounding, supervisor_config, log
+        self.extrinsic, self.recorder = extrinsic, recorder
+        self.outcome = Outcome()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._frame: tuple[Frame, np.ndarray, np.ndarray] | None = None
+        self._frame_time = time.monotonic()
+        self._pending_goal: tuple[float, float, float] | None = None
+        self._supervisor: Any = None
+        self.planner: PlannerStage | None = None
+
+    # ---- helpers ---------------------------------------------------------------------------
+
+    def _pose(self) -> tuple[np.ndarray, np.ndarray]:
+        tele = self.bridge.telemetry()
+        return tele.position.copy(), tele.quaternion.copy()
+
+    def _supervise(self, event: Any) -> Any:
+        from jaxfly.grounding.supervisor import PUBLISH, supervisor_step  # noqa: PLC0415
+
+        with self._lock:
+            self._supervisor, record = supervisor_step(self.supervisor_config, self._supervisor,
+                                                       event)  # fmt: skip
+            if record.action == PUBLISH:
+                self._pending_goal = record.goal
+        self.log.record("supervisor", record.action, **record.to_dict())
+        return record
+
+    def abort(self, reason: str) -> None:
+        """Ends the mission: supervisor abort, then the bridge holds and lands."""
+        from jaxfly.grounding.supervisor import Abort  # noqa: PLC0415
+
+        if self.outcome.status == "running":
+            self.outcome.status, self.outcome.reason = "aborted", reason
+        if self._supervisor is not None:
+            self._supervise(Abort(time.monotonic(), reason))
+        self.bridge.abort(reason)
+        self.log.record("runtime", "abort", reason=reason)
+        self._stop.set()
+
+    # ---- threads ---------------------------------------------------------------------------
+
+    def _perception_loop(self) -> None:
+        period = 1.0 / self.config.camera_hz
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            frame = self.camera.read()
+            if frame is not None:
+                position, quaternion = self._pose()
+                rotation = rotation_matrix(quaternion)
+                t_fuse = time.perf_counter()
+                self.planner.fuse(frame, position, rotation, *self.extrinsic)
+                fuse_ms = (time.perf_counter() - t_fuse) * 1e3
+                with self._lock:
+                    self._frame = (frame, position, quaternion)
+                    self._frame_time = time.monotonic()
+                self.log.record("camera", "frame", frame_t=frame.t, fuse_ms=round(fuse_ms, 2),
+                                position=position, valid_depth=float(np.mean(np.isfinite(frame.depth))))  # fmt: skip
+                self.log.image("camera/rgb", frame.rgb)
+                if self.recorder is not None:
+                    self.recorder.write(frame)
+            self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    def _grounding_loop(self) -> None:
+        from jaxfly.grounding.camera import make_camera_pose  # noqa: PLC0415
+
+        period = 1.0 / self.config.grounding_hz
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            with self._lock:
+                latest = self._frame
+            if latest is not None:
+                frame, position, quaternion = latest
+                pose = make_camera_pose(position, quaternion, *self.extrinsic)
+                result, raw = self.grounding.query(frame, pose)
+                self.log.record("grounding", raw.stage, **raw.to_dict(),
+                                standoff_goal=result.goal)  # fmt: skip
+                self._supervise(result)
+            self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    # ---- mission ---------------------------------------------------------------------------
+
+    def _take_off(self) -> np.ndarray:
+        bridge, cfg = self.bridge, self.config
+        bridge.wait_vehicle(timeout=10.0)
+        start = bridge.telemetry()
+        target = start.position + np.array([0.0, 0.0, cfg.takeoff_altitude_m])
+        bridge.set_setpoint(make_setpoint(start.position, yaw=start.yaw))
+        bridge.start_offboard()
+        bridge.arm()
+        bridge.set_setpoint(make_setpoint(target, yaw=start.yaw))
+        self.log.record("runtime", "takeoff", target=target)
+        deadline = time.monotonic() + cfg.takeoff_timeout_s
+        while time.monotonic() < deadline and not self._stop.is_set():
+            if np.linalg.norm(bridge.telemetry().position - target) < 0.15:
+                return bridge.telemetry().position.copy()
+            time.sleep(0.05)
+        raise TimeoutError(f"take-off did not reach {target} within {cfg.takeoff_timeout_s} s")
+
+    def run(self) -> Outcome:
+        """Flies the mission; returns how it ended (the vehicle is landed or landing)."""
+        from jaxfly.grounding.supervisor import PlannerReport, init_supervisor  # noqa: PLC0415
+
+        try:
+            hover = self._take_off()
+        except (TimeoutError, RuntimeError) as err:
+            self.abort(f"take-off failed: {err}")
+            return self._finish()
+        tele = self.bridge.telemetry()
+        self._supervisor = init_supervisor(tuple(float(x) for x in hover))
+        self.planner = PlannerStage(hover, tele.yaw)
+        self._frame_time = time.monotonic()
+        threads = [threading.Thread(target=f, name=n, daemon=True) for f, n in
+                   ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))]  # fmt: skip
+        for thread in threads:
+            thread.start()
+        try:
+            self._control_loop(PlannerReport)
+        except KeyboardInterrupt:
+            self.outcome.status, self.outcome.reason = "interrupted", "Ctrl-C"
+            self.abort("operator interrupt (Ctrl-C)")
+        finally:
+            self._stop.set()
+            for thread in threads:
+                thread.join(timeout=10.0)
+        return self._finish()
+
+    def _control_loop(self, planner_report: Any) -> None:
+        cfg, planner = self.config, self.planner
+        period = 1.0 / planner.rate_hz
+        deadline = time.monotonic() + cfg.mission_timeout_s
+        next_tick, ticks = time.monotonic(), 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now > deadline:
+                self.outcome.status = "timeout"
+                self.abort(f"mission timeout ({cfg.mission_timeout_s} s)")
+                return
+            if now - self._frame_time > cfg.camera_timeout_s:
+                self.abort(f"camera silent for {now - self._frame_time:.1f} s")
+                return
+            fs = self.bridge.failsafe_state
+            if fs.phase != failsafe.Phase.NOMINAL:
+                self.abort(f"bridge failsafe: {fs.reason}")
+                return
+            with self._lock:
+                goal, self._pending_goal = self._pending_goal, None
+            if goal is not None:
+                self.outcome.goal = goal
+                self.log.record("planner", "goal", goal=goal)
+            tele = self.bridge.telemetry()
+            out = planner.tick(tele.position, tele.velocity, None if goal is None else np.asarray(goal))
+            self.bridge.set_setpoint(make_setpoint(out.position, out.velocity, out.yaw))
+            if ticks % 10 == 0 or out.planned:
+                self.log.record("setpoint", "tick", position=out.position, velocity=out.velocity,
+                                yaw=out.yaw, mode=out.mode, planned=out.planned,
+                                status=out.status, vehicle=tele.position)  # fmt: skip
+                self.log.points("world/vehicle", tele.position)
+                self.log.points("world/setpoint", out.position)
+            if out.report in REPORT_NAMES:
+                name = REPORT_NAMES[out.report]
+                self.log.record("planner", name)
+                self._supervise(planner_report(time.monotonic(), name))
+                if name == "done":
+                    self.outcome.status = "done"
+                    return
+            ticks += 1
+            next_tick += period
+            if next_tick < time.monotonic():
+                next_tick = time.monotonic()
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+
+    def _finish(self) -> Outcome:
+        """Lands (directly when done, through the failsafe otherwise) and records the outcome."""
+        bridge = self.bridge
+        if self.outcome.status == "done":
+            time.sleep(1.0)  # settle over the goal before measuring
+            position = bridge.telemetry().position
+            self.outcome.final_position = tuple(float(x) for x in position)
+            if self.outcome.goal is not None:
+                self.outcome.goal_error_m = float(np.linalg.norm(position - self.outcome.goal))
+            try:
+                bridge.land()
+            except Exception as err:  # noqa: BLE001 - any failure: let the failsafe land it
+                bridge.abort(f"land command failed: {err}")
+        deadline = time.monotonic() + self.config.land_timeout_s
+        while time.monotonic() < deadline and bridge.telemetry().armed:
+            time.sleep(0.1)
+        self.log.record("runtime", "end", **dataclasses.asdict(self.outcome),
+                        armed=bridge.telemetry().armed)  # fmt: skip
+        return self.outcome
