@@ -54,8 +54,8 @@ class SimCamera:
         self,
         pose_fn: PoseFn,
         scene: Any = None,
-        width: int = 640,
-        height: int = 480,
+        width: int = 320,
+        height: int = 240,
         defects: bool = True,
         seed: int = 0,
         extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
@@ -65,7 +65,8 @@ class SimCamera:
         Args:
             pose_fn: Returns the vehicle pose (ENU position, body-to-world quaternion) now.
             scene: A ``jaxfly.grounding.synthetic.Scene`` (default: a trash bin 2.5 m ahead).
-            width: Image width [px].
+            width: Image width [px] (the D435i's 640 x 480 field of view at half resolution by
+                default: grounding uses 3 x 3 cells, the map 0.1 m voxels, neither needs more).
             height: Image height [px].
             defects: Apply the D435i's depth defects (holes, noise, shadows).
             seed: Seed of the defects' random generator.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -80,9 +81,13 @@ def run(args: argparse.Namespace) -> int:
                              recorder)  # fmt: skip
     print(f"jaxfly onboard: {args.instruction!r} via {args.grounder}, camera {args.camera}, "
           f"link {args.mavlink}; log {run_dir / 'run.jsonl'}", flush=True)
+    # The bridge's threads must get the GIL promptly while stages run Python: 1 ms, not 5 ms.
+    previous_interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)
     try:
         outcome = runtime.run()
     finally:
+        sys.setswitchinterval(previous_interval)
         camera.close()
         if recorder is not None:
             recorder.close()

@@ -58,9 +58,10 @@ class RunLog:
             rr.save(str(rerun_path))
             self._rr = rr
 
-    def record(self, stage: str, kind: str, **fields: Any) -> None:
-        """Writes one record."""
+    def record(self, stage: str, kind: str, /, **fields: Any) -> None:
+        """Writes one record (fields named ``t``, ``stage`` or ``kind`` get a trailing ``_``)."""
         t = time.monotonic() - self._t0
+        fields = {(f"{k}_" if k in ("t", "stage", "kind") else k): v for k, v in fields.items()}
         line = json.dumps(_jsonable({"t": round(t, 4), "stage": stage, "kind": kind, **fields}))
         with self._lock:
             self._file.write(line + "\n")

@@ -56,7 +56,7 @@ class RuntimeConfig:
     takeoff_altitude_m: float = 1.0
     grounding_hz: float = 2.0
     camera_hz: float = 5.0
-    camera_timeout_s: float = 2.0
+    camera_timeout_s: float = 3.0
     mission_timeout_s: float = 90.0
     takeoff_timeout_s: float = 20.0
     land_timeout_s: float = 30.0
@@ -129,6 +129,7 @@ class OnboardRuntime:
             t0 = time.monotonic()
             frame = self.camera.read()
             if frame is not None:
+                self._frame_time = time.monotonic()  # the camera is alive, however slow fusion is
                 position, quaternion = self._pose()
                 rotation = rotation_matrix(quaternion)
                 t_fuse = time.perf_counter()
@@ -136,7 +137,6 @@ class OnboardRuntime:
                 fuse_ms = (time.perf_counter() - t_fuse) * 1e3
                 with self._lock:
                     self._frame = (frame, position, quaternion)
-                    self._frame_time = time.monotonic()
                 self.log.record("camera", "frame", frame_t=frame.t, fuse_ms=round(fuse_ms, 2),
                                 position=position, valid_depth=float(np.mean(np.isfinite(frame.depth))))  # fmt: skip
                 self.log.image("camera/rgb", frame.rgb)
@@ -163,9 +163,25 @@ class OnboardRuntime:
 
     # ---- mission ---------------------------------------------------------------------------
 
+    def _prepare(self) -> None:
+        """Waits for the vehicle, then compiles every jitted stage on the ground (see warm_up)."""
+        from jaxfly.grounding.camera import make_camera_pose  # noqa: PLC0415
+
+        self.bridge.wait_vehicle(timeout=10.0)
+        position, quaternion = self._pose()
+        self.planner = PlannerStage(position, self.bridge.telemetry().yaw)
+        frame = self.camera.read()
+        if frame is None:
+            raise RuntimeError("the camera delivered no frame before take-off")
+        seconds = self.planner.warm_up(frame, *self.extrinsic)
+        t0 = time.perf_counter()
+        self.grounding.query(frame, make_camera_pose(position, quaternion, *self.extrinsic))
+        self.grounding.queries = 0
+        self.log.record("runtime", "compiled", planner_s=round(seconds, 2),
+                        grounding_s=round(time.perf_counter() - t0, 2))  # fmt: skip
+
     def _take_off(self) -> np.ndarray:
         bridge, cfg = self.bridge, self.config
-        bridge.wait_vehicle(timeout=10.0)
         start = bridge.telemetry()
         target = start.position + np.array([0.0, 0.0, cfg.takeoff_altitude_m])
         bridge.set_setpoint(make_setpoint(start.position, yaw=start.yaw))
@@ -184,6 +200,7 @@ class OnboardRuntime:
         """Flies the mission; returns how it ended (the vehicle is landed or landing)."""
         from jaxfly.grounding.supervisor import PlannerReport, init_supervisor  # noqa: PLC0415
 
+        self._prepare()
         try:
             hover = self._take_off()
         except (TimeoutError, RuntimeError) as err:
@@ -191,7 +208,7 @@ class OnboardRuntime:
             return self._finish()
         tele = self.bridge.telemetry()
         self._supervisor = init_supervisor(tuple(float(x) for x in hover))
-        self.planner = PlannerStage(hover, tele.yaw)
+        self.planner.reset(hover, tele.yaw)
         self._frame_time = time.monotonic()
         threads = [threading.Thread(target=f, name=n, daemon=True) for f, n in
                    ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))]  # fmt: skip
@@ -217,7 +234,8 @@ class OnboardRuntime:
             now = time.monotonic()
             if now > deadline:
                 self.outcome.status = "timeout"
-                self.abort(f"mission timeout ({cfg.mission_timeout_s} s)")
+                self.outcome.reason = f"mission timeout ({cfg.mission_timeout_s} s)"
+                self.abort(self.outcome.reason)
                 return
             if now - self._frame_time > cfg.camera_timeout_s:
                 self.abort(f"camera silent for {now - self._frame_time:.1f} s")

@@ -73,23 +73,51 @@ class PlannerStage:
                 volume, small enough to fuse a frame in tens of ms on a CPU).
             seed: PRNG seed of the planner's random initialisation.
         """
-        from jaxfly.planner.bridge import BridgeConfig, bridge_init  # noqa: PLC0415
+        from jaxfly.planner.bridge import BridgeConfig  # noqa: PLC0415
         from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
-        from jaxfly.planner.occupancy import MapConfig, empty_map, inflate  # noqa: PLC0415
-        from jaxfly.planner.replan import FsmConfig, fsm_init  # noqa: PLC0415
+        from jaxfly.planner.occupancy import MapConfig  # noqa: PLC0415
+        from jaxfly.planner.replan import FsmConfig  # noqa: PLC0415
 
         self.ego, self.fsm_cfg = EgoConfig(max_vel=1.0, max_acc=2.0), FsmConfig()
         self.bridge_cfg = BridgeConfig(rate_hz=1.0 / self.fsm_cfg.tick)
-        self.map_cfg = MapConfig(shape=map_shape)
-        position = jnp.asarray(position, jnp.float32)
-        self.fsm_state = fsm_init(self.ego, position, jax.random.PRNGKey(seed))
-        self.bridge_state = bridge_init(self.fsm_state.traj, yaw)
+        # Every 4th pixel: at 320 x 240 that is 4800 rays, ~4 cm apart at 2 m, finer than a voxel.
+        self.map_cfg = MapConfig(shape=map_shape, pixel_skip=4)
+        self._seed = seed
         self._map_lock = threading.Lock()
-        self.log_map = empty_map(self.map_cfg, position)
-        self.grid = inflate(self.map_cfg, self.log_map)
         self._tick_fn = jax.jit(functools.partial(_tick, self.fsm_cfg, self.ego, self.bridge_cfg))
         self._fuse_fn = jax.jit(functools.partial(_fuse, self.map_cfg), static_argnums=(4,))
         self.rate_hz = self.bridge_cfg.rate_hz
+        self.reset(position, yaw)
+
+    def reset(self, position: np.ndarray, yaw: float) -> None:
+        """Hovering at ``position`` with an empty map around it (no recompilation)."""
+        from jaxfly.planner.bridge import bridge_init  # noqa: PLC0415
+        from jaxfly.planner.occupancy import empty_map, inflate  # noqa: PLC0415
+        from jaxfly.planner.replan import fsm_init  # noqa: PLC0415
+
+        position = jnp.asarray(position, jnp.float32)
+        self.fsm_state = fsm_init(self.ego, position, jax.random.PRNGKey(self._seed))
+        self.bridge_state = bridge_init(self.fsm_state.traj, yaw)
+        with self._map_lock:
+            self.log_map = empty_map(self.map_cfg, position)
+            self.grid = inflate(self.map_cfg, self.log_map)
+
+    def warm_up(self, frame: Frame, optical_to_body: np.ndarray, camera_offset: np.ndarray) -> float:
+        """Compiles the fusion and the tick (a planning one) before flight; returns seconds.
+
+        Tracing the planner holds the GIL for seconds; done in flight it would starve the
+        bridge's threads into a lost-link failsafe. The state is reset afterwards.
+        """
+        import time  # noqa: PLC0415
+
+        t0 = time.perf_counter()
+        position = np.asarray(jax.device_get(self.fsm_state.goal), np.float64)
+        yaw = float(jax.device_get(self.bridge_state.yaw))
+        self.fuse(frame, position, np.eye(3), optical_to_body, camera_offset)
+        self.tick(position, np.zeros(3), position + np.array([1.0, 0.0, 0.0]))
+        self.tick(position, np.zeros(3), None)
+        self.reset(position, yaw)
+        return time.perf_counter() - t0
 
     def fuse(self, frame: Frame, body_position: np.ndarray, body_rotation: np.ndarray,
              optical_to_body: np.ndarray, camera_offset: np.ndarray) -> None:  # fmt: skip
