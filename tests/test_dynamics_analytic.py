@@ -41,7 +41,8 @@ def test_hover_holds_altitude(name):
     for _ in range(200):
         state = jit_step(airframe, state, action)
     np.testing.assert_allclose(state.position, [0.0, 0.0, 1.0], atol=1e-4)
-    np.testing.assert_allclose(state.velocity, 0.0, atol=1e-4)
+    # float32: the hover command is solved in float32; its residual integrates to ~1e-4 m/s in 2 s.
+    np.testing.assert_allclose(state.velocity, 0.0, atol=5e-4)
 
 
 def test_free_fall_follows_gravity():

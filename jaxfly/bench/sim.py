@@ -40,22 +40,27 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
     import jax
 
     from jaxfly.dynamics import hover_state, sample_airframes
-    from jaxfly.dynamics.backends import build, vmap_init, vmap_step
+    from jaxfly.dynamics.backends import build, to_layout, vmap_init, vmap_step_in_layout
 
     airframes = sample_airframes(jax.random.key(seed), batch)
-    backend, params = build(name, airframes)
-    states = vmap_init(backend, params, jax.vmap(hover_state)(airframes))
+    backend, params_first = build(name, airframes)
+    states = vmap_init(backend, params_first, jax.vmap(hover_state)(airframes))
     # Hover plus a fixed per-airframe offset: real motor dynamics, no drift to NaN within a call.
     actions = jax.vmap(lambda af: af.hover_action())(airframes) + 0.01
-    batched_step = vmap_step(backend, params)
+    batched_step = vmap_step_in_layout(backend, params_first)
+    # The backend's preferred layout is set up once, outside the timed calls.
+    params, states, actions = (to_layout(backend, t) for t in (params_first, states, actions))
 
+    # Everything is an argument, not a closed-over constant: XLA would otherwise embed (and
+    # constant-fold) the batch into the program.
     @jax.jit
-    def rollout(states):
-        return jax.lax.scan(lambda s, _: (batched_step(params, s, actions), None), states, None, length=steps)[0]
+    def rollout(params, states, actions):
+        body = lambda s, _: (batched_step(params, s, actions), None)  # noqa: E731
+        return jax.lax.scan(body, states, None, length=steps)[0]
 
     single = jax.jit(batched_step)
-    compile_s = time_first_call(lambda: rollout(states))
-    elapsed, calls = time_repeated(lambda: rollout(states), min_seconds=min_seconds)
+    compile_s = time_first_call(lambda: rollout(params, states, actions))
+    elapsed, calls = time_repeated(lambda: rollout(params, states, actions), min_seconds=min_seconds)
     single(params, states, actions)  # compile outside the latency samples
     latencies = latency_samples_us(lambda: single(params, states, actions), samples=30)
     return {

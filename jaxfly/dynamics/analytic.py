@@ -34,32 +34,8 @@ def action_to_command(airframe: Airframe, action: jax.Array) -> jax.Array:
     return clamped * half_range + airframe.action_min + half_range
 
 
-def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
-    """Rotates ``v`` by quaternion ``q`` (w, x, y, z) with l2f's formula.
-
-    ``v + w t + q_v x t`` with ``t = 2 q_v x v``; for a non-unit ``q`` (RK4 stages) this is what l2f
-    computes, which keeps the two models equal stage by stage.
-    """
-    t = 2.0 * jnp.cross(q[1:], v)
-    return v + q[0] * t + jnp.cross(q[1:], t)
-
-
-def quaternion_derivative(q: jax.Array, omega: jax.Array) -> jax.Array:
-    """``q_dot = 0.5 q * (0, omega)`` for body rates ``omega``."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    wx, wy, wz = omega[0], omega[1], omega[2]
-    return 0.5 * jnp.stack(
-        [
-            -x * wx - y * wy - z * wz,
-            w * wx + y * wz - z * wy,
-            w * wy + z * wx - x * wz,
-            w * wz + x * wy - y * wx,
-        ]
-    )
-
-
 def rotor_forces(airframe: Airframe, rotor_state: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Total body-frame force and torque of the four rotors.
+    """Total body-frame force and torque of the four rotors (array form, for controllers).
 
     Args:
         airframe: A single airframe.
@@ -76,48 +52,96 @@ def rotor_forces(airframe: Airframe, rotor_state: jax.Array) -> tuple[jax.Array,
     return jnp.sum(thrust, axis=0), torque
 
 
-def derivative(airframe: Airframe, state: QuadState, command: jax.Array) -> QuadState:
-    """Time derivative of the state under a constant motor command.
-
-    The disturbance fields are constants, so their derivative is zero.
-    """
-    force, torque = rotor_forces(airframe, state.rotor_state)
-    accel = rotate(state.quaternion, force) / airframe.mass + airframe.gravity
-    accel = accel + state.disturbance_force / airframe.mass
-    omega = state.angular_velocity
-    inertia = airframe.inertia
-    angular_accel = (torque - jnp.cross(omega, inertia * omega) + state.disturbance_torque) / inertia
-    tau = jnp.where(command >= state.rotor_state, airframe.motor_tau_rise, airframe.motor_tau_fall)
-    return QuadState(
-        position=state.velocity,
-        quaternion=quaternion_derivative(state.quaternion, omega),
-        velocity=accel,
-        angular_velocity=angular_accel,
-        rotor_state=(command - state.rotor_state) / tau,
-        disturbance_force=jnp.zeros_like(state.disturbance_force),
-        disturbance_torque=jnp.zeros_like(state.disturbance_torque),
-    )
+# The integrator below works on Python lists of scalars (one entry per state component) rather
+# than on small arrays. Under ``vmap`` every scalar becomes one contiguous batch vector, so XLA
+# emits long elementwise loops instead of many small (4, 3)-shaped kernels: with the batch axis
+# last this is ~4x faster on CPU (see docs/benchmarks.md). The arithmetic is l2f's, term by term.
+Scalars = list[jax.Array]
 
 
-def _axpy(a: jax.Array | float, x: QuadState, y: QuadState) -> QuadState:
-    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
+def _cross(a: Scalars, b: Scalars) -> Scalars:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+class _Constants:
+    """Per-airframe constants of one step, unpacked to scalars once (not per RK4 stage)."""
+
+    def __init__(self, airframe: Airframe, state: QuadState) -> None:
+        directions = airframe.rotor_thrust_directions
+        # Torque per newton of rotor thrust: reaction torque plus the moment arm r x d.
+        moment = airframe.rotor_torque_directions * airframe.torque_constant[:, None]
+        moment = moment + jnp.cross(airframe.rotor_positions, directions)
+        self.thrust = [[airframe.thrust_coefficients[i, j] for j in range(3)] for i in range(4)]
+        self.direction = [[directions[i, k] for k in range(3)] for i in range(4)]
+        self.moment = [[moment[i, k] for k in range(3)] for i in range(4)]
+        self.inv_mass = 1.0 / airframe.mass
+        self.gravity = [airframe.gravity[k] for k in range(3)]
+        self.inertia = [airframe.inertia[k] for k in range(3)]
+        self.force = [state.disturbance_force[k] for k in range(3)]
+        self.torque = [state.disturbance_torque[k] for k in range(3)]
+        self.tau_rise = [airframe.motor_tau_rise[i] for i in range(4)]
+        self.tau_fall = [airframe.motor_tau_fall[i] for i in range(4)]
+
+
+def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
+    """Time derivative of the 17 state scalars (p, q, v, omega, u) under a constant command."""
+    q, v, omega, u = x[3:7], x[7:10], x[10:13], x[13:17]
+    magnitude = [k.thrust[i][0] + k.thrust[i][1] * u[i] + k.thrust[i][2] * u[i] * u[i] for i in range(4)]
+    force = [sum(k.direction[i][a] * magnitude[i] for i in range(4)) for a in range(3)]
+    torque = [sum(k.moment[i][a] * magnitude[i] for i in range(4)) for a in range(3)]
+    # Rotation of the body force into the world as l2f computes it: v + w t + q_v x t, t = 2 q_v x v
+    # (for the non-unit quaternions of RK4 stages this keeps both models equal stage by stage).
+    t = [2.0 * e for e in _cross(q[1:], force)]
+    qv_t = _cross(q[1:], t)
+    accel = [(force[a] + q[0] * t[a] + qv_t[a] + k.force[a]) * k.inv_mass + k.gravity[a] for a in range(3)]
+    gyro = _cross(omega, [k.inertia[a] * omega[a] for a in range(3)])
+    angular_accel = [(torque[a] - gyro[a] + k.torque[a]) / k.inertia[a] for a in range(3)]
+    qw, qx, qy, qz = q
+    wx, wy, wz = omega
+    q_dot = [
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        0.5 * (qw * wx + qy * wz - qz * wy),
+        0.5 * (qw * wy + qz * wx - qx * wz),
+        0.5 * (qw * wz + qx * wy - qy * wx),
+    ]
+    u_dot = [
+        (command[i] - u[i]) / jnp.where(command[i] >= u[i], k.tau_rise[i], k.tau_fall[i])
+        for i in range(4)
+    ]
+    return v + q_dot + accel + angular_accel + u_dot
+
+
+def _axpy(a: float, x: Scalars, y: Scalars) -> Scalars:
+    return [yi + a * xi for xi, yi in zip(x, y)]
+
+
+def _unpack(state: QuadState) -> Scalars:
+    arrays = (state.position, state.quaternion, state.velocity, state.angular_velocity, state.rotor_state)
+    return [arr[i] for arr in arrays for i in range(arr.shape[0])]
 
 
 def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> QuadState:
-    """One classical RK4 step of :func:`derivative`, with l2f's stage arithmetic."""
-    k1 = derivative(airframe, state, command)
-    k2 = derivative(airframe, _axpy(dt / 2, k1, state), command)
-    k3 = derivative(airframe, _axpy(dt / 2, k2, state), command)
-    k4 = derivative(airframe, _axpy(dt, k3, state), command)
-    out = _axpy(dt / 6, k1, state)
-    out = _axpy(dt / 3, k2, out)
-    out = _axpy(dt / 3, k3, out)
-    return _axpy(dt / 6, k4, out)
+    """One classical RK4 step with l2f's stage arithmetic (no renormalisation or clamping)."""
+    constants = _Constants(airframe, state)
+    cmd = [command[i] for i in range(4)]
+    x = _unpack(state)
+    k1 = _derivative(constants, x, cmd)
+    k2 = _derivative(constants, _axpy(dt / 2, k1, x), cmd)
+    k3 = _derivative(constants, _axpy(dt / 2, k2, x), cmd)
+    k4 = _derivative(constants, _axpy(dt, k3, x), cmd)
+    y = _axpy(dt / 6, k4, _axpy(dt / 3, k3, _axpy(dt / 3, k2, _axpy(dt / 6, k1, x))))
+    return state.replace(
+        position=jnp.stack(y[0:3]),
+        quaternion=jnp.stack(y[3:7]),
+        velocity=jnp.stack(y[7:10]),
+        angular_velocity=jnp.stack(y[10:13]),
+        rotor_state=jnp.stack(y[13:17]),
+    )
 
 
 def post_integration(airframe: Airframe, state: QuadState) -> QuadState:
     """Renormalises the quaternion and clamps the motor state, as l2f does after each step."""
-    q = state.quaternion / jnp.linalg.norm(state.quaternion)
+    q = state.quaternion / jnp.sqrt(jnp.sum(state.quaternion * state.quaternion))
     u = jnp.clip(state.rotor_state, airframe.action_min, airframe.action_max)
     return state.replace(quaternion=q, rotor_state=u)
 

@@ -5,6 +5,11 @@ Every backend offers, for one world, ``init(params, QuadState) -> state``,
 builds (possibly batched) parameters from airframes once, and ``in_axes(params)`` says how to
 vmap them. :func:`vmap_step` and :func:`vmap_init` do the batching at the edge.
 
+Batched values are exchanged batch-first. Hot loops may keep a backend's preferred layout
+(``batch_axis``: -1 for the analytic backend, whose step is ~4x faster batch-last on the CPU; 0
+for MJX) by converting once with :func:`to_layout` / :func:`from_layout` and stepping with
+:func:`vmap_step_in_layout`.
+
 * ``analytic``: :func:`jaxfly.dynamics.analytic.step`, the l2f model (fast path).
 * ``mjx``: :mod:`jaxfly.dynamics.mjx_backend`, MuJoCo XLA with contacts for scenes.
 """
@@ -19,6 +24,7 @@ from flax import struct
 
 from jaxfly.dynamics import analytic
 from jaxfly.dynamics.airframe import Airframe
+from jaxfly.dynamics.batching import to_batch_first, to_batch_last
 from jaxfly.dynamics.scene import EMPTY_SCENE, Scene
 from jaxfly.dynamics.state import QuadState
 
@@ -40,6 +46,7 @@ class Backend(NamedTuple):
     init: Callable[[Any, QuadState], Any]
     step: Callable[[Any, Any, jax.Array], Any]
     observe: Callable[[Any], QuadState]
+    batch_axis: int = 0
 
 
 def _analytic_params(airframes: Airframe, scene: Scene, dt: float) -> AnalyticParams:
@@ -61,6 +68,7 @@ ANALYTIC = Backend(
     init=lambda params, state: state,
     step=_analytic_step,
     observe=lambda state: state,
+    batch_axis=-1,
 )
 
 
@@ -109,5 +117,25 @@ def vmap_init(backend: Backend, params: Any, states: QuadState) -> Any:
 
 
 def vmap_step(backend: Backend, params: Any) -> Callable[[Any, Any, jax.Array], Any]:
-    """The batched step ``(params, states, actions) -> states`` for these parameters."""
+    """The batched step ``(params, states, actions) -> states``, everything batch-first."""
     return jax.vmap(backend.step, in_axes=(backend.in_axes(params), 0, 0))
+
+
+def to_layout(backend: Backend, tree: Any) -> Any:
+    """Converts a batch-first pytree to the backend's preferred batch layout."""
+    return to_batch_last(tree) if backend.batch_axis == -1 else tree
+
+
+def from_layout(backend: Backend, tree: Any) -> Any:
+    """Converts a pytree in the backend's layout back to batch-first."""
+    return to_batch_first(tree) if backend.batch_axis == -1 else tree
+
+
+def vmap_step_in_layout(backend: Backend, params: Any) -> Callable[[Any, Any, jax.Array], Any]:
+    """The batched step for arguments already in the backend's layout (see :func:`to_layout`).
+
+    ``params`` here is the batch-first parameters, used only to derive the ``in_axes``.
+    """
+    if backend.batch_axis == -1:
+        return jax.vmap(backend.step, in_axes=-1, out_axes=-1)
+    return vmap_step(backend, params)
