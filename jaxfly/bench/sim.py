@@ -23,6 +23,8 @@ from jaxfly.bench.common import (
 )
 
 BACKENDS = ("analytic", "mjx", "l2f")
+# vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds (shared/notes/peers_sim.md, 3.3).
+MJX_CPU_MAX_BATCH = 2048
 COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s", "vs_l2f")
 
 
@@ -99,6 +101,23 @@ def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float) -> dict[str,
     }
 
 
+def _on_cpu() -> bool:
+    import jax
+
+    return jax.devices()[0].platform == "cpu"
+
+
+def _available(backends: list[str]) -> list[str]:
+    """Drops l2f (with a note) when it is not installed, so the default command always runs."""
+    if "l2f" in backends:
+        try:
+            import l2f  # noqa: F401
+        except ImportError:
+            print("l2f is not installed (pip install 'jaxfly[test]'): no reference rows, no ratio")
+            return [b for b in backends if b != "l2f"]
+    return backends
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark; prints the table and writes the JSON report."""
     backends = parse_list(args.backend)
@@ -108,9 +127,14 @@ def run(args: argparse.Namespace) -> int:
     batches = parse_list(args.batch, int)
     if args.steps < 1 or min(batches) < 1:
         raise ValueError("--steps and every --batch must be >= 1")
+    backends = _available(backends)
     rows = []
     for batch in batches:
         for name in backends:
+            if name == "mjx" and batch > MJX_CPU_MAX_BATCH and _on_cpu():
+                print(f"skipping mjx at batch {batch}: vmapped mjx.step can hang on XLA:CPU above "
+                      f"{MJX_CPU_MAX_BATCH} worlds (run it on a GPU)")
+                continue
             if name == "l2f":
                 rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds))
             else:
