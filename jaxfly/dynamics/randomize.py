@@ -10,6 +10,7 @@ torque-to-inertia, then torque constant, disturbance force and motor time consta
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -137,7 +138,11 @@ def sample_airframes(
     nominal = crazyflie() if nominal is None else nominal
     if nominal.batch_shape:
         raise ValueError("sample_airframes needs a single (unbatched) nominal airframe")
-    keys = jax.random.split(key, n)
+    return _sample_batch(jax.random.split(key, n), nominal, ranges)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _sample_batch(keys: jax.Array, nominal: Airframe, ranges: RandomizationRanges) -> Airframe:
     return jax.vmap(_sample_one, in_axes=(0, None, None))(keys, nominal, ranges)
 
 
