@@ -23,6 +23,8 @@ from jaxfly.bench.common import (
 )
 
 BACKENDS = ("analytic", "mjx", "l2f")
+# vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds (shared/notes/peers_sim.md, 3.3).
+MJX_CPU_MAX_BATCH = 2048
 COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s", "vs_l2f")
 
 
@@ -40,22 +42,27 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
     import jax
 
     from jaxfly.dynamics import hover_state, sample_airframes
-    from jaxfly.dynamics.backends import build, vmap_init, vmap_step
+    from jaxfly.dynamics.backends import build, to_layout, vmap_init, vmap_step_in_layout
 
     airframes = sample_airframes(jax.random.key(seed), batch)
-    backend, params = build(name, airframes)
-    states = vmap_init(backend, params, jax.vmap(hover_state)(airframes))
+    backend, params_first = build(name, airframes)
+    states = vmap_init(backend, params_first, jax.vmap(hover_state)(airframes))
     # Hover plus a fixed per-airframe offset: real motor dynamics, no drift to NaN within a call.
     actions = jax.vmap(lambda af: af.hover_action())(airframes) + 0.01
-    batched_step = vmap_step(backend, params)
+    batched_step = vmap_step_in_layout(backend, params_first)
+    # The backend's preferred layout is set up once, outside the timed calls.
+    params, states, actions = (to_layout(backend, t) for t in (params_first, states, actions))
 
+    # Everything is an argument, not a closed-over constant: XLA would otherwise embed (and
+    # constant-fold) the batch into the program.
     @jax.jit
-    def rollout(states):
-        return jax.lax.scan(lambda s, _: (batched_step(params, s, actions), None), states, None, length=steps)[0]
+    def rollout(params, states, actions):
+        body = lambda s, _: (batched_step(params, s, actions), None)  # noqa: E731
+        return jax.lax.scan(body, states, None, length=steps)[0]
 
     single = jax.jit(batched_step)
-    compile_s = time_first_call(lambda: rollout(states))
-    elapsed, calls = time_repeated(lambda: rollout(states), min_seconds=min_seconds)
+    compile_s = time_first_call(lambda: rollout(params, states, actions))
+    elapsed, calls = time_repeated(lambda: rollout(params, states, actions), min_seconds=min_seconds)
     single(params, states, actions)  # compile outside the latency samples
     latencies = latency_samples_us(lambda: single(params, states, actions), samples=30)
     return {
@@ -94,6 +101,23 @@ def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float) -> dict[str,
     }
 
 
+def _on_cpu() -> bool:
+    import jax
+
+    return jax.devices()[0].platform == "cpu"
+
+
+def _available(backends: list[str]) -> list[str]:
+    """Drops l2f (with a note) when it is not installed, so the default command always runs."""
+    if "l2f" in backends:
+        try:
+            import l2f  # noqa: F401
+        except ImportError:
+            print("l2f is not installed (pip install 'jaxfly[test]'): no reference rows, no ratio")
+            return [b for b in backends if b != "l2f"]
+    return backends
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark; prints the table and writes the JSON report."""
     backends = parse_list(args.backend)
@@ -103,9 +127,14 @@ def run(args: argparse.Namespace) -> int:
     batches = parse_list(args.batch, int)
     if args.steps < 1 or min(batches) < 1:
         raise ValueError("--steps and every --batch must be >= 1")
+    backends = _available(backends)
     rows = []
     for batch in batches:
         for name in backends:
+            if name == "mjx" and batch > MJX_CPU_MAX_BATCH and _on_cpu():
+                print(f"skipping mjx at batch {batch}: vmapped mjx.step can hang on XLA:CPU above "
+                      f"{MJX_CPU_MAX_BATCH} worlds (run it on a GPU)")
+                continue
             if name == "l2f":
                 rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds))
             else:
