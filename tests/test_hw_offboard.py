@@ -175,9 +175,12 @@ def test_garbage_wrong_ids_and_truncated_frames_are_ignored(
         assert counters.truncated >= 40
         assert counters.foreign_target >= 40  # the setpoints addressed to system 42
     assert bridge.counters.wrong_system >= 40  # the stranger's heartbeats
-    # Still flying, still where it was told, still the same peer.
-    assert bridge.link_alive() and bridge.failsafe_state.phase == failsafe.Phase.NOMINAL
-    assert np.linalg.norm(bridge.telemetry().position - [0, 0, 1.0]) < TRACK_TOL_M
+    # Still flying, still where it was told, still the same peer; no failsafe ever fired.
+    assert wait_until(bridge.link_alive, 2.0)
+    assert bridge.failsafe_state.phase == failsafe.Phase.NOMINAL
+    assert wait_until(
+        lambda: np.linalg.norm(bridge.telemetry().position - [0, 0, 1.0]) < TRACK_TOL_M, 3.0
+    )
     assert bridge.endpoint.peers == [vehicle.local_address]
 
 

@@ -1,0 +1,80 @@
+"""The onboard runtime's own pieces: replayable recordings, the run log, the stand-off."""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jaxfly.grounding.imageio", reason="needs the grounding package")
+
+from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera  # noqa: E402
+from jaxfly.hw.onboard.runlog import RunLog, read_log  # noqa: E402
+from jaxfly.hw.onboard.stages import standoff  # noqa: E402
+
+
+def _frame(rng: np.random.Generator, t: float) -> Frame:
+    from jaxfly.grounding.camera import make_intrinsics
+
+    rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.3, 5.0, (24, 32)).astype(np.float32)
+    depth[0, :5] = np.nan  # no data
+    seg = rng.random((24, 32)) < 0.2
+    return Frame(t, rgb, depth, make_intrinsics(30.0, 31.0, 15.5, 11.5), seg)
+
+
+def test_recording_replays_frame_for_frame(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    frames = [_frame(rng, 10.0 + 0.1 * k) for k in range(3)]
+    recorder = FrameRecorder(tmp_path)
+    for f in frames:
+        recorder.write(f)
+    recorder.close()
+    replay = ReplayCamera(tmp_path, realtime=False)
+    for f in frames:
+        got = replay.read()
+        np.testing.assert_array_equal(got.rgb, f.rgb)  # lossless PNG
+        # 16-bit millimetres: half a unit of rounding; no-data stays no-data.
+        np.testing.assert_allclose(got.depth, f.depth, atol=0.5e-3 + 1e-6)
+        np.testing.assert_array_equal(np.isnan(got.depth), np.isnan(f.depth))
+        np.testing.assert_array_equal(got.segmentation, f.segmentation)
+        assert float(got.intrinsics.fy) == pytest.approx(31.0)
+    assert replay.read() is None  # end of the recording
+
+
+def test_replay_errors_are_actionable(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="frames.jsonl"):
+        ReplayCamera(tmp_path)
+    (tmp_path / "frames.jsonl").write_text('{"t": 0, "rgb": "a.png"}\n')
+    with pytest.raises(ValueError, match="line 1"):
+        ReplayCamera(tmp_path)
+    with pytest.raises(ValueError, match="sim, realsense or replay:DIR"):
+        open_camera("webcam", lambda: (np.zeros(3), np.array([1.0, 0, 0, 0])))
+
+
+def test_realsense_without_pyrealsense2_says_how_to_install() -> None:
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        with pytest.raises(ValueError, match="pip install pyrealsense2"):
+            open_camera("realsense", lambda: (np.zeros(3), np.array([1.0, 0, 0, 0])))
+    else:
+        pytest.skip("pyrealsense2 is installed: the error path cannot be reached")
+
+
+def test_run_log_is_json_lines_without_nan(tmp_path) -> None:
+    log = RunLog(tmp_path / "run.jsonl")
+    log.record("grounding", "ok", stage="ok", confidence=math.nan, goal=np.array([1.0, 2.0, 3.0]))
+    log.record("bridge", "link_lost", detail="0.31 s")
+    log.close()
+    records = read_log(tmp_path / "run.jsonl")
+    assert [r["stage"] for r in records] == ["grounding", "bridge"]
+    assert records[0]["stage_"] == "ok" and records[0]["confidence"] is None
+    assert records[0]["goal"] == [1.0, 2.0, 3.0]
+    assert log.counts == {"grounding": 1, "bridge": 1}
+
+
+def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
+    goal = standoff(np.array([3.0, 4.0, 1.2]), np.array([0.0, 0.0, 1.0]), 1.0)
+    np.testing.assert_allclose(goal, [2.4, 3.2, 1.2])  # 5 m away -> 4 m, height kept
+    near = standoff(np.array([0.3, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]), 1.0)
+    np.testing.assert_allclose(near, [0.0, 0.0, 1.0])
