@@ -155,8 +155,9 @@ def test_bytewise_param_roundtrip() -> None:
 
 
 def _inputs(now: float, link: float = 0.0, odom: float = 0.0, abort: str = "",
-            engaged: bool = True) -> failsafe.FailsafeInputs:  # fmt: skip
-    return failsafe.FailsafeInputs(now, link, odom, abort, engaged, np.array([1.0, 2.0, 3.0]))
+            engaged: bool = True, heartbeat: float = 0.5) -> failsafe.FailsafeInputs:  # fmt: skip
+    return failsafe.FailsafeInputs(now, link, odom, heartbeat, abort, engaged,
+                                   np.array([1.0, 2.0, 3.0]))  # fmt: skip
 
 
 def test_failsafe_hold_then_land_and_never_back() -> None:
@@ -176,9 +177,18 @@ def test_failsafe_hold_then_land_and_never_back() -> None:
     assert s.phase == failsafe.Phase.LAND
 
 
+def test_failsafe_missing_heartbeats_are_a_lost_link() -> None:
+    cfg = failsafe.FailsafeConfig(heartbeat_timeout_s=3.0)
+    s = failsafe.failsafe_step(cfg, failsafe.FailsafeState(), _inputs(0.0, heartbeat=2.9))
+    assert s.phase == failsafe.Phase.NOMINAL
+    s = failsafe.failsafe_step(cfg, s, _inputs(0.1, heartbeat=3.1))
+    assert s.phase == failsafe.Phase.HOLD and "heartbeat" in s.reason
+
+
 def test_failsafe_not_engaged_ignores_stale_inputs_but_not_abort() -> None:
     cfg = failsafe.FailsafeConfig()
-    s = failsafe.failsafe_step(cfg, failsafe.FailsafeState(), _inputs(0.0, 9.0, 9.0, "", False))
+    s = failsafe.failsafe_step(cfg, failsafe.FailsafeState(),
+                               _inputs(0.0, 9.0, 9.0, "", False, heartbeat=9.0))  # fmt: skip
     assert s.phase == failsafe.Phase.NOMINAL
     s = failsafe.failsafe_step(cfg, s, _inputs(0.1, abort="operator", engaged=False))
     assert s.phase == failsafe.Phase.HOLD and s.reason == "abort: operator"

@@ -36,11 +36,14 @@ class FailsafeConfig(NamedTuple):
             arrives at >= 20 Hz, so 0.3 s is several missed messages yet well inside 0.5 s.
         odometry_timeout_s: No position telemetry for this long is lost odometry (EKF2 itself
             rejects vision below ~30 Hz; 0.25 s is ~10 missed messages at 50 Hz).
+        heartbeat_timeout_s: No vehicle HEARTBEAT for this long is a lost link as well, even if
+            other messages arrive (three missed 1 Hz heartbeats: the vehicle's state is unknown).
         hold_s: How long to hold before commanding the landing.
     """
 
     link_timeout_s: float = 0.3
     odometry_timeout_s: float = 0.25
+    heartbeat_timeout_s: float = 3.0
     hold_s: float = 2.0
 
 
@@ -51,6 +54,7 @@ class FailsafeInputs(NamedTuple):
         now: Monotonic time [s].
         link_age_s: Time since the last valid message from the vehicle [s] (inf if never).
         odometry_age_s: Time since the last position telemetry [s] (inf if never).
+        heartbeat_age_s: Time since the vehicle's last HEARTBEAT [s] (inf if never).
         abort_reason: Non-empty if the supervisor (or the operator) asked to abort.
         engaged: True while the bridge flies the vehicle (after the OFFBOARD switch succeeded);
             before that, stale inputs are not a failsafe, they just block the switch.
@@ -60,6 +64,7 @@ class FailsafeInputs(NamedTuple):
     now: float
     link_age_s: float
     odometry_age_s: float
+    heartbeat_age_s: float
     abort_reason: str
     engaged: bool
     position_enu: np.ndarray
@@ -83,6 +88,8 @@ def trigger_reason(config: FailsafeConfig, inputs: FailsafeInputs) -> str:
         return ""
     if inputs.link_age_s > config.link_timeout_s:
         return f"link lost ({inputs.link_age_s:.2f} s without a message)"
+    if inputs.heartbeat_age_s > config.heartbeat_timeout_s:
+        return f"link lost ({inputs.heartbeat_age_s:.2f} s without a heartbeat)"
     if inputs.odometry_age_s > config.odometry_timeout_s:
         return f"odometry lost ({inputs.odometry_age_s:.2f} s without position)"
     return ""

@@ -277,6 +277,7 @@ class MavlinkBridge:
             now=now,
             link_age_s=now - tele.message_time,
             odometry_age_s=now - tele.position_time,
+            heartbeat_age_s=now - tele.heartbeat_time,
             abort_reason=self._abort_reason,
             engaged=self._engaged,
             position_enu=tele.position,
