@@ -1,5 +1,6 @@
 """PX4 mode table, connection strings, the endpoint's garbage accounting, the failsafe FSM."""
 
+import select
 import socket
 import struct
 
@@ -192,3 +193,45 @@ def test_failsafe_not_engaged_ignores_stale_inputs_but_not_abort() -> None:
     assert s.phase == failsafe.Phase.NOMINAL
     s = failsafe.failsafe_step(cfg, s, _inputs(0.1, abort="operator", engaged=False))
     assert s.phase == failsafe.Phase.HOLD and s.reason == "abort: operator"
+
+
+# ---- serial: a pseudo-terminal pair stands in for the flight controller's UART -----------------
+
+
+def test_serial_link_over_a_pty() -> None:
+    pytest.importorskip("serial", reason="serial links need pyserial")
+    import os
+    import time
+
+    from jaxfly.hw.mavlink import MavlinkBridge
+
+    master, slave = os.openpty()
+    bridge = MavlinkBridge(f"serial:{os.ttyname(slave)}:921600").start()
+    try:
+        vehicle = new_parser(1, 1)
+        frames = [
+            mavlink.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(vehicle),
+            b"\x00\x13\x37garbage",  # noise on the line
+            mavlink.MAVLink_local_position_ned_message(0, 1.0, 2.0, -3.0, 0, 0, 0).pack(vehicle),
+        ]
+        for frame in frames:
+            os.write(master, bytes(frame))
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and bridge.telemetry().position_time == -np.inf:
+            time.sleep(0.02)
+        tele = bridge.telemetry()
+        np.testing.assert_allclose(tele.position, [2.0, 1.0, 3.0])  # NED -> ENU
+        assert tele.mode_name == "OFFBOARD" and tele.armed
+        assert bridge.counters.bad_data >= 1
+        # Our 1 Hz heartbeat went out on the line.
+        parser, seen = new_parser(), []
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and "HEARTBEAT" not in seen:
+            ready, _, _ = select.select([master], [], [], 0.1)  # bounded: never block forever
+            if ready:
+                seen += [m.get_type() for m in parser.parse_buffer(os.read(master, 4096)) or []]
+        assert "HEARTBEAT" in seen
+    finally:
+        bridge.close()
+        os.close(master)
+        os.close(slave)
