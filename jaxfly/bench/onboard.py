@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="RAPTOR checkpoint.h5")
     parser.add_argument("--airframe", default="x500", help="airframe preset of the closed loop")
     parser.add_argument("--rate", type=int, default=400, help="policy rate [Hz] (100 or 400)")
+    parser.add_argument("--device", default="cpu",
+                        help="device of the policy loop: cpu (default, as onboard) or default")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per phase")
     parser.add_argument("--spin-us", type=float, default=0.0,
                         help="busy-wait this long before each tick (holds the GIL: threads starve)")
@@ -67,9 +69,12 @@ def _stats(values_s: np.ndarray, scale: float = 1e6) -> dict[str, float]:
 
 
 class ClosedLoop:
-    """The policy and the dynamics, jitted separately so the policy can be timed alone."""
+    """The policy and the dynamics, compiled ahead of time and separately, so the policy is timed
+    alone. Both run on ``device`` (default the CPU: a 2k-parameter policy is dispatch-bound, and a
+    GPU would add a transfer to every step)."""
 
-    def __init__(self, policy_name: str, checkpoint: str | None, airframe: str, rate: int) -> None:
+    def __init__(self, policy_name: str, checkpoint: str | None, airframe: str, rate: int,
+                 device: str = "cpu") -> None:  # fmt: skip
         import jax  # noqa: PLC0415
 
         from jaxfly.dynamics import get_preset, hover_state, step  # noqa: PLC0415
@@ -80,15 +85,27 @@ class ClosedLoop:
         if checkpoint is not None:
             options["checkpoint"] = checkpoint
         policy, shared = get_policy(policy_name, **options)
-        self.airframe = get_preset(airframe)
-        self.params = policy.bind(policy.config, shared, self.airframe)
-        self.state = hover_state(self.airframe, jax.numpy.array([0.0, 0.0, 1.0]))
-        self.carry = policy.init(policy.config, self.params, self.airframe, self.state)
-        self.setpoint = hold(jax.numpy.array([0.1, -0.1, 1.0]))
+        self.device = jax.devices(device)[0] if device != "default" else jax.devices()[0]
+        put = lambda tree: jax.device_put(tree, self.device)  # noqa: E731
+        self.airframe = put(get_preset(airframe))
+        self.params = put(policy.bind(policy.config, shared, self.airframe))
+        self.state = put(hover_state(self.airframe, jax.numpy.array([0.0, 0.0, 1.0])))
+        self.carry = put(policy.init(policy.config, self.params, self.airframe, self.state))
+        self.setpoint = put(hold(jax.numpy.array([0.1, -0.1, 1.0])))
         dt = 1.0 / rate
-        self._policy = jax.jit(lambda p, c, s, sp: policy.step(policy.config, p, c, s, sp))
-        self._dynamics = jax.jit(lambda af, s, a: step(af, s, a, dt))
-        self.tick()  # compile both outside the timed loop
+
+        def policy_fn(p: Any, c: Any, s: Any, sp: Any) -> Any:
+            return policy.step(policy.config, p, c, s, sp)
+
+        def dynamics_fn(af: Any, s: Any, a: Any) -> Any:
+            return step(af, s, a, dt)
+
+        # Ahead-of-time executables: the call skips jit's cache lookup and argument checks.
+        self._policy = jax.jit(policy_fn).lower(
+            self.params, self.carry, self.state, self.setpoint).compile()  # fmt: skip
+        action = jax.device_put(np.zeros(4, np.float32), self.device)
+        self._dynamics = jax.jit(dynamics_fn).lower(self.airframe, self.state, action).compile()
+        self.tick()  # first calls outside the timed loop
         self.tick()
 
     def tick(self) -> float:
@@ -169,7 +186,7 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
     from jaxfly.hw.mavlink import MavlinkBridge  # noqa: PLC0415
     from jaxfly.hw.telemetry import make_setpoint  # noqa: PLC0415
 
-    loop = ClosedLoop(args.policy, args.checkpoint, args.airframe, args.rate)
+    loop = ClosedLoop(args.policy, args.checkpoint, args.airframe, args.rate, args.device)
     bridge = vehicle = None
     if not args.no_vehicle:
         bridge = MavlinkBridge("udpin:127.0.0.1:0").start()
@@ -202,6 +219,7 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
     idle_p99, loaded_p99 = (phases[p]["policy_us"]["p99"] for p in ("idle", "loaded"))
     report = {
         "device": device_description(),
+        "policy_device": str(loop.device),
         "policy": args.policy,
         "rate_hz": args.rate,
         "duration_s": args.duration,
