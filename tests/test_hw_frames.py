@@ -1,4 +1,4 @@
-"""ENU/FLU <-> NED/FRD conversions: known values, scipy as the independent reference, round trips."""
+"""ENU/FLU <-> NED/FRD conversions: known values, scipy as the reference, round trips."""
 
 import math
 
@@ -108,7 +108,9 @@ def test_body_vector_rotates_consistently(q: list[float], w_flu: list[float]) ->
     q = np.asarray(q)
     world_enu = as_matrix(q) @ np.asarray(w_flu)
     world_ned = as_matrix(frames.quaternion_enu_flu_to_ned_frd(q)) @ frames.flu_to_frd(w_flu)
-    np.testing.assert_allclose(frames.ned_to_enu(world_ned), world_enu, atol=1e-9 * (1 + max(map(abs, w_flu))))
+    np.testing.assert_allclose(
+        frames.ned_to_enu(world_ned), world_enu, atol=1e-9 * (1 + max(map(abs, w_flu)))
+    )
 
 
 @settings(max_examples=100, deadline=None)

@@ -33,9 +33,9 @@ def controller() -> Controller:
 
 
 def make_pair(
-    controller: Controller, config: BridgeConfig = BridgeConfig(), relay: bool = False
+    controller: Controller, config: BridgeConfig | None = None, relay: bool = False
 ) -> tuple[MavlinkBridge, SitlVehicle, UdpRelay | None]:
-    bridge = MavlinkBridge("udpin:127.0.0.1:0", config)
+    bridge = MavlinkBridge("udpin:127.0.0.1:0", config or BridgeConfig())
     bridge_addr = bridge.endpoint.transport.local_address
     link = UdpRelay(bridge_addr) if relay else None
     target = link.vehicle_side if link else bridge_addr
@@ -47,13 +47,17 @@ def make_pair(
 
 @pytest.fixture
 def pair(controller: Controller) -> Iterator[tuple[MavlinkBridge, SitlVehicle]]:
-    bridge, vehicle, _ = make_pair(controller, BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0)))
+    bridge, vehicle, _ = make_pair(
+        controller, BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0))
+    )
     yield bridge, vehicle
     bridge.close()
     vehicle.stop()
 
 
-def fly_to(bridge: MavlinkBridge, target: list[float], yaw: float = 0.0, timeout: float = 12.0) -> bool:
+def fly_to(
+    bridge: MavlinkBridge, target: list[float], yaw: float = 0.0, timeout: float = 12.0
+) -> bool:
     bridge.set_setpoint(make_setpoint(target, yaw=yaw))
     return wait_until(
         lambda: np.linalg.norm(bridge.telemetry().position - target) < TRACK_TOL_M, timeout
@@ -223,7 +227,9 @@ def test_external_pose_reaches_the_vehicle_in_ned(pair: tuple[MavlinkBridge, Sit
     np.testing.assert_allclose(msg.q, frames.quaternion_enu_flu_to_ned_frd(q_enu), atol=1e-6)
     assert all(math.isnan(v) for v in (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
     bridge.send_external_pose([1.0, 2.0, 3.0], q_enu, message="vision")
-    assert wait_until(lambda: vehicle.external_pose[1].get_type() == "VISION_POSITION_ESTIMATE", 2.0)
+    assert wait_until(
+        lambda: vehicle.external_pose[1].get_type() == "VISION_POSITION_ESTIMATE", 2.0
+    )
     np.testing.assert_allclose(vehicle.external_pose[1].yaw, frames.yaw_enu_to_ned(0.7), atol=1e-6)
 
 

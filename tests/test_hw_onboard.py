@@ -1,6 +1,7 @@
 """The onboard runtime's own pieces: replayable recordings, the run log, the stand-off."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ def _frame(rng: np.random.Generator, t: float) -> Frame:
     return Frame(t, rgb, depth, make_intrinsics(30.0, 31.0, 15.5, 11.5), seg)
 
 
-def test_recording_replays_frame_for_frame(tmp_path) -> None:
+def test_recording_replays_frame_for_frame(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     frames = [_frame(rng, 10.0 + 0.1 * k) for k in range(3)]
     recorder = FrameRecorder(tmp_path)
@@ -41,7 +42,7 @@ def test_recording_replays_frame_for_frame(tmp_path) -> None:
     assert replay.read() is None  # end of the recording
 
 
-def test_replay_errors_are_actionable(tmp_path) -> None:
+def test_replay_errors_are_actionable(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="frames.jsonl"):
         ReplayCamera(tmp_path)
     (tmp_path / "frames.jsonl").write_text('{"t": 0, "rgb": "a.png"}\n')
@@ -61,7 +62,7 @@ def test_realsense_without_pyrealsense2_says_how_to_install() -> None:
         pytest.skip("pyrealsense2 is installed: the error path cannot be reached")
 
 
-def test_run_log_is_json_lines_without_nan(tmp_path) -> None:
+def test_run_log_is_json_lines_without_nan(tmp_path: Path) -> None:
     log = RunLog(tmp_path / "run.jsonl")
     log.record("grounding", "ok", stage="ok", confidence=math.nan, goal=np.array([1.0, 2.0, 3.0]))
     log.record("bridge", "link_lost", detail="0.31 s")

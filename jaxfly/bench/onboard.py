@@ -1,7 +1,7 @@
-"""Onboard loop timing: policy at 400 Hz and the MAVLink bridge, idle and under planner + grounding load.
+"""Onboard loop timing: the 400 Hz policy and the MAVLink bridge, idle and under load.
 
-The run has two phases of ``--duration`` s each. In both, the main thread runs the registry policy in
-closed loop with the dynamics at ``--rate`` (RAPTOR's 400 Hz PX4 mode by default), on a fixed
+The run has two phases of ``--duration`` s each. In both, the main thread runs the registry policy
+in closed loop with the dynamics at ``--rate`` (RAPTOR's 400 Hz PX4 mode by default), on a fixed
 schedule. Each tick sleeps, then spins the last ``--spin-us`` to the scheduled instant, and records:
 
 - the wake-up jitter (actual minus scheduled),
@@ -44,19 +44,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="RAPTOR checkpoint.h5")
     parser.add_argument("--airframe", default="x500", help="airframe preset of the closed loop")
     parser.add_argument("--rate", type=int, default=400, help="policy rate [Hz] (100 or 400)")
-    parser.add_argument("--device", default="cpu",
-                        help="device of the policy loop: cpu (default, as onboard) or default")
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="device of the policy loop: cpu (default, as onboard) or default",
+    )
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per phase")
-    parser.add_argument("--spin-us", type=float, default=0.0,
-                        help="busy-wait this long before each tick (holds the GIL: threads starve)")
-    parser.add_argument("--switch-interval-us", type=float, default=500.0,
-                        help="Python's GIL switch interval during the run (CPython default 5000)")
-    parser.add_argument("--load-in", choices=("process", "thread"), default="process",
-                        help="run planner and grounding in a child process or in threads")
+    parser.add_argument(
+        "--spin-us",
+        type=float,
+        default=0.0,
+        help="busy-wait this long before each tick (holds the GIL: threads starve)",
+    )
+    parser.add_argument(
+        "--switch-interval-us",
+        type=float,
+        default=500.0,
+        help="Python's GIL switch interval during the run (CPython default 5000)",
+    )
+    parser.add_argument(
+        "--load-in",
+        choices=("process", "thread"),
+        default="process",
+        help="run planner and grounding in a child process or in threads",
+    )
     parser.add_argument("--planner-hz", type=float, default=20.0, help="replanning rate")
     parser.add_argument("--grounding-hz", type=float, default=2.0, help="grounding query rate")
-    parser.add_argument("--no-vehicle", action="store_true",
-                        help="skip the bridge and the sitl subprocess (policy loop only)")
+    parser.add_argument(
+        "--no-vehicle",
+        action="store_true",
+        help="skip the bridge and the sitl subprocess (policy loop only)",
+    )
     parser.add_argument("--json", default=None, help="write the report here")
 
 
@@ -69,9 +87,11 @@ def _stats(values_s: np.ndarray, scale: float = 1e6) -> dict[str, float]:
 
 
 class ClosedLoop:
-    """The policy and the dynamics, compiled ahead of time and separately, so the policy is timed
-    alone. Both run on ``device`` (default the CPU: a 2k-parameter policy is dispatch-bound, and a
-    GPU would add a transfer to every step)."""
+    """The policy and the dynamics, compiled ahead of time and separately.
+
+    Separate executables let the policy be timed alone. Both run on ``device`` (default the CPU: a
+    2k-parameter policy is dispatch-bound, and a GPU would add a transfer to every step).
+    """
 
     def __init__(self, policy_name: str, checkpoint: str | None, airframe: str, rate: int,
                  device: str = "cpu") -> None:  # fmt: skip
@@ -160,8 +180,18 @@ def bridge_stats(times: list[float], since: float, until: float) -> dict[str, fl
 
 def _start_vehicle(bridge_port: int) -> subprocess.Popen:
     # Runs until terminated: the load process may take a while to compile on a busy machine.
-    cmd = [sys.executable, "-m", "jaxfly", "sitl", "--udp", f"127.0.0.1:{bridge_port}",
-           "--bind", "127.0.0.1:0", "--controller", "cascade"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxfly",
+        "sitl",
+        "--udp",
+        f"127.0.0.1:{bridge_port}",
+        "--bind",
+        "127.0.0.1:0",
+        "--controller",
+        "cascade",
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
@@ -228,8 +258,9 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
         "phases": phases,
         "policy_p99_loaded_over_idle": loaded_p99 / idle_p99,
         "targets": {"policy_p99_us": 100.0, "miss_rate": 0.001},
-        "bridge_events": [] if bridge is None else [(round(e.time - t_start, 3), e.kind, e.detail)
-                                                    for e in bridge.events],
+        "bridge_events": []
+        if bridge is None
+        else [(round(e.time - t_start, 3), e.kind, e.detail) for e in bridge.events],
     }
     print_table(rows, COLUMNS)
     print(f"policy p99 loaded / idle: {report['policy_p99_loaded_over_idle']:.2f}")

@@ -1,8 +1,8 @@
 """One MAVLink endpoint over a transport: parse, filter, count, answer; shared by bridge and sitl.
 
 Receiving never raises on bad input. Every datagram is parsed on its own (a fresh pymavlink parser
-per datagram), so a truncated frame cannot swallow the next datagram; bytes left in the parser at the
-end of a datagram are a truncated frame. On a serial stream one parser persists across reads.
+per datagram), so a truncated frame cannot swallow the next datagram; bytes left in the parser at
+the end of a datagram are a truncated frame. On a serial stream one parser persists across reads.
 Everything that is not a well-formed message from an accepted system is counted in
 :class:`LinkCounters` and dropped.
 

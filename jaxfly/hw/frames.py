@@ -146,7 +146,7 @@ def quaternion_to_euler(q: ArrayLike) -> np.ndarray:
 
 
 def euler_to_quaternion(rpy: ArrayLike) -> np.ndarray:
-    """Quaternion of roll, pitch, yaw [rad] (z-y'-x''), the inverse of :func:`quaternion_to_euler`."""
+    """Quaternion of roll, pitch, yaw [rad] (z-y'-x''); inverse of :func:`quaternion_to_euler`."""
     arr = _vec3(rpy)
     hr, hp, hy = 0.5 * arr[..., 0], 0.5 * arr[..., 1], 0.5 * arr[..., 2]
     cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)

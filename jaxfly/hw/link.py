@@ -170,9 +170,7 @@ class SerialTransport:
         try:
             import serial  # noqa: PLC0415
         except ImportError as err:
-            raise ValueError(
-                "serial MAVLink links need pyserial: `pip install pyserial`"
-            ) from err
+            raise ValueError("serial MAVLink links need pyserial: `pip install pyserial`") from err
         try:
             self._port = serial.Serial(device, baud, timeout=0, write_timeout=0.05)
         except (serial.SerialException, OSError) as err:

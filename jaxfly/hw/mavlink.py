@@ -1,4 +1,4 @@
-"""The MAVLink bridge to PX4: heartbeats, the offboard setpoint stream, commands, telemetry, failsafe.
+"""The MAVLink bridge to PX4: heartbeats, setpoint stream, commands, telemetry, failsafe.
 
 Usage (the whole offboard handshake; all values ENU, the bridge converts at the link)::
 
@@ -14,8 +14,8 @@ Two threads: the receive thread decodes telemetry and command acks; the transmit
 1 Hz heartbeat and, once streaming, ``SET_POSITION_TARGET_LOCAL_NED`` at ``setpoint_hz`` (type mask
 2496: position + velocity feed-forward + yaw, ``MAV_FRAME_LOCAL_NED``), and steps the failsafe at
 the same rate. Commands (``COMMAND_LONG``) block the caller until ``COMMAND_ACK``, retried on
-timeout. Everything fails closed: no telemetry -> no stream and no OFFBOARD switch; a lost link, lost
-odometry or :meth:`MavlinkBridge.abort` -> hold at the last position, then PX4's AUTO.LAND.
+timeout. Everything fails closed: no telemetry -> no stream and no OFFBOARD switch; a lost link,
+lost odometry or :meth:`MavlinkBridge.abort` -> hold at the last position, then PX4's AUTO.LAND.
 """
 
 from __future__ import annotations
@@ -269,7 +269,9 @@ class MavlinkBridge:
         if alive != self._link_up:
             self._link_up = alive
             age = now - self.telemetry().message_time
-            self._event("link_restored" if alive else "link_lost", f"{age:.3f} s since last message")
+            self._event(
+                "link_restored" if alive else "link_lost", f"{age:.3f} s since last message"
+            )
 
     def _step_failsafe(self, now: float) -> None:
         tele = self.telemetry()
@@ -504,8 +506,10 @@ class MavlinkBridge:
         raise CommandError(f"no vehicle heartbeat and position on the link within {timeout} s")
 
     def start_offboard(self) -> None:
-        """Streams setpoints for ``warmup_s`` (holding the current pose if none was set), then
-        switches to OFFBOARD. Refuses without fresh odometry (fail closed).
+        """Streams setpoints for ``warmup_s``, then switches to OFFBOARD.
+
+        Without a setpoint the stream holds the current pose. Refuses without fresh odometry (fail
+        closed).
 
         Raises:
             CommandError: On stale odometry, a refused switch, or no confirmation.
@@ -539,4 +543,3 @@ def px4_command_name(command: int) -> str:
     """A readable name of a MAV_CMD id."""
     names = {v: k for k, v in vars(px4).items() if k.startswith("MAV_CMD_")}
     return names.get(command, f"MAV_CMD {command}")
-

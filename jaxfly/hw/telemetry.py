@@ -1,4 +1,4 @@
-"""Vehicle telemetry in jaxfly's frames: decoding PX4's messages into ENU/FLU, and the setpoint type.
+"""Vehicle telemetry in jaxfly's frames: PX4's messages decoded into ENU/FLU; the setpoint type.
 
 Pure functions from a pymavlink message (and the previous snapshot) to the next snapshot; the
 bridge's receive thread applies them. Every field carries the monotonic time it was received, so the
@@ -44,7 +44,9 @@ def make_setpoint(position: Any, velocity: Any = (0.0, 0.0, 0.0), yaw: float = 0
     p = np.asarray(position, dtype=np.float64).reshape(-1)
     v = np.asarray(velocity, dtype=np.float64).reshape(-1)
     if p.shape != (3,) or v.shape != (3,):
-        raise ValueError(f"setpoint position and velocity must be 3-vectors, got {p.shape}, {v.shape}")
+        raise ValueError(
+            f"setpoint position and velocity must be 3-vectors, got {p.shape}, {v.shape}"
+        )
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and math.isfinite(yaw)):
         raise ValueError(f"setpoint must be finite, got p={p}, v={v}, yaw={yaw}")
     return Setpoint(p, v, float(yaw))

@@ -1,0 +1,1 @@
+"""The onboard runtime: camera sources, stages, the mission loop, ``jaxfly onboard``."""

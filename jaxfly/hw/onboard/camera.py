@@ -275,7 +275,9 @@ class RealSenseCamera:
         self._pipeline.stop()
 
 
-def open_camera(spec: str, pose_fn: PoseFn, seed: int = 0) -> SimCamera | ReplayCamera | RealSenseCamera:
+def open_camera(
+    spec: str, pose_fn: PoseFn, seed: int = 0
+) -> SimCamera | ReplayCamera | RealSenseCamera:
     """Opens ``sim``, ``realsense`` or ``replay:DIR``.
 
     Raises:

@@ -20,22 +20,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "then lands. Ctrl-C holds, then lands."
         ),
     )
-    parser.add_argument("--mavlink", required=True, metavar="URL",
-                        help="udpin:0.0.0.0:14540 (jaxfly sitl / PX4 SITL), /dev/ttyTHS1:921600")
+    parser.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="URL",
+        help="udpin:0.0.0.0:14540 (jaxfly sitl / PX4 SITL), /dev/ttyTHS1:921600",
+    )
     parser.add_argument("--camera", default="sim", help="sim, realsense or replay:DIR")
-    parser.add_argument("--grounder", default="oracle", help="grounding backend: openai, ollama, oracle")
+    parser.add_argument(
+        "--grounder", default="oracle", help="grounding backend: openai, ollama, oracle"
+    )
     parser.add_argument("--url", default=None, help="backend URL (openai: http://HOST:8080/v1)")
     parser.add_argument("--model", default=None, help="backend model name")
     parser.add_argument("--instruction", default="go to the trash bin")
     parser.add_argument("--altitude", type=float, default=1.0, help="take-off height [m]")
-    parser.add_argument("--bounds", default="3.5,3.5,1.0", help="supervisor box half-extents b_x,b_y,b_z [m]")
-    parser.add_argument("--standoff", type=float, default=0.6, help="distance kept from the referent [m]")
+    parser.add_argument(
+        "--bounds", default="3.5,3.5,1.0", help="supervisor box half-extents b_x,b_y,b_z [m]"
+    )
+    parser.add_argument(
+        "--standoff", type=float, default=0.6, help="distance kept from the referent [m]"
+    )
     parser.add_argument("--grounding-hz", type=float, default=2.0, help="grounding query rate")
     parser.add_argument("--timeout", type=float, default=90.0, help="mission timeout [s]")
     parser.add_argument("--log-dir", default="out/onboard", help="run log directory")
-    parser.add_argument("--record-frames", action="store_true",
-                        help="also record the camera frames (replayable with --camera replay:DIR)")
-    parser.add_argument("--rerun", default=None, metavar="PATH.rrd", help="also write a rerun recording")
+    parser.add_argument(
+        "--record-frames",
+        action="store_true",
+        help="also record the camera frames (replayable with --camera replay:DIR)",
+    )
+    parser.add_argument(
+        "--rerun", default=None, metavar="PATH.rrd", help="also write a rerun recording"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.set_defaults(func=run)
 
@@ -71,16 +86,26 @@ def run(args: argparse.Namespace) -> int:
                            mission_timeout_s=args.timeout)  # fmt: skip
     run_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
     log = RunLog(run_dir / "run.jsonl", args.rerun)
-    bridge = MavlinkBridge(args.mavlink, on_event=lambda e: log.record("bridge", e.kind, detail=e.detail))
+    bridge = MavlinkBridge(
+        args.mavlink, on_event=lambda e: log.record("bridge", e.kind, detail=e.detail)
+    )
     bridge.start()
-    camera = open_camera(args.camera, lambda: (bridge.telemetry().position, bridge.telemetry().quaternion),
+
+    def pose() -> tuple:
+        tele = bridge.telemetry()
+        return tele.position, tele.quaternion
+
+    camera = open_camera(args.camera, pose,
                          seed=args.seed)  # fmt: skip
     recorder = FrameRecorder(run_dir / "frames") if args.record_frames else None
     grounding = GroundingStage(backend, GroundingConfig(args.instruction, args.standoff, args.seed))
     runtime = OnboardRuntime(config, bridge, camera, grounding, supervisor, log, camera_extrinsic(),
                              recorder)  # fmt: skip
-    print(f"jaxfly onboard: {args.instruction!r} via {args.grounder}, camera {args.camera}, "
-          f"link {args.mavlink}; log {run_dir / 'run.jsonl'}", flush=True)
+    print(
+        f"jaxfly onboard: {args.instruction!r} via {args.grounder}, camera {args.camera}, "
+        f"link {args.mavlink}; log {run_dir / 'run.jsonl'}",
+        flush=True,
+    )
     # The bridge's threads must get the GIL promptly while stages run Python: 1 ms, not 5 ms.
     previous_interval = sys.getswitchinterval()
     sys.setswitchinterval(0.001)

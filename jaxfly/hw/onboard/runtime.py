@@ -137,8 +137,9 @@ class OnboardRuntime:
                 fuse_ms = (time.perf_counter() - t_fuse) * 1e3
                 with self._lock:
                     self._frame = (frame, position, quaternion)
+                valid = float(np.mean(np.isfinite(frame.depth)))
                 self.log.record("camera", "frame", frame_t=frame.t, fuse_ms=round(fuse_ms, 2),
-                                position=position, valid_depth=float(np.mean(np.isfinite(frame.depth))))  # fmt: skip
+                                position=position, valid_depth=valid)  # fmt: skip
                 self.log.image("camera/rgb", frame.rgb)
                 if self.recorder is not None:
                     self.recorder.write(frame)
@@ -210,8 +211,8 @@ class OnboardRuntime:
         self._supervisor = init_supervisor(tuple(float(x) for x in hover))
         self.planner.reset(hover, tele.yaw)
         self._frame_time = time.monotonic()
-        threads = [threading.Thread(target=f, name=n, daemon=True) for f, n in
-                   ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))]  # fmt: skip
+        loops = ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))
+        threads = [threading.Thread(target=f, name=n, daemon=True) for f, n in loops]
         for thread in threads:
             thread.start()
         try:
@@ -250,7 +251,9 @@ class OnboardRuntime:
                 self.outcome.goal = goal
                 self.log.record("planner", "goal", goal=goal)
             tele = self.bridge.telemetry()
-            out = planner.tick(tele.position, tele.velocity, None if goal is None else np.asarray(goal))
+            out = planner.tick(
+                tele.position, tele.velocity, None if goal is None else np.asarray(goal)
+            )
             self.bridge.set_setpoint(make_setpoint(out.position, out.velocity, out.yaw))
             if ticks % 10 == 0 or out.planned:
                 self.log.record("setpoint", "tick", position=out.position, velocity=out.velocity,

@@ -62,7 +62,8 @@ def _fuse(map_cfg: Any, log_map: Any, depth: jax.Array, cam_pos: jax.Array, cam_
 class PlannerStage:
     """The map and the planner, for one vehicle (see the module docstring)."""
 
-    def __init__(self, position: np.ndarray, yaw: float, map_shape: tuple[int, int, int] = (64, 64, 30),
+    def __init__(self, position: np.ndarray, yaw: float,
+                 map_shape: tuple[int, int, int] = (64, 64, 30),
                  seed: int = 0) -> None:  # fmt: skip
         """Starts hovering at ``position`` with an empty (unknown) map around it.
 
@@ -102,7 +103,9 @@ class PlannerStage:
             self.log_map = empty_map(self.map_cfg, position)
             self.grid = inflate(self.map_cfg, self.log_map)
 
-    def warm_up(self, frame: Frame, optical_to_body: np.ndarray, camera_offset: np.ndarray) -> float:
+    def warm_up(
+        self, frame: Frame, optical_to_body: np.ndarray, camera_offset: np.ndarray
+    ) -> float:
         """Compiles the fusion and the tick (a planning one) before flight; returns seconds.
 
         Tracing the planner holds the GIL for seconds; done in flight it would starve the
@@ -142,7 +145,9 @@ class PlannerStage:
         with self._map_lock:
             self.log_map, self.grid = log_map, grid
 
-    def tick(self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray | None) -> TickOutput:
+    def tick(
+        self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray | None
+    ) -> TickOutput:
         """One 100 Hz tick: the FSM (planning when it must), then the tracking bridge."""
         with self._map_lock:
             grid = self.grid
@@ -153,8 +158,15 @@ class PlannerStage:
                             grid)  # fmt: skip
         self.fsm_state, self.bridge_state, setpoint, report, mode, planned, status = out
         sp = jax.device_get(setpoint)
-        return TickOutput(np.asarray(sp.position, np.float64), np.asarray(sp.velocity, np.float64),
-                          float(sp.yaw), int(report), int(mode), bool(planned), int(status))
+        return TickOutput(
+            np.asarray(sp.position, np.float64),
+            np.asarray(sp.velocity, np.float64),
+            float(sp.yaw),
+            int(report),
+            int(mode),
+            bool(planned),
+            int(status),
+        )
 
 
 @dataclasses.dataclass(frozen=True)

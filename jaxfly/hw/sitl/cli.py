@@ -1,4 +1,4 @@
-"""``jaxfly sitl``: a MAVLink vehicle (PX4's offboard subset) over jaxfly's dynamics, in real time."""
+"""``jaxfly sitl``: a MAVLink vehicle (PX4's offboard subset) over jaxfly's dynamics."""
 
 from __future__ import annotations
 
@@ -17,18 +17,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "with pymavlink 'udpin:0.0.0.0:14540' or MAVSDK 'udpin://0.0.0.0:14540'."
         ),
     )
-    parser.add_argument("--udp", default="127.0.0.1:14540", metavar="HOST:PORT",
-                        help="where to send telemetry (default: PX4's offboard port)")
-    parser.add_argument("--bind", default="0.0.0.0:0", metavar="HOST:PORT",
-                        help="local address (default: an ephemeral port, as PX4 instance ports)")
+    parser.add_argument(
+        "--udp",
+        default="127.0.0.1:14540",
+        metavar="HOST:PORT",
+        help="where to send telemetry (default: PX4's offboard port)",
+    )
+    parser.add_argument(
+        "--bind",
+        default="0.0.0.0:0",
+        metavar="HOST:PORT",
+        help="local address (default: an ephemeral port, as PX4 instance ports)",
+    )
     parser.add_argument("--airframe", default="x500", help="airframe preset (default: x500)")
-    parser.add_argument("--controller", default="raptor",
-                        help="low-level controller from the registry (default: raptor)")
-    parser.add_argument("--checkpoint", default=None,
-                        help="RAPTOR checkpoint.h5 (default: the one foundation-policy installs)")
+    parser.add_argument(
+        "--controller",
+        default="raptor",
+        help="low-level controller from the registry (default: raptor)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="RAPTOR checkpoint.h5 (default: the one foundation-policy installs)",
+    )
     parser.add_argument("--system-id", type=int, default=1, help="MAVLink system id (MAV_SYS_ID)")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="stop after this many seconds (default: run until Ctrl-C)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after this many seconds (default: run until Ctrl-C)",
+    )
     parser.set_defaults(func=run)
 
 

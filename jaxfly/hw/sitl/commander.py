@@ -1,4 +1,4 @@
-"""The PX4 commander subset that ``jaxfly sitl`` emulates: modes, arming checks, the offboard failsafe.
+"""The PX4 commander subset of ``jaxfly sitl``: modes, arming checks, the offboard failsafe.
 
 Pure functions over a frozen :class:`Commander` state; the vehicle loop calls them with the time and
 the simulated vehicle's kinematics and turns the results into MAVLink. Behaviour follows PX4's

@@ -55,8 +55,10 @@ def decode_setpoint(msg: Any, current_yaw_enu: float) -> OffboardSetpoint | None
     for value in (position, velocity):
         if value is not None and not np.all(np.isfinite(value)):
             return None
-    yaw = None if mask & px4.IGNORE_YAW or not math.isfinite(msg.yaw) else float(
-        frames.yaw_ned_to_enu(msg.yaw)
+    yaw = (
+        None
+        if mask & px4.IGNORE_YAW or not math.isfinite(msg.yaw)
+        else float(frames.yaw_ned_to_enu(msg.yaw))
     )
     yaw_rate = None
     if not mask & px4.IGNORE_YAW_RATE and math.isfinite(msg.yaw_rate):
@@ -72,9 +74,7 @@ class Tracked(NamedTuple):
     yaw: float
 
 
-def track(
-    previous: Tracked, setpoint: OffboardSetpoint, dt: float
-) -> Tracked:
+def track(previous: Tracked, setpoint: OffboardSetpoint, dt: float) -> Tracked:
     """Advances the offboard reference by ``dt`` under the latest setpoint."""
     velocity = np.zeros(3) if setpoint.velocity is None else setpoint.velocity
     if setpoint.position is not None:

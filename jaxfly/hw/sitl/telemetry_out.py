@@ -29,7 +29,9 @@ MAV_MODE_FLAG_AUTO_ENABLED = 4
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 # Gyro, accel, mag, baro, GPS, rate/attitude/yaw/z/xy control, motors, AHRS, pre-arm check.
 SENSORS_OK = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 16384 | 32768 | 2097152 | 268435456
-CAPABILITIES = 8192 | 16 | 128 | 8  # MAVLINK2, PARAM_ENCODE_BYTEWISE, SET_POSITION_TARGET_LOCAL_NED, COMMAND_INT
+CAPABILITIES = (
+    8192 | 16 | 128 | 8
+)  # MAVLINK2, PARAM_ENCODE_BYTEWISE, SET_POSITION_TARGET_LOCAL_NED, COMMAND_INT
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, official release
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat, lon deg, alt m AMSL)
 EARTH_RADIUS_M = 6_378_137.0
@@ -188,4 +190,3 @@ class TelemetryStreams:
     def _autopilot_version(self) -> None:
         self._send("autopilot_version", CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
                    [0] * 8, 0, 0, self.vehicle.config.system_id)  # fmt: skip
-

@@ -7,10 +7,10 @@ controller + dynamics + ground), run the commander's timers, stream telemetry.
 
 Spoken: HEARTBEAT (MAV_AUTOPILOT_PX4, PX4 custom modes), COMMAND_LONG/COMMAND_INT -> COMMAND_ACK
 (DO_SET_MODE, COMPONENT_ARM_DISARM with arming checks, NAV_TAKEOFF, NAV_LAND,
-SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES), SET_POSITION_TARGET_LOCAL_NED,
-the offboard-loss failsafe, LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ATTITUDE, ODOMETRY,
-GLOBAL_POSITION_INT, HOME_POSITION, SYS_STATUS, EXTENDED_SYS_STATE, AUTOPILOT_VERSION, STATUSTEXT,
-PARAM_REQUEST_LIST/READ, PARAM_SET -> PARAM_VALUE; ODOMETRY / VISION_POSITION_ESTIMATE in (the
+SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES),
+SET_POSITION_TARGET_LOCAL_NED, the offboard-loss failsafe, LOCAL_POSITION_NED,
+ATTITUDE_QUATERNION, ATTITUDE, ODOMETRY, GLOBAL_POSITION_INT, HOME_POSITION, SYS_STATUS,
+EXTENDED_SYS_STATE, AUTOPILOT_VERSION, STATUSTEXT, PARAM_REQUEST_LIST/READ, PARAM_SET -> PARAM_VALUE; ODOMETRY / VISION_POSITION_ESTIMATE in (the
 external pose is recorded and counted; the simulated estimator is perfect).
 """
 
@@ -113,8 +113,14 @@ class SitlVehicle:
         # Compile (or fetch from jit's cache) before any traffic: a first compile inside the
         # real-time loop would stall telemetry long enough to look like a lost link.
         reference = Reference(np.zeros(3, np.float32), np.zeros(3, np.float32), np.float32(0.0))
-        out = self._advance(self.airframe, self.controller.params, self.carry, self.state,
-                            reference, np.bool_(False))
+        out = self._advance(
+            self.airframe,
+            self.controller.params,
+            self.carry,
+            self.state,
+            reference,
+            np.bool_(False),
+        )
         jax.block_until_ready(out)
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -320,8 +326,9 @@ class SitlVehicle:
             self.send_statustext(f"unknown parameter {name}")
             return
         try:
-            self.params[name] = params.decode_value(params.PARAMS[name], msg.param_value,
-                                                    msg.param_type)
+            self.params[name] = params.decode_value(
+                params.PARAMS[name], msg.param_value, msg.param_type
+            )
         except ValueError as err:
             self.send_statustext(f"{name}: {err}")
         self._send_param(name, list(params.PARAMS).index(name))
