@@ -11,6 +11,7 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -88,8 +89,18 @@ class UdpRelay:
     client-side socket, and forwards the client's replies to the vehicle's last address.
     """
 
-    def __init__(self, client: tuple[str, int]) -> None:
+    def __init__(
+        self, client: tuple[str, int], drop: Callable[[bytes], bool] | None = None
+    ) -> None:
+        """Starts relaying.
+
+        Args:
+            client: The client's address (where the vehicle's traffic goes).
+            drop: Called with each client-to-vehicle datagram; True drops it (lossy link).
+        """
         self.client = client
+        self.drop = drop
+        self.dropped = 0
         self.vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_sock.bind(("127.0.0.1", 0))
         self.client_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -117,6 +128,8 @@ class UdpRelay:
                 if sock is self.vehicle_sock:
                     self.vehicle_addr = addr
                     self.client_sock.sendto(data, self.client)
+                elif self.drop is not None and self.drop(data):
+                    self.dropped += 1
                 elif self.vehicle_addr is not None:
                     self.vehicle_sock.sendto(data, self.vehicle_addr)
 

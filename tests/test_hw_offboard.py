@@ -8,7 +8,7 @@ wait is bounded in time. The vehicle is flown by the analytic geometric controll
 import math
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -33,11 +33,14 @@ def controller() -> Controller:
 
 
 def make_pair(
-    controller: Controller, config: BridgeConfig | None = None, relay: bool = False
+    controller: Controller,
+    config: BridgeConfig | None = None,
+    relay: bool = False,
+    drop: Callable[[bytes], bool] | None = None,
 ) -> tuple[MavlinkBridge, SitlVehicle, UdpRelay | None]:
     bridge = MavlinkBridge("udpin:127.0.0.1:0", config or BridgeConfig())
     bridge_addr = bridge.endpoint.transport.local_address
-    link = UdpRelay(bridge_addr) if relay else None
+    link = UdpRelay(bridge_addr, drop) if relay else None
     target = link.vehicle_side if link else bridge_addr
     vehicle = SitlVehicle(SitlConfig(target=target, bind=("127.0.0.1", 0)), controller)
     vehicle.start()
@@ -142,6 +145,38 @@ def test_link_loss_vehicle_failsafe_and_bridge_report(controller: Controller) ->
         assert wait_until(lambda: vehicle.commander.mode == px4.MODES["AUTO.LAND"], 5.0)
         assert bridge.failsafe_state.phase == failsafe.Phase.LAND
         assert any(e.kind == "link_restored" and e.time > t_cut for e in bridge.events)
+    finally:
+        bridge.close()
+        vehicle.stop()
+        relay.close()
+
+
+def _command_ids(data: bytes) -> list[int]:
+    msgs = new_parser().parse_buffer(data) or []
+    return [m.command for m in msgs if m.get_type() == "COMMAND_LONG"]
+
+
+def test_commands_are_retried_and_give_up_with_a_clear_error(controller: Controller) -> None:
+    arm_attempts: list[int] = []
+
+    def lossy(data: bytes) -> bool:
+        commands = _command_ids(data)
+        if px4.MAV_CMD_COMPONENT_ARM_DISARM in commands:
+            arm_attempts.append(1)
+            return len(arm_attempts) <= 2  # the first two arm commands are lost
+        return px4.MAV_CMD_NAV_TAKEOFF in commands  # every takeoff command is lost
+
+    cfg = BridgeConfig(command_timeout_s=0.2, command_retries=3)
+    bridge, vehicle, relay = make_pair(controller, cfg, relay=True, drop=lossy)
+    try:
+        bridge.wait_vehicle(timeout=5.0)
+        bridge.arm()  # third attempt gets through
+        assert len(arm_attempts) == 3 and vehicle.commander.armed
+        t0 = time.monotonic()
+        with pytest.raises(CommandError, match="no COMMAND_ACK after 4 attempts"):
+            bridge.command(px4.MAV_CMD_NAV_TAKEOFF)
+        assert 0.8 - 0.05 <= time.monotonic() - t0 < 2.0  # 4 attempts x 0.2 s, bounded
+        assert relay.dropped == 2 + 4
     finally:
         bridge.close()
         vehicle.stop()
