@@ -21,7 +21,6 @@ lost odometry or :meth:`MavlinkBridge.abort` -> hold at the last position, then 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 import threading
 import time
@@ -31,8 +30,11 @@ from typing import Any
 import numpy as np
 
 from jaxfly.hw import failsafe, frames, px4
+from jaxfly.hw.bridge_config import BridgeConfig, BridgeEvent
+from jaxfly.hw.commands import CommandChannel, CommandError, mode_params
 from jaxfly.hw.endpoint import LinkCounters, MavEndpoint
 from jaxfly.hw.link import open_transport, parse_url
+from jaxfly.hw.pose_out import encode_external_pose
 from jaxfly.hw.telemetry import (
     MAV_AUTOPILOT_INVALID,
     MAV_TYPE_ONBOARD_CONTROLLER,
@@ -41,73 +43,10 @@ from jaxfly.hw.telemetry import (
     apply_message,
     is_vehicle_heartbeat,
     make_setpoint,
-    rotation_matrix,
 )
 
 MAV_STATE_ACTIVE = 4
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
-
-
-class CommandError(RuntimeError):
-    """A command was refused by the vehicle or never acknowledged."""
-
-
-@dataclasses.dataclass(frozen=True)
-class BridgeConfig:
-    """Bridge settings (hashable, immutable).
-
-    Attributes:
-        source_system: Our MAVLink system id (a companion shares the vehicle's, as MAVROS does).
-        source_component: Our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
-        vehicle_system: The flight controller's system id (PX4 ``MAV_SYS_ID``); None: the first
-            autopilot heard.
-        vehicle_component: The flight controller's component id (1 = autopilot).
-        heartbeat_hz: Our heartbeat rate (MAVLink's standard 1 Hz).
-        setpoint_hz: Setpoint stream rate; PX4 needs > 2 Hz, 20-50 Hz is usual.
-        warmup_s: Streaming time before the OFFBOARD switch (PX4 wants > 1 s).
-        command_timeout_s: Wait for one COMMAND_ACK.
-        command_retries: Extra attempts after a timeout (MAVLink's command protocol retransmits
-            with an increasing ``confirmation``).
-        mode_timeout_s: Wait for the heartbeat to show a commanded mode or arming state.
-        setpoint_stale_s: An upstream setpoint older than this has its velocity zeroed (holding
-            its position): a stale moving reference must not keep pushing the vehicle.
-        geofence_min: Lower corner (ENU) of the box setpoints must stay in, or None.
-        geofence_max: Upper corner (ENU), or None.
-        failsafe: Failsafe thresholds.
-    """
-
-    source_system: int = 1
-    source_component: int = 191
-    vehicle_system: int | None = 1
-    vehicle_component: int = 1
-    heartbeat_hz: float = 1.0
-    setpoint_hz: float = 50.0
-    warmup_s: float = 1.2
-    command_timeout_s: float = 0.5
-    command_retries: int = 3
-    mode_timeout_s: float = 3.0
-    setpoint_stale_s: float = 0.5
-    geofence_min: tuple[float, float, float] | None = None
-    geofence_max: tuple[float, float, float] | None = None
-    failsafe: failsafe.FailsafeConfig = failsafe.FailsafeConfig()
-
-    def __post_init__(self) -> None:
-        if self.setpoint_hz < 20.0:
-            raise ValueError(f"setpoint_hz must be >= 20 (PX4 offboard), got {self.setpoint_hz}")
-        if not 0.2 <= self.heartbeat_hz <= 10.0:
-            raise ValueError(f"heartbeat_hz must be in [0.2, 10], got {self.heartbeat_hz}")
-        if (self.geofence_min is None) != (self.geofence_max is None):
-            raise ValueError("give both geofence_min and geofence_max, or neither")
-
-
-@dataclasses.dataclass(frozen=True)
-class BridgeEvent:
-    """A structured record of something the bridge noticed (for logs and callers)."""
-
-    time: float
-    kind: str
-    detail: str = ""
+__all__ = ["BridgeConfig", "BridgeEvent", "CommandError", "MavlinkBridge"]
 
 
 class MavlinkBridge:
@@ -116,16 +55,17 @@ class MavlinkBridge:
     def __init__(
         self,
         url: str,
-        config: BridgeConfig = BridgeConfig(),
+        config: BridgeConfig | None = None,
         on_event: Callable[[BridgeEvent], None] | None = None,
     ) -> None:
         """Opens the link (no traffic until :meth:`start`, which ``with`` calls).
 
         Args:
             url: Connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``, serial).
-            config: Settings.
+            config: Settings (default: :class:`BridgeConfig`).
             on_event: Called (from the bridge threads) with every :class:`BridgeEvent`.
         """
+        config = BridgeConfig() if config is None else config
         self.config = config
         systems = None if config.vehicle_system is None else [config.vehicle_system]
         self.endpoint = MavEndpoint(
@@ -138,9 +78,12 @@ class MavlinkBridge:
         )
         self._on_event = on_event
         self._lock = threading.Lock()
-        self._ack = threading.Condition(self._lock)
-        self._acks: dict[int, tuple[int, float]] = {}
-        self._command_lock = threading.Lock()
+        self.commands = CommandChannel(
+            self.endpoint,
+            lambda: (self._target_system or 0, config.vehicle_component),
+            config.command_timeout_s,
+            config.command_retries,
+        )
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._t0 = time.monotonic()
@@ -232,9 +175,8 @@ class MavlinkBridge:
         with self._lock:
             before = self._tele
             self._tele = apply_message(self._tele, msg, now)
-            if msg.get_type() == "COMMAND_ACK":
-                self._acks[msg.command] = (msg.result, now)
-                self._ack.notify_all()
+        if msg.get_type() == "COMMAND_ACK":
+            self.commands.on_ack(msg, now)
         if msg.get_type() == "HEARTBEAT" and is_vehicle_heartbeat(msg):
             if before.mode != self._tele.mode or before.armed != self._tele.armed:
                 self._event("vehicle_state", f"{self._tele.mode_name} armed={self._tele.armed}")
@@ -299,7 +241,7 @@ class MavlinkBridge:
         if tele.mode == px4.MODES[px4.LAND] or not tele.armed or now - self._land_sent_at < 0.5:
             return
         self._land_sent_at = now
-        self._send_command(px4.MAV_CMD_DO_SET_MODE, self._mode_params(px4.LAND), 0)
+        self.commands.send(px4.MAV_CMD_DO_SET_MODE, mode_params(px4.LAND))
 
     def current_setpoint(self, now: float | None = None) -> Setpoint | None:
         """The setpoint the stream sends now: upstream, stale-held, failsafe hold, or None."""
@@ -367,35 +309,14 @@ class MavlinkBridge:
         message: str = "odometry",
         frame_id: int = px4.MAV_FRAME_LOCAL_FRD,
     ) -> None:
-        """Sends an external pose (motion capture, VIO) to PX4's EKF2, from ENU/FLU values.
-
-        ``message="odometry"`` sends ODOMETRY (frame ``frame_id``: ``MAV_FRAME_LOCAL_FRD`` for
-        vision, whose heading need not be north; child ``MAV_FRAME_BODY_FRD``, velocity in the
-        body frame as MAVLink defines it; unknown velocity is NaN). ``"vision"`` sends
-        VISION_POSITION_ESTIMATE (position and Euler angles only). Stream it at 30-50 Hz.
+        """Sends an external pose to PX4's EKF2, from ENU/FLU values (:mod:`jaxfly.hw.pose_out`).
 
         Raises:
             ValueError: For non-finite pose values or an unknown message.
         """
-        p = frames.enu_to_ned(position)
-        q = frames.quaternion_enu_flu_to_ned_frd(quaternion)
-        if not np.all(np.isfinite(p)):
-            raise ValueError(f"external pose must be finite, got {position}")
-        usec = int(time.monotonic() * 1e6)
-        nan3 = np.full(3, np.nan)
-        if message == "vision":
-            rpy = frames.quaternion_to_euler(q)
-            msg = self.endpoint.encode("vision_position_estimate", usec, *p, *rpy)
-        elif message == "odometry":
-            v_world = nan3 if velocity is None else frames.enu_to_ned(velocity)
-            v_body = rotation_matrix(q).T @ v_world
-            w = nan3 if angular_velocity is None else frames.flu_to_frd(angular_velocity)
-            cov = [math.nan] + [0.0] * 20
-            msg = self.endpoint.encode(
-                "odometry", usec, frame_id, px4.MAV_FRAME_BODY_FRD, *p, q, *v_body, *w, cov, cov
-            )
-        else:
-            raise ValueError(f"unknown external pose message {message!r}; use odometry or vision")
+        msg = encode_external_pose(
+            self.endpoint, position, quaternion, velocity, angular_velocity, message, frame_id
+        )
         self.endpoint.send(msg)
 
     def abort(self, reason: str) -> None:
@@ -403,18 +324,6 @@ class MavlinkBridge:
         self._abort_reason = reason or "abort"
 
     # ---- commands --------------------------------------------------------------------------
-
-    def _send_command(self, command: int, params: tuple[float, ...], confirmation: int) -> None:
-        p = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
-        msg = self.endpoint.encode(
-            "command_long",
-            self._target_system or 0,
-            self.config.vehicle_component,
-            command,
-            confirmation,
-            *p,
-        )
-        self.endpoint.send(msg)
 
     def command(self, command: int, *params: float) -> int:
         """Sends ``COMMAND_LONG`` and waits for its ``COMMAND_ACK``, retrying on timeouts.
@@ -425,36 +334,7 @@ class MavlinkBridge:
         Raises:
             CommandError: If no ack came after all retries.
         """
-        cfg = self.config
-        with self._command_lock:
-            for attempt in range(cfg.command_retries + 1):
-                sent_at = time.monotonic()
-                self._send_command(command, tuple(params), attempt)
-                result = self._wait_ack(command, sent_at, cfg.command_timeout_s)
-                if result is not None:
-                    return result
-        name = px4_command_name(command)
-        raise CommandError(f"{name}: no COMMAND_ACK after {cfg.command_retries + 1} attempts")
-
-    def _wait_ack(self, command: int, sent_at: float, timeout: float) -> int | None:
-        deadline = sent_at + timeout
-        with self._ack:
-            while True:
-                ack = self._acks.get(command)
-                if ack is not None and ack[1] >= sent_at:
-                    if ack[0] != MAV_RESULT_IN_PROGRESS:
-                        return ack[0]
-                    deadline = max(deadline, ack[1] + timeout)  # still working: keep waiting
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._ack.wait(remaining)
-
-    def _require_accepted(self, command: int, *params: float) -> None:
-        result = self.command(command, *params)
-        if result != MAV_RESULT_ACCEPTED:
-            name = px4.MAV_RESULT_NAMES.get(result, str(result))
-            raise CommandError(f"{px4_command_name(command)} refused by the vehicle: {name}")
+        return self.commands.command(command, *params)
 
     def _wait_for(self, predicate: Callable[[Telemetry], bool], what: str) -> None:
         deadline = time.monotonic() + self.config.mode_timeout_s
@@ -464,11 +344,6 @@ class MavlinkBridge:
             time.sleep(0.01)
         raise CommandError(f"timed out waiting for {what} (now {self.telemetry().mode_name})")
 
-    @staticmethod
-    def _mode_params(name: str) -> tuple[float, float, float]:
-        mode = px4.mode_from_name(name)
-        return float(px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode.main), float(mode.sub)
-
     def set_mode(self, name: str) -> None:
         """Switches PX4's mode (``MAV_CMD_DO_SET_MODE`` with the custom mode) and waits for it.
 
@@ -476,19 +351,19 @@ class MavlinkBridge:
             CommandError: If refused, not acknowledged, or the heartbeat never shows it.
         """
         target = px4.mode_from_name(name)
-        self._require_accepted(px4.MAV_CMD_DO_SET_MODE, *self._mode_params(name))
+        self.commands.require_accepted(px4.MAV_CMD_DO_SET_MODE, *mode_params(name))
         self._wait_for(lambda t: t.mode == target, f"mode {px4.mode_name(target)}")
         self._event("mode", px4.mode_name(target))
 
     def arm(self) -> None:
         """Arms (``MAV_CMD_COMPONENT_ARM_DISARM``) and waits for the heartbeat to show it."""
-        self._require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        self.commands.require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         self._wait_for(lambda t: t.armed, "armed")
 
     def disarm(self, force: bool = False) -> None:
         """Disarms; ``force`` bypasses PX4's landed check (kills the motors in the air)."""
         magic = float(px4.ARM_FORCE_MAGIC) if force else 0.0
-        self._require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, magic)
+        self.commands.require_accepted(px4.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, magic)
         self._wait_for(lambda t: not t.armed, "disarmed")
 
     def wait_vehicle(self, timeout: float = 10.0) -> Telemetry:
@@ -537,9 +412,3 @@ class MavlinkBridge:
         self.set_mode(px4.LAND)
         self._streaming = False
         self._engaged = False
-
-
-def px4_command_name(command: int) -> str:
-    """A readable name of a MAV_CMD id."""
-    names = {v: k for k, v in vars(px4).items() if k.startswith("MAV_CMD_")}
-    return names.get(command, f"MAV_CMD {command}")
