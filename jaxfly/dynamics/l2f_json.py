@@ -6,6 +6,10 @@ l2f (``l2f.parameters_to_json`` / ``parameters_from_json``) writes one document 
 ``mass``, ``gravity``, full ``J`` and ``J_inv``, ``action_limit``) plus the random-force std in
 ``disturbances``. Export fills the other sections from the l2f 2.0.18 defaults shipped in
 ``data/l2f_parameters_template.json`` (as written by l2f itself), or from a template you pass.
+
+Precision: jaxfly writes full precision. l2f 2.0.18's own writer prints six fixed decimals, so a
+file written *by l2f* carries small values (a micro quadrotor's inertia) with few significant
+digits; such files load, with the digits they have.
 """
 
 from __future__ import annotations

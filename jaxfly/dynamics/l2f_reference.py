@@ -4,6 +4,11 @@ Used by the tests (l2f is the oracle of the analytic model) and by ``jaxfly benc
 the throughput reference). l2f is C++ in float32 with one compiled module per batch size
 (``l2f.vector1`` ... ``l2f.vector8192``, powers of two); its Python lists of states and parameters
 are copies, so this driver always writes whole lists back.
+
+l2f 2.0.18's ``parameters_to_json`` prints every number with six fixed decimals (``std::to_string``),
+so reading parameters *back* from l2f loses digits (a Crazyflie's J_xx = 9.4e-6 prints as
+0.000009). Airframes are therefore only ever written into l2f (``parameters_from_json`` parses full
+precision); what l2f then simulates with is the float32 rounding of what we wrote.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from jaxfly.dynamics.airframe import Airframe, index_airframe
-from jaxfly.dynamics.l2f_json import airframe_from_l2f, airframe_to_l2f
+from jaxfly.dynamics.l2f_json import airframe_to_l2f
+from jaxfly.dynamics.l2f_json import l2f_template as airframe_to_l2f_template
 from jaxfly.dynamics.state import QuadState
 
 L2F_BATCH_SIZES = tuple(2**k for k in range(14))  # 1 ... 8192
@@ -57,31 +63,36 @@ class L2FBatch:
         text = self.l2f.parameters_to_json(self.device, self.env.environments[0], self.params.parameters[0])
         return json.loads(text)
 
-    def set_airframes(self, airframes: Airframe) -> None:
-        """Loads a batch of N airframes (leading axis N) into the environments."""
-        template = self.default_parameters_json()
+    def set_airframes(self, airframes: Airframe, start: int = 0) -> None:
+        """Loads a batch of airframes (leading axis) into environments ``start, start + 1, ...``.
+
+        Environments not written keep l2f's own nominal parameters (the Crazyflie).
+        """
+        count = airframes.batch_shape[0]
+        if start < 0 or start + count > self.n:
+            raise ValueError(f"{count} airframes from index {start} do not fit {self.n} environments")
+        template = airframe_to_l2f_template()
         params = self.params.parameters
         envs = self.env.environments
-        for i in range(self.n):
+        for i in range(count):
             doc = airframe_to_l2f(index_airframe(airframes, i), template)
-            self.l2f.parameters_from_json(self.device, envs[i], json.dumps(doc), params[i])
+            self.l2f.parameters_from_json(self.device, envs[start + i], json.dumps(doc), params[start + i])
         self.params.parameters = params
-
-    def airframes(self) -> list[Airframe]:
-        """The airframes l2f holds, read back through its own JSON writer (float32 values)."""
-        return [
-            airframe_from_l2f(
-                self.l2f.parameters_to_json(self.device, self.env.environments[i], self.params.parameters[i])
-            )
-            for i in range(self.n)
-        ]
 
     def sample_initial_states(self) -> None:
         """Draws initial states with l2f's own initial-state distribution."""
         self.vector.sample_initial_state(self.device, self.env, self.params, self.state, self.rng)
 
     def set_states(self, states: QuadState) -> None:
-        """Writes a batch of N kinematic states (rotor states included; disturbances ignored)."""
+        """Writes a batch of N kinematic states (rotor states included).
+
+        Raises:
+            ValueError: If a state carries a disturbance: l2f's bindings cannot set its
+                disturbance state (load airframes with ``disturbance_force_std = 0`` instead).
+        """
+        if np.any(np.asarray(states.disturbance_force) != 0) or np.any(np.asarray(states.disturbance_torque) != 0):
+            raise ValueError("l2f's Python bindings do not expose the disturbance state; "
+                             "use airframes with disturbance_force_std = 0 for comparisons")
         items = self.state.states
         for i, s in enumerate(items):
             s.position = np.asarray(states.position[i], np.float32).tolist()

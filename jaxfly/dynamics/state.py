@@ -95,7 +95,16 @@ def yaw_quaternion(yaw: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(half), zero, zero, jnp.sin(half)], axis=-1)
 
 
+def quaternion_conjugate(q: jax.Array) -> jax.Array:
+    """Conjugate (inverse for unit quaternions) of (w, x, y, z)."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+
+
 def attitude_error(q_a: jax.Array, q_b: jax.Array) -> jax.Array:
-    """Angle [rad] of the rotation between two unit quaternions."""
-    dot = jnp.abs(jnp.sum(q_a * q_b, axis=-1))
-    return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
+    """Angle [rad] of the rotation between two quaternions.
+
+    Uses ``2 atan2(|v|, |w|)`` of the relative quaternion rather than ``2 acos(q_a . q_b)``: the
+    latter turns a norm error of 1e-7 (float32 storage) into a false angle of ~1e-3 rad.
+    """
+    rel = quaternion_multiply(quaternion_conjugate(q_a), q_b)
+    return 2.0 * jnp.arctan2(jnp.linalg.norm(rel[..., 1:], axis=-1), jnp.abs(rel[..., 0]))
