@@ -1,0 +1,161 @@
+"""Grounding overhead: everything of a grounding query except the model itself.
+
+Per query: JPEG + base64 encoding of the frame, the HTTP round trip to a zero-delay replay server
+on loopback (client + protocol cost; the model's own time is what the replay server does *not*
+spend), parsing, the jitted back-projection (host-to-device copy of the depth included) and one
+supervisor step. The reference in the same run is a plain numpy back-projection of the same cell
+(``np.median`` over the valid pixels, the same transforms); its ratio to the jitted one is reported.
+Target: <= 2 ms a query on CPU for everything but the model and the network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``jaxfly bench ground``."""
+    parser.add_argument("--queries", type=int, default=200, help="timed queries per stage")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--grid", default="3x3", choices=("1x1", "3x3", "5x5", "pixel"))
+    parser.add_argument("--image-max-side", type=int, default=None,
+                        help="downscale the frame before JPEG encoding")
+    parser.add_argument("--json", default=None, help="write the report here")
+
+
+def _stats(samples: list[float]) -> dict:
+    arr = np.asarray(samples) * 1e3
+    return {"median_ms": float(np.median(arr)), "p90_ms": float(np.percentile(arr, 90))}
+
+
+def numpy_project(depth: np.ndarray, grid, intrinsics, pose, params, cell: int) -> np.ndarray:
+    """Reference back-projection in numpy (median valid depth, eq. 1, camera -> world)."""
+    from jaxfly.grounding.grid import axis_centres, axis_starts
+
+    h, w = depth.shape
+    row, col = divmod(cell, grid.cols)
+    v0, v1 = axis_starts(h, grid.rows)[row : row + 2]
+    u0, u1 = axis_starts(w, grid.cols)[col : col + 2]
+    window = depth[v0:v1, u0:u1]
+    lo, hi = float(params.depth_min_m), float(params.depth_max_m)
+    valid = window[np.isfinite(window) & (window >= lo) & (window <= hi) & (window > 0)]
+    d = float(np.median(valid))
+    u, v = axis_centres(w, grid.cols)[col], axis_centres(h, grid.rows)[row]
+    fx, fy, cx, cy = (float(x) for x in (intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                                         intrinsics.cy))
+    p_cam = d * np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
+    qw, qx, qy, qz = np.asarray(pose.quaternion, np.float64)
+    r_wb = np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)],
+    ])
+    p_body = np.asarray(pose.cam_rotation) @ p_cam + np.asarray(pose.cam_translation)
+    return r_wb @ p_body + np.asarray(pose.position)
+
+
+def _frame(width: int, height: int):
+    from jaxfly.grounding.camera import camera_extrinsic, d435i_intrinsics, make_camera_pose
+    from jaxfly.grounding.synthetic import Cylinder, Scene, d435_defects, render
+
+    intrinsics = d435i_intrinsics(width, height)
+    rotation, translation = camera_extrinsic((0.05, 0.0, 0.0), np.deg2rad(15.0))
+    pose = make_camera_pose((0.0, 0.0, 1.0), (1, 0, 0, 0), rotation, translation)
+    scene = Scene(objects=(Cylinder(2.5, 0.0, 0.2, 0.6),))
+    depth, label, rgb = render(scene, intrinsics, pose, width, height)
+    depth = d435_defects(np.random.default_rng(0), depth, float(intrinsics.fx))
+    return rgb, np.where(depth > 0, depth, np.nan).astype(np.float32), label, intrinsics, pose
+
+
+def _time(fn, n: int) -> list[float]:
+    samples = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the benchmark, prints a table and optionally writes JSON."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxfly.grounding.backend_types import GroundingRequest
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.grounding.grid import get_grid_mode
+    from jaxfly.grounding.imageio import jpeg_base64
+    from jaxfly.grounding.parse import parse_reply
+    from jaxfly.grounding.pipeline import assemble_result
+    from jaxfly.grounding.project import make_projection_params, project_cell
+    from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
+    from jaxfly.grounding.supervisor import SupervisorConfig, init_supervisor, supervisor_step
+
+    if args.queries < 1:
+        raise ValueError("--queries must be >= 1")
+    grid = get_grid_mode(args.grid)
+    rgb, depth, _, intrinsics, pose = _frame(args.width, args.height)
+    params = make_projection_params()
+    cell = grid.n_cells // 2
+    reply_text = json.dumps({"region": "center", "confidence": 0.9})
+    request = GroundingRequest(image=rgb, instruction="go to the trash bin", grid=grid)
+    n = args.queries
+
+    def project():
+        out = project_cell(params, intrinsics, jnp.asarray(depth), cell, pose, grid=grid)
+        return out.valid.block_until_ready() and out
+
+    projection = project()  # compile once, outside the timing
+    stages = {
+        "encode": _time(lambda: jpeg_base64(rgb, 90, args.image_max_side), n),
+        "parse_strict": _time(lambda: parse_reply(reply_text, grid), n),
+        "parse_forgiving": _time(lambda: parse_reply("```json\n" + reply_text + "\n```", grid), n),
+        "project": _time(project, n),
+        "project_numpy_ref": _time(
+            lambda: numpy_project(depth, grid, intrinsics, pose, params, cell), n
+        ),
+    }
+    with ReplayServer([ScriptedReply(content=reply_text)]) as server:
+        backend = make_backend("openai", url=server.openai_url, image_max_side=args.image_max_side)
+        backend.query(request)  # warm the connection
+        replies = [backend.query(request) for _ in range(n)]
+        backend.close()
+    stages["http_loopback"] = [r.total_s for r in replies]
+    result = assemble_result(0.0, replies[-1], parse_reply(reply_text, grid), projection,
+                             {"parse": 0.0})
+    config, state = SupervisorConfig(), init_supervisor((0.0, 0.0, 1.0))
+    stages["supervisor_step"] = _time(lambda: supervisor_step(config, state, result), n)
+    stats = {name: _stats(samples) for name, samples in stages.items()}
+    non_model = ("encode", "parse_strict", "project", "supervisor_step")
+    total_ms = sum(stats[k]["median_ms"] for k in non_model)
+    report = {
+        "device": str(jax.devices()[0]),
+        "image": [args.width, args.height],
+        "grid": args.grid,
+        "queries": n,
+        "stages": stats,
+        "pipeline_ms_median": total_ms,
+        "pipeline_with_loopback_http_ms_median": total_ms + stats["http_loopback"]["median_ms"],
+        "project_speedup_vs_numpy": stats["project_numpy_ref"]["median_ms"]
+        / stats["project"]["median_ms"],
+        "target_ms": 2.0,
+        "meets_target": total_ms <= 2.0,
+        "all_replies_ok": all(r.ok for r in replies),
+    }
+    print(f"jaxfly bench ground on {report['device']}, {args.width}x{args.height}, grid {args.grid}")
+    print(f"{'stage':<20}{'median ms':>12}{'p90 ms':>12}")
+    for name, s in stats.items():
+        print(f"{name:<20}{s['median_ms']:>12.3f}{s['p90_ms']:>12.3f}")
+    print(f"pipeline without model and network: {total_ms:.3f} ms (target <= 2 ms: "
+          f"{'met' if report['meets_target'] else 'NOT met'}); with loopback HTTP: "
+          f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; jitted projection is "
+          f"{report['project_speedup_vs_numpy']:.2f}x the numpy reference")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+    return 0 if report["all_replies_ok"] else 1

@@ -1,0 +1,287 @@
+"""From a grid cell and a depth image to a 3D goal in the world frame (paper, eq. 1).
+
+For the selected cell, the median of its *valid* depth readings (> 0, finite, inside the sensor
+range) is assigned to the cell's centre pixel (u, v), which is back-projected with the intrinsics::
+
+    p_camera = d * [(u - cx) / fx, (v - cy) / fy, 1]
+
+then carried camera -> body (the extrinsic) -> world (the vehicle pose). The goal altitude is
+clamped to a band around the current altitude (or, with ``clamp_altitude=False``, rejected when
+outside it). Every rejection carries a reason code (``REASONS``).
+
+Everything is jittable with fixed shapes: the grid and the image shape are static, the cell index
+is traced, so one compiled function serves every cell. A cell is cut out with a fixed-size
+``dynamic_slice`` (the largest cell of the grid) and masked to its true extent.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxfly.dynamics.state import rotation_matrix
+from jaxfly.grounding.camera import (
+    D435I_DEPTH_MAX_M,
+    D435I_DEPTH_MIN_M,
+    CameraPose,
+    Intrinsics,
+)
+from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
+
+# Reason codes (index into REASONS). Kept as integers so they survive jit and vmap.
+OK, NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE = range(6)
+REASONS = (
+    "ok",
+    "no cell selected (not visible or invalid reply)",
+    "no valid depth in the cell within the sensor range",
+    "too few valid depth readings in the cell",
+    "goal altitude outside the band around the current altitude",
+    "camera pose is not finite or the quaternion is degenerate",
+)
+
+
+@struct.dataclass
+class ProjectionParams:
+    """Numbers of the back-projection (traced: changing them does not recompile).
+
+    Attributes:
+        depth_min_m: closest trusted depth [m] (D435i: 0.3).
+        depth_max_m: farthest trusted depth [m] (D435i ideal range: 3.0).
+        altitude_band_m: half-width of the altitude band around the current altitude [m].
+        min_valid_fraction: fraction of the cell's pixels that must be valid (0: one is enough,
+            the paper's rule).
+        clamp_altitude: static; True clamps the goal into the band (the paper's z-clamp), False
+            rejects goals outside it.
+    """
+
+    depth_min_m: jnp.ndarray
+    depth_max_m: jnp.ndarray
+    altitude_band_m: jnp.ndarray
+    min_valid_fraction: jnp.ndarray
+    clamp_altitude: bool = struct.field(pytree_node=False, default=True)
+
+
+def make_projection_params(
+    depth_min_m: float = D435I_DEPTH_MIN_M,
+    depth_max_m: float = D435I_DEPTH_MAX_M,
+    altitude_band_m: float = 0.3,
+    min_valid_fraction: float = 0.0,
+    clamp_altitude: bool = True,
+) -> ProjectionParams:
+    """ProjectionParams with validation; defaults are the D435i range and a 0.3 m band."""
+    if not 0.0 <= depth_min_m < depth_max_m:
+        raise ValueError(f"need 0 <= depth_min < depth_max, got {depth_min_m}, {depth_max_m}")
+    if not altitude_band_m >= 0.0:
+        raise ValueError(f"altitude band must be >= 0 m, got {altitude_band_m}")
+    if not 0.0 <= min_valid_fraction <= 1.0:
+        raise ValueError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
+    return ProjectionParams(
+        depth_min_m=jnp.float32(depth_min_m),
+        depth_max_m=jnp.float32(depth_max_m),
+        altitude_band_m=jnp.float32(altitude_band_m),
+        min_valid_fraction=jnp.float32(min_valid_fraction),
+        clamp_altitude=bool(clamp_altitude),
+    )
+
+
+@struct.dataclass
+class Projection:
+    """Result of one back-projection.
+
+    Attributes:
+        valid: True when ``goal`` may be used.
+        reason: code into ``REASONS`` (``OK`` when valid; the first failed check otherwise).
+        goal: (3,) goal in the world frame [m]; NaN unless ``valid``.
+        point_camera: (3,) the back-projected point in the camera optical frame [m].
+        depth_m: the cell's median valid depth (or the pixel's depth) [m]; NaN if none.
+        valid_fraction: fraction of the cell's pixels with valid depth.
+        pixel: (2,) the pixel (u, v) that was back-projected.
+        altitude_clamped: True when the clamp moved the goal's altitude.
+    """
+
+    valid: jnp.ndarray
+    reason: jnp.ndarray
+    goal: jnp.ndarray
+    point_camera: jnp.ndarray
+    depth_m: jnp.ndarray
+    valid_fraction: jnp.ndarray
+    pixel: jnp.ndarray
+    altitude_clamped: jnp.ndarray
+
+
+def valid_depth_mask(params: ProjectionParams, depth: jnp.ndarray) -> jnp.ndarray:
+    """True where a depth reading is usable: finite, > 0 and inside the sensor range."""
+    finite = jnp.isfinite(depth)
+    return finite & (depth > 0) & (depth >= params.depth_min_m) & (depth <= params.depth_max_m)
+
+
+def masked_median(values: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Median of ``values[mask]`` (mean of the two middle ones, as numpy) and the mask count.
+
+    Returns NaN as the median when the mask is empty.
+    """
+    flat = jnp.where(mask, values, jnp.inf).ravel()
+    count = jnp.sum(mask)
+    ordered = jnp.sort(flat)
+    lo = ordered[jnp.maximum((count - 1) // 2, 0)]
+    hi = ordered[jnp.maximum(count // 2, 0)]
+    return jnp.where(count > 0, 0.5 * (lo + hi), jnp.nan), count
+
+
+def camera_to_world(pose: CameraPose, point_camera: jnp.ndarray) -> jnp.ndarray:
+    """Carries a camera-optical point through the extrinsic and the vehicle pose to the world."""
+    quaternion = pose.quaternion / jnp.linalg.norm(pose.quaternion)
+    point_body = pose.cam_rotation @ point_camera + pose.cam_translation
+    return rotation_matrix(quaternion) @ point_body + pose.position
+
+
+def back_project(intrinsics: Intrinsics, pixel: jnp.ndarray, depth_m: jnp.ndarray) -> jnp.ndarray:
+    """Eq. 1 of the paper: the camera-frame point at planar depth ``depth_m`` behind ``pixel``."""
+    x = (pixel[0] - intrinsics.cx) / intrinsics.fx
+    y = (pixel[1] - intrinsics.cy) / intrinsics.fy
+    return depth_m * jnp.stack([x, y, jnp.ones_like(x)])
+
+
+def _pose_ok(pose: CameraPose) -> jnp.ndarray:
+    leaves = jax.tree_util.tree_leaves(pose)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    return finite & (jnp.linalg.norm(pose.quaternion) > 1e-6)
+
+
+def _finish(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    pose: CameraPose,
+    pixel: jnp.ndarray,
+    depth_m: jnp.ndarray,
+    count: jnp.ndarray,
+    n_pixels: jnp.ndarray,
+    cell_ok: jnp.ndarray,
+) -> Projection:
+    """Back-projects, transforms, applies the altitude band and picks the first failed check."""
+    point_camera = back_project(intrinsics, pixel, depth_m)
+    raw_goal = camera_to_world(pose, point_camera)
+    altitude = pose.position[2]
+    low, high = altitude - params.altitude_band_m, altitude + params.altitude_band_m
+    in_band = (raw_goal[2] >= low) & (raw_goal[2] <= high)
+    if params.clamp_altitude:
+        goal = raw_goal.at[2].set(jnp.clip(raw_goal[2], low, high))
+        band_ok = jnp.bool_(True)
+    else:
+        goal, band_ok = raw_goal, in_band
+    fraction = count / jnp.maximum(n_pixels, 1)
+    checks = jnp.stack(
+        [
+            cell_ok,
+            count > 0,
+            fraction >= params.min_valid_fraction,
+            band_ok,
+            _pose_ok(pose) & jnp.all(jnp.isfinite(goal)),
+        ]
+    )
+    failed = jnp.argmin(checks)  # index of the first False check
+    valid = jnp.all(checks)
+    codes = jnp.array([NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE])
+    reason = jnp.where(valid, OK, codes[failed])
+    return Projection(
+        valid=valid,
+        reason=reason.astype(jnp.int32),
+        goal=jnp.where(valid, goal, jnp.nan),  # fail closed: an invalid goal is not a number
+        point_camera=point_camera,
+        depth_m=depth_m,
+        valid_fraction=fraction,
+        pixel=pixel,
+        altitude_clamped=cell_ok & (count > 0) & ~in_band & params.clamp_altitude,
+    )
+
+
+def _cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """Static per-cell pixel ranges and centres, and the largest cell's size."""
+    v_starts, u_starts = axis_starts(height, grid.rows), axis_starts(width, grid.cols)
+    return (
+        np.asarray(v_starts, np.int32),
+        np.asarray(u_starts, np.int32),
+        np.asarray(axis_centres(height, grid.rows), np.float32),
+        np.asarray(axis_centres(width, grid.cols), np.float32),
+        int(np.max(np.diff(v_starts))),
+        int(np.max(np.diff(u_starts))),
+    )
+
+
+def _pixel_readout(params, intrinsics, depth, pose, pixel, cell_ok) -> Projection:
+    """Depth of one pixel (rounded to the nearest pixel centre), back-projected from there."""
+    height, width = depth.shape
+    u = jnp.clip(jnp.round(pixel[0]), 0, width - 1).astype(jnp.int32)
+    v = jnp.clip(jnp.round(pixel[1]), 0, height - 1).astype(jnp.int32)
+    reading = depth[v, u]
+    ok = valid_depth_mask(params, reading)
+    depth_m = jnp.where(ok, reading, jnp.nan)
+    centre = jnp.stack([u, v]).astype(jnp.float32)
+    return _finish(params, intrinsics, pose, centre, depth_m, ok.astype(jnp.int32), 1, cell_ok)
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def project_cell(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    cell: jnp.ndarray,
+    pose: CameraPose,
+    grid: GridSpec,
+) -> Projection:
+    """The 3D goal of grid cell ``cell`` (row-major; any index outside the grid is NO_CELL).
+
+    Args:
+        params: depth range, altitude band, validity fraction.
+        intrinsics: pinhole intrinsics of the image the depth is aligned to.
+        depth: (H, W) depth in metres, aligned to the colour image (0 or NaN = invalid).
+        cell: int, the selected cell; -1 (not visible) gives reason NO_CELL.
+        pose: the camera pose at the time of the frame.
+        grid: static grid spec; readout ``"pixel"`` reads only the cell's centre pixel.
+
+    Returns:
+        A Projection.
+    """
+    height, width = depth.shape
+    v_starts, u_starts, v_centres, u_centres, cell_h, cell_w = _cell_tables(grid, height, width)
+    cell = jnp.asarray(cell, jnp.int32)
+    cell_ok = (cell >= 0) & (cell < grid.n_cells)
+    safe = jnp.clip(cell, 0, grid.n_cells - 1)
+    row, col = safe // grid.cols, safe % grid.cols
+    centre = jnp.stack([jnp.asarray(u_centres)[col], jnp.asarray(v_centres)[row]])
+    if grid.readout == "pixel":
+        return _pixel_readout(params, intrinsics, depth, pose, centre, cell_ok)
+    v0, v1 = jnp.asarray(v_starts)[row], jnp.asarray(v_starts)[row + 1]
+    u0, u1 = jnp.asarray(u_starts)[col], jnp.asarray(u_starts)[col + 1]
+    # dynamic_slice clamps its start so the window stays inside the image; mask by true indices.
+    sv, su = jnp.minimum(v0, height - cell_h), jnp.minimum(u0, width - cell_w)
+    window = jax.lax.dynamic_slice(depth, (sv, su), (cell_h, cell_w))
+    rows = sv + jnp.arange(cell_h)[:, None]
+    cols = su + jnp.arange(cell_w)[None, :]
+    inside = (rows >= v0) & (rows < v1) & (cols >= u0) & (cols < u1)
+    mask = inside & valid_depth_mask(params, window)
+    depth_m, count = masked_median(window, mask)
+    n_pixels = (v1 - v0) * (u1 - u0)
+    return _finish(params, intrinsics, pose, centre, depth_m, count, n_pixels, cell_ok)
+
+
+@jax.jit
+def project_pixel(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    pixel: jnp.ndarray,
+    pose: CameraPose,
+) -> Projection:
+    """The 3D goal behind one pixel (u, v): the "single pixel" readout of a pixel grounder."""
+    pixel = jnp.asarray(pixel, jnp.float32)
+    return _pixel_readout(params, intrinsics, depth, pose, pixel, jnp.bool_(True))
+
+
+def reason_text(code: int) -> str:
+    """Human-readable text of a reason code."""
+    return REASONS[int(code)] if 0 <= int(code) < len(REASONS) else f"unknown reason {code}"

@@ -1,0 +1,150 @@
+"""Table III on synthetic frames: valid-goal rate and selection jitter per grid mode.
+
+The paper replays logged onboard depth frames through the flight pipeline; here the frames are
+synthetic: a hovering, slowly swaying quadrotor looks at a trash bin (the referent) beside a
+chair-sized distractor, in front of a wall beyond the trusted depth range, and the D435i's depth
+defects (occlusion shadows, the left invalid band, low-texture patches, speckle, range noise) are
+applied to every frame (``jaxfly.grounding.synthetic``). Cell selection is perfect (the cell
+holding most referent pixels), so the table isolates the *depth readout*: 1x1, 3x3, 5x5 cell
+medians, and the single pixel at the referent's visible centroid. Everything downstream is the
+real, jitted ``project_cell``/``project_pixel``.
+
+Metrics per mode:
+* depth_valid_rate: frames whose projection is valid (valid depth in range);
+* valid_goal_rate: valid and within --tolerance (horizontal) of the referent's true position;
+* jitter_m: mean distance between the goals of consecutive frames (both valid);
+* median_error_m: median horizontal distance of valid goals from the referent.
+
+    /work/venv/bin/python scripts/grid_ablation.py --frames 200 --json out/grid_ablation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+MODES = ("1x1", "3x3", "5x5", "pixel")
+
+
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--width", type=int, default=424, help="D435i stream width (424x240 mode)")
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tolerance", type=float, default=0.5,
+                   help="horizontal distance from the referent that still counts as its goal [m]")
+    p.add_argument("--sway", type=float, default=0.3, help="lateral sway amplitude [m]")
+    p.add_argument("--patches", type=float, default=3.0, help="invalid patches per frame (mean)")
+    p.add_argument("--speckle", type=float, default=0.02, help="isolated dropout rate")
+    p.add_argument("--json", default=None)
+    return p.parse_args(argv)
+
+
+def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float):
+    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
+
+    phase = 2 * math.pi * i / max(n, 1)
+    y = sway * math.sin(phase) + rng.normal(0, 0.02)
+    x = -0.2 * (1 - math.cos(phase)) + rng.normal(0, 0.02)
+    z = 1.0 + rng.normal(0, 0.02)
+    yaw = math.radians(5.0 * math.sin(2 * phase) + rng.normal(0, 1.0))
+    rotation, translation = camera_extrinsic((0.08, 0.0, 0.0), math.radians(15.0))
+    quaternion = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    return make_camera_pose((x, y, z), quaternion, rotation, translation)
+
+
+def _goal(mode, params, intrinsics, depth, label, pose):
+    import jax.numpy as jnp
+
+    from jaxfly.grounding.grid import GRID_MODES
+    from jaxfly.grounding.oracle import true_cell
+    from jaxfly.grounding.project import project_cell, project_pixel
+    from jaxfly.grounding.synthetic import referent_centroid
+
+    referent = label == 0
+    if mode == "pixel":
+        centroid = referent_centroid(label)
+        return project_pixel(params, intrinsics, depth, jnp.asarray(centroid), pose)
+    grid = GRID_MODES[mode]
+    cell, _ = true_cell(referent, grid, min_pixels=1)
+    return project_cell(params, intrinsics, depth, cell, pose, grid=grid)
+
+
+def run(argv: list[str] | None = None) -> dict:
+    """Renders the frames, projects them in every mode, and returns the report."""
+    import jax.numpy as jnp
+
+    from jaxfly.grounding.camera import d435i_intrinsics
+    from jaxfly.grounding.project import make_projection_params
+    from jaxfly.grounding.synthetic import Cylinder, D435Defects, Scene, d435_defects, render
+
+    args = _args(argv)
+    rng = np.random.default_rng(args.seed)
+    intrinsics = d435i_intrinsics(args.width, args.height)
+    bin_ = Cylinder(2.4, 0.0, 0.17, 0.55, colour=(60, 60, 60))
+    chair = Cylinder(2.0, 1.0, 0.25, 0.9, colour=(150, 90, 40))
+    scene = Scene(objects=(bin_, chair), wall_x=4.0)
+    defects = D435Defects(patches_per_frame=args.patches, speckle_rate=args.speckle)
+    params = make_projection_params()
+    goals = {m: [] for m in MODES}
+    in_view = 0
+    for i in range(args.frames):
+        pose = _pose_at(rng, i, args.frames, args.sway)
+        clean, label, _ = render(scene, intrinsics, pose, args.width, args.height)
+        if not (label == 0).any():
+            continue
+        in_view += 1
+        depth = jnp.asarray(d435_defects(rng, clean, float(intrinsics.fx), defects))
+        for mode in MODES:
+            out = _goal(mode, params, intrinsics, depth, label, pose)
+            goals[mode].append(np.asarray(out.goal) if bool(out.valid) else None)
+    rows = [_metrics(mode, goals[mode], (bin_.x, bin_.y), args.tolerance) for mode in MODES]
+    return {"frames": args.frames, "frames_with_referent": in_view, "image": [args.width,
+            args.height], "tolerance_m": args.tolerance, "seed": args.seed, "rows": rows}
+
+
+def _metrics(mode: str, goals: list, referent_xy: tuple[float, float], tolerance: float) -> dict:
+    n = max(len(goals), 1)
+    errors = [math.hypot(g[0] - referent_xy[0], g[1] - referent_xy[1]) for g in goals
+              if g is not None]
+    steps = [float(np.linalg.norm(a - b)) for a, b in zip(goals, goals[1:])
+             if a is not None and b is not None]
+    return {
+        "grid": mode,
+        "depth_valid_rate": len(errors) / n,
+        "valid_goal_rate": sum(e <= tolerance for e in errors) / n,
+        "jitter_m": float(np.mean(steps)) if steps else None,
+        "median_error_m": float(np.median(errors)) if errors else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Prints the table and writes the JSON report."""
+    report = run(argv)
+    print(f"grid ablation on {report['frames_with_referent']} synthetic frames "
+          f"{report['image'][0]}x{report['image'][1]} (tolerance {report['tolerance_m']} m)")
+    print(f"{'grid':<8}{'depth valid':>12}{'valid goal':>12}{'jitter m':>10}{'median err m':>14}")
+    def num(x: float | None, width: int) -> str:
+        return f"{'n/a':>{width}}" if x is None else f"{x:>{width}.2f}"
+
+    for r in report["rows"]:
+        print(f"{r['grid']:<8}{num(r['depth_valid_rate'], 12)}{num(r['valid_goal_rate'], 12)}"
+              f"{num(r['jitter_m'], 10)}{num(r['median_error_m'], 14)}")
+    args = _args(argv)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

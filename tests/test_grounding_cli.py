@@ -1,0 +1,150 @@
+"""``jaxfly ground`` and ``jaxfly bench ground`` through the real CLI entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+import jaxfly.bench.cli as bench_cli
+import jaxfly.cli as cli
+from jaxfly.grounding.grid import GRID_MODES, cell_names
+from jaxfly.grounding.imageio import load_depth, save_depth_png
+from jaxfly.grounding.oracle import true_cell
+from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply, closed_port
+from tests.grounding_fixtures import bin_frame
+
+
+@pytest.fixture()
+def only_our_commands(monkeypatch):
+    # Other areas' registry entries may not exist on this branch; test ours in isolation.
+    monkeypatch.setattr(cli, "COMMANDS", {"ground": "jaxfly.ground_cli",
+                                          "bench": "jaxfly.bench.cli"})
+    monkeypatch.setattr(bench_cli, "BENCHMARKS", {"ground": "jaxfly.bench.ground"})
+
+
+@pytest.fixture(scope="module")
+def frame_files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("frame")
+    rgb, depth, label, intr, _ = bin_frame()
+    cv2.imwrite(str(root / "rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    save_depth_png(root / "depth.png", np.where(depth <= 3.0, depth, 0.0))
+    np.save(root / "depth.npy", np.where(depth <= 3.0, depth, 0.0).astype(np.float32))
+    cv2.imwrite(str(root / "mask.png"), (label == 0).astype(np.uint8) * 255)
+    cell = int(true_cell(label == 0, GRID_MODES["3x3"])[0])
+    intrinsics = f"{float(intr.fx)},{float(intr.fy)},{float(intr.cx)},{float(intr.cy)}"
+    return root, cell, intrinsics
+
+
+def _ground(capsys, root, *extra):
+    argv = ["ground", "--image", str(root / "rgb.png"), "--depth", str(root / "depth.png"),
+            "--instruction", "go to the trash bin", *extra]
+    code = cli.main(argv)
+    return code, capsys.readouterr()
+
+
+def test_depth_png_round_trip_keeps_millimetres_and_invalid(tmp_path):
+    depth = np.array([[0.0, 1.2345], [np.nan, 2.0]], np.float32)
+    save_depth_png(tmp_path / "d.png", depth)
+    raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.tolist() == [[0, 1234], [0, 2000]]
+    back = load_depth(tmp_path / "d.png")
+    assert np.isnan(back[0, 0]) and np.isnan(back[1, 0]) and back[1, 1] == pytest.approx(2.0)
+
+
+def test_ground_json_against_a_replay_server(only_our_commands, capsys, frame_files):
+    root, cell, intrinsics = frame_files
+    reply = json.dumps({"region": cell_names(GRID_MODES["3x3"])[cell], "confidence": 0.8})
+    with ReplayServer([ScriptedReply(content=reply)]) as server:
+        code, out = _ground(capsys, root, "--url", server.openai_url, "--json",
+                            "--intrinsics", intrinsics, "--pose", "0,0,1,1,0,0,0",
+                            "--camera-pitch-deg", "15")
+    assert code == 0, out.err
+    result = json.loads(out.out)
+    assert {"region", "confidence", "valid", "reason", "goal"} <= set(result)
+    assert result["valid"] and result["cell"] == cell and result["confidence"] == 0.8
+    assert np.hypot(result["goal"][0] - 2.5, result["goal"][1]) < 0.45
+    assert result["timings"]["ttft"] is not None
+
+
+def test_ground_text_output_and_default_pose(only_our_commands, capsys, frame_files):
+    root, _, _ = frame_files
+    with ReplayServer([ScriptedReply(content='{"region":"center","confidence":0.9}')]) as server:
+        code, out = _ground(capsys, root, "--url", server.openai_url)
+    assert code == 0, out.err
+    assert "region      center (cell 4)" in out.out and "goal" in out.out
+    assert "ttft" in out.out
+    # No --pose: camera at the origin looking along +x, so the goal is ahead on the x axis.
+    with ReplayServer([ScriptedReply(content='{"region":"center","confidence":0.9}')]) as server:
+        code, out = _ground(capsys, root, "--url", server.openai_url, "--json")
+    goal = json.loads(out.out)["goal"]
+    assert goal[0] > 1.0 and abs(goal[1]) < 0.3 and abs(goal[2]) <= 0.3 + 1e-6
+
+
+def test_ground_reports_failures_with_exit_1(only_our_commands, capsys, frame_files):
+    root, _, _ = frame_files
+    code, out = _ground(capsys, root, "--url", f"http://127.0.0.1:{closed_port()}/v1", "--json")
+    result = json.loads(out.out)
+    assert code == 1 and result["stage"] == "backend" and result["goal"] is None
+    with ReplayServer([ScriptedReply(content='{"region":"not_visible","confidence":0.7}')]) as s:
+        code, out = _ground(capsys, root, "--url", s.openai_url, "--json", "--backend", "ollama")
+    assert code == 1 and json.loads(out.out)["stage"] == "not_visible"
+
+
+def test_ground_oracle_with_npy_depth(only_our_commands, capsys, frame_files):
+    root, cell, intrinsics = frame_files
+    argv = ["ground", "--image", str(root / "rgb.png"), "--depth", str(root / "depth.npy"),
+            "--instruction", "go to the trash bin", "--backend", "oracle", "--segmentation",
+            str(root / "mask.png"), "--json", "--seed", "0"]
+    code = cli.main(argv)
+    result = json.loads(capsys.readouterr().out)
+    # The oracle may say "not visible" (Table IV); whatever it says is a contract answer.
+    assert result["stage"] in ("ok", "not_visible") and code == (0 if result["valid"] else 1)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--pose", "1,2,3"], "--pose needs 7"),
+    (["--intrinsics", "a,b,c,d"], "--intrinsics needs 4"),
+    (["--backend", "oracle"], "--segmentation"),
+    (["--depth-min", "2", "--depth-max", "1"], "depth_min"),
+])
+def test_user_errors_exit_2_with_a_message(only_our_commands, capsys, frame_files, extra, message):
+    root, _, _ = frame_files
+    code, out = _ground(capsys, root, *extra)
+    assert code == 2 and message in out.err and "Traceback" not in out.err
+
+
+def test_missing_file_is_a_user_error(only_our_commands, capsys, tmp_path):
+    code = cli.main(["ground", "--image", str(tmp_path / "none.png"), "--depth", "x.png",
+                     "--instruction", "go"])
+    assert code == 2 and "no image" in capsys.readouterr().err
+
+
+def test_bench_ground_runs_and_writes_json(only_our_commands, capsys, tmp_path):
+    out = tmp_path / "bench.json"
+    code = cli.main(["bench", "ground", "--queries", "5", "--width", "160", "--height", "120",
+                     "--json", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["all_replies_ok"] and report["queries"] == 5
+    assert {"encode", "parse_strict", "project", "project_numpy_ref", "http_loopback",
+            "supervisor_step"} <= set(report["stages"])
+    assert report["pipeline_ms_median"] > 0 and "pipeline without model" in capsys.readouterr().out
+
+
+def test_grid_ablation_script_runs(tmp_path):
+    out = tmp_path / "ablation.json"
+    proc = subprocess.run(
+        [sys.executable, "scripts/grid_ablation.py", "--frames", "12", "--width", "106",
+         "--height", "60", "--json", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = {row["grid"]: row for row in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"1x1", "3x3", "5x5", "pixel"}
+    for row in rows.values():
+        assert 0.0 <= row["valid_goal_rate"] <= row["depth_valid_rate"] <= 1.0
