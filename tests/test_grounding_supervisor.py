@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import event as note_event
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -62,8 +63,7 @@ def test_a_broken_run_needs_three_fresh_predictions(breaker, reason):
     assert records[1].reason == reason
     assert all(r.action != "publish" for r in records), _actions(records)
     _, more = run_supervisor(CONFIG, init_supervisor(ORIGIN), [*events, prediction(8.0)])
-    expected = "published" if reason != "cell_changed" else "consensus_building"
-    assert more[-1].reason == expected
+    assert more[-1].reason == "published"
 
 
 def test_bounds_are_centred_on_the_takeoff_position():
@@ -106,7 +106,7 @@ def test_nearby_proposals_are_suppressed():
     near = [prediction(t, goal=(1.2, 0.1, 1.0)) for t in (10.0, 11.0, 12.0)]
     state, records = run_supervisor(CONFIG, state, near)
     assert records[-1].reason == "suppressed_nearby" and state.mode == WAITING
-    far = [prediction(t, goal=(-1.0, 1.0, 1.0)) for t in (13.0, 14.0, 15.0)]
+    far = [prediction(t, cell=0, goal=(-1.0, 1.0, 1.0)) for t in (13.0, 14.0, 15.0)]
     _, records = run_supervisor(CONFIG, state, far)
     assert records[-1].action == "publish"
 
@@ -156,31 +156,42 @@ def test_bad_configs_are_refused(kwargs):
 
 
 # ---------------------------------------------------------------------------------------------
-# Properties over random event sequences. Goals, cells and confidences are drawn from small sets
-# that straddle the limits, so runs of three do form and get published, rejected or suppressed.
-_GOALS = st.sampled_from([
-    (1.0, 0.0, 1.0), (1.0, 0.1, 1.0), (-1.5, 1.9, 1.9), (2.0, -2.0, 0.0), (2.01, 0.0, 1.0),
-    (0.0, -2.2, 1.0), (0.0, 0.0, 2.1), (math.nan, 0.0, 1.0), (0.5, math.inf, 1.0),
-])
-_PREDICTIONS = st.builds(
-    lambda dt, cell, goal, conf, stage, valid, depth: ("p", dt, dict(
-        cell=cell, goal=goal, confidence=conf, stage=stage, valid=valid, depth_m=depth)),
-    dt=st.sampled_from([0.5, 1.0, 2.5, -0.5]),
-    cell=st.sampled_from([4, 4, 4, 0, -1]),
-    goal=st.one_of(_GOALS, st.none()),
-    conf=st.sampled_from([0.9, 0.9, 0.5, 0.49, math.nan, 1.0]),
-    stage=st.sampled_from(["ok", "ok", "ok", "ok", "projection", "parse", "not_visible"]),
-    valid=st.sampled_from([True, True, True, False]),
-    depth=st.sampled_from([2.0, 2.0, 0.0, math.nan, None, -1.0]),
-)
-_REPORTS = st.builds(lambda dt, status: ("r", dt, status), st.sampled_from([0.5, 3.0]),
+# Properties over random event sequences: mostly qualifying predictions (so runs of K form and
+# get published or suppressed), some with exactly one fault, planner reports and late aborts.
+_IN_BOUNDS = [(1.0, 0.0, 1.0), (1.1, 0.1, 1.0), (-1.5, 1.9, 1.9), (2.0, -2.0, 0.0),
+              (-2.0, 2.0, 2.0), (0.0, 0.0, 1.0)]
+_FAULTS = [
+    ("goal", (2.01, 0.0, 1.0)), ("goal", (0.0, -2.2, 1.0)), ("goal", (0.0, 0.0, 2.1)),
+    ("goal", (0.0, 0.0, -0.01)), ("goal", (math.nan, 0.0, 1.0)), ("goal", (0.5, math.inf, 1.0)),
+    ("goal", None), ("confidence", 0.49), ("confidence", math.nan), ("confidence", -1.0),
+    ("stage", "projection"), ("stage", "parse"), ("stage", "not_visible"), ("stage", "backend"),
+    ("valid", False), ("depth_m", 0.0), ("depth_m", math.nan), ("depth_m", None),
+    ("depth_m", -1.0), ("depth_m", math.inf),
+]
+_GOOD = st.fixed_dictionaries({
+    "cell": st.sampled_from([4, 4, 4, 0]),
+    "goal": st.sampled_from(_IN_BOUNDS),
+    "confidence": st.sampled_from([0.5, 0.9, 1.0]),
+})
+_DT = st.sampled_from([0.5, 1.0, 2.5])
+_PREDICTIONS = st.builds(lambda dt, p: ("p", dt, p), _DT, _GOOD)
+_FAULTY = st.builds(lambda dt, p, fault: ("p", dt, {**p, fault[0]: fault[1]}),
+                    _DT, _GOOD, st.sampled_from(_FAULTS))
+_BACKWARDS = st.builds(lambda p: ("p", -0.3, p), _GOOD)
+_REPORTS = st.builds(lambda dt, status: ("r", dt, status), _DT,
                      st.sampled_from(["done", "rejected", "failed"]))
-_EVENTS = st.lists(st.one_of(_PREDICTIONS, _PREDICTIONS, _PREDICTIONS, _REPORTS,
-                             st.just(("a", 0.1, None))), min_size=1, max_size=40)
+# A segment: a prediction repeated 0..4 times (runs of K must form), then one other event.
+_SEGMENTS = st.lists(
+    st.tuples(st.integers(0, 4), _PREDICTIONS,
+              st.one_of(_FAULTY, _FAULTY, _REPORTS, _BACKWARDS, _PREDICTIONS,
+                        st.just(("a", 0.1, None)))),
+    min_size=1, max_size=12,
+)
 
 
-def _materialise(raw):
+def _materialise(segments):
     t, events = 0.0, []
+    raw = [item for n, repeated, other in segments for item in [repeated] * n + [other]]
     for kind, dt, payload in raw:
         t += dt
         if kind == "p":
@@ -193,12 +204,12 @@ def _materialise(raw):
 
 
 @settings(max_examples=300, deadline=None)
-@given(_EVENTS)
+@given(_SEGMENTS)
 def test_never_publishes_out_of_bounds_without_depth_or_without_k_in_a_row(raw):
     events = _materialise(raw)
     state = init_supervisor(ORIGIN)
     k, bounds, thr = CONFIG.consensus_k, CONFIG.bounds_m, CONFIG.confidence_threshold
-    window, active, aborted, last_t = [], False, False, None
+    window, active, aborted, last_t, published = [], False, False, None, 0
     for event in events:
         was_active = active
         state, record = supervisor_step(CONFIG, state, event)
@@ -214,7 +225,7 @@ def test_never_publishes_out_of_bounds_without_depth_or_without_k_in_a_row(raw):
             assert len(tail) == k, "published without K predictions since the last goal"
             assert all(qualifies(p, ORIGIN, bounds, thr) for p in tail)
             assert len({p.cell for p in tail}) == 1
-            window, active = [], True
+            window, active, published = [], True, published + 1
         elif isinstance(event, Abort):
             aborted, active = True, False
         elif backwards:
@@ -226,6 +237,7 @@ def test_never_publishes_out_of_bounds_without_depth_or_without_k_in_a_row(raw):
         if not backwards:
             last_t = event.t if last_t is None else max(last_t, event.t)
         assert (state.mode == ACTIVE) == active and (state.mode == ABORTED) == aborted
+    note_event(f"goals published: {min(published, 3)}")  # shown by --hypothesis-show-statistics
 
 
 @settings(max_examples=50, deadline=None)

@@ -108,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
 
     def project():
         out = project_cell(params, intrinsics, jnp.asarray(depth), cell, pose, grid=grid)
-        return out.valid.block_until_ready() and out
+        out.valid.block_until_ready()
+        return out
 
     projection = project()  # compile once, outside the timing
     stages = {
