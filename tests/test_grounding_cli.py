@@ -91,7 +91,7 @@ def test_ground_reports_failures_with_exit_1(only_our_commands, capsys, frame_fi
     result = json.loads(out.out)
     assert code == 1 and result["stage"] == "backend" and result["goal"] is None
     with ReplayServer([ScriptedReply(content='{"region":"not_visible","confidence":0.7}')]) as s:
-        code, out = _ground(capsys, root, "--url", s.openai_url, "--json", "--backend", "ollama")
+        code, out = _ground(capsys, root, "--url", s.url, "--json", "--backend", "ollama")
     assert code == 1 and json.loads(out.out)["stage"] == "not_visible"
 
 

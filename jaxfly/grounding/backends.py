@@ -97,7 +97,8 @@ def make_config(name: str, **options: object) -> object:
 
 def make_backend(name: str, **options: object) -> Backend:
     """Builds backend ``name`` (see ``BACKENDS``) with config fields given as keywords."""
-    return BACKENDS[name][1](make_config(name, **options))
+    config = make_config(name, **options)  # validates the name first
+    return BACKENDS[name][1](config)
 
 
 def oracle_key(seed: int, query_index: int) -> jax.Array:
