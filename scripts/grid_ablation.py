@@ -4,10 +4,14 @@ The paper replays logged onboard depth frames through the flight pipeline; here 
 synthetic: a hovering, slowly swaying quadrotor looks at a trash bin (the referent) beside a
 chair-sized distractor, in front of a wall beyond the trusted depth range, and the D435i's depth
 defects (occlusion shadows, the left invalid band, low-texture patches, speckle, range noise) are
-applied to every frame (``jaxfly.grounding.synthetic``). Cell selection is perfect (the cell
-holding most referent pixels), so the table isolates the *depth readout*: 1x1, 3x3, 5x5 cell
-medians, and the single pixel at the referent's visible centroid. Everything downstream is the
-real, jitted ``project_cell``/``project_pixel``.
+applied to every frame (``jaxfly.grounding.synthetic``). The selected cell is the one holding
+most referent pixels, either always (``--selection perfect``: isolates the depth readout) or
+through the oracle's Table IV commitment model (``--selection oracle``, the default: the true cell
+with probability ``--p-modal`` = 0.88, otherwise another cell uniformly; "not visible" answers are
+left out, as the table counts goals). The single-pixel mode reads the pixel at the referent's
+visible centroid (or, on a wrong commitment, a uniformly random pixel). The same random draw
+decides "right or wrong" for every mode in a frame, so the modes are compared pairwise.
+Everything downstream is the real, jitted ``project_cell``/``project_pixel``.
 
 Metrics per mode:
 * depth_valid_rate: frames whose projection is valid (valid depth in range);
@@ -44,6 +48,12 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--sway", type=float, default=0.3, help="lateral sway amplitude [m]")
     p.add_argument("--patches", type=float, default=3.0, help="invalid patches per frame (mean)")
     p.add_argument("--speckle", type=float, default=0.02, help="isolated dropout rate")
+    p.add_argument("--referent-invalid", type=float, default=0.0,
+                   help="fraction of the referent's pixels without depth (a low-texture or "
+                        "reflective referent); a scene choice, not a sensor spec")
+    p.add_argument("--selection", default="oracle", choices=("oracle", "perfect"))
+    p.add_argument("--p-modal", type=float, default=0.88,
+                   help="oracle selection: P(true cell) per commitment (Table IV: 0.86-0.90)")
     p.add_argument("--json", default=None)
     return p.parse_args(argv)
 
@@ -61,25 +71,35 @@ def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float):
     return make_camera_pose((x, y, z), quaternion, rotation, translation)
 
 
-def _goal(mode, params, intrinsics, depth, label, pose):
+def _goal(mode, params, intrinsics, depth, label, pose, key, p_modal):
+    import jax
     import jax.numpy as jnp
 
     from jaxfly.grounding.grid import GRID_MODES
-    from jaxfly.grounding.oracle import true_cell
+    from jaxfly.grounding.oracle import OracleParams, oracle_sample, true_cell
     from jaxfly.grounding.project import project_cell, project_pixel
     from jaxfly.grounding.synthetic import referent_centroid
 
-    referent = label == 0
+    k_right, k_where = jax.random.split(key)
+    right = bool(jax.random.uniform(k_right) < p_modal)  # the same draw for every mode
     if mode == "pixel":
-        centroid = referent_centroid(label)
-        return project_pixel(params, intrinsics, depth, jnp.asarray(centroid), pose)
+        pixel = jnp.asarray(referent_centroid(label))
+        if not right:  # a wrong commitment: some other pixel
+            size = jnp.array(label.shape[::-1], jnp.float32)
+            pixel = jax.random.uniform(k_where, (2,)) * size - 0.5
+        return project_pixel(params, intrinsics, depth, pixel, pose)
     grid = GRID_MODES[mode]
-    cell, _ = true_cell(referent, grid, min_pixels=1)
+    cell, _ = true_cell(label == 0, grid, min_pixels=1)
+    # The oracle's commitment model, told whether this commitment is right: wrong ones fall
+    # uniformly on the other cells. Not-visible answers are left out (p_not_visible = 0).
+    noise = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0 if right else 0.0)
+    cell = oracle_sample(noise, k_where, cell, True, grid.n_cells)[0]
     return project_cell(params, intrinsics, depth, cell, pose, grid=grid)
 
 
 def run(argv: list[str] | None = None) -> dict:
     """Renders the frames, projects them in every mode, and returns the report."""
+    import jax
     import jax.numpy as jnp
 
     from jaxfly.grounding.camera import d435i_intrinsics
@@ -102,13 +122,18 @@ def run(argv: list[str] | None = None) -> dict:
         if not (label == 0).any():
             continue
         in_view += 1
-        depth = jnp.asarray(d435_defects(rng, clean, float(intrinsics.fx), defects))
+        noisy = d435_defects(rng, clean, float(intrinsics.fx), defects)
+        noisy[(label == 0) & (rng.random(label.shape) < args.referent_invalid)] = 0.0
+        depth = jnp.asarray(noisy)
+        p_modal = args.p_modal if args.selection == "oracle" else 1.0
+        key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
         for mode in MODES:
-            out = _goal(mode, params, intrinsics, depth, label, pose)
+            out = _goal(mode, params, intrinsics, depth, label, pose, key, p_modal)
             goals[mode].append(np.asarray(out.goal) if bool(out.valid) else None)
     rows = [_metrics(mode, goals[mode], (bin_.x, bin_.y), args.tolerance) for mode in MODES]
     return {"frames": args.frames, "frames_with_referent": in_view, "image": [args.width,
-            args.height], "tolerance_m": args.tolerance, "seed": args.seed, "rows": rows}
+            args.height], "tolerance_m": args.tolerance, "seed": args.seed, "selection": args.selection,
+            "p_modal": args.p_modal, "referent_invalid": args.referent_invalid, "rows": rows}
 
 
 def _metrics(mode: str, goals: list, referent_xy: tuple[float, float], tolerance: float) -> dict:
@@ -130,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     """Prints the table and writes the JSON report."""
     report = run(argv)
     print(f"grid ablation on {report['frames_with_referent']} synthetic frames "
-          f"{report['image'][0]}x{report['image'][1]} (tolerance {report['tolerance_m']} m)")
+          f"{report['image'][0]}x{report['image'][1]}, selection {report['selection']} "
+          f"(tolerance {report['tolerance_m']} m)")
     print(f"{'grid':<8}{'depth valid':>12}{'valid goal':>12}{'jitter m':>10}{'median err m':>14}")
     def num(x: float | None, width: int) -> str:
         return f"{'n/a':>{width}}" if x is None else f"{x:>{width}.2f}"

@@ -9,6 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation
 
 from jaxfly.grounding.camera import (
@@ -27,7 +30,9 @@ from jaxfly.grounding.project import (
     OUTSIDE_ALTITUDE_BAND,
     TOO_FEW_VALID_DEPTH,
     back_project,
+    camera_to_world,
     make_projection_params,
+    masked_median,
     project_cell,
     project_pixel,
 )
@@ -85,6 +90,24 @@ def test_matches_numpy_scipy_reference_on_random_frames_and_poses(grid_name):
             np.testing.assert_allclose(np.asarray(out.goal), goal, atol=ATOL)
 
 
+_MEDIAN = jax.jit(masked_median)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    hnp.arrays(np.float32, 33, elements=st.one_of(
+        st.floats(0.0009765625, 50.0, width=32), st.sampled_from([0.5, 1.0, 2.0]))),
+    hnp.arrays(np.bool_, 33),
+)
+def test_masked_median_is_numpys_median(values, mask):
+    median, count = _MEDIAN(jnp.asarray(values), jnp.asarray(mask))
+    assert int(count) == mask.sum()
+    if mask.any():
+        assert float(median) == pytest.approx(float(np.median(values[mask])), rel=1e-7)
+    else:
+        assert math.isnan(float(median))
+
+
 def test_eq1_back_projection():
     point = back_project(INTR, jnp.array([31.2 + 60.0, 24.7 - 29.0]), jnp.float32(2.0))
     np.testing.assert_allclose(np.asarray(point), [2.0, -1.0, 2.0], atol=1e-6)
@@ -93,8 +116,8 @@ def test_eq1_back_projection():
 def _wall_frame(position=(0.0, 0.0, 1.0), quat=(1.0, 0.0, 0.0, 0.0), offset=(0.0, 0.0, 0.0)):
     r_cb, t_cb = camera_extrinsic(offset)
     pose = make_camera_pose(position, quat, r_cb, t_cb)
-    intr = d435i_intrinsics(W * 2, H * 2)
-    depth, _, _ = render(Scene(objects=(), wall_x=2.5), intr, pose, W * 2, H * 2)
+    intr = d435i_intrinsics(W, H)
+    depth, _, _ = render(Scene(objects=(), wall_x=2.5), intr, pose, W, H)
     return jnp.asarray(depth), intr, pose
 
 
@@ -207,10 +230,17 @@ def frames():
 
 
 def test_jit_equals_eager(frames):
+    # The numerical pieces of project_cell, jitted and op by op (a whole eager project_cell would
+    # spend ~15 s compiling single primitives on a loaded 2-core CI machine).
     pose = make_camera_pose((0.5, -0.2, 1.0), (0.9, 0.1, -0.2, 0.3))
-    jitted = project_cell(PARAMS, INTR, frames[0], 7, pose, grid=GRID_MODES["3x3"])
+    values, mask = frames[0][:16, :22], jnp.isfinite(frames[0][:16, :22]) & (frames[0][:16, :22] > 0)
+    point = jnp.array([0.3, -0.2, 2.0])
+    pixel = jnp.array([10.5, 30.25])
+    jitted = (jax.jit(masked_median)(values, mask), jax.jit(camera_to_world)(pose, point),
+              jax.jit(back_project)(INTR, pixel, jnp.float32(1.7)))
     with jax.disable_jit():
-        eager = project_cell(PARAMS, INTR, frames[0], 7, pose, grid=GRID_MODES["3x3"])
+        eager = (masked_median(values, mask), camera_to_world(pose, point),
+                 back_project(INTR, pixel, jnp.float32(1.7)))
     for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=ATOL)
 
