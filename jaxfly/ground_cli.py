@@ -1,4 +1,4 @@
-"""``jaxfly ground``: ground one instruction in one RGB-D frame and print the 3D goal.
+r"""``jaxfly ground``: ground one instruction in one RGB-D frame and print the 3D goal.
 
 Example::
 
@@ -29,39 +29,68 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Adds the ``ground`` subcommand."""
-    p = subparsers.add_parser("ground", help="ground an instruction in one RGB-D frame (VLM)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "ground",
+        help="ground an instruction in one RGB-D frame (VLM)",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--image", required=True, help="RGB image (PNG/JPEG)")
-    p.add_argument("--depth", required=True,
-                   help="depth aligned to the image: 16-bit PNG in depth units (0 = invalid) "
-                        "or .npy in metres")
+    p.add_argument(
+        "--depth",
+        required=True,
+        help="depth aligned to the image: 16-bit PNG in depth units (0 = invalid) "
+        "or .npy in metres",
+    )
     p.add_argument("--instruction", required=True, help='e.g. "go to the trash bin"')
     p.add_argument("--backend", default="openai", choices=("openai", "ollama", "oracle"))
-    p.add_argument("--url", default=None,
-                   help="server URL (openai: http://HOST:8080/v1; ollama: http://HOST:11434)")
+    p.add_argument(
+        "--url",
+        default=None,
+        help="server URL (openai: http://HOST:8080/v1; ollama: http://HOST:11434)",
+    )
     p.add_argument("--model", default=None, help="model name sent to the server")
     p.add_argument("--api-key", default=None, help="bearer token for the openai backend")
     p.add_argument("--timeout", type=float, default=10.0, help="query time limit [s]")
     p.add_argument("--no-stream", action="store_true", help="do not stream (no TTFT)")
-    p.add_argument("--structured", default="json_schema", choices=("json_schema", "grammar", "none"),
-                   help="constrained decoding (openai backend; ollama: json_schema or none)")
+    p.add_argument(
+        "--structured",
+        default="json_schema",
+        choices=("json_schema", "grammar", "none"),
+        help="constrained decoding (openai backend; ollama: json_schema or none)",
+    )
     p.add_argument("--image-max-side", type=int, default=None, help="downscale the frame sent")
     p.add_argument("--grid", default="3x3", choices=GRID_CHOICES)
-    p.add_argument("--intrinsics", default=None,
-                   help="fx,fy,cx,cy of the colour image (default: D435i 640x480, scaled)")
-    p.add_argument("--pose", default=None,
-                   help="x,y,z,qw,qx,qy,qz: body position (world ENU) and body->world quaternion")
+    p.add_argument(
+        "--intrinsics",
+        default=None,
+        help="fx,fy,cx,cy of the colour image (default: D435i 640x480, scaled)",
+    )
+    p.add_argument(
+        "--pose",
+        default=None,
+        help="x,y,z,qw,qx,qy,qz: body position (world ENU) and body->world quaternion",
+    )
     p.add_argument("--camera-offset", default="0,0,0", help="camera position in the body (FLU)")
     p.add_argument("--camera-pitch-deg", type=float, default=0.0, help="camera tilt down [deg]")
     p.add_argument("--depth-scale", type=float, default=0.001, help="metres per PNG depth unit")
     p.add_argument("--depth-min", type=float, default=None, help="closest trusted depth [m]")
     p.add_argument("--depth-max", type=float, default=None, help="farthest trusted depth [m]")
-    p.add_argument("--altitude-band", type=float, default=0.3,
-                   help="half-width of the altitude band around the current altitude [m]")
-    p.add_argument("--reject-altitude", action="store_true",
-                   help="reject goals outside the altitude band instead of clamping them")
-    p.add_argument("--segmentation", default=None,
-                   help="oracle backend: referent mask image (non-zero = referent)")
+    p.add_argument(
+        "--altitude-band",
+        type=float,
+        default=0.3,
+        help="half-width of the altitude band around the current altitude [m]",
+    )
+    p.add_argument(
+        "--reject-altitude",
+        action="store_true",
+        help="reject goals outside the altitude band instead of clamping them",
+    )
+    p.add_argument(
+        "--segmentation",
+        default=None,
+        help="oracle backend: referent mask image (non-zero = referent)",
+    )
     p.add_argument("--seed", type=int, default=0, help="oracle backend: PRNG seed")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -70,8 +99,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _backend_options(args: argparse.Namespace) -> dict:
     if args.backend == "oracle":
         return {}
-    options = {"timeout_s": args.timeout, "stream": not args.no_stream,
-               "image_max_side": args.image_max_side}
+    options = {
+        "timeout_s": args.timeout,
+        "stream": not args.no_stream,
+        "image_max_side": args.image_max_side,
+    }
     if args.url:
         options["url"] = args.url
     if args.model:
@@ -83,7 +115,7 @@ def _backend_options(args: argparse.Namespace) -> dict:
     return options
 
 
-def _pose(args: argparse.Namespace):
+def _pose(args: argparse.Namespace) -> object:
     import numpy as np
 
     from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
@@ -101,16 +133,23 @@ def _print_text(result: dict, backend: str) -> None:
 
     conf = result["confidence"]
     print(f"backend     {backend}")
-    print(f"region      {result['region']} (cell {result['cell']})   "
-          f"confidence {'n/a' if conf is None else f'{conf:.2f}'}")
+    print(
+        f"region      {result['region']} (cell {result['cell']})   "
+        f"confidence {'n/a' if conf is None else f'{conf:.2f}'}"
+    )
     if result["goal"] is not None:
         x, y, z = result["goal"]
         clamp = " (altitude clamped)" if result["altitude_clamped"] else ""
-        print(f"goal        [{x:.3f}, {y:.3f}, {z:.3f}] m world{clamp}   "
-              f"depth {result['depth_m']:.3f} m at pixel {tuple(result['pixel'])}")
-    print(f"valid       {'yes' if result['valid'] else 'no'} ({result['stage']}: {result['reason']})")
-    print(f"timings     encode {ms('encode')} | ttft {ms('ttft')} | total {ms('total')} | "
-          f"parse {ms('parse')} | project {ms('project')}")
+        print(
+            f"goal        [{x:.3f}, {y:.3f}, {z:.3f}] m world{clamp}   "
+            f"depth {result['depth_m']:.3f} m at pixel {tuple(result['pixel'])}"
+        )
+    verdict = "yes" if result["valid"] else "no"
+    print(f"valid       {verdict} ({result['stage']}: {result['reason']})")
+    print(
+        f"timings     encode {ms('encode')} | ttft {ms('ttft')} | total {ms('total')} | "
+        f"parse {ms('parse')} | project {ms('project')}"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -134,10 +173,14 @@ def run(args: argparse.Namespace) -> int:
         intrinsics = make_intrinsics(*_floats(args.intrinsics, 4, "intrinsics"))
     else:
         intrinsics = d435i_intrinsics(width, height)
-    range_options = {k: v for k, v in (("depth_min_m", args.depth_min),
-                                       ("depth_max_m", args.depth_max)) if v is not None}
-    params = make_projection_params(altitude_band_m=args.altitude_band,
-                                    clamp_altitude=not args.reject_altitude, **range_options)
+    range_options = {
+        k: v
+        for k, v in (("depth_min_m", args.depth_min), ("depth_max_m", args.depth_max))
+        if v is not None
+    }
+    params = make_projection_params(
+        altitude_band_m=args.altitude_band, clamp_altitude=not args.reject_altitude, **range_options
+    )
     segmentation, key = None, None
     if args.backend == "oracle":
         if not args.segmentation:
@@ -146,8 +189,13 @@ def run(args: argparse.Namespace) -> int:
         if mask is None:
             raise ValueError(f"cannot read the segmentation {args.segmentation}")
         segmentation, key = mask > 0, oracle_key(args.seed, 0)
-    request = GroundingRequest(image=image, instruction=args.instruction,
-                               grid=get_grid_mode(args.grid), segmentation=segmentation, key=key)
+    request = GroundingRequest(
+        image=image,
+        instruction=args.instruction,
+        grid=get_grid_mode(args.grid),
+        segmentation=segmentation,
+        key=key,
+    )
     with make_backend(args.backend, **_backend_options(args)) as backend:
         result = ground_once(backend, request, depth, intrinsics, _pose(args), params).to_dict()
     if args.json:

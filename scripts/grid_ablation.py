@@ -34,6 +34,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+import jax  # noqa: E402 - after the path fix, so the checkout's jaxfly is the one imported
+
+from jaxfly.grounding.camera import CameraPose, Intrinsics  # noqa: E402
+from jaxfly.grounding.project import Projection, ProjectionParams  # noqa: E402
+
 MODES = ("1x1", "3x3", "5x5", "pixel")
 
 
@@ -43,22 +48,34 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--width", type=int, default=424, help="D435i stream width (424x240 mode)")
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tolerance", type=float, default=0.5,
-                   help="horizontal distance from the referent that still counts as its goal [m]")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.5,
+        help="horizontal distance from the referent that still counts as its goal [m]",
+    )
     p.add_argument("--sway", type=float, default=0.3, help="lateral sway amplitude [m]")
     p.add_argument("--patches", type=float, default=3.0, help="invalid patches per frame (mean)")
     p.add_argument("--speckle", type=float, default=0.02, help="isolated dropout rate")
-    p.add_argument("--referent-invalid", type=float, default=0.0,
-                   help="fraction of the referent's pixels without depth (a low-texture or "
-                        "reflective referent); a scene choice, not a sensor spec")
+    p.add_argument(
+        "--referent-invalid",
+        type=float,
+        default=0.0,
+        help="fraction of the referent's pixels without depth (a low-texture or "
+        "reflective referent); a scene choice, not a sensor spec",
+    )
     p.add_argument("--selection", default="oracle", choices=("oracle", "perfect"))
-    p.add_argument("--p-modal", type=float, default=0.88,
-                   help="oracle selection: P(true cell) per commitment (Table IV: 0.86-0.90)")
+    p.add_argument(
+        "--p-modal",
+        type=float,
+        default=0.88,
+        help="oracle selection: P(true cell) per commitment (Table IV: 0.86-0.90)",
+    )
     p.add_argument("--json", default=None)
     return p.parse_args(argv)
 
 
-def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float):
+def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float) -> CameraPose:
     from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
 
     phase = 2 * math.pi * i / max(n, 1)
@@ -71,7 +88,16 @@ def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float):
     return make_camera_pose((x, y, z), quaternion, rotation, translation)
 
 
-def _goal(mode, params, intrinsics, depth, label, pose, key, p_modal):
+def _goal(
+    mode: str,
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jax.Array,
+    label: np.ndarray,
+    pose: CameraPose,
+    key: jax.Array,
+    p_modal: float,
+) -> Projection:
     import jax
     import jax.numpy as jnp
 
@@ -131,17 +157,29 @@ def run(argv: list[str] | None = None) -> dict:
             out = _goal(mode, params, intrinsics, depth, label, pose, key, p_modal)
             goals[mode].append(np.asarray(out.goal) if bool(out.valid) else None)
     rows = [_metrics(mode, goals[mode], (bin_.x, bin_.y), args.tolerance) for mode in MODES]
-    return {"frames": args.frames, "frames_with_referent": in_view, "image": [args.width,
-            args.height], "tolerance_m": args.tolerance, "seed": args.seed, "selection": args.selection,
-            "p_modal": args.p_modal, "referent_invalid": args.referent_invalid, "rows": rows}
+    return {
+        "frames": args.frames,
+        "frames_with_referent": in_view,
+        "image": [args.width, args.height],
+        "tolerance_m": args.tolerance,
+        "seed": args.seed,
+        "selection": args.selection,
+        "p_modal": args.p_modal,
+        "referent_invalid": args.referent_invalid,
+        "rows": rows,
+    }
 
 
 def _metrics(mode: str, goals: list, referent_xy: tuple[float, float], tolerance: float) -> dict:
     n = max(len(goals), 1)
-    errors = [math.hypot(g[0] - referent_xy[0], g[1] - referent_xy[1]) for g in goals
-              if g is not None]
-    steps = [float(np.linalg.norm(a - b)) for a, b in zip(goals, goals[1:])
-             if a is not None and b is not None]
+    errors = [
+        math.hypot(g[0] - referent_xy[0], g[1] - referent_xy[1]) for g in goals if g is not None
+    ]
+    steps = [
+        float(np.linalg.norm(a - b))
+        for a, b in zip(goals[:-1], goals[1:], strict=True)
+        if a is not None and b is not None
+    ]
     return {
         "grid": mode,
         "depth_valid_rate": len(errors) / n,
@@ -154,16 +192,21 @@ def _metrics(mode: str, goals: list, referent_xy: tuple[float, float], tolerance
 def main(argv: list[str] | None = None) -> int:
     """Prints the table and writes the JSON report."""
     report = run(argv)
-    print(f"grid ablation on {report['frames_with_referent']} synthetic frames "
-          f"{report['image'][0]}x{report['image'][1]}, selection {report['selection']} "
-          f"(tolerance {report['tolerance_m']} m)")
+    print(
+        f"grid ablation on {report['frames_with_referent']} synthetic frames "
+        f"{report['image'][0]}x{report['image'][1]}, selection {report['selection']} "
+        f"(tolerance {report['tolerance_m']} m)"
+    )
     print(f"{'grid':<8}{'depth valid':>12}{'valid goal':>12}{'jitter m':>10}{'median err m':>14}")
+
     def num(x: float | None, width: int) -> str:
         return f"{'n/a':>{width}}" if x is None else f"{x:>{width}.2f}"
 
     for r in report["rows"]:
-        print(f"{r['grid']:<8}{num(r['depth_valid_rate'], 12)}{num(r['valid_goal_rate'], 12)}"
-              f"{num(r['jitter_m'], 10)}{num(r['median_error_m'], 14)}")
+        print(
+            f"{r['grid']:<8}{num(r['depth_valid_rate'], 12)}{num(r['valid_goal_rate'], 12)}"
+            f"{num(r['jitter_m'], 10)}{num(r['median_error_m'], 14)}"
+        )
     args = _args(argv)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -11,9 +11,16 @@ from jaxfly.grounding.pipeline import GroundingResult
 from jaxfly.grounding.synthetic import Cylinder, Scene, render
 
 
-def prediction(t: float, cell: int = 4, goal=(1.0, 0.0, 1.0), confidence: float = 0.9,
-               stage: str = "ok", valid: bool = True, depth_m: float | None = 2.0,
-               region: str | None = "center") -> GroundingResult:
+def prediction(
+    t: float,
+    cell: int = 4,
+    goal=(1.0, 0.0, 1.0),
+    confidence: float = 0.9,
+    stage: str = "ok",
+    valid: bool = True,
+    depth_m: float | None = 2.0,
+    region: str | None = "center",
+) -> GroundingResult:
     """A grounding result as the pipeline would produce it."""
     return GroundingResult(
         t=t,
@@ -38,7 +45,7 @@ def qualifies(result: GroundingResult, origin, bounds, threshold: float) -> bool
         return False
     if result.goal is None or not all(math.isfinite(g) for g in result.goal):
         return False
-    return all(abs(g - o) <= b for g, o, b in zip(result.goal, origin, bounds))
+    return all(abs(g - o) <= b for g, o, b in zip(result.goal, origin, bounds, strict=True))
 
 
 def bin_frame(width: int = 160, height: int = 120, x: float = 2.5, y: float = 0.0):

@@ -52,15 +52,20 @@ def test_good_reply(server, name, stream):
     assert reply.ok and reply.text == GOOD_REPLY and reply.http_status == 200
     assert (reply.ttft_s is not None) == stream
     assert reply.encode_s > 0 and reply.total_s > 0 and reply.server_timings
-    assert server.requests[-1]["path"] == ("/v1/chat/completions" if name == "openai"
-                                           else "/api/chat")
+    assert server.requests[-1]["path"] == (
+        "/v1/chat/completions" if name == "openai" else "/api/chat"
+    )
 
 
 @pytest.mark.parametrize("name", ["openai", "ollama"])
 def test_streaming_times_first_token_and_total(server, name):
     # 40 characters in 4-character pieces: 0.2 s "prefill", then 9 gaps of 0.02 s "decoding".
-    slow = ScriptedReply(content='{"region": "top-left", "confidence": 0.5}'[:40],
-                         delay_s=0.2, token_delay_s=0.02, chunk_chars=4)
+    slow = ScriptedReply(
+        content='{"region": "top-left", "confidence": 0.5}'[:40],
+        delay_s=0.2,
+        token_delay_s=0.02,
+        chunk_chars=4,
+    )
     reply = _query(name, server, [slow])
     assert reply.ok and reply.text == slow.content
     assert 0.2 <= reply.ttft_s < reply.total_s
@@ -75,8 +80,15 @@ def test_malformed_reply_reaches_the_parser_and_fails_there(server, name):
     from jaxfly.grounding.camera import d435i_intrinsics, make_camera_pose
 
     with make_backend(name, url=server.openai_url if name == "openai" else server.url) as b:
-        result = ground_once(b, REQUEST, depth, d435i_intrinsics(64, 48), make_camera_pose(),
-                             make_projection_params(), t=1.0)
+        result = ground_once(
+            b,
+            REQUEST,
+            depth,
+            d435i_intrinsics(64, 48),
+            make_camera_pose(),
+            make_projection_params(),
+            t=1.0,
+        )
     assert (result.stage, result.valid, result.goal) == ("parse", False, None)
     assert "no region" in result.reason
 
@@ -150,8 +162,17 @@ def test_ollama_request_speaks_the_protocol(server):
 
 def test_replay_server_rejects_what_a_real_server_rejects(server):
     png = base64.b64encode(cv2.imencode(".png", IMAGE)[1].tobytes()).decode()
-    bad = {"model": "m", "messages": [{"role": "user", "content": [
-        {"type": "image_url", "image_url": {"url": "data:image/png;base64," + png}}]}]}
+    bad = {
+        "model": "m",
+        "messages": [
+            {
+                "role": "user",
+                "content": [
+                    {"type": "image_url", "image_url": {"url": "data:image/png;base64," + png}}
+                ],
+            }
+        ],
+    }
     with httpx.Client(trust_env=False) as client:
         assert client.post(server.openai_url + "/chat/completions", json=bad).status_code == 400
         assert client.post(server.openai_url + "/chat/completions", json={}).status_code == 400
@@ -176,7 +197,7 @@ def test_cell_pixel_counts_match_a_loop():
     mask = np.random.default_rng(3).random((48, 64)) < 0.2
     counts = np.asarray(cell_pixel_counts(mask, G3))
     expected = np.zeros(9)
-    for v, u in zip(*np.nonzero(mask)):
+    for v, u in zip(*np.nonzero(mask), strict=True):
         expected[int((v + 0.5) * 3 // 48) * 3 + int((u + 0.5) * 3 // 64)] += 1
     np.testing.assert_array_equal(counts, expected)
     cell, present = true_cell(np.zeros((48, 64), bool), G3)
@@ -219,9 +240,16 @@ def test_oracle_rates_follow_table_iv(sample_many):
 
 
 def test_oracle_rates_are_parameters(sample_many):
-    params = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0, p_malformed=0.25,
-                          confidence_low=0.2, confidence_high=0.3, hallucination_cell=2,
-                          p_not_visible_absent=0.0, p_hallucination_modal=1.0)
+    params = OracleParams(
+        p_not_visible_present=0.0,
+        p_modal_region=1.0,
+        p_malformed=0.25,
+        confidence_low=0.2,
+        confidence_high=0.3,
+        hallucination_cell=2,
+        p_not_visible_absent=0.0,
+        p_hallucination_modal=1.0,
+    )
     cells, conf, malformed = sample_many(params, 7, True)
     assert np.all(cells == 7) and conf.min() >= 0.2 and conf.max() <= 0.3
     assert _close(malformed.mean(), 0.25, N_SAMPLES)
@@ -235,8 +263,9 @@ def test_oracle_rates_are_parameters(sample_many):
 
 def test_oracle_backend_answers_in_the_contract_from_the_segmentation():
     rgb, depth, label, intr, pose = bin_frame()
-    request = GroundingRequest(image=rgb, instruction="go to the trash bin",
-                               segmentation=label == 0, key=oracle_key(0, 0))
+    request = GroundingRequest(
+        image=rgb, instruction="go to the trash bin", segmentation=label == 0, key=oracle_key(0, 0)
+    )
     expected, present = true_cell(label == 0, G3)
     sure = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0)
     with make_backend("oracle", params=sure) as backend:

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -22,8 +21,9 @@ from tests.grounding_fixtures import bin_frame
 @pytest.fixture()
 def only_our_commands(monkeypatch):
     # Other areas' registry entries may not exist on this branch; test ours in isolation.
-    monkeypatch.setattr(cli, "COMMANDS", {"ground": "jaxfly.ground_cli",
-                                          "bench": "jaxfly.bench.cli"})
+    monkeypatch.setattr(
+        cli, "COMMANDS", {"ground": "jaxfly.ground_cli", "bench": "jaxfly.bench.cli"}
+    )
     monkeypatch.setattr(bench_cli, "BENCHMARKS", {"ground": "jaxfly.bench.ground"})
 
 
@@ -41,8 +41,16 @@ def frame_files(tmp_path_factory):
 
 
 def _ground(capsys, root, *extra):
-    argv = ["ground", "--image", str(root / "rgb.png"), "--depth", str(root / "depth.png"),
-            "--instruction", "go to the trash bin", *extra]
+    argv = [
+        "ground",
+        "--image",
+        str(root / "rgb.png"),
+        "--depth",
+        str(root / "depth.png"),
+        "--instruction",
+        "go to the trash bin",
+        *extra,
+    ]
     code = cli.main(argv)
     return code, capsys.readouterr()
 
@@ -60,9 +68,19 @@ def test_ground_json_against_a_replay_server(only_our_commands, capsys, frame_fi
     root, cell, intrinsics = frame_files
     reply = json.dumps({"region": cell_names(GRID_MODES["3x3"])[cell], "confidence": 0.8})
     with ReplayServer([ScriptedReply(content=reply)]) as server:
-        code, out = _ground(capsys, root, "--url", server.openai_url, "--json",
-                            "--intrinsics", intrinsics, "--pose", "0,0,1,1,0,0,0",
-                            "--camera-pitch-deg", "15")
+        code, out = _ground(
+            capsys,
+            root,
+            "--url",
+            server.openai_url,
+            "--json",
+            "--intrinsics",
+            intrinsics,
+            "--pose",
+            "0,0,1,1,0,0,0",
+            "--camera-pitch-deg",
+            "15",
+        )
     assert code == 0, out.err
     result = json.loads(out.out)
     assert {"region", "confidence", "valid", "reason", "goal"} <= set(result)
@@ -97,21 +115,37 @@ def test_ground_reports_failures_with_exit_1(only_our_commands, capsys, frame_fi
 
 def test_ground_oracle_with_npy_depth(only_our_commands, capsys, frame_files):
     root, cell, intrinsics = frame_files
-    argv = ["ground", "--image", str(root / "rgb.png"), "--depth", str(root / "depth.npy"),
-            "--instruction", "go to the trash bin", "--backend", "oracle", "--segmentation",
-            str(root / "mask.png"), "--json", "--seed", "0"]
+    argv = [
+        "ground",
+        "--image",
+        str(root / "rgb.png"),
+        "--depth",
+        str(root / "depth.npy"),
+        "--instruction",
+        "go to the trash bin",
+        "--backend",
+        "oracle",
+        "--segmentation",
+        str(root / "mask.png"),
+        "--json",
+        "--seed",
+        "0",
+    ]
     code = cli.main(argv)
     result = json.loads(capsys.readouterr().out)
     # The oracle may say "not visible" (Table IV); whatever it says is a contract answer.
     assert result["stage"] in ("ok", "not_visible") and code == (0 if result["valid"] else 1)
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--pose", "1,2,3"], "--pose needs 7"),
-    (["--intrinsics", "a,b,c,d"], "--intrinsics needs 4"),
-    (["--backend", "oracle"], "--segmentation"),
-    (["--depth-min", "2", "--depth-max", "1"], "depth_min"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--pose", "1,2,3"], "--pose needs 7"),
+        (["--intrinsics", "a,b,c,d"], "--intrinsics needs 4"),
+        (["--backend", "oracle"], "--segmentation"),
+        (["--depth-min", "2", "--depth-max", "1"], "depth_min"),
+    ],
+)
 def test_user_errors_exit_2_with_a_message(only_our_commands, capsys, frame_files, extra, message):
     root, _, _ = frame_files
     code, out = _ground(capsys, root, *extra)
@@ -119,32 +153,53 @@ def test_user_errors_exit_2_with_a_message(only_our_commands, capsys, frame_file
 
 
 def test_missing_file_is_a_user_error(only_our_commands, capsys, tmp_path):
-    code = cli.main(["ground", "--image", str(tmp_path / "none.png"), "--depth", "x.png",
-                     "--instruction", "go"])
+    code = cli.main(
+        ["ground", "--image", str(tmp_path / "none.png"), "--depth", "x.png", "--instruction", "go"]
+    )
     assert code == 2 and "no image" in capsys.readouterr().err
 
 
 def test_bench_ground_runs_and_writes_json(only_our_commands, capsys, tmp_path):
     out = tmp_path / "bench.json"
-    code = cli.main(["bench", "ground", "--queries", "5", "--width", "160", "--height", "120",
-                     "--json", str(out)])
+    code = cli.main(
+        [
+            "bench",
+            "ground",
+            "--queries",
+            "5",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--json",
+            str(out),
+        ]
+    )
     assert code == 0
     report = json.loads(out.read_text())
     assert report["all_replies_ok"] and report["queries"] == 5
-    assert {"encode", "parse_strict", "project", "project_numpy_ref", "http_loopback",
-            "supervisor_step"} <= set(report["stages"])
+    assert {
+        "encode",
+        "parse_strict",
+        "project",
+        "project_numpy_ref",
+        "http_loopback",
+        "supervisor_step",
+    } <= set(report["stages"])
     assert report["pipeline_ms_median"] > 0 and "pipeline without model" in capsys.readouterr().out
 
 
-def test_grid_ablation_script_runs(tmp_path):
+def test_grid_ablation_script_runs(tmp_path, capsys):
+    # In-process (shares this process's JAX compile cache), at the 160 x 120 size used above.
+    spec = importlib.util.spec_from_file_location("grid_ablation", "scripts/grid_ablation.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
     out = tmp_path / "ablation.json"
-    proc = subprocess.run(
-        [sys.executable, "scripts/grid_ablation.py", "--frames", "12", "--width", "106",
-         "--height", "60", "--json", str(out)],
-        capture_output=True, text=True, timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
-    rows = {row["grid"]: row for row in json.loads(out.read_text())["rows"]}
-    assert set(rows) == {"1x1", "3x3", "5x5", "pixel"}
+    argv = ["--frames", "6", "--width", "160", "--height", "120", "--json", str(out)]
+    assert script.main(argv) == 0
+    report = json.loads(out.read_text())
+    rows = {row["grid"]: row for row in report["rows"]}
+    assert set(rows) == {"1x1", "3x3", "5x5", "pixel"} and report["frames_with_referent"] == 6
     for row in rows.values():
         assert 0.0 <= row["valid_goal_rate"] <= row["depth_valid_rate"] <= 1.0
+    assert "valid goal" in capsys.readouterr().out

@@ -83,8 +83,9 @@ def test_matches_numpy_scipy_reference_on_random_frames_and_poses(grid_name):
         pose = make_camera_pose(position, quat_wxyz, r_cb, t_cb)
         for cell in range(grid.n_cells):
             out = project_cell(PARAMS, INTR, jnp.asarray(depth), cell, pose, grid=grid)
-            goal, d = _reference(depth, grid, (60.0, 58.0, 31.2, 24.7), position, quat_wxyz,
-                                 r_cb, t_cb, cell)
+            goal, d = _reference(
+                depth, grid, (60.0, 58.0, 31.2, 24.7), position, quat_wxyz, r_cb, t_cb, cell
+            )
             assert bool(out.valid) and int(out.reason) == OK
             np.testing.assert_allclose(float(out.depth_m), d, rtol=1e-6)
             np.testing.assert_allclose(np.asarray(out.goal), goal, atol=ATOL)
@@ -95,8 +96,13 @@ _MEDIAN = jax.jit(masked_median)
 
 @settings(max_examples=150, deadline=None)
 @given(
-    hnp.arrays(np.float32, 33, elements=st.one_of(
-        st.floats(0.0009765625, 50.0, width=32), st.sampled_from([0.5, 1.0, 2.0]))),
+    hnp.arrays(
+        np.float32,
+        33,
+        elements=st.one_of(
+            st.floats(0.0009765625, 50.0, width=32), st.sampled_from([0.5, 1.0, 2.0])
+        ),
+    ),
     hnp.arrays(np.bool_, 33),
 )
 def test_masked_median_is_numpys_median(values, mask):
@@ -166,11 +172,20 @@ def test_altitude_band_clamps_or_rejects():
     assert np.all(np.isnan(np.asarray(out.goal)))
 
 
-@pytest.mark.parametrize("case, reason", [
-    ("zeros", NO_VALID_DEPTH), ("too_far", NO_VALID_DEPTH), ("too_near", NO_VALID_DEPTH),
-    ("nan", NO_VALID_DEPTH), ("not_visible", NO_CELL), ("past_last", NO_CELL),
-    ("sparse", TOO_FEW_VALID_DEPTH), ("nan_pose", BAD_POSE), ("zero_quat", BAD_POSE),
-])
+@pytest.mark.parametrize(
+    "case, reason",
+    [
+        ("zeros", NO_VALID_DEPTH),
+        ("too_far", NO_VALID_DEPTH),
+        ("too_near", NO_VALID_DEPTH),
+        ("nan", NO_VALID_DEPTH),
+        ("not_visible", NO_CELL),
+        ("past_last", NO_CELL),
+        ("sparse", TOO_FEW_VALID_DEPTH),
+        ("nan_pose", BAD_POSE),
+        ("zero_quat", BAD_POSE),
+    ],
+)
 def test_every_rejection_has_its_reason(case, reason):
     depth = np.full((H, W), 2.0, np.float32)
     cell, params, pose = 4, PARAMS, make_camera_pose()
@@ -201,8 +216,9 @@ def test_every_rejection_has_its_reason(case, reason):
 def test_a_single_valid_pixel_is_enough_by_default():
     depth = np.zeros((H, W), np.float32)
     depth[24, 32] = 1.5
-    out = project_cell(PARAMS, INTR, jnp.asarray(depth), 4, make_camera_pose(),
-                       grid=GRID_MODES["3x3"])
+    out = project_cell(
+        PARAMS, INTR, jnp.asarray(depth), 4, make_camera_pose(), grid=GRID_MODES["3x3"]
+    )
     assert bool(out.valid) and float(out.depth_m) == 1.5
     assert float(out.valid_fraction) == pytest.approx(1 / (16 * 22))
 
@@ -214,7 +230,8 @@ def test_single_pixel_readout_reads_only_the_centre_pixel():
     depth[v, u] = 0.0
     out = project_cell(PARAMS, INTR, jnp.asarray(depth), 4, pose, grid=pixel_grid)
     assert int(out.reason) == NO_VALID_DEPTH
-    assert bool(project_cell(PARAMS, INTR, jnp.asarray(depth), 4, pose, grid=GRID_MODES["3x3"]).valid)
+    median = project_cell(PARAMS, INTR, jnp.asarray(depth), 4, pose, grid=GRID_MODES["3x3"])
+    assert bool(median.valid)
     depth[v, u] = 1.25
     out = project_cell(PARAMS, INTR, jnp.asarray(depth), 4, pose, grid=pixel_grid)
     assert bool(out.valid) and float(out.depth_m) == 1.25
@@ -233,15 +250,23 @@ def test_jit_equals_eager(frames):
     # The numerical pieces of project_cell, jitted and op by op (a whole eager project_cell would
     # spend ~15 s compiling single primitives on a loaded 2-core CI machine).
     pose = make_camera_pose((0.5, -0.2, 1.0), (0.9, 0.1, -0.2, 0.3))
-    values, mask = frames[0][:16, :22], jnp.isfinite(frames[0][:16, :22]) & (frames[0][:16, :22] > 0)
+    values = frames[0][:16, :22]
+    mask = jnp.isfinite(values) & (values > 0)
     point = jnp.array([0.3, -0.2, 2.0])
     pixel = jnp.array([10.5, 30.25])
-    jitted = (jax.jit(masked_median)(values, mask), jax.jit(camera_to_world)(pose, point),
-              jax.jit(back_project)(INTR, pixel, jnp.float32(1.7)))
+    jitted = (
+        jax.jit(masked_median)(values, mask),
+        jax.jit(camera_to_world)(pose, point),
+        jax.jit(back_project)(INTR, pixel, jnp.float32(1.7)),
+    )
     with jax.disable_jit():
-        eager = (masked_median(values, mask), camera_to_world(pose, point),
-                 back_project(INTR, pixel, jnp.float32(1.7)))
-    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
+        eager = (
+            masked_median(values, mask),
+            camera_to_world(pose, point),
+            back_project(INTR, pixel, jnp.float32(1.7)),
+        )
+    leaves = zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager), strict=True)
+    for a, b in leaves:
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=ATOL)
 
 

@@ -28,8 +28,17 @@ G3, G5, G1 = GRID_MODES["3x3"], GRID_MODES["5x5"], GRID_MODES["1x1"]
 
 
 def test_cell_names_of_the_paper_grid():
-    assert cell_names(G3) == ("top-left", "top-center", "top-right", "middle-left", "center",
-                              "middle-right", "bottom-left", "bottom-center", "bottom-right")
+    assert cell_names(G3) == (
+        "top-left",
+        "top-center",
+        "top-right",
+        "middle-left",
+        "center",
+        "middle-right",
+        "bottom-left",
+        "bottom-center",
+        "bottom-right",
+    )
     assert len(set(cell_names(G5))) == 25 and cell_name(G5, 12) == "center"
     assert cell_names(G1) == ("center",)
 
@@ -47,7 +56,7 @@ def test_axis_split_matches_the_pixel_rule(length, n):
 
 def test_axis_split_is_symmetric_and_cell_of_pixel_agrees():
     starts = axis_starts(640, 3)
-    assert [b - a for a, b in zip(starts, starts[1:])] == [213, 214, 213]
+    assert [b - a for a, b in zip(starts[:-1], starts[1:], strict=True)] == [213, 214, 213]
     for u, v, cell in [(0, 0, 0), (639, 479, 8), (319.5, 239.5, 4), (212, 300, 3), (213, 300, 4)]:
         assert cell_of_pixel(G3, 640, 480, u, v) == cell
 
@@ -83,8 +92,10 @@ def test_schema_lists_exactly_the_regions():
 
 # --- a minimal GBNF interpreter (literals, [classes], rule refs, "?" and "|"): enough to check
 # that the grammar text means what we think, independently of how it was generated.
-_TOKEN = re.compile(r'\s*(?:(?P<lit>"(?:\\.|[^"\\])*")|(?P<cls>\[[^\]]*\])|(?P<ref>[a-z][a-z0-9-]*)'
-                    r'|(?P<alt>\|)|(?P<opt>\?))')
+_TOKEN = re.compile(
+    r'\s*(?:(?P<lit>"(?:\\.|[^"\\])*")|(?P<cls>\[[^\]]*\])|(?P<ref>[a-z][a-z0-9-]*)'
+    r"|(?P<alt>\|)|(?P<opt>\?))"
+)
 
 
 def _load_gbnf(text):
@@ -156,37 +167,52 @@ def test_grammar_accepts_the_contract(grammar3, conf):
             assert parsed.valid and parsed.region == region
 
 
-@pytest.mark.parametrize("text", [
-    '{"region":"middle","confidence":0.5}', '{"region":"center","confidence":1.5}',
-    '{"region":"center","confidence":-0.1}', '{"region":"center","confidence":0.5', 'center',
-    '{"region":"center","confidence":0.1234}', '{"confidence":0.5,"region":"center"}',
-    '{"region":"center","confidence":NaN}', '{"region":"center","confidence":1.01}',
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"region":"middle","confidence":0.5}',
+        '{"region":"center","confidence":1.5}',
+        '{"region":"center","confidence":-0.1}',
+        '{"region":"center","confidence":0.5',
+        "center",
+        '{"region":"center","confidence":0.1234}',
+        '{"confidence":0.5,"region":"center"}',
+        '{"region":"center","confidence":NaN}',
+        '{"region":"center","confidence":1.01}',
+    ],
+)
 def test_grammar_rejects_everything_else(grammar3, text):
     assert not _accepts(grammar3, text)
 
 
-@pytest.mark.parametrize("text, region, strict", [
-    ('{"region": "center", "confidence": 0.9}', "center", True),
-    ('{"region": "not_visible", "confidence": 0.2}', NOT_VISIBLE, True),
-    ('```json\n{"region": "top-left", "confidence": 0.7}\n```', "top-left", False),
-    ('Sure! The bin is here: {"region": "bottom-right", "confidence": 0.6}.', "bottom-right", False),
-    ('{"Region": "Top Left", "Confidence": "0.7"}', "top-left", False),
-    ('{"region": "TOP_RIGHT", "confidence": 1}', "top-right", False),
-    ('{"region": "middle", "confidence": 0.5}', "center", False),
-    ('{"region": "centre", "confidence": 0.5}', "center", False),
-    ('{"region": "middle-center", "confidence": 0.5}', "center", False),
-    ('{"region": "left-top", "confidence": 0.5}', "top-left", False),
-    ('{"region": "upper left corner", "confidence": 0.5}', "top-left", False),
-    ('{"region": "center left", "confidence": 0.5}', "middle-left", False),
-    ('{"region": "top middle", "confidence": 0.5}', "top-center", False),
-    ('{"region": "not visible", "confidence": 0.5}', NOT_VISIBLE, False),
-    ('{"region": "none", "confidence": 0.5}', NOT_VISIBLE, False),
-    ('<think>maybe {"region": "top-left", "confidence": 0.1}</think>'
-     '{"region": "center", "confidence": 0.8}', "center", False),
-    ("region: bottom left, confidence: 0.4", "bottom-left", False),
-    ('{"cell": "center", "score": 0.9}', "center", False),
-])
+@pytest.mark.parametrize(
+    "text, region, strict",
+    [
+        ('{"region": "center", "confidence": 0.9}', "center", True),
+        ('{"region": "not_visible", "confidence": 0.2}', NOT_VISIBLE, True),
+        ('```json\n{"region": "top-left", "confidence": 0.7}\n```', "top-left", False),
+        ('Sure! The bin: {"region": "bottom-right", "confidence": 0.6}.', "bottom-right", False),
+        ('{"Region": "Top Left", "Confidence": "0.7"}', "top-left", False),
+        ('{"region": "TOP_RIGHT", "confidence": 1}', "top-right", False),
+        ('{"region": "middle", "confidence": 0.5}', "center", False),
+        ('{"region": "centre", "confidence": 0.5}', "center", False),
+        ('{"region": "middle-center", "confidence": 0.5}', "center", False),
+        ('{"region": "left-top", "confidence": 0.5}', "top-left", False),
+        ('{"region": "upper left corner", "confidence": 0.5}', "top-left", False),
+        ('{"region": "center left", "confidence": 0.5}', "middle-left", False),
+        ('{"region": "top middle", "confidence": 0.5}', "top-center", False),
+        ('{"region": "not visible", "confidence": 0.5}', NOT_VISIBLE, False),
+        ('{"region": "none", "confidence": 0.5}', NOT_VISIBLE, False),
+        (
+            '<think>maybe {"region": "top-left", "confidence": 0.1}</think>'
+            '{"region": "center", "confidence": 0.8}',
+            "center",
+            False,
+        ),
+        ("region: bottom left, confidence: 0.4", "bottom-left", False),
+        ('{"cell": "center", "score": 0.9}', "center", False),
+    ],
+)
 def test_forgiving_fallback(text, region, strict):
     parsed = parse_reply(text, G3)
     assert parsed.valid, parsed
@@ -201,22 +227,25 @@ def test_five_by_five_words_are_not_confused_with_three_by_three_synonyms():
     assert parse_reply('{"region": "leftmost top", "confidence": 0.5}', G5).region == "top-far-left"
 
 
-@pytest.mark.parametrize("text, reason", [
-    ('{"region": "center", "confidence": NaN}', "not finite"),
-    ('{"region": "center", "confidence": Infinity}', "not finite"),
-    ('{"region": "center", "confidence": 1.2}', "outside [0, 1]"),
-    ('{"region": "center", "confidence": -0.01}', "outside [0, 1]"),
-    ('{"region": "center", "confidence": true}', "not a number"),
-    ('{"region": "center", "confidence": "high"}', "not a number"),
-    ('{"region": "center"}', "no confidence"),
-    ('{"region": "top", "confidence": 0.5}', "not one of"),
-    ('{"region": "kitchen", "confidence": 0.5}', "not one of"),
-    ('{"region": 3, "confidence": 0.5}', "not a string"),
-    ('{"region": null, "confidence": 0.5}', "not a string"),
-    ("I see a trash bin.", "no region"),
-    ("", "empty"),
-    ("x" * (MAX_REPLY_CHARS + 1), "too long"),
-])
+@pytest.mark.parametrize(
+    "text, reason",
+    [
+        ('{"region": "center", "confidence": NaN}', "not finite"),
+        ('{"region": "center", "confidence": Infinity}', "not finite"),
+        ('{"region": "center", "confidence": 1.2}', "outside [0, 1]"),
+        ('{"region": "center", "confidence": -0.01}', "outside [0, 1]"),
+        ('{"region": "center", "confidence": true}', "not a number"),
+        ('{"region": "center", "confidence": "high"}', "not a number"),
+        ('{"region": "center"}', "no confidence"),
+        ('{"region": "top", "confidence": 0.5}', "not one of"),
+        ('{"region": "kitchen", "confidence": 0.5}', "not one of"),
+        ('{"region": 3, "confidence": 0.5}', "not a string"),
+        ('{"region": null, "confidence": 0.5}', "not a string"),
+        ("I see a trash bin.", "no region"),
+        ("", "empty"),
+        ("x" * (MAX_REPLY_CHARS + 1), "too long"),
+    ],
+)
 def test_invalid_replies_carry_a_reason(text, reason):
     parsed = parse_reply(text, G3)
     assert not parsed.valid and parsed.cell == -1 and parsed.region is None
@@ -240,9 +269,14 @@ def test_parser_never_raises_on_random_text(text):
 
 _JSONISH = st.recursive(
     st.none() | st.booleans() | st.floats(allow_nan=True) | st.text(max_size=20),
-    lambda children: st.lists(children, max_size=4)
-    | st.dictionaries(st.sampled_from(["region", "confidence", "Region", "cell", "x"]) | st.text(
-        max_size=5), children, max_size=4),
+    lambda children: (
+        st.lists(children, max_size=4)
+        | st.dictionaries(
+            st.sampled_from(["region", "confidence", "Region", "cell", "x"]) | st.text(max_size=5),
+            children,
+            max_size=4,
+        )
+    ),
     max_leaves=12,
 )
 
@@ -267,8 +301,13 @@ def test_contract_replies_round_trip(region, confidence):
 def test_adversarial_inputs_are_fast():
     import time
 
-    for text in ["{" * MAX_REPLY_CHARS, "[" * MAX_REPLY_CHARS, '{"a":"' + "{" * 19_000,
-                 "region: " * 2_000, '{"region":' * 1_500]:
+    for text in [
+        "{" * MAX_REPLY_CHARS,
+        "[" * MAX_REPLY_CHARS,
+        '{"a":"' + "{" * 19_000,
+        "region: " * 2_000,
+        '{"region":' * 1_500,
+    ]:
         t0 = time.perf_counter()
         assert not parse_reply(text, G3).valid
         assert time.perf_counter() - t0 < 0.5

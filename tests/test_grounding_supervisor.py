@@ -22,8 +22,13 @@ from jaxfly.grounding.supervisor import (
 )
 from tests.grounding_fixtures import prediction, qualifies
 
-CONFIG = SupervisorConfig(bounds_m=(2.0, 2.0, 1.0), consensus_k=3, confidence_threshold=0.5,
-                          min_goal_separation_m=0.3, min_publish_interval_s=2.0)
+CONFIG = SupervisorConfig(
+    bounds_m=(2.0, 2.0, 1.0),
+    consensus_k=3,
+    confidence_threshold=0.5,
+    min_goal_separation_m=0.3,
+    min_publish_interval_s=2.0,
+)
 ORIGIN = (0.0, 0.0, 1.0)
 
 
@@ -32,10 +37,14 @@ def _actions(records):
 
 
 def test_three_consecutive_same_cell_predictions_publish_on_the_third():
-    state, records = run_supervisor(CONFIG, init_supervisor(ORIGIN),
-                                    [prediction(t) for t in (0.0, 2.0, 4.0)])
-    assert _actions(records) == [("hold", "consensus_started"), ("hold", "consensus_building"),
-                                 ("publish", "published")]
+    state, records = run_supervisor(
+        CONFIG, init_supervisor(ORIGIN), [prediction(t) for t in (0.0, 2.0, 4.0)]
+    )
+    assert _actions(records) == [
+        ("hold", "consensus_started"),
+        ("hold", "consensus_building"),
+        ("publish", "published"),
+    ]
     assert records[-1].goal == (1.0, 0.0, 1.0) and records[-1].goal_id == 0
     assert state.mode == ACTIVE and state.active_goal == (1.0, 0.0, 1.0)
 
@@ -114,8 +123,9 @@ def test_nearby_proposals_are_suppressed():
 def test_rapid_updates_are_suppressed_until_the_interval_passes():
     state = _published_then_done()
     other = (-1.0, 1.0, 1.0)
-    state, records = run_supervisor(CONFIG, state, [prediction(t, goal=other)
-                                                    for t in (3.1, 3.2, 3.3)])
+    state, records = run_supervisor(
+        CONFIG, state, [prediction(t, goal=other) for t in (3.1, 3.2, 3.3)]
+    )
     assert records[-1].reason == "suppressed_rapid"
     # The run is still three-long: the first prediction after the interval publishes.
     _, record = supervisor_step(CONFIG, state, prediction(4.5, goal=other))
@@ -144,10 +154,16 @@ def test_records_serialise():
     assert record["to_mode"] == ACTIVE and record["action"] == "publish"
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"bounds_m": (1.0, 0.0, 1.0)}, {"consensus_k": 0}, {"consensus_k": 2.5},
-    {"confidence_threshold": 1.5}, {"min_goal_separation_m": -1.0},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"bounds_m": (1.0, 0.0, 1.0)},
+        {"consensus_k": 0},
+        {"consensus_k": 2.5},
+        {"confidence_threshold": 1.5},
+        {"min_goal_separation_m": -1.0},
+    ],
+)
 def test_bad_configs_are_refused(kwargs):
     with pytest.raises(ValueError):
         SupervisorConfig(**kwargs)
@@ -158,34 +174,61 @@ def test_bad_configs_are_refused(kwargs):
 # ---------------------------------------------------------------------------------------------
 # Properties over random event sequences: mostly qualifying predictions (so runs of K form and
 # get published or suppressed), some with exactly one fault, planner reports and late aborts.
-_IN_BOUNDS = [(1.0, 0.0, 1.0), (1.1, 0.1, 1.0), (-1.5, 1.9, 1.9), (2.0, -2.0, 0.0),
-              (-2.0, 2.0, 2.0), (0.0, 0.0, 1.0)]
-_FAULTS = [
-    ("goal", (2.01, 0.0, 1.0)), ("goal", (0.0, -2.2, 1.0)), ("goal", (0.0, 0.0, 2.1)),
-    ("goal", (0.0, 0.0, -0.01)), ("goal", (math.nan, 0.0, 1.0)), ("goal", (0.5, math.inf, 1.0)),
-    ("goal", None), ("confidence", 0.49), ("confidence", math.nan), ("confidence", -1.0),
-    ("stage", "projection"), ("stage", "parse"), ("stage", "not_visible"), ("stage", "backend"),
-    ("valid", False), ("depth_m", 0.0), ("depth_m", math.nan), ("depth_m", None),
-    ("depth_m", -1.0), ("depth_m", math.inf),
+_IN_BOUNDS = [
+    (1.0, 0.0, 1.0),
+    (1.1, 0.1, 1.0),
+    (-1.5, 1.9, 1.9),
+    (2.0, -2.0, 0.0),
+    (-2.0, 2.0, 2.0),
+    (0.0, 0.0, 1.0),
 ]
-_GOOD = st.fixed_dictionaries({
-    "cell": st.sampled_from([4, 4, 4, 0]),
-    "goal": st.sampled_from(_IN_BOUNDS),
-    "confidence": st.sampled_from([0.5, 0.9, 1.0]),
-})
+_FAULTS = [
+    ("goal", (2.01, 0.0, 1.0)),
+    ("goal", (0.0, -2.2, 1.0)),
+    ("goal", (0.0, 0.0, 2.1)),
+    ("goal", (0.0, 0.0, -0.01)),
+    ("goal", (math.nan, 0.0, 1.0)),
+    ("goal", (0.5, math.inf, 1.0)),
+    ("goal", None),
+    ("confidence", 0.49),
+    ("confidence", math.nan),
+    ("confidence", -1.0),
+    ("stage", "projection"),
+    ("stage", "parse"),
+    ("stage", "not_visible"),
+    ("stage", "backend"),
+    ("valid", False),
+    ("depth_m", 0.0),
+    ("depth_m", math.nan),
+    ("depth_m", None),
+    ("depth_m", -1.0),
+    ("depth_m", math.inf),
+]
+_GOOD = st.fixed_dictionaries(
+    {
+        "cell": st.sampled_from([4, 4, 4, 0]),
+        "goal": st.sampled_from(_IN_BOUNDS),
+        "confidence": st.sampled_from([0.5, 0.9, 1.0]),
+    }
+)
 _DT = st.sampled_from([0.5, 1.0, 2.5])
 _PREDICTIONS = st.builds(lambda dt, p: ("p", dt, p), _DT, _GOOD)
-_FAULTY = st.builds(lambda dt, p, fault: ("p", dt, {**p, fault[0]: fault[1]}),
-                    _DT, _GOOD, st.sampled_from(_FAULTS))
+_FAULTY = st.builds(
+    lambda dt, p, fault: ("p", dt, {**p, fault[0]: fault[1]}), _DT, _GOOD, st.sampled_from(_FAULTS)
+)
 _BACKWARDS = st.builds(lambda p: ("p", -0.3, p), _GOOD)
-_REPORTS = st.builds(lambda dt, status: ("r", dt, status), _DT,
-                     st.sampled_from(["done", "rejected", "failed"]))
+_REPORTS = st.builds(
+    lambda dt, status: ("r", dt, status), _DT, st.sampled_from(["done", "rejected", "failed"])
+)
 # A segment: a prediction repeated 0..4 times (runs of K must form), then one other event.
 _SEGMENTS = st.lists(
-    st.tuples(st.integers(0, 4), _PREDICTIONS,
-              st.one_of(_FAULTY, _FAULTY, _REPORTS, _BACKWARDS, _PREDICTIONS,
-                        st.just(("a", 0.1, None)))),
-    min_size=1, max_size=12,
+    st.tuples(
+        st.integers(0, 4),
+        _PREDICTIONS,
+        st.one_of(_FAULTY, _FAULTY, _REPORTS, _BACKWARDS, _PREDICTIONS, st.just(("a", 0.1, None))),
+    ),
+    min_size=1,
+    max_size=12,
 )
 
 
@@ -218,7 +261,7 @@ def test_never_publishes_out_of_bounds_without_depth_or_without_k_in_a_row(raw):
         if record.action == "publish":
             assert not was_active and not aborted
             assert event.goal == record.goal
-            assert all(abs(g - o) <= b for g, o, b in zip(record.goal, ORIGIN, bounds))
+            assert all(abs(g - o) <= b for g, o, b in zip(record.goal, ORIGIN, bounds, strict=True))
             assert event.depth_m is not None and math.isfinite(event.depth_m)
             assert event.depth_m > 0
             tail = [*window, event][-k:]
@@ -250,8 +293,9 @@ def test_liveness_k_same_cell_valid_predictions_always_publish(cells):
     for i, cell in enumerate(cells):
         run = run + 1 if cell == previous else 1
         previous = cell
-        state, record = supervisor_step(CONFIG, state, prediction(10.0 * i, cell=cell,
-                                                                  goal=goals[cell]))
+        state, record = supervisor_step(
+            CONFIG, state, prediction(10.0 * i, cell=cell, goal=goals[cell])
+        )
         if run >= CONFIG.consensus_k:
             assert record.action in ("publish", "suppress"), record
         else:

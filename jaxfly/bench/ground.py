@@ -13,8 +13,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only: heavy imports stay inside run() so --help is instant
+    from jaxfly.grounding.camera import CameraPose, Intrinsics
+    from jaxfly.grounding.grid import GridSpec
+    from jaxfly.grounding.project import Projection, ProjectionParams
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,8 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--grid", default="3x3", choices=("1x1", "3x3", "5x5", "pixel"))
-    parser.add_argument("--image-max-side", type=int, default=None,
-                        help="downscale the frame before JPEG encoding")
+    parser.add_argument(
+        "--image-max-side", type=int, default=None, help="downscale the frame before JPEG encoding"
+    )
     parser.add_argument("--json", default=None, help="write the report here")
 
 
@@ -33,7 +41,14 @@ def _stats(samples: list[float]) -> dict:
     return {"median_ms": float(np.median(arr)), "p90_ms": float(np.percentile(arr, 90))}
 
 
-def numpy_project(depth: np.ndarray, grid, intrinsics, pose, params, cell: int) -> np.ndarray:
+def numpy_project(
+    depth: np.ndarray,
+    grid: GridSpec,
+    intrinsics: Intrinsics,
+    pose: CameraPose,
+    params: ProjectionParams,
+    cell: int,
+) -> np.ndarray:
     """Reference back-projection in numpy (median valid depth, eq. 1, camera -> world)."""
     from jaxfly.grounding.grid import axis_centres, axis_starts
 
@@ -46,20 +61,23 @@ def numpy_project(depth: np.ndarray, grid, intrinsics, pose, params, cell: int) 
     valid = window[np.isfinite(window) & (window >= lo) & (window <= hi) & (window > 0)]
     d = float(np.median(valid))
     u, v = axis_centres(w, grid.cols)[col], axis_centres(h, grid.rows)[row]
-    fx, fy, cx, cy = (float(x) for x in (intrinsics.fx, intrinsics.fy, intrinsics.cx,
-                                         intrinsics.cy))
+    fx, fy, cx, cy = (
+        float(x) for x in (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+    )
     p_cam = d * np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
     qw, qx, qy, qz = np.asarray(pose.quaternion, np.float64)
-    r_wb = np.array([
-        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
-        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
-        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)],
-    ])
+    r_wb = np.array(
+        [
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+            [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+            [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)],
+        ]
+    )
     p_body = np.asarray(pose.cam_rotation) @ p_cam + np.asarray(pose.cam_translation)
     return r_wb @ p_body + np.asarray(pose.position)
 
 
-def _frame(width: int, height: int):
+def _frame(width: int, height: int) -> tuple:
     from jaxfly.grounding.camera import camera_extrinsic, d435i_intrinsics, make_camera_pose
     from jaxfly.grounding.synthetic import Cylinder, Scene, d435_defects, render
 
@@ -72,7 +90,7 @@ def _frame(width: int, height: int):
     return rgb, np.where(depth > 0, depth, np.nan).astype(np.float32), label, intrinsics, pose
 
 
-def _time(fn, n: int) -> list[float]:
+def _time(fn: Callable[[], object], n: int) -> list[float]:
     samples = []
     for _ in range(n):
         t0 = time.perf_counter()
@@ -106,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     request = GroundingRequest(image=rgb, instruction="go to the trash bin", grid=grid)
     n = args.queries
 
-    def project():
+    def project() -> Projection:
         out = project_cell(params, intrinsics, jnp.asarray(depth), cell, pose, grid=grid)
         out.valid.block_until_ready()
         return out
@@ -127,8 +145,9 @@ def run(args: argparse.Namespace) -> int:
         replies = [backend.query(request) for _ in range(n)]
         backend.close()
     stages["http_loopback"] = [r.total_s for r in replies]
-    result = assemble_result(0.0, replies[-1], parse_reply(reply_text, grid), projection,
-                             {"parse": 0.0})
+    result = assemble_result(
+        0.0, replies[-1], parse_reply(reply_text, grid), projection, {"parse": 0.0}
+    )
     config, state = SupervisorConfig(), init_supervisor((0.0, 0.0, 1.0))
     stages["supervisor_step"] = _time(lambda: supervisor_step(config, state, result), n)
     stats = {name: _stats(samples) for name, samples in stages.items()}
@@ -148,14 +167,17 @@ def run(args: argparse.Namespace) -> int:
         "meets_target": total_ms <= 2.0,
         "all_replies_ok": all(r.ok for r in replies),
     }
-    print(f"jaxfly bench ground on {report['device']}, {args.width}x{args.height}, grid {args.grid}")
+    size = f"{args.width}x{args.height}"
+    print(f"jaxfly bench ground on {report['device']}, {size}, grid {args.grid}")
     print(f"{'stage':<20}{'median ms':>12}{'p90 ms':>12}")
     for name, s in stats.items():
         print(f"{name:<20}{s['median_ms']:>12.3f}{s['p90_ms']:>12.3f}")
-    print(f"pipeline without model and network: {total_ms:.3f} ms (target <= 2 ms: "
-          f"{'met' if report['meets_target'] else 'NOT met'}); with loopback HTTP: "
-          f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; jitted projection is "
-          f"{report['project_speedup_vs_numpy']:.2f}x the numpy reference")
+    print(
+        f"pipeline without model and network: {total_ms:.3f} ms (target <= 2 ms: "
+        f"{'met' if report['meets_target'] else 'NOT met'}); with loopback HTTP: "
+        f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; jitted projection is "
+        f"{report['project_speedup_vs_numpy']:.2f}x the numpy reference"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

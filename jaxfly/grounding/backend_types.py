@@ -79,7 +79,7 @@ class Backend(abc.ABC):
     def query(self, request: GroundingRequest) -> BackendReply:
         """Answers one request; reports failures in the reply instead of raising."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook: backends without connections keep it
         """Releases connections; the default holds none."""
 
     def __enter__(self) -> Backend:

@@ -51,7 +51,7 @@ class OracleBackend(Backend):
 
     name = "oracle"
 
-    def __init__(self, config: OracleConfig):
+    def __init__(self, config: OracleConfig) -> None:
         self.config = config
 
     def query(self, request: GroundingRequest) -> BackendReply:

@@ -4,10 +4,10 @@ The VLM answers with a *cell name* (never pixel coordinates, section III-A of th
 module is the single place that maps names to cell indices and cells to pixel rectangles, so the
 prompt, the parser and the back-projection can never disagree about what "top-left" means.
 
-Cells are indexed row-major from the top-left: ``index = row * cols + col``. Pixel ``i`` of an axis
-of length ``L`` split into ``n`` cells belongs to cell ``floor((i + 0.5) * n / L)`` (pixel centres at
-integer coordinates, the OpenCV/RealSense convention), so the cells of a 640-wide image in 3 columns
-span [0, 213), [213, 427), [427, 640) and are mirror-symmetric about the image centre.
+Cells are indexed row-major from the top-left: ``index = row * cols + col``. Pixel ``i`` of an
+axis of length ``L`` split into ``n`` cells belongs to cell ``floor((i + 0.5) * n / L)`` (pixel
+centres at integer coordinates, the OpenCV/RealSense convention), so the cells of a 640-wide image
+in 3 columns span [0, 213), [213, 427), [427, 640) and are mirror-symmetric about the centre.
 """
 
 from __future__ import annotations
@@ -74,7 +74,8 @@ def get_grid_mode(name: str) -> GridSpec:
     try:
         return GRID_MODES[name]
     except KeyError:
-        raise ValueError(f"unknown grid mode {name!r}; choose one of {sorted(GRID_MODES)}") from None
+        choices = sorted(GRID_MODES)
+        raise ValueError(f"unknown grid mode {name!r}; choose one of {choices}") from None
 
 
 def cell_name(grid: GridSpec, index: int) -> str:

@@ -125,7 +125,9 @@ def _failure(err: Exception, timeout_s: float, total_s: float, encode_s: float) 
 class _HTTPBackend(Backend):
     """Shared plumbing: one httpx client, timing, error mapping."""
 
-    def __init__(self, config: OpenAIConfig | OllamaConfig, client: httpx.Client | None = None):
+    def __init__(
+        self, config: OpenAIConfig | OllamaConfig, client: httpx.Client | None = None
+    ) -> None:
         self.config = config
         # trust_env=False: a proxy from the environment must never sit between us and a VLM
         # server on loopback or the onboard network.

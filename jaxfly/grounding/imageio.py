@@ -64,7 +64,9 @@ def load_depth(path: str | os.PathLike, depth_scale_m: float = D435I_DEPTH_SCALE
     return np.where(raw > 0, depth, np.nan).astype(np.float32)
 
 
-def save_depth_png(path: str | os.PathLike, depth_m: np.ndarray, depth_scale_m: float = 0.001):
+def save_depth_png(
+    path: str | os.PathLike, depth_m: np.ndarray, depth_scale_m: float = 0.001
+) -> None:
     """Writes metres as a RealSense-style 16-bit PNG (NaN and <= 0 become 0 = invalid)."""
     units = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m / depth_scale_m, 0.0)
     if not cv2.imwrite(os.fspath(path), np.clip(np.round(units), 0, 65535).astype(np.uint16)):

@@ -54,8 +54,15 @@ class OracleParams:
 
 def validate_oracle_params(params: OracleParams) -> OracleParams:
     """Raises ValueError unless every rate is a probability and the confidence range is ordered."""
-    for name in ("p_not_visible_present", "p_not_visible_absent", "p_modal_region",
-                 "p_hallucination_modal", "p_malformed", "confidence_low", "confidence_high"):
+    for name in (
+        "p_not_visible_present",
+        "p_not_visible_absent",
+        "p_modal_region",
+        "p_hallucination_modal",
+        "p_malformed",
+        "confidence_low",
+        "confidence_high",
+    ):
         value = float(getattr(params, name))
         if not 0.0 <= value <= 1.0:
             raise ValueError(f"oracle {name} must be in [0, 1], got {value}")

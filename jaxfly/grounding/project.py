@@ -212,7 +212,9 @@ def _finish(
     )
     failed = jnp.argmin(checks)  # index of the first False check
     valid = jnp.all(checks)
-    codes = jnp.array([NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE])
+    codes = jnp.array(
+        [NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE]
+    )
     reason = jnp.where(valid, OK, codes[failed])
     return Projection(
         valid=valid,
@@ -239,7 +241,14 @@ def _cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, .
     )
 
 
-def _pixel_readout(params, intrinsics, depth, pose, pixel, cell_ok) -> Projection:
+def _pixel_readout(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    pose: CameraPose,
+    pixel: jnp.ndarray,
+    cell_ok: jnp.ndarray,
+) -> Projection:
     """Depth of one pixel (rounded to the nearest pixel centre), back-projected from there."""
     height, width = depth.shape
     u = jnp.clip(jnp.round(pixel[0]), 0, width - 1).astype(jnp.int32)

@@ -1,4 +1,4 @@
-"""A loopback VLM server that replays scripted replies over the real protocols.
+r"""A loopback VLM server that replays scripted replies over the real protocols.
 
 It speaks OpenAI chat completions (``POST /v1/chat/completions``, JSON or server-sent events with
 ``data: [DONE]``, as llama-server and vLLM do, including llama.cpp's ``timings``), Ollama's
@@ -157,9 +157,12 @@ class _Handler(BaseHTTPRequestHandler):
             return
         problem = (_ollama_request_problem if ollama else _openai_request_problem)(body)
         if problem:
-            self._send_json(400, {"error": problem} if ollama else
-                            {"error": {"code": 400, "message": problem,
-                                       "type": "invalid_request_error"}})
+            self._send_json(
+                400,
+                {"error": problem}
+                if ollama
+                else {"error": {"code": 400, "message": problem, "type": "invalid_request_error"}},
+            )
             return
         reply = self.server.take(self.path, body, dict(self.headers.items()))
         if reply.drop_connection:
@@ -170,9 +173,11 @@ class _Handler(BaseHTTPRequestHandler):
             return
         if reply.status >= 400:
             message = f"scripted error {reply.status}"
-            error = {"error": message} if ollama else {
-                "error": {"code": reply.status, "message": message, "type": "server_error"}
-            }
+            error = (
+                {"error": message}
+                if ollama
+                else {"error": {"code": reply.status, "message": message, "type": "server_error"}}
+            )
             self._send_json(reply.status, error)
             return
         stream = body.get("stream", ollama)  # Ollama streams unless told not to; OpenAI doesn't
@@ -190,15 +195,26 @@ class _Handler(BaseHTTPRequestHandler):
         t0 = time.perf_counter()
         pieces = self._pieces(reply)
         base = {"id": "chatcmpl-replay", "created": int(time.time()), "model": model}
-        usage = {"prompt_tokens": 1, "completion_tokens": len(pieces),
-                 "total_tokens": 1 + len(pieces)}
+        usage = {
+            "prompt_tokens": 1,
+            "completion_tokens": len(pieces),
+            "total_tokens": 1 + len(pieces),
+        }
         if not stream:
             if self.server.wait(reply.token_delay_s * len(pieces)):
                 return
             message = {"role": "assistant", "content": reply.content}
             choice = {"index": 0, "message": message, "finish_reason": "stop"}
-            self._send_json(200, {**base, "object": "chat.completion", "choices": [choice],
-                                  "usage": usage, "timings": self._timings(reply, pieces, t0)})
+            self._send_json(
+                200,
+                {
+                    **base,
+                    "object": "chat.completion",
+                    "choices": [choice],
+                    "usage": usage,
+                    "timings": self._timings(reply, pieces, t0),
+                },
+            )
             return
         self._start_chunked("text/event-stream")
 
@@ -206,15 +222,34 @@ class _Handler(BaseHTTPRequestHandler):
             self._chunk(b"data: " + json.dumps(payload).encode() + b"\n\n")
 
         chunk = {**base, "object": "chat.completion.chunk"}
-        event({**chunk, "choices": [{"index": 0, "delta": {"role": "assistant", "content": None},
-                                     "finish_reason": None}]})
+        event(
+            {
+                **chunk,
+                "choices": [
+                    {
+                        "index": 0,
+                        "delta": {"role": "assistant", "content": None},
+                        "finish_reason": None,
+                    }
+                ],
+            }
+        )
         for i, piece in enumerate(pieces):
             if i and self.server.wait(reply.token_delay_s):
                 return
-            event({**chunk, "choices": [{"index": 0, "delta": {"content": piece},
-                                         "finish_reason": None}]})
-        event({**chunk, "choices": [{"index": 0, "delta": {}, "finish_reason": "stop"}],
-               "timings": self._timings(reply, pieces, t0)})
+            event(
+                {
+                    **chunk,
+                    "choices": [{"index": 0, "delta": {"content": piece}, "finish_reason": None}],
+                }
+            )
+        event(
+            {
+                **chunk,
+                "choices": [{"index": 0, "delta": {}, "finish_reason": "stop"}],
+                "timings": self._timings(reply, pieces, t0),
+            }
+        )
         if (body.get("stream_options") or {}).get("include_usage"):
             event({**chunk, "choices": [], "usage": usage})
         self._chunk(b"data: [DONE]\n\n")
@@ -223,8 +258,12 @@ class _Handler(BaseHTTPRequestHandler):
     def _timings(self, reply: ScriptedReply, pieces: list[str], t0: float) -> dict:
         """llama.cpp-style timings of this (scripted) generation."""
         decode_ms = (time.perf_counter() - t0) * 1e3
-        return {"prompt_n": 1, "prompt_ms": reply.delay_s * 1e3, "predicted_n": len(pieces),
-                "predicted_ms": decode_ms}
+        return {
+            "prompt_n": 1,
+            "prompt_ms": reply.delay_s * 1e3,
+            "predicted_n": len(pieces),
+            "predicted_ms": decode_ms,
+        }
 
     def _ollama(self, reply: ScriptedReply, body: dict, stream: bool) -> None:
         model = body.get("model", self.server.model)
@@ -235,10 +274,18 @@ class _Handler(BaseHTTPRequestHandler):
         def final() -> dict:
             eval_ns = int((time.perf_counter() - t0) * 1e9)
             prompt_ns = int(reply.delay_s * 1e9)
-            return {"model": model, "created_at": stamp, "done": True, "done_reason": "stop",
-                    "total_duration": prompt_ns + eval_ns, "load_duration": 0,
-                    "prompt_eval_count": 1, "prompt_eval_duration": prompt_ns,
-                    "eval_count": len(pieces), "eval_duration": eval_ns}
+            return {
+                "model": model,
+                "created_at": stamp,
+                "done": True,
+                "done_reason": "stop",
+                "total_duration": prompt_ns + eval_ns,
+                "load_duration": 0,
+                "prompt_eval_count": 1,
+                "prompt_eval_duration": prompt_ns,
+                "eval_count": len(pieces),
+                "eval_duration": eval_ns,
+            }
 
         if not stream:
             if self.server.wait(reply.token_delay_s * len(pieces)):
@@ -250,8 +297,12 @@ class _Handler(BaseHTTPRequestHandler):
         for i, piece in enumerate(pieces):
             if i and self.server.wait(reply.token_delay_s):
                 return
-            line = {"model": model, "created_at": stamp,
-                    "message": {"role": "assistant", "content": piece}, "done": False}
+            line = {
+                "model": model,
+                "created_at": stamp,
+                "message": {"role": "assistant", "content": piece},
+                "done": False,
+            }
             self._chunk(json.dumps(line).encode() + b"\n")
         done = {**final(), "message": {"role": "assistant", "content": ""}}
         self._chunk(json.dumps(done).encode() + b"\n")
@@ -270,8 +321,9 @@ class _Server(ThreadingHTTPServer):
     block_on_close = False
     allow_reuse_address = True
 
-    def __init__(self, address: tuple[str, int], replies: Sequence[ScriptedReply], cycle: bool,
-                 model: str) -> None:
+    def __init__(
+        self, address: tuple[str, int], replies: Sequence[ScriptedReply], cycle: bool, model: str
+    ) -> None:
         super().__init__(address, _Handler)
         self.replies, self.cycle, self.model = list(replies), cycle, model
         self.requests: list[dict] = []
@@ -305,8 +357,14 @@ class ReplayServer:
         model: model name reported by the discovery endpoints.
     """
 
-    def __init__(self, replies: Sequence[ScriptedReply] = (), host: str = "127.0.0.1",
-                 port: int = 0, cycle: bool = True, model: str = "replay") -> None:
+    def __init__(
+        self,
+        replies: Sequence[ScriptedReply] = (),
+        host: str = "127.0.0.1",
+        port: int = 0,
+        cycle: bool = True,
+        model: str = "replay",
+    ) -> None:
         self._server = _Server((host, port), replies, cycle, model)
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
 
@@ -356,13 +414,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080)
-    parser.add_argument("--reply", action="append", default=None,
-                        help="assistant text to replay (repeatable; cycled)")
+    parser.add_argument(
+        "--reply",
+        action="append",
+        default=None,
+        help="assistant text to replay (repeatable; cycled)",
+    )
     parser.add_argument("--delay", type=float, default=0.0, help="seconds before each reply")
     parser.add_argument("--token-delay", type=float, default=0.0, help="seconds between pieces")
     args = parser.parse_args(argv)
-    replies = [ScriptedReply(content=text, delay_s=args.delay, token_delay_s=args.token_delay)
-               for text in (args.reply or [GOOD_REPLY])]
+    replies = [
+        ScriptedReply(content=text, delay_s=args.delay, token_delay_s=args.token_delay)
+        for text in (args.reply or [GOOD_REPLY])
+    ]
     server = ReplayServer(replies, host=args.host, port=args.port).start()
     print(f"replaying {len(replies)} repl(y/ies) at {server.openai_url} and {server.url}/api/chat")
     try:

@@ -270,8 +270,16 @@ def _on_prediction(
         goals_published=state.goals_published + 1,
     )
     return _record(
-        state, new, "prediction", PUBLISH, "published", t,
-        detail=f"cell {r.region}", cell=r.cell, goal=goal, goal_id=state.goals_published,
+        state,
+        new,
+        "prediction",
+        PUBLISH,
+        "published",
+        t,
+        detail=f"cell {r.region}",
+        cell=r.cell,
+        goal=goal,
+        goal_id=state.goals_published,
     )
 
 
@@ -287,15 +295,17 @@ def _on_planner(
         state, mode=WAITING, active_goal=None, streak_cell=-1, streak=0, last_t=t
     )
     reason = f"planner_{report.status}"
-    return _record(state, new, "planner", CLEAR, reason, t, detail=report.detail,
-                   goal=state.active_goal)
+    return _record(
+        state, new, "planner", CLEAR, reason, t, detail=report.detail, goal=state.active_goal
+    )
 
 
 def _on_abort(state: SupervisorState, event: Abort) -> tuple[SupervisorState, Transition]:
     """Aborts are always honoured, whatever their time stamp."""
     new = dataclasses.replace(state, mode=ABORTED, active_goal=None, streak_cell=-1, streak=0)
-    return _record(state, new, "abort", ABORT, "aborted", event.t, detail=event.reason,
-                   goal=state.active_goal)
+    return _record(
+        state, new, "abort", ABORT, "aborted", event.t, detail=event.reason, goal=state.active_goal
+    )
 
 
 def supervisor_step(

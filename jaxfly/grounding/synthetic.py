@@ -63,19 +63,27 @@ class D435Defects:
     left_band: bool = True
 
 
-def _rays_world(intrinsics: Intrinsics, pose: CameraPose, width: int, height: int):
+def _rays_world(
+    intrinsics: Intrinsics, pose: CameraPose, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera origin and per-pixel ray directions in the world (camera z component = 1)."""
-    fx, fy, cx, cy = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
-                      float(intrinsics.cy))
+    fx, fy, cx, cy = (
+        float(intrinsics.fx),
+        float(intrinsics.fy),
+        float(intrinsics.cx),
+        float(intrinsics.cy),
+    )
     u, v = np.meshgrid(np.arange(width), np.arange(height))
     rays_cam = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u, dtype=float)], axis=-1)
     q = np.asarray(pose.quaternion, dtype=np.float64)
     w, x, y, z = q / np.linalg.norm(q)
-    r_wb = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    r_wb = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     r_wc = r_wb @ np.asarray(pose.cam_rotation, dtype=np.float64)
     origin = r_wb @ np.asarray(pose.cam_translation, np.float64) + np.asarray(pose.position)
     return origin, rays_cam @ r_wc.T
@@ -91,15 +99,18 @@ def _hit_cylinder(origin: np.ndarray, rays: np.ndarray, c: Cylinder) -> np.ndarr
     with np.errstate(invalid="ignore", divide="ignore"):
         s_side = (-b - np.sqrt(disc)) / (2 * a)
         z_side = origin[2] + s_side * dz
-        side = np.where((disc >= 0) & (s_side > 0) & (z_side >= 0) & (z_side <= c.height),
-                        s_side, np.inf)
+        side = np.where(
+            (disc >= 0) & (s_side > 0) & (z_side >= 0) & (z_side <= c.height), s_side, np.inf
+        )
         s_top = (c.height - origin[2]) / dz
         top_xy = (ox + s_top * dx) ** 2 + (oy + s_top * dy) ** 2
         top = np.where((s_top > 0) & (top_xy <= c.radius**2), s_top, np.inf)
     return np.minimum(side, top)
 
 
-def render(scene: Scene, intrinsics: Intrinsics, pose: CameraPose, width: int, height: int):
+def render(
+    scene: Scene, intrinsics: Intrinsics, pose: CameraPose, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray casts one frame.
 
     Returns:
@@ -123,8 +134,9 @@ def render(scene: Scene, intrinsics: Intrinsics, pose: CameraPose, width: int, h
     return depth.astype(np.float32), label, rgb
 
 
-def d435_defects(rng: np.random.Generator, depth: np.ndarray, fx: float,
-                 defects: D435Defects = D435Defects()) -> np.ndarray:
+def d435_defects(
+    rng: np.random.Generator, depth: np.ndarray, fx: float, defects: D435Defects = D435Defects()
+) -> np.ndarray:
     """Applies the D435i's depth defects; returns metres with 0 = no data (the z16 convention)."""
     z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
     height, width = z.shape
