@@ -82,7 +82,10 @@ def encode_jpeg(image: np.ndarray, quality: int = 90, max_side: int | None = Non
     if max_side is not None and max(image.shape[:2]) > max_side:
         scale = max_side / max(image.shape[:2])
         size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        # INTER_AREA avoids aliasing for strong reductions but is ~6x slower than bilinear on
+        # non-integer ratios; down to half size bilinear loses nothing a VLM would notice.
+        interpolation = cv2.INTER_AREA if scale < 0.5 else cv2.INTER_LINEAR
+        image = cv2.resize(image, size, interpolation=interpolation)
     ok, buffer = cv2.imencode(
         ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     )
