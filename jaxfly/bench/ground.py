@@ -6,6 +6,11 @@ spend), parsing, the jitted back-projection (host-to-device copy of the depth in
 supervisor step. The reference in the same run is a plain numpy back-projection of the same cell
 (``np.median`` over the valid pixels, the same transforms); its ratio to the jitted one is reported.
 Target: <= 2 ms a query on CPU for everything but the model and the network.
+
+The second table is the paper's Table II (VLM inference timing: time-to-first-token and total,
+median / p95 / max) for a VLM server: ``--vlm-url`` (e.g. llama-server on a Jetson), or by
+default the replay server scripted with ``--replay-ttft-ms`` and ``--replay-decode-ms``, which
+checks the timing machinery itself (the measured TTFT must come out at the scripted delay).
 """
 
 from __future__ import annotations
@@ -33,12 +38,70 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--image-max-side", type=int, default=None, help="downscale the frame before JPEG encoding"
     )
+    parser.add_argument("--vlm-url", default=None, help="time a real VLM server (Table II)")
+    parser.add_argument("--vlm-backend", default="openai", choices=("openai", "ollama"))
+    parser.add_argument("--vlm-model", default=None, help="model name for --vlm-url")
+    parser.add_argument("--vlm-queries", type=int, default=20, help="queries for Table II")
+    parser.add_argument(
+        "--replay-ttft-ms",
+        type=float,
+        default=0.0,
+        help="without --vlm-url: scripted prefill delay of the replay server",
+    )
+    parser.add_argument(
+        "--replay-decode-ms",
+        type=float,
+        default=0.0,
+        help="without --vlm-url: scripted delay between streamed pieces",
+    )
     parser.add_argument("--json", default=None, help="write the report here")
 
 
 def _stats(samples: list[float]) -> dict:
     arr = np.asarray(samples) * 1e3
     return {"median_ms": float(np.median(arr)), "p90_ms": float(np.percentile(arr, 90))}
+
+
+def _latency(samples: list[float]) -> dict:
+    """Table II statistics in seconds."""
+    arr = np.asarray(samples)
+    return {
+        "median_s": float(np.median(arr)),
+        "p95_s": float(np.percentile(arr, 95)),
+        "max_s": float(np.max(arr)),
+    }
+
+
+def _vlm_timing(args: argparse.Namespace, request: object) -> dict:
+    """TTFT and total time of ``--vlm-queries`` streamed queries (Table II)."""
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.grounding.replay_server import GOOD_REPLY, ReplayServer, ScriptedReply
+
+    def measure(url: str, backend_name: str, model: str | None) -> list:
+        options = {"url": url} | ({"model": model} if model else {})
+        with make_backend(backend_name, **options) as backend:
+            backend.query(request)  # warm-up: connection, server-side caches
+            return [backend.query(request) for _ in range(args.vlm_queries)]
+
+    if args.vlm_url:
+        replies = measure(args.vlm_url, args.vlm_backend, args.vlm_model)
+        server = args.vlm_url
+    else:
+        script = ScriptedReply(
+            content=GOOD_REPLY,
+            delay_s=args.replay_ttft_ms / 1e3,
+            token_delay_s=args.replay_decode_ms / 1e3,
+        )
+        with ReplayServer([script]) as replay:
+            replies = measure(replay.openai_url, "openai", None)
+        server = f"replay (scripted TTFT {args.replay_ttft_ms} ms)"
+    ok = [r for r in replies if r.ok and r.ttft_s is not None]
+    report = {"server": server, "queries": len(replies), "ok": len(ok)}
+    if ok:
+        report["ttft"] = _latency([r.ttft_s for r in ok])
+        report["total"] = _latency([r.total_s for r in ok])
+    errors = sorted({r.error for r in replies if not r.ok})
+    return report | ({"errors": errors} if errors else {})
 
 
 def numpy_project(
@@ -99,6 +162,21 @@ def _time(fn: Callable[[], object], n: int) -> list[float]:
     return samples
 
 
+def _print_vlm(vlm: dict) -> None:
+    print(
+        f"VLM inference timing (Table II) against {vlm['server']}: {vlm['ok']}/{vlm['queries']} ok"
+    )
+    for stage in ("ttft", "total"):
+        if stage in vlm:
+            t = vlm[stage]
+            print(
+                f"{stage:<20}median {t['median_s']:.3f} s  p95 {t['p95_s']:.3f} s  "
+                f"max {t['max_s']:.3f} s"
+            )
+    for error in vlm.get("errors", []):
+        print(f"error: {error}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints a table and optionally writes JSON."""
     import jax
@@ -114,8 +192,8 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
     from jaxfly.grounding.supervisor import SupervisorConfig, init_supervisor, supervisor_step
 
-    if args.queries < 1:
-        raise ValueError("--queries must be >= 1")
+    if args.queries < 1 or args.vlm_queries < 1:
+        raise ValueError("--queries and --vlm-queries must be >= 1")
     grid = get_grid_mode(args.grid)
     rgb, depth, _, intrinsics, pose = _frame(args.width, args.height)
     params = make_projection_params()
@@ -166,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
         "target_ms": 2.0,
         "meets_target": total_ms <= 2.0,
         "all_replies_ok": all(r.ok for r in replies),
+        "vlm_timing": _vlm_timing(args, request),
     }
     size = f"{args.width}x{args.height}"
     print(f"jaxfly bench ground on {report['device']}, {size}, grid {args.grid}")
@@ -178,7 +257,8 @@ def run(args: argparse.Namespace) -> int:
         f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; jitted projection is "
         f"{report['project_speedup_vs_numpy']:.2f}x the numpy reference"
     )
+    _print_vlm(report["vlm_timing"])
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)
-    return 0 if report["all_replies_ok"] else 1
+    return 0 if report["all_replies_ok"] and report["vlm_timing"]["ok"] else 1
