@@ -161,32 +161,16 @@ def test_missing_file_is_a_user_error(only_our_commands, capsys, tmp_path):
 
 def test_bench_ground_runs_and_writes_json(only_our_commands, capsys, tmp_path):
     out = tmp_path / "bench.json"
-    code = cli.main(
-        [
-            "bench",
-            "ground",
-            "--queries",
-            "5",
-            "--width",
-            "160",
-            "--height",
-            "120",
-            "--json",
-            str(out),
-        ]
-    )
+    argv = "bench ground --queries 5 --width 160 --height 120 --vlm-queries 3"
+    code = cli.main([*argv.split(), "--replay-ttft-ms", "50", "--json", str(out)])
     assert code == 0
     report = json.loads(out.read_text())
     assert report["all_replies_ok"] and report["queries"] == 5
-    assert {
-        "encode",
-        "parse_strict",
-        "project",
-        "project_numpy_ref",
-        "http_loopback",
-        "supervisor_step",
-    } <= set(report["stages"])
+    stages = {"encode", "parse_strict", "project", "project_numpy_ref", "http_loopback"}
+    assert stages | {"supervisor_step"} <= set(report["stages"])
     assert report["pipeline_ms_median"] > 0 and "pipeline without model" in capsys.readouterr().out
+    vlm = report["vlm_timing"]  # the timing machinery recovers the scripted 50 ms prefill
+    assert vlm["ok"] == 3 and 0.05 <= vlm["ttft"]["median_s"] < vlm["total"]["median_s"]
 
 
 def test_grid_ablation_script_runs(tmp_path, capsys):
