@@ -22,6 +22,7 @@ from jaxfly.grounding.camera import (
     make_intrinsics,
 )
 from jaxfly.grounding.grid import GRID_MODES
+from jaxfly.grounding.host import project_cell_host
 from jaxfly.grounding.project import (
     BAD_POSE,
     NO_CELL,
@@ -285,6 +286,22 @@ def test_vmap_equals_loop_and_no_recompilation(frames):
     for i in range(3):  # new depth values, cells, pose and thresholds: same compiled function
         project(other, INTR, frames[i] * 0.9, cells[i] + 1, make_camera_pose((i, 0.0, 1.0)))
     assert project_cell._cache_size() == before
+
+
+@pytest.mark.parametrize("grid_name", ["1x1", "3x3", "5x5", "pixel"])
+def test_host_path_equals_project_cell_on_every_cell(grid_name):
+    # 47 x 61 splits unevenly, so windows get clamped at the image's edge.
+    grid, rng = GRID_MODES[grid_name], np.random.default_rng(5)
+    depth = rng.uniform(0.1, 4.0, size=(47, 61)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    pose = make_camera_pose((0.5, -0.2, 1.0), (0.9, 0.1, -0.2, 0.3))
+    for cell in range(-1, grid.n_cells + 1):
+        on_device = project_cell(PARAMS, INTR, jnp.asarray(depth), cell, pose, grid=grid)
+        on_host = project_cell_host(PARAMS, INTR, depth, cell, pose, grid)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(on_device), jax.tree_util.tree_leaves(on_host), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_bad_parameters_are_refused():

@@ -2,9 +2,12 @@
 
 Per query: JPEG + base64 encoding of the frame, the HTTP round trip to a zero-delay replay server
 on loopback (client + protocol cost; the model's own time is what the replay server does *not*
-spend), parsing, the jitted back-projection (host-to-device copy of the depth included) and one
-supervisor step. The reference in the same run is a plain numpy back-projection of the same cell
-(``np.median`` over the valid pixels, the same transforms); its ratio to the jitted one is reported.
+spend), parsing, the back-projection and one supervisor step. The back-projection is timed twice:
+``project`` (jitted ``project_cell`` on the whole image, host-to-device copy included) and
+``project_host`` (the onboard path ``ground_once`` uses: the cell is cut on the host and only its
+pixels go through the same jitted core). The reference in the same run is a plain numpy
+back-projection of the same cell (``np.median`` over the valid pixels, the same transforms); its
+ratio to each jitted path is reported.
 Target: <= 2 ms a query on CPU for everything but the model and the network.
 
 The second table is the paper's Table II (VLM inference timing: time-to-first-token and total,
@@ -185,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly.grounding.backend_types import GroundingRequest
     from jaxfly.grounding.backends import make_backend
     from jaxfly.grounding.grid import get_grid_mode
+    from jaxfly.grounding.host import project_cell_host
     from jaxfly.grounding.imageio import jpeg_base64
     from jaxfly.grounding.parse import parse_reply
     from jaxfly.grounding.pipeline import assemble_result
@@ -207,12 +211,19 @@ def run(args: argparse.Namespace) -> int:
         out.valid.block_until_ready()
         return out
 
+    def project_host() -> Projection:
+        out = project_cell_host(params, intrinsics, depth, cell, pose, grid)
+        out.valid.block_until_ready()
+        return out
+
     projection = project()  # compile once, outside the timing
+    project_host()
     stages = {
         "encode": _time(lambda: jpeg_base64(rgb, 90, args.image_max_side), n),
         "parse_strict": _time(lambda: parse_reply(reply_text, grid), n),
         "parse_forgiving": _time(lambda: parse_reply("```json\n" + reply_text + "\n```", grid), n),
         "project": _time(project, n),
+        "project_host": _time(project_host, n),
         "project_numpy_ref": _time(
             lambda: numpy_project(depth, grid, intrinsics, pose, params, cell), n
         ),
@@ -229,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
     config, state = SupervisorConfig(), init_supervisor((0.0, 0.0, 1.0))
     stages["supervisor_step"] = _time(lambda: supervisor_step(config, state, result), n)
     stats = {name: _stats(samples) for name, samples in stages.items()}
-    non_model = ("encode", "parse_strict", "project", "supervisor_step")
+    # What ground_once runs for one query: the host path (only the cell's pixels go to JAX).
+    non_model = ("encode", "parse_strict", "project_host", "supervisor_step")
     total_ms = sum(stats[k]["median_ms"] for k in non_model)
     report = {
         "device": str(jax.devices()[0]),
@@ -241,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
         "pipeline_with_loopback_http_ms_median": total_ms + stats["http_loopback"]["median_ms"],
         "project_speedup_vs_numpy": stats["project_numpy_ref"]["median_ms"]
         / stats["project"]["median_ms"],
+        "project_host_speedup_vs_numpy": stats["project_numpy_ref"]["median_ms"]
+        / stats["project_host"]["median_ms"],
         "target_ms": 2.0,
         "meets_target": total_ms <= 2.0,
         "all_replies_ok": all(r.ok for r in replies),
@@ -254,8 +268,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"pipeline without model and network: {total_ms:.3f} ms (target <= 2 ms: "
         f"{'met' if report['meets_target'] else 'NOT met'}); with loopback HTTP: "
-        f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; jitted projection is "
-        f"{report['project_speedup_vs_numpy']:.2f}x the numpy reference"
+        f"{report['pipeline_with_loopback_http_ms_median']:.3f} ms; speed vs the numpy "
+        f"reference: jitted full-image {report['project_speedup_vs_numpy']:.2f}x, host path "
+        f"{report['project_host_speedup_vs_numpy']:.2f}x"
     )
     _print_vlm(report["vlm_timing"])
     if args.json:

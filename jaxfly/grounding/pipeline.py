@@ -10,13 +10,13 @@ import dataclasses
 import math
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
 from jaxfly.grounding.backend_types import Backend, BackendReply, GroundingRequest
 from jaxfly.grounding.camera import CameraPose, Intrinsics
+from jaxfly.grounding.host import project_cell_host
 from jaxfly.grounding.parse import ParsedReply, parse_reply
-from jaxfly.grounding.project import Projection, ProjectionParams, project_cell, reason_text
+from jaxfly.grounding.project import Projection, ProjectionParams, reason_text
 
 STAGES = ("backend", "parse", "not_visible", "projection", "ok")
 
@@ -142,9 +142,8 @@ def ground_once(
         timings["parse"] = time.perf_counter() - t0
         if parsed.visible:
             t0 = time.perf_counter()
-            depth_j = jnp.asarray(depth, jnp.float32)
-            projection = project_cell(
-                params, intrinsics, depth_j, parsed.cell, pose, grid=request.grid
+            projection = project_cell_host(
+                params, intrinsics, np.asarray(depth), parsed.cell, pose, request.grid
             )
             projection.valid.block_until_ready()
             timings["project"] = time.perf_counter() - t0

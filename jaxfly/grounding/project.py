@@ -228,8 +228,33 @@ def _finish(
     )
 
 
-def _cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, ...]:
-    """Static per-cell pixel ranges and centres, and the largest cell's size."""
+@struct.dataclass
+class CellWindow:
+    """Where the selected pixels lie, for a window cut from the depth image.
+
+    Attributes:
+        start: (2,) int32 (row, col) of the window's top-left pixel in the image.
+        lo: (2,) int32 first (row, col) that belongs to the cell.
+        hi: (2,) int32 one past the last (row, col) that belongs to the cell.
+        centre: (2,) float32 pixel (u, v) that is back-projected.
+        cell_ok: bool, False when no cell was selected (the window is then a placeholder).
+    """
+
+    start: jnp.ndarray
+    lo: jnp.ndarray
+    hi: jnp.ndarray
+    centre: jnp.ndarray
+    cell_ok: jnp.ndarray
+
+
+@functools.lru_cache(maxsize=64)  # pure in hashable arguments; the host path calls it per query
+def cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """Static per-cell pixel ranges and centres, and the largest cell's size (window shape).
+
+    Returns:
+        (row starts (rows + 1,), col starts (cols + 1,), row centres, col centres, cell height,
+        cell width); the starts end with the image size.
+    """
     v_starts, u_starts = axis_starts(height, grid.rows), axis_starts(width, grid.cols)
     return (
         np.asarray(v_starts, np.int32),
@@ -241,23 +266,77 @@ def _cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, .
     )
 
 
-def _pixel_readout(
-    params: ProjectionParams,
-    intrinsics: Intrinsics,
-    depth: jnp.ndarray,
-    pose: CameraPose,
-    pixel: jnp.ndarray,
-    cell_ok: jnp.ndarray,
-) -> Projection:
-    """Depth of one pixel (rounded to the nearest pixel centre), back-projected from there."""
-    height, width = depth.shape
+def window_shape(grid: GridSpec, height: int, width: int) -> tuple[int, int]:
+    """Shape of the window ``project_window`` expects for ``grid`` on an image of this size."""
+    return (1, 1) if grid.readout == "pixel" else cell_tables(grid, height, width)[4:]
+
+
+def _traced_cell_window(grid: GridSpec, height: int, width: int, cell: jnp.ndarray) -> CellWindow:
+    v_starts, u_starts, v_centres, u_centres, cell_h, cell_w = cell_tables(grid, height, width)
+    cell = jnp.asarray(cell, jnp.int32)
+    cell_ok = (cell >= 0) & (cell < grid.n_cells)
+    safe = jnp.clip(cell, 0, grid.n_cells - 1)
+    row, col = safe // grid.cols, safe % grid.cols
+    centre = jnp.stack([jnp.asarray(u_centres)[col], jnp.asarray(v_centres)[row]])
+    if grid.readout == "pixel":
+        return _traced_pixel_window(height, width, centre, cell_ok)
+    lo = jnp.stack([jnp.asarray(v_starts)[row], jnp.asarray(u_starts)[col]])
+    hi = jnp.stack([jnp.asarray(v_starts)[row + 1], jnp.asarray(u_starts)[col + 1]])
+    # A fixed-size window must stay inside the image: clamp its start, mask by true indices.
+    start = jnp.minimum(lo, jnp.array([height - cell_h, width - cell_w], jnp.int32))
+    return CellWindow(start=start, lo=lo, hi=hi, centre=centre, cell_ok=cell_ok)
+
+
+def _traced_pixel_window(
+    height: int, width: int, pixel: jnp.ndarray, cell_ok: jnp.ndarray
+) -> CellWindow:
+    """A 1 x 1 window on the pixel nearest to ``pixel`` (u, v), which is also back-projected."""
     u = jnp.clip(jnp.round(pixel[0]), 0, width - 1).astype(jnp.int32)
     v = jnp.clip(jnp.round(pixel[1]), 0, height - 1).astype(jnp.int32)
-    reading = depth[v, u]
-    ok = valid_depth_mask(params, reading)
-    depth_m = jnp.where(ok, reading, jnp.nan)
+    lo = jnp.stack([v, u])
     centre = jnp.stack([u, v]).astype(jnp.float32)
-    return _finish(params, intrinsics, pose, centre, depth_m, ok.astype(jnp.int32), 1, cell_ok)
+    return CellWindow(start=lo, lo=lo, hi=lo + 1, centre=centre, cell_ok=jnp.asarray(cell_ok))
+
+
+def _project_window(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    window: jnp.ndarray,
+    where: CellWindow,
+    pose: CameraPose,
+) -> Projection:
+    """Median valid depth of the cell's part of ``window``, then eq. 1 and the transforms."""
+    rows = where.start[0] + jnp.arange(window.shape[0])[:, None]
+    cols = where.start[1] + jnp.arange(window.shape[1])[None, :]
+    inside = (rows >= where.lo[0]) & (rows < where.hi[0])
+    inside = inside & (cols >= where.lo[1]) & (cols < where.hi[1])
+    mask = inside & valid_depth_mask(params, window)
+    depth_m, count = masked_median(window, mask)
+    n_pixels = jnp.prod(where.hi - where.lo)
+    return _finish(params, intrinsics, pose, where.centre, depth_m, count, n_pixels, where.cell_ok)
+
+
+@jax.jit
+def project_window(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    window: jnp.ndarray,
+    where: CellWindow,
+    pose: CameraPose,
+) -> Projection:
+    """The jitted core on a window already cut from the depth image (see ``host.py``).
+
+    Args:
+        params: depth range, altitude band, validity fraction.
+        intrinsics: intrinsics of the full image.
+        window: (window_shape(...)) depth cut at ``where.start``.
+        where: the cell's window geometry.
+        pose: the camera pose at the time of the frame.
+
+    Returns:
+        A Projection.
+    """
+    return _project_window(params, intrinsics, window, where, pose)
 
 
 @functools.partial(jax.jit, static_argnames=("grid",))
@@ -283,26 +362,9 @@ def project_cell(
         A Projection.
     """
     height, width = depth.shape
-    v_starts, u_starts, v_centres, u_centres, cell_h, cell_w = _cell_tables(grid, height, width)
-    cell = jnp.asarray(cell, jnp.int32)
-    cell_ok = (cell >= 0) & (cell < grid.n_cells)
-    safe = jnp.clip(cell, 0, grid.n_cells - 1)
-    row, col = safe // grid.cols, safe % grid.cols
-    centre = jnp.stack([jnp.asarray(u_centres)[col], jnp.asarray(v_centres)[row]])
-    if grid.readout == "pixel":
-        return _pixel_readout(params, intrinsics, depth, pose, centre, cell_ok)
-    v0, v1 = jnp.asarray(v_starts)[row], jnp.asarray(v_starts)[row + 1]
-    u0, u1 = jnp.asarray(u_starts)[col], jnp.asarray(u_starts)[col + 1]
-    # dynamic_slice clamps its start so the window stays inside the image; mask by true indices.
-    sv, su = jnp.minimum(v0, height - cell_h), jnp.minimum(u0, width - cell_w)
-    window = jax.lax.dynamic_slice(depth, (sv, su), (cell_h, cell_w))
-    rows = sv + jnp.arange(cell_h)[:, None]
-    cols = su + jnp.arange(cell_w)[None, :]
-    inside = (rows >= v0) & (rows < v1) & (cols >= u0) & (cols < u1)
-    mask = inside & valid_depth_mask(params, window)
-    depth_m, count = masked_median(window, mask)
-    n_pixels = (v1 - v0) * (u1 - u0)
-    return _finish(params, intrinsics, pose, centre, depth_m, count, n_pixels, cell_ok)
+    where = _traced_cell_window(grid, height, width, cell)
+    window = jax.lax.dynamic_slice(depth, tuple(where.start), window_shape(grid, height, width))
+    return _project_window(params, intrinsics, window, where, pose)
 
 
 @jax.jit
@@ -314,8 +376,10 @@ def project_pixel(
     pose: CameraPose,
 ) -> Projection:
     """The 3D goal behind one pixel (u, v): the "single pixel" readout of a pixel grounder."""
-    pixel = jnp.asarray(pixel, jnp.float32)
-    return _pixel_readout(params, intrinsics, depth, pose, pixel, jnp.bool_(True))
+    height, width = depth.shape
+    where = _traced_pixel_window(height, width, jnp.asarray(pixel, jnp.float32), True)
+    window = jax.lax.dynamic_slice(depth, tuple(where.start), (1, 1))
+    return _project_window(params, intrinsics, window, where, pose)
 
 
 def reason_text(code: int) -> str:
