@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
     "sitl": "jaxfly.hw.sitl.cli",
     "onboard": "jaxfly.hw.onboard.cli",
+    "ground": "jaxfly.ground_cli",
 }
 
 

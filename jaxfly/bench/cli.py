@@ -9,6 +9,7 @@ import importlib
 BENCHMARKS: dict[str, str] = {
     "sim": "jaxfly.bench.sim",
     "onboard": "jaxfly.bench.onboard",
+    "ground": "jaxfly.bench.ground",
 }
 
 
