@@ -79,3 +79,31 @@ def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
     np.testing.assert_allclose(goal, [2.4, 3.2, 1.2])  # 5 m away -> 4 m, height kept
     near = standoff(np.array([0.3, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]), 1.0)
     np.testing.assert_allclose(near, [0.0, 0.0, 1.0])
+
+
+def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
+    from jaxfly.hw.onboard.camera import SimCamera, default_scene
+    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
+
+    position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
+    camera = SimCamera(lambda: (position, quaternion), defects=False)
+    frame = camera.read()
+    assert frame.rgb.shape == (240, 320, 3) and frame.segmentation.any()
+    stage = GroundingStage(make_backend("oracle"), GroundingConfig(standoff_m=0.6, seed=3))
+    pose = make_camera_pose(position, quaternion, *camera_extrinsic())
+    referent = default_scene().objects[0]
+    for _ in range(30):  # the oracle reports the present referent not visible ~half the time
+        result, raw = stage.query(frame, pose)
+        if raw.valid:
+            break
+    assert raw.valid, raw.reason
+    # The raw goal is the cell centre's ray at the cell's median depth: near the bin, not on its
+    # axis (a 3 x 3 cell of 320 x 240 spans ~0.8 m at 2.4 m).
+    offset = np.hypot(raw.goal[0] - referent.x, raw.goal[1] - referent.y)
+    assert offset < 0.6
+    # The stand-off pulls it 0.6 m back towards the camera, keeping its height.
+    pulled = np.subtract(raw.goal[:2], result.goal[:2])
+    assert np.linalg.norm(pulled) == pytest.approx(0.6, abs=1e-6)
+    assert result.goal[2] == raw.goal[2]
