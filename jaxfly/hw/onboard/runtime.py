@@ -198,33 +198,38 @@ class OnboardRuntime:
         raise TimeoutError(f"take-off did not reach {target} within {cfg.takeoff_timeout_s} s")
 
     def run(self) -> Outcome:
-        """Flies the mission; returns how it ended (the vehicle is landed or landing)."""
-        from jaxfly.grounding.supervisor import PlannerReport, init_supervisor  # noqa: PLC0415
+        """Flies the mission; returns how it ended (the vehicle is landed or landing).
 
-        self._prepare()
+        Whatever happens after the vehicle is armed (Ctrl-C included), the run ends in the
+        bridge's hold-then-land or a commanded landing, never by dropping the link.
+        """
+        threads: list[threading.Thread] = []
         try:
+            self._prepare()
             hover = self._take_off()
-        except (TimeoutError, RuntimeError) as err:
-            self.abort(f"take-off failed: {err}")
-            return self._finish()
-        tele = self.bridge.telemetry()
-        self._supervisor = init_supervisor(tuple(float(x) for x in hover))
-        self.planner.reset(hover, tele.yaw)
-        self._frame_time = time.monotonic()
-        loops = ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))
-        threads = [threading.Thread(target=f, name=n, daemon=True) for f, n in loops]
-        for thread in threads:
-            thread.start()
-        try:
-            self._control_loop(PlannerReport)
+            self._start_mission(hover, threads)
         except KeyboardInterrupt:
             self.outcome.status, self.outcome.reason = "interrupted", "Ctrl-C"
             self.abort("operator interrupt (Ctrl-C)")
+        except (TimeoutError, RuntimeError) as err:  # CommandError is a RuntimeError
+            self.abort(f"{type(err).__name__}: {err}")
         finally:
             self._stop.set()
             for thread in threads:
                 thread.join(timeout=10.0)
         return self._finish()
+
+    def _start_mission(self, hover: np.ndarray, threads: list[threading.Thread]) -> None:
+        from jaxfly.grounding.supervisor import PlannerReport, init_supervisor  # noqa: PLC0415
+
+        self._supervisor = init_supervisor(tuple(float(x) for x in hover))
+        self.planner.reset(hover, self.bridge.telemetry().yaw)
+        self._frame_time = time.monotonic()
+        loops = ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))
+        threads += [threading.Thread(target=f, name=n, daemon=True) for f, n in loops]
+        for thread in threads:
+            thread.start()
+        self._control_loop(PlannerReport)
 
     def _control_loop(self, planner_report: Any) -> None:
         cfg, planner = self.config, self.planner
