@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -84,19 +85,21 @@ def run(args: argparse.Namespace) -> int:
     supervisor = SupervisorConfig(bounds_m=_parse_bounds(args.bounds))
     config = RuntimeConfig(takeoff_altitude_m=args.altitude, grounding_hz=args.grounding_hz,
                            mission_timeout_s=args.timeout)  # fmt: skip
-    run_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
-    log = RunLog(run_dir / "run.jsonl", args.rerun)
-    bridge = MavlinkBridge(
-        args.mavlink, on_event=lambda e: log.record("bridge", e.kind, detail=e.detail)
-    )
-    bridge.start()
+    # Everything that can fail on user input is opened before any log exists or traffic starts.
+    bridge = MavlinkBridge(args.mavlink, on_event=lambda e: log.record("bridge", e.kind,
+                                                                          detail=e.detail))  # fmt: skip
 
-    def pose() -> tuple:
+    def pose() -> tuple[Any, Any]:
         tele = bridge.telemetry()
         return tele.position, tele.quaternion
 
-    camera = open_camera(args.camera, pose,
-                         seed=args.seed)  # fmt: skip
+    try:
+        camera = open_camera(args.camera, pose, seed=args.seed)
+    except BaseException:
+        bridge.close()
+        raise
+    run_dir = Path(args.log_dir) / time.strftime("%Y%m%d-%H%M%S")
+    log = RunLog(run_dir / "run.jsonl", args.rerun)
     recorder = FrameRecorder(run_dir / "frames") if args.record_frames else None
     grounding = GroundingStage(backend, GroundingConfig(args.instruction, args.standoff, args.seed))
     runtime = OnboardRuntime(config, bridge, camera, grounding, supervisor, log, camera_extrinsic(),
@@ -109,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     # The bridge's threads must get the GIL promptly while stages run Python: 1 ms, not 5 ms.
     previous_interval = sys.getswitchinterval()
     sys.setswitchinterval(0.001)
+    bridge.start()
     try:
         outcome = runtime.run()
     finally:
