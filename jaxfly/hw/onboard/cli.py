@@ -86,8 +86,10 @@ def run(args: argparse.Namespace) -> int:
     config = RuntimeConfig(takeoff_altitude_m=args.altitude, grounding_hz=args.grounding_hz,
                            mission_timeout_s=args.timeout)  # fmt: skip
     # Everything that can fail on user input is opened before any log exists or traffic starts.
-    bridge = MavlinkBridge(args.mavlink, on_event=lambda e: log.record("bridge", e.kind,
-                                                                          detail=e.detail))  # fmt: skip
+    def on_event(event: Any) -> None:
+        log.record("bridge", event.kind, detail=event.detail)
+
+    bridge = MavlinkBridge(args.mavlink, on_event=on_event)
 
     def pose() -> tuple[Any, Any]:
         tele = bridge.telemetry()
