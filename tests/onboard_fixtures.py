@@ -119,7 +119,9 @@ class UdpRelay:
     def _run(self) -> None:
         socks = [self.vehicle_sock, self.client_sock]
         deadline = time.monotonic() + 120.0  # bounded: no test runs this long
-        while not self._stop.is_set() and time.monotonic() < deadline:
+        for _ in range(10_000_000):  # bounded in count and time
+            if self._stop.is_set() or time.monotonic() > deadline:
+                break
             ready, _, _ = select.select(socks, [], [], 0.05)
             for sock in ready:
                 data, addr = sock.recvfrom(65535)

@@ -283,7 +283,9 @@ def test_plain_pymavlink_client_flies_offboard(controller: Controller) -> None:
         deadline = time.monotonic() + 20.0
         stream_start = time.monotonic()
         armed = False
-        while time.monotonic() < deadline:
+        for _ in range(1000):  # bounded in count (~20 Hz) and time
+            if time.monotonic() > deadline:
+                break
             conn.mav.set_position_target_local_ned_send(
                 0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 2496, 0, 0, -1.0, 0, 0, 0, 0, 0, 0,
                 0, 0,
