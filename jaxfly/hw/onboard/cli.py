@@ -42,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--standoff", type=float, default=0.6, help="distance kept from the referent [m]"
     )
     parser.add_argument("--grounding-hz", type=float, default=2.0, help="grounding query rate")
+    parser.add_argument("--max-speed", type=float, default=1.0, help="planner speed limit [m/s]")
     parser.add_argument("--timeout", type=float, default=90.0, help="mission timeout [s]")
     parser.add_argument("--log-dir", default="out/onboard", help="run log directory")
     parser.add_argument(
@@ -84,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     backend = make_backend(args.grounder, **options)
     supervisor = SupervisorConfig(bounds_m=_parse_bounds(args.bounds))
     config = RuntimeConfig(takeoff_altitude_m=args.altitude, grounding_hz=args.grounding_hz,
-                           mission_timeout_s=args.timeout)  # fmt: skip
+                           mission_timeout_s=args.timeout, max_speed_m_s=args.max_speed)  # fmt: skip
+
     # Everything that can fail on user input is opened before any log exists or traffic starts.
     def on_event(event: Any) -> None:
         log.record("bridge", event.kind, detail=event.detail)

@@ -51,6 +51,7 @@ class RuntimeConfig:
         mission_timeout_s: Give up (hold, land) after this long.
         takeoff_timeout_s: Bound on reaching the take-off height.
         land_timeout_s: Bound on waiting for the landing to finish.
+        max_speed_m_s: Per-axis speed limit of the planned trajectories.
     """
 
     takeoff_altitude_m: float = 1.0
@@ -60,6 +61,7 @@ class RuntimeConfig:
     mission_timeout_s: float = 90.0
     takeoff_timeout_s: float = 20.0
     land_timeout_s: float = 30.0
+    max_speed_m_s: float = 1.0
 
 
 @dataclasses.dataclass
@@ -170,7 +172,9 @@ class OnboardRuntime:
 
         self.bridge.wait_vehicle(timeout=10.0)
         position, quaternion = self._pose()
-        self.planner = PlannerStage(position, self.bridge.telemetry().yaw)
+        self.planner = PlannerStage(
+            position, self.bridge.telemetry().yaw, max_vel=self.config.max_speed_m_s
+        )
         frame = self.camera.read()
         if frame is None:
             raise RuntimeError("the camera delivered no frame before take-off")

@@ -63,8 +63,8 @@ class PlannerStage:
     """The map and the planner, for one vehicle (see the module docstring)."""
 
     def __init__(self, position: np.ndarray, yaw: float,
-                 map_shape: tuple[int, int, int] = (64, 64, 30),
-                 seed: int = 0) -> None:  # fmt: skip
+                 map_shape: tuple[int, int, int] = (64, 64, 30), seed: int = 0,
+                 max_vel: float = 1.0, max_acc: float = 2.0) -> None:  # fmt: skip
         """Starts hovering at ``position`` with an empty (unknown) map around it.
 
         Args:
@@ -73,13 +73,16 @@ class PlannerStage:
             map_shape: Voxels of the local map at 0.1 m (default +-3.2 x 3.2 x 3 m: the indoor
                 volume, small enough to fuse a frame in tens of ms on a CPU).
             seed: PRNG seed of the planner's random initialisation.
+            max_vel: Per-axis speed limit of the plans [m/s] (1 m/s: an indoor volume, and
+                RAPTOR's PX4 observation clips velocity errors at 1 m/s).
+            max_acc: Per-axis acceleration limit [m/s^2].
         """
         from jaxfly.planner.bridge import BridgeConfig  # noqa: PLC0415
         from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
         from jaxfly.planner.occupancy import MapConfig  # noqa: PLC0415
         from jaxfly.planner.replan import FsmConfig  # noqa: PLC0415
 
-        self.ego, self.fsm_cfg = EgoConfig(max_vel=1.0, max_acc=2.0), FsmConfig()
+        self.ego, self.fsm_cfg = EgoConfig(max_vel=max_vel, max_acc=max_acc), FsmConfig()
         self.bridge_cfg = BridgeConfig(rate_hz=1.0 / self.fsm_cfg.tick)
         # Every 4th pixel: at 320 x 240 that is 4800 rays, ~4 cm apart at 2 m, finer than a voxel.
         self.map_cfg = MapConfig(shape=map_shape, pixel_skip=4)
