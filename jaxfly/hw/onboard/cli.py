@@ -84,8 +84,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--url/--model apply to the openai and ollama grounders, not oracle")
     backend = make_backend(args.grounder, **options)
     supervisor = SupervisorConfig(bounds_m=_parse_bounds(args.bounds))
-    config = RuntimeConfig(takeoff_altitude_m=args.altitude, grounding_hz=args.grounding_hz,
-                           mission_timeout_s=args.timeout, max_speed_m_s=args.max_speed)  # fmt: skip
+    config = RuntimeConfig(
+        takeoff_altitude_m=args.altitude,
+        grounding_hz=args.grounding_hz,
+        mission_timeout_s=args.timeout,
+        max_speed_m_s=args.max_speed,
+    )
 
     # Everything that can fail on user input is opened before any log exists or traffic starts.
     def on_event(event: Any) -> None:
