@@ -12,7 +12,9 @@ from jaxfly.cli import COMMANDS, main
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "jaxfly", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "jaxfly", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_help_lists_every_command():
@@ -36,8 +38,22 @@ def test_unknown_backend_is_a_clear_error(capsys):
 
 def test_bench_sim_writes_the_report(tmp_path):
     out = tmp_path / "sim.json"
-    code = main(["bench", "sim", "--backend", "analytic", "--batch", "2", "--steps", "5",
-                 "--min-seconds", "0.01", "--json", str(out)])
+    code = main(
+        [
+            "bench",
+            "sim",
+            "--backend",
+            "analytic",
+            "--batch",
+            "2",
+            "--steps",
+            "5",
+            "--min-seconds",
+            "0.01",
+            "--json",
+            str(out),
+        ]
+    )
     assert code == 0
     report = json.loads(out.read_text())
     assert report["device"].startswith("cpu")

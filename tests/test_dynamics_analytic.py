@@ -124,7 +124,9 @@ def test_vmap_equals_loop():
     actions = jax.vmap(lambda af: af.hover_action())(airframes) + 0.1
     batched = jax.jit(jax.vmap(step))(airframes, states, actions)
     for i in range(8):
-        single = jit_step(index_airframe(airframes, i), jax.tree_util.tree_map(lambda x: x[i], states), actions[i])
+        single = jit_step(
+            index_airframe(airframes, i), jax.tree_util.tree_map(lambda x: x[i], states), actions[i]
+        )
         for x, y in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
             np.testing.assert_allclose(x, y[i], atol=_EQUIV_TOL)
 
@@ -139,7 +141,9 @@ def test_scan_equals_loop():
         return jax.lax.scan(lambda s, a: (step(airframe, s, a), None), state, actions)[0]
 
     looped = _rollout_loop(airframe, state, actions)
-    for x, y in zip(jax.tree_util.tree_leaves(looped), jax.tree_util.tree_leaves(scanned(state, actions))):
+    for x, y in zip(
+        jax.tree_util.tree_leaves(looped), jax.tree_util.tree_leaves(scanned(state, actions))
+    ):
         np.testing.assert_allclose(x, y, atol=_EQUIV_TOL)
 
 

@@ -47,7 +47,11 @@ def _observation(position, quaternion, velocity, angular_velocity, previous_acti
 
 def _terminated(position, velocity, angular_velocity):
     p, v, w = L2F_TERMINATION
-    return (np.abs(position).max(1) > p) | (np.abs(velocity).max(1) > v) | (np.abs(angular_velocity).max(1) > w)
+    return (
+        (np.abs(position).max(1) > p)
+        | (np.abs(velocity).max(1) > v)
+        | (np.abs(angular_velocity).max(1) > w)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,13 +65,21 @@ def closed_loop():
         n = N_OURS + N_L2F
         sim = L2FBatch(n, seed=7)
         # l2f's bindings do not expose its disturbance state, so both sides fly without one.
-        ours = sample_airframes(jax.random.key(11), N_OURS).replace(disturbance_force_std=jnp.zeros(N_OURS))
+        ours = sample_airframes(jax.random.key(11), N_OURS).replace(
+            disturbance_force_std=jnp.zeros(N_OURS)
+        )
         sim.set_airframes(ours)  # the last N_L2F environments keep l2f's own nominal parameters
-        nominal = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (N_L2F, *x.shape)), crazyflie())
+        nominal = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (N_L2F, *x.shape)), crazyflie()
+        )
         # l2f simulates with the float32 rounding of what it was given; so do we (in float64).
         airframes = jax.tree_util.tree_map(
-            lambda a, b: jnp.asarray(np.concatenate([np.asarray(a, np.float32), np.asarray(b, np.float32)]), jnp.float64),
-            ours, nominal)
+            lambda a, b: jnp.asarray(
+                np.concatenate([np.asarray(a, np.float32), np.asarray(b, np.float32)]), jnp.float64
+            ),
+            ours,
+            nominal,
+        )
         sim.sample_initial_states()
         state = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), sim.get_states())
         policy_l2f, policy_ours = QuadrotorPolicy(), QuadrotorPolicy()
@@ -82,10 +94,30 @@ def closed_loop():
             noise = NOISE * rng.standard_normal((n, 4))
             ref = sim.get_states()
             ours_np = jax.tree_util.tree_map(np.asarray, state)
-            a_l2f = policy_l2f.evaluate_step(_observation(ref.position, ref.quaternion, ref.velocity,
-                                                          ref.angular_velocity, previous_l2f)) + noise
-            a_ours = policy_ours.evaluate_step(_observation(ours_np.position, ours_np.quaternion, ours_np.velocity,
-                                                            ours_np.angular_velocity, previous_ours)) + noise
+            a_l2f = (
+                policy_l2f.evaluate_step(
+                    _observation(
+                        ref.position,
+                        ref.quaternion,
+                        ref.velocity,
+                        ref.angular_velocity,
+                        previous_l2f,
+                    )
+                )
+                + noise
+            )
+            a_ours = (
+                policy_ours.evaluate_step(
+                    _observation(
+                        ours_np.position,
+                        ours_np.quaternion,
+                        ours_np.velocity,
+                        ours_np.angular_velocity,
+                        previous_ours,
+                    )
+                )
+                + noise
+            )
             previous_l2f, previous_ours = a_l2f, a_ours
             sim.step(a_l2f)
             state = batched_step(airframes, state, jnp.asarray(a_ours))
@@ -93,7 +125,9 @@ def closed_loop():
             live &= ~_terminated(ref.position, ref.velocity, ref.angular_velocity)
             lives.append(live.copy())
             position_errors.append(np.abs(ref.position - np.asarray(state.position)).max(1))
-            attitude_errors.append(np.asarray(attitude_error(state.quaternion, jnp.asarray(ref.quaternion))))
+            attitude_errors.append(
+                np.asarray(attitude_error(state.quaternion, jnp.asarray(ref.quaternion)))
+            )
         return np.array(position_errors), np.array(attitude_errors), np.array(lives)
     finally:
         jax.config.update("jax_enable_x64", previous_x64)
@@ -123,17 +157,22 @@ def _assert_airframes_close(a, b, atol):
 
 
 def test_json_round_trip_through_l2f():
-    """Our export loads in l2f, and l2f's own writer gives back the same airframe (to its digits)."""
+    """Our export loads in l2f; l2f's own writer gives the same airframe back (to its digits)."""
     ours = sample_airframes(jax.random.key(5), 4)
     sim = L2FBatch(4)
     sim.set_airframes(ours)
     for i in range(4):
-        text = sim.l2f.parameters_to_json(sim.device, sim.env.environments[i], sim.params.parameters[i])
+        text = sim.l2f.parameters_to_json(
+            sim.device, sim.env.environments[i], sim.params.parameters[i]
+        )
         back = airframe_from_l2f(text)
         # The disturbance std is a scaled force; compare it relatively.
         original = jax.tree_util.tree_map(lambda x: x[i], ours)
-        _assert_airframes_close(original.replace(disturbance_force_std=0.0),
-                                back.replace(disturbance_force_std=0.0), _L2F_WRITER_ATOL)
+        _assert_airframes_close(
+            original.replace(disturbance_force_std=0.0),
+            back.replace(disturbance_force_std=0.0),
+            _L2F_WRITER_ATOL,
+        )
 
 
 def test_l2f_nominal_is_the_crazyflie_preset():

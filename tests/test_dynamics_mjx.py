@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from jaxfly.dynamics import crazyflie, hover_state, index_airframe, sample_airframes, step
 from jaxfly.dynamics import mjx_backend
@@ -65,7 +64,9 @@ def test_vmap_equals_loop(batch):
     single_step = jax.jit(backend.step)
     for i in (0, N_WORLDS - 1):
         single_params = mjx_backend.make_params(index_airframe(airframes, i))
-        single_state = jax.jit(backend.init)(single_params, jax.tree_util.tree_map(lambda x: x[i], states0))
+        single_state = jax.jit(backend.init)(
+            single_params, jax.tree_util.tree_map(lambda x: x[i], states0)
+        )
         single = single_step(single_params, single_state, actions[0, i])
         np.testing.assert_allclose(single.data.qpos, batched.data.qpos[i], atol=1e-6)
         np.testing.assert_allclose(single.data.qvel, batched.data.qvel[i], atol=1e-5)
@@ -96,11 +97,15 @@ def test_step_matches_mujoco_c():
 def test_contacts_follow_the_scene():
     empty = mjx_backend.compile_model(crazyflie())
     assert empty.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
-    scene = Scene(floor_z=0.0, boxes=(Box((2.0, 0.0, 1.0), (0.5, 0.5, 1.0)),),
-                  capsules=(Capsule((0.0, 2.0, 0.0), 0.1, 2.0),))
+    scene = Scene(
+        floor_z=0.0,
+        boxes=(Box((2.0, 0.0, 1.0), (0.5, 0.5, 1.0)),),
+        capsules=(Capsule((0.0, 2.0, 0.0), 0.1, 2.0),),
+    )
     with_scene = mjx_backend.compile_model(crazyflie(), scene)
     assert not with_scene.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
     assert with_scene.ngeom == 4  # floor, box, capsule and the hull
+
 
 def test_floor_stops_a_falling_quadrotor():
     airframe = crazyflie()

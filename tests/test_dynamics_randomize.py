@@ -40,14 +40,23 @@ def test_sampled_quantities_hit_their_ranges(airframes):
     tti = np.asarray(airframes.torque_to_inertia())
     mass = np.asarray(airframes.mass)
     rel = 1e-4  # float32 arithmetic of the rescaling chain
-    assert tw.min() >= r.thrust_to_weight[0] * (1 - rel) and tw.max() <= r.thrust_to_weight[1] * (1 + rel)
-    assert tti.min() >= r.torque_to_inertia[0] * (1 - rel) and tti.max() <= r.torque_to_inertia[1] * (1 + rel)
+    assert tw.min() >= r.thrust_to_weight[0] * (1 - rel) and tw.max() <= r.thrust_to_weight[1] * (
+        1 + rel
+    )
+    assert tti.min() >= r.torque_to_inertia[0] * (1 - rel) and tti.max() <= r.torque_to_inertia[
+        1
+    ] * (1 + rel)
     assert mass.min() >= r.mass[0] and mass.max() <= r.mass[1]
-    for field, bounds in (("torque_constant", r.torque_constant), ("motor_tau_rise", r.motor_tau_rise),
-                          ("motor_tau_fall", r.motor_tau_fall)):
+    for field, bounds in (
+        ("torque_constant", r.torque_constant),
+        ("motor_tau_rise", r.motor_tau_rise),
+        ("motor_tau_fall", r.motor_tau_fall),
+    ):
         values = np.asarray(getattr(airframes, field))
         assert values.min() >= bounds[0] and values.max() <= bounds[1]
-        np.testing.assert_array_equal(values, np.broadcast_to(values[:, :1], values.shape))  # all rotors
+        np.testing.assert_array_equal(
+            values, np.broadcast_to(values[:, :1], values.shape)
+        )  # all rotors
 
 
 def test_mass_is_uniform_in_linear_size(airframes):
@@ -125,7 +134,9 @@ def test_preset_masses():
 
 def test_crash_predicates():
     state = hover_state(crazyflie(), jnp.array([0.0, 0.0, 1.0]))
-    limits = CrashLimits(floor_z=0.0, max_tilt=1.0, max_speed=5.0, bounds_half_extent=(2.0, 2.0, 2.0))
+    limits = CrashLimits(
+        floor_z=0.0, max_tilt=1.0, max_speed=5.0, bounds_half_extent=(2.0, 2.0, 2.0)
+    )
     assert not crashed(state, limits)
     assert crashed(state.replace(position=jnp.array([0.0, 0.0, -0.1])), limits)
     assert crashed(state.replace(velocity=jnp.array([6.0, 0.0, 0.0])), limits)
@@ -137,7 +148,9 @@ def test_crash_predicates():
     nan_state = state.replace(velocity=jnp.array([jnp.nan, 0.0, 0.0]))
     assert is_nan(nan_state) and crashed(nan_state, CrashLimits(max_angular_speed=None))
     # With every check disabled only NaN counts.
-    assert not crashed(state.replace(position=jnp.array([0.0, 0.0, -100.0])), CrashLimits(max_angular_speed=None))
+    assert not crashed(
+        state.replace(position=jnp.array([0.0, 0.0, -100.0])), CrashLimits(max_angular_speed=None)
+    )
 
 
 def test_crash_predicate_vmaps():

@@ -45,7 +45,9 @@ def time_first_call(fn: Callable[[], Any]) -> float:
     return time.perf_counter() - start
 
 
-def time_repeated(fn: Callable[[], Any], min_seconds: float = 0.5, min_calls: int = 3) -> tuple[float, int]:
+def time_repeated(
+    fn: Callable[[], Any], min_seconds: float = 0.5, min_calls: int = 3
+) -> tuple[float, int]:
     """Calls ``fn`` until ``min_seconds`` and ``min_calls`` are both reached.
 
     Returns:
@@ -95,7 +97,9 @@ def print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
         return "-" if value is None else str(value)
 
     cells = [[fmt(row.get(c)) for c in columns] for row in rows]
-    widths = [max(len(c), *(len(r[i]) for r in cells)) if cells else len(c) for i, c in enumerate(columns)]
+    widths = [
+        max(len(c), *(len(r[i]) for r in cells)) if cells else len(c) for i, c in enumerate(columns)
+    ]
     print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
     for r in cells:
         print("  ".join(v.rjust(w) for v, w in zip(r, widths)))

@@ -30,10 +30,14 @@ COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds this benchmark's options."""
-    parser.add_argument("--backend", default="analytic,mjx,l2f", help="comma list of analytic, mjx, l2f")
+    parser.add_argument(
+        "--backend", default="analytic,mjx,l2f", help="comma list of analytic, mjx, l2f"
+    )
     parser.add_argument("--batch", default="1,64,1024,4096", help="comma list of batch sizes")
     parser.add_argument("--steps", type=int, default=100, help="10 ms steps per scanned call")
-    parser.add_argument("--min-seconds", type=float, default=1.0, help="minimum timing window per row")
+    parser.add_argument(
+        "--min-seconds", type=float, default=1.0, help="minimum timing window per row"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the report here")
 
@@ -62,7 +66,9 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
 
     single = jax.jit(batched_step)
     compile_s = time_first_call(lambda: rollout(params, states, actions))
-    elapsed, calls = time_repeated(lambda: rollout(params, states, actions), min_seconds=min_seconds)
+    elapsed, calls = time_repeated(
+        lambda: rollout(params, states, actions), min_seconds=min_seconds
+    )
     single(params, states, actions)  # compile outside the latency samples
     latencies = latency_samples_us(lambda: single(params, states, actions), samples=30)
     return {
@@ -132,8 +138,10 @@ def run(args: argparse.Namespace) -> int:
     for batch in batches:
         for name in backends:
             if name == "mjx" and batch > MJX_CPU_MAX_BATCH and _on_cpu():
-                print(f"skipping mjx at batch {batch}: vmapped mjx.step can hang on XLA:CPU above "
-                      f"{MJX_CPU_MAX_BATCH} worlds (run it on a GPU)")
+                print(
+                    f"skipping mjx at batch {batch}: vmapped mjx.step can hang on XLA:CPU above "
+                    f"{MJX_CPU_MAX_BATCH} worlds (run it on a GPU)"
+                )
                 continue
             if name == "l2f":
                 rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds))

@@ -52,4 +52,5 @@ __all__ = [
     "step",
     "validate_airframe",
     "x500",
+    "yaw_quaternion",
 ]

@@ -162,11 +162,13 @@ def validate_airframe(airframe: Airframe) -> Airframe:
         if not np.all(np.isfinite(value)):
             raise ValueError(f"Airframe.{name} contains NaN or inf: {value}")
     for name in _POSITIVE_FIELDS:
-        if np.any(np.asarray(getattr(airframe, name)) <= 0):
-            raise ValueError(f"Airframe.{name} must be > 0, got {np.asarray(getattr(airframe, name))}")
+        value = np.asarray(getattr(airframe, name))
+        if np.any(value <= 0):
+            raise ValueError(f"Airframe.{name} must be > 0, got {value}")
     for name in _NONNEGATIVE_FIELDS:
-        if np.any(np.asarray(getattr(airframe, name)) < 0):
-            raise ValueError(f"Airframe.{name} must be >= 0, got {np.asarray(getattr(airframe, name))}")
+        value = np.asarray(getattr(airframe, name))
+        if np.any(value < 0):
+            raise ValueError(f"Airframe.{name} must be >= 0, got {value}")
     if np.any(np.asarray(airframe.action_min) >= np.asarray(airframe.action_max)):
         raise ValueError(
             "Airframe.action_min must be < Airframe.action_max (inverted or empty action limits), "

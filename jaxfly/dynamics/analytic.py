@@ -86,14 +86,18 @@ class _Constants:
 def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
     """Time derivative of the 17 state scalars (p, q, v, omega, u) under a constant command."""
     q, v, omega, u = x[3:7], x[7:10], x[10:13], x[13:17]
-    magnitude = [k.thrust[i][0] + k.thrust[i][1] * u[i] + k.thrust[i][2] * u[i] * u[i] for i in range(4)]
+    c = k.thrust
+    magnitude = [c[i][0] + c[i][1] * u[i] + c[i][2] * u[i] * u[i] for i in range(4)]
     force = [sum(k.direction[i][a] * magnitude[i] for i in range(4)) for a in range(3)]
     torque = [sum(k.moment[i][a] * magnitude[i] for i in range(4)) for a in range(3)]
     # Rotation of the body force into the world as l2f computes it: v + w t + q_v x t, t = 2 q_v x v
     # (for the non-unit quaternions of RK4 stages this keeps both models equal stage by stage).
     t = [2.0 * e for e in _cross(q[1:], force)]
     qv_t = _cross(q[1:], t)
-    accel = [(force[a] + q[0] * t[a] + qv_t[a] + k.force[a]) * k.inv_mass + k.gravity[a] for a in range(3)]
+    accel = [
+        (force[a] + q[0] * t[a] + qv_t[a] + k.force[a]) * k.inv_mass + k.gravity[a]
+        for a in range(3)
+    ]
     gyro = _cross(omega, [k.inertia[a] * omega[a] for a in range(3)])
     angular_accel = [(torque[a] - gyro[a] + k.torque[a]) / k.inertia[a] for a in range(3)]
     qw, qx, qy, qz = q
@@ -116,7 +120,13 @@ def _axpy(a: float, x: Scalars, y: Scalars) -> Scalars:
 
 
 def _unpack(state: QuadState) -> Scalars:
-    arrays = (state.position, state.quaternion, state.velocity, state.angular_velocity, state.rotor_state)
+    arrays = (
+        state.position,
+        state.quaternion,
+        state.velocity,
+        state.angular_velocity,
+        state.rotor_state,
+    )
     return [arr[i] for arr in arrays for i in range(arr.shape[0])]
 
 

@@ -21,7 +21,7 @@ def to_batch_last(tree: Any) -> Any:
 
 
 def to_batch_first(tree: Any) -> Any:
-    """Moves the trailing (batch) axis of every leaf to the front (inverse of :func:`to_batch_last`)."""
+    """Moves the trailing (batch) axis of every leaf to the front (undoes :func:`to_batch_last`)."""
     return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), tree)
 
 

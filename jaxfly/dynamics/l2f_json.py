@@ -70,7 +70,9 @@ def airframe_from_l2f(source: dict[str, Any] | str | Path) -> Airframe:
         raise ValueError(f"l2f parameters: dynamics.J must be 3x3, got shape {inertia.shape}")
     off_diagonal = inertia - np.diag(np.diag(inertia))
     if np.any(np.abs(off_diagonal) > 1e-12 * np.max(np.abs(inertia))):
-        raise ValueError("l2f parameters: dynamics.J has off-diagonal terms; jaxfly needs a diagonal inertia")
+        raise ValueError(
+            "l2f parameters: dynamics.J has off-diagonal terms; jaxfly needs a diagonal inertia"
+        )
     limits = _require(dyn, "action_limit", "dynamics")
     force_std = doc.get("disturbances", {}).get("random_force", {}).get("std", 0.0)
     return make_airframe(
@@ -121,8 +123,10 @@ def airframe_to_l2f(
         J=np.diag(inertia).tolist(),
         J_inv=np.diag(1.0 / inertia).tolist(),
         hovering_throttle_relative=float(np.asarray(airframe.hover_command())),
-        action_limit={"min": float(np.asarray(airframe.action_min)),
-                      "max": float(np.asarray(airframe.action_max))},
+        action_limit={
+            "min": float(np.asarray(airframe.action_min)),
+            "max": float(np.asarray(airframe.action_max)),
+        },
     )
     doc.setdefault("disturbances", {}).setdefault("random_force", {"mean": 0.0, "std": 0.0})
     doc["disturbances"]["random_force"]["std"] = float(np.asarray(airframe.disturbance_force_std))

@@ -5,10 +5,11 @@ the throughput reference). l2f is C++ in float32 with one compiled module per ba
 (``l2f.vector1`` ... ``l2f.vector8192``, powers of two); its Python lists of states and parameters
 are copies, so this driver always writes whole lists back.
 
-l2f 2.0.18's ``parameters_to_json`` prints every number with six fixed decimals (``std::to_string``),
-so reading parameters *back* from l2f loses digits (a Crazyflie's J_xx = 9.4e-6 prints as
-0.000009). Airframes are therefore only ever written into l2f (``parameters_from_json`` parses full
-precision); what l2f then simulates with is the float32 rounding of what we wrote.
+l2f 2.0.18's ``parameters_to_json`` prints every number with six fixed decimals
+(``std::to_string``), so reading parameters *back* from l2f loses digits (a Crazyflie's
+J_xx = 9.4e-6 prints as 0.000009). Airframes are therefore only ever written into l2f
+(``parameters_from_json`` parses full precision); what l2f then simulates with is the float32
+rounding of what we wrote.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def import_l2f() -> Any:
         import l2f
     except ImportError as err:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "the l2f reference simulator is not installed: pip install 'jaxfly[test]' (or l2f==2.0.18)"
+            "the l2f reference simulator is not installed: "
+            "pip install 'jaxfly[test]' (or l2f==2.0.18)"
         ) from err
     return l2f
 
@@ -60,7 +62,9 @@ class L2FBatch:
 
     def default_parameters_json(self) -> dict[str, Any]:
         """The first environment's parameter document as l2f writes it."""
-        text = self.l2f.parameters_to_json(self.device, self.env.environments[0], self.params.parameters[0])
+        text = self.l2f.parameters_to_json(
+            self.device, self.env.environments[0], self.params.parameters[0]
+        )
         return json.loads(text)
 
     def set_airframes(self, airframes: Airframe, start: int = 0) -> None:
@@ -70,13 +74,17 @@ class L2FBatch:
         """
         count = airframes.batch_shape[0]
         if start < 0 or start + count > self.n:
-            raise ValueError(f"{count} airframes from index {start} do not fit {self.n} environments")
+            raise ValueError(
+                f"{count} airframes from index {start} do not fit {self.n} environments"
+            )
         template = airframe_to_l2f_template()
         params = self.params.parameters
         envs = self.env.environments
         for i in range(count):
             doc = airframe_to_l2f(index_airframe(airframes, i), template)
-            self.l2f.parameters_from_json(self.device, envs[start + i], json.dumps(doc), params[start + i])
+            self.l2f.parameters_from_json(
+                self.device, envs[start + i], json.dumps(doc), params[start + i]
+            )
         self.params.parameters = params
 
     def sample_initial_states(self) -> None:
@@ -90,9 +98,13 @@ class L2FBatch:
             ValueError: If a state carries a disturbance: l2f's bindings cannot set its
                 disturbance state (load airframes with ``disturbance_force_std = 0`` instead).
         """
-        if np.any(np.asarray(states.disturbance_force) != 0) or np.any(np.asarray(states.disturbance_torque) != 0):
-            raise ValueError("l2f's Python bindings do not expose the disturbance state; "
-                             "use airframes with disturbance_force_std = 0 for comparisons")
+        if np.any(np.asarray(states.disturbance_force) != 0) or np.any(
+            np.asarray(states.disturbance_torque) != 0
+        ):
+            raise ValueError(
+                "l2f's Python bindings do not expose the disturbance state; "
+                "use airframes with disturbance_force_std = 0 for comparisons"
+            )
         items = self.state.states
         for i, s in enumerate(items):
             s.position = np.asarray(states.position[i], np.float32).tolist()
@@ -120,7 +132,9 @@ class L2FBatch:
     def step(self, actions: np.ndarray) -> None:
         """Steps every environment once with raw actions, shape (N, 4)."""
         actions = np.ascontiguousarray(actions, dtype=np.float32)
-        self.vector.step(self.device, self.env, self.params, self.state, actions, self.next_state, self.rng)
+        self.vector.step(
+            self.device, self.env, self.params, self.state, actions, self.next_state, self.rng
+        )
         self.state.assign(self.next_state)
 
     def observe(self) -> np.ndarray:

@@ -51,7 +51,9 @@ class MjxState:
     disturbance_torque: jax.Array
 
 
-def compile_model(airframe: Airframe, scene: Scene = EMPTY_SCENE, dt: float = 0.01) -> mujoco.MjModel:
+def compile_model(
+    airframe: Airframe, scene: Scene = EMPTY_SCENE, dt: float = 0.01
+) -> mujoco.MjModel:
     """Compiles the MuJoCo C model of one airframe in a scene."""
     return mujoco.MjModel.from_xml_string(build_mjcf(airframe, scene, dt))
 
@@ -61,7 +63,9 @@ def _per_world_fields(mj_model: mujoco.MjModel, airframes: Airframe) -> dict[str
     n = airframes.batch_shape[0]
     body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, QUAD_BODY)
     hull = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, HULL_GEOM)
-    site_ids = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f"rotor{i}") for i in range(N_ROTORS)]
+    site_ids = [
+        mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f"rotor{i}") for i in range(N_ROTORS)
+    ]
     body_mass = np.tile(mj_model.body_mass, (n, 1))
     body_mass[:, body] = np.asarray(airframes.mass)
     body_inertia = np.tile(mj_model.body_inertia, (n, 1, 1))
@@ -69,7 +73,9 @@ def _per_world_fields(mj_model: mujoco.MjModel, airframes: Airframe) -> dict[str
     site_pos = np.tile(mj_model.site_pos, (n, 1, 1))
     site_pos[:, site_ids] = np.asarray(airframes.rotor_positions)
     geom_size = np.tile(mj_model.geom_size, (n, 1, 1))
-    geom_size[:, hull] = np.stack([hull_half_extents(index_airframe(airframes, i)) for i in range(n)])
+    geom_size[:, hull] = np.stack(
+        [hull_half_extents(index_airframe(airframes, i)) for i in range(n)]
+    )
     return {
         "body_mass": body_mass,
         "body_inertia": body_inertia,
@@ -137,7 +143,9 @@ def quad_state(state: MjxState) -> QuadState:
     )
 
 
-def lag_step(airframe: Airframe, rotor_state: jax.Array, command: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
+def lag_step(
+    airframe: Airframe, rotor_state: jax.Array, command: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array]:
     """Closed-form motor lag over one step: the next state and the step's mean thrust per rotor.
 
     For ``u(t) = a + (u0 - a) exp(-t / tau)`` the mean of ``c0 + c1 u + c2 u^2`` over the step is

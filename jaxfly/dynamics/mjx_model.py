@@ -31,7 +31,10 @@ def hull_half_extents(airframe: Airframe) -> np.ndarray:
 
 def rotor_gears(airframe: Airframe) -> np.ndarray:
     """Actuator gear rows (force direction, torque per newton) per rotor, shape (..., 4, 6)."""
-    torque = np.asarray(airframe.rotor_torque_directions) * np.asarray(airframe.torque_constant)[..., None]
+    torque = (
+        np.asarray(airframe.rotor_torque_directions)
+        * np.asarray(airframe.torque_constant)[..., None]
+    )
     return np.concatenate([np.asarray(airframe.rotor_thrust_directions), torque], axis=-1)
 
 
@@ -41,7 +44,8 @@ def _scene_xml(scene: Scene) -> list[str]:
         lines.append(f'<geom name="floor" type="plane" size="0 0 0.05" pos="0 0 {scene.floor_z}"/>')
     for i, box in enumerate(scene.boxes):
         lines.append(
-            f'<geom name="box{i}" type="box" pos="{_fmt(box.center)}" size="{_fmt(box.half_extents)}"/>'
+            f'<geom name="box{i}" type="box" pos="{_fmt(box.center)}" '
+            f'size="{_fmt(box.half_extents)}"/>'
         )
     for i, cap in enumerate(scene.capsules):
         half = 0.5 * cap.height
@@ -52,7 +56,8 @@ def _scene_xml(scene: Scene) -> list[str]:
         )
     for i, sphere in enumerate(scene.spheres):
         lines.append(
-            f'<geom name="sphere{i}" type="sphere" size="{sphere.radius}" pos="{_fmt(sphere.center)}"/>'
+            f'<geom name="sphere{i}" type="sphere" size="{sphere.radius}" '
+            f'pos="{_fmt(sphere.center)}"/>'
         )
     return lines
 
@@ -89,7 +94,8 @@ def build_mjcf(airframe: Airframe, scene: Scene, dt: float) -> str:
     {scene_geoms}
     <body name="{QUAD_BODY}" pos="0 0 0">
       <freejoint name="root"/>
-      <inertial pos="0 0 0" mass="{float(airframe.mass):.17g}" diaginertia="{_fmt(airframe.inertia)}"/>
+      <inertial pos="0 0 0" mass="{float(airframe.mass):.17g}"
+                diaginertia="{_fmt(airframe.inertia)}"/>
       <geom name="{HULL_GEOM}" type="box" size="{_fmt(hull_half_extents(airframe))}" mass="0"/>
       {sites}
     </body>

@@ -68,12 +68,14 @@ def _sample_one(key: jax.Array, nominal: Airframe, ranges: RandomizationRanges) 
     g = jnp.linalg.norm(nominal.gravity)
 
     # 1. thrust-to-weight ~ U(min, max), relative to the nominal airframe's.
-    tw = jax.random.uniform(keys[0], minval=ranges.thrust_to_weight[0],
-                            maxval=ranges.thrust_to_weight[1])
+    tw = jax.random.uniform(
+        keys[0], minval=ranges.thrust_to_weight[0], maxval=ranges.thrust_to_weight[1]
+    )
     factor_tw = tw / nominal.thrust_to_weight()
     # 2. mass: linear size ~ U(cbrt(m_min), cbrt(m_max)), mass = size^3.
-    size = jax.random.uniform(keys[1], minval=ranges.mass[0] ** (1 / 3),
-                              maxval=ranges.mass[1] ** (1 / 3))
+    size = jax.random.uniform(
+        keys[1], minval=ranges.mass[0] ** (1 / 3), maxval=ranges.mass[1] ** (1 / 3)
+    )
     mass = jnp.clip(size**3, ranges.mass[0], ranges.mass[1])
     scale_relative = jnp.cbrt(mass / nominal.mass)
     # 3. thrust curve scaled by both factors.
@@ -82,8 +84,9 @@ def _sample_one(key: jax.Array, nominal: Airframe, ranges: RandomizationRanges) 
     max_thrust_rotor = tw * mass * g / N_ROTORS
     tti_nominal = jnp.abs(nominal.rotor_positions[0, 0]) * jnp.sqrt(2.0) * max_thrust_rotor
     tti_nominal = tti_nominal / nominal.inertia[0]
-    tti = jax.random.uniform(keys[2], minval=ranges.torque_to_inertia[0],
-                             maxval=ranges.torque_to_inertia[1])
+    tti = jax.random.uniform(
+        keys[2], minval=ranges.torque_to_inertia[0], maxval=ranges.torque_to_inertia[1]
+    )
     factor_tti = tti / tti_nominal
     # 5. arm length: cube-root mass scaling times a reciprocal-mapped size deviation.
     sigma = ranges.mass_size_deviation
@@ -93,14 +96,17 @@ def _sample_one(key: jax.Array, nominal: Airframe, ranges: RandomizationRanges) 
     # 6. inertia rescaled so the sampled torque-to-inertia holds with the new arm.
     inertia = nominal.inertia / (factor_tti / rotor_distance_factor)
     # 7. torque constant, disturbance force and motor time constants.
-    torque_constant = jax.random.uniform(keys[4], minval=ranges.torque_constant[0],
-                                         maxval=ranges.torque_constant[1])
+    torque_constant = jax.random.uniform(
+        keys[4], minval=ranges.torque_constant[0], maxval=ranges.torque_constant[1]
+    )
     surplus = jnp.maximum(tw - 1.0, 0.0)
     disturbance_multiple = jax.random.uniform(keys[5]) * surplus * ranges.disturbance_force_max
-    tau_rise = jax.random.uniform(keys[6], minval=ranges.motor_tau_rise[0],
-                                  maxval=ranges.motor_tau_rise[1])
-    tau_fall = jax.random.uniform(keys[7], minval=ranges.motor_tau_fall[0],
-                                  maxval=ranges.motor_tau_fall[1])
+    tau_rise = jax.random.uniform(
+        keys[6], minval=ranges.motor_tau_rise[0], maxval=ranges.motor_tau_rise[1]
+    )
+    tau_fall = jax.random.uniform(
+        keys[7], minval=ranges.motor_tau_fall[0], maxval=ranges.motor_tau_fall[1]
+    )
     return nominal.replace(
         mass=mass,
         inertia=inertia,
