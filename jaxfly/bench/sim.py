@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--min-seconds", type=float, default=1.0, help="minimum timing window per row"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--l2f-threads", type=int, default=0,
+                        help="OpenMP threads for l2f (0: its default, all cores)")
     parser.add_argument("--json", default=None, help="write the report here")
 
 
@@ -80,31 +82,36 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
     }
 
 
-def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float) -> dict[str, Any]:
+def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int) -> dict[str, Any]:
+    """Times l2f on the same sampled airframes, in a clean child process (see l2f_worker)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
     import jax
     import numpy as np
 
-    from jaxfly.dynamics import sample_airframes
-    from jaxfly.dynamics.l2f_reference import L2FBatch
+    from jaxfly.dynamics import index_airframe, sample_airframes
+    from jaxfly.dynamics.l2f_json import airframe_to_l2f, l2f_template
+    from jaxfly.dynamics.l2f_reference import L2F_BATCH_SIZES
 
-    sim = L2FBatch(batch, seed=seed)
+    if batch not in L2F_BATCH_SIZES:
+        raise ValueError(f"l2f is compiled for batch sizes {L2F_BATCH_SIZES}; {batch} is not one")
     airframes = sample_airframes(jax.random.key(seed), batch)
-    sim.set_airframes(airframes)
+    template = l2f_template()
+    docs = [airframe_to_l2f(index_airframe(airframes, i), template) for i in range(batch)]
     actions = np.asarray(jax.vmap(lambda af: af.hover_action())(airframes) + 0.01, np.float32)
-
-    def run() -> None:
-        for _ in range(steps):
-            sim.step(actions)
-
-    elapsed, calls = time_repeated(run, min_seconds=min_seconds)
-    latencies = latency_samples_us(lambda: sim.step(actions), samples=30)
-    return {
-        "backend": "l2f",
-        "batch": batch,
-        "env_steps_per_s": batch * steps * calls / elapsed,
-        "step_latency_us": median(latencies),
-        "compile_s": 0.0,
-    }
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads)) if threads > 0 else dict(os.environ)
+    with tempfile.NamedTemporaryFile("w", suffix=".json") as f:
+        json.dump({"documents": docs, "actions": actions.tolist()}, f)
+        f.flush()
+        cmd = [sys.executable, "-m", "jaxfly.bench.l2f_worker", f.name, str(steps), str(min_seconds)]
+        result = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if result.returncode != 0:
+        raise RuntimeError(f"l2f timing failed:\n{result.stderr[-2000:]}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 def _on_cpu() -> bool:
@@ -144,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
                 )
                 continue
             if name == "l2f":
-                rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds))
+                rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds, args.l2f_threads))
             else:
                 rows.append(_jaxfly_row(name, batch, args.steps, args.seed, args.min_seconds))
             print_table(rows[-1:], COLUMNS)

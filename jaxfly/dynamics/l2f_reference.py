@@ -72,19 +72,22 @@ class L2FBatch:
 
         Environments not written keep l2f's own nominal parameters (the Crazyflie).
         """
-        count = airframes.batch_shape[0]
-        if start < 0 or start + count > self.n:
-            raise ValueError(
-                f"{count} airframes from index {start} do not fit {self.n} environments"
-            )
         template = airframe_to_l2f_template()
+        count = airframes.batch_shape[0]
+        docs = [airframe_to_l2f(index_airframe(airframes, i), template) for i in range(count)]
+        self.set_parameter_documents(docs, start)
+
+    def set_parameter_documents(self, docs: list[dict[str, Any]], start: int = 0) -> None:
+        """Loads full l2f parameter documents into environments ``start, start + 1, ...``."""
+        if start < 0 or start + len(docs) > self.n:
+            raise ValueError(
+                f"{len(docs)} documents from index {start} do not fit {self.n} environments"
+            )
         params = self.params.parameters
         envs = self.env.environments
-        for i in range(count):
-            doc = airframe_to_l2f(index_airframe(airframes, i), template)
-            self.l2f.parameters_from_json(
-                self.device, envs[start + i], json.dumps(doc), params[start + i]
-            )
+        for i, doc in enumerate(docs):
+            text = json.dumps(doc)
+            self.l2f.parameters_from_json(self.device, envs[start + i], text, params[start + i])
         self.params.parameters = params
 
     def sample_initial_states(self) -> None:
