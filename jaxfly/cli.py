@@ -16,6 +16,7 @@ from collections.abc import Sequence
 # One plain registry: subcommand name -> module that registers it.
 COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
+    "sweep": "jaxfly.sim.cli",
 }
 
 

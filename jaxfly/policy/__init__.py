@@ -1,1 +1,10 @@
-"""Low-level policies (RAPTOR, a cascade baseline) behind one step interface."""
+"""Low-level policies (RAPTOR, a PX4-style cascade baseline) behind one step interface.
+
+See :mod:`jaxfly.policy.registry` for the interface, :mod:`jaxfly.policy.raptor` for the RAPTOR
+network, observation and 100/400 Hz modes, :mod:`jaxfly.policy.cascade` for the baseline.
+"""
+
+from jaxfly.policy.registry import POLICIES, Policy, get_policy
+from jaxfly.policy.setpoint import Setpoint, hold
+
+__all__ = ["POLICIES", "Policy", "Setpoint", "get_policy", "hold"]

@@ -1,0 +1,61 @@
+"""Sweep benchmark: jaxfly's RAPTOR recovery sweep against foundation-policy + l2f, and scaling.
+
+Part 1 (``--airframes``, default 4096): the 5 s RAPTOR ``recover`` sweep in jaxfly and the same
+work in foundation-policy (NumPy) + l2f (C++, OpenMP) in the same run: same airframes, same
+l2f-sampled initial states, same crash predicates and metrics. Reported: both wall times
+(jaxfly's compile time apart), their ratio (target <= 0.5) and both success rates.
+
+Part 2 (``--scale``): closed-loop policy steps per second of the jaxfly sweep for growing airframe
+counts (one H100: up to >= 1M airframes, target >= 1e9 steps/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from jaxfly.bench.common import device_description, parse_list, print_table, write_report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Benchmark options."""
+    parser.add_argument("--airframes", type=int, default=4096,
+                        help="airframes of the head-to-head against l2f (4096)")
+    parser.add_argument("--scale", default="1024,4096",
+                        help="comma-separated airframe counts for the steps/s scaling "
+                             "(GPU: e.g. 4096,65536,262144,1048576)")
+    parser.add_argument("--devices", default="1", help="'all' or a count (sharded sweep)")
+    parser.add_argument("--skip-reference", action="store_true",
+                        help="skip the l2f head-to-head (scaling only)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="write the JSON report here")
+
+
+def _scaling_row(n: int, seed: int, devices: str) -> dict:
+    from jaxfly.sim.sweep import SweepConfig, run_sweep
+
+    result = run_sweep(SweepConfig(airframes=n, seed=seed, devices=devices))
+    s = result.summary
+    return {"airframes": n, "steps": result.n_steps, "wall_s": s["wall_s"],
+            "compile_s": result.compile_s, "policy_steps_per_s": s["env_steps_per_s"],
+            "success_rate": s["success_rate"], "devices": result.n_devices}
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs both parts, prints tables, writes the JSON report."""
+    report: dict = {"benchmark": "sweep", "device": device_description()}
+    if not args.skip_reference:
+        from jaxfly.bench.fidelity import compare
+
+        head = compare(args.airframes, seed=args.seed, devices=args.devices)
+        head["ratio_jaxfly_over_l2f"] = head["wall_s_jaxfly"] / head["wall_s_l2f"]
+        head["ratio_with_compile"] = ((head["wall_s_jaxfly"] + head["compile_s_jaxfly"])
+                                      / head["wall_s_l2f"])
+        report["head_to_head"] = head
+        print_table([head], ["airframes", "wall_s_jaxfly", "compile_s_jaxfly", "wall_s_l2f",
+                             "ratio_jaxfly_over_l2f", "success_rate_jaxfly", "success_rate_l2f"])
+    rows = [_scaling_row(n, args.seed, args.devices) for n in parse_list(args.scale, int)]
+    report["scaling"] = rows
+    print_table(rows, ["airframes", "steps", "wall_s", "compile_s", "policy_steps_per_s",
+                       "success_rate", "devices"])
+    write_report(args.out, report)
+    return 0

@@ -1,0 +1,1 @@
+"""Closed loops that join a policy and a dynamics backend: scenarios, rollouts, sweeps."""

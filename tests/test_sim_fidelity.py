@@ -1,0 +1,41 @@
+"""jaxfly's RAPTOR loop against foundation-policy + l2f on the same airframes and initial states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("l2f", reason="the l2f reference simulator (pip install l2f==2.0.18)")
+pytest.importorskip("foundation_policy", reason="pip install foundation-policy")
+
+from jaxfly.bench.fidelity import compare, fidelity_airframes  # noqa: E402
+from jaxfly.bench.l2f_reference import run_reference  # noqa: E402
+from jaxfly.sim.scenarios import RECOVER  # noqa: E402
+
+N = 128  # one outcome flip is 0.78 percentage points
+
+
+@pytest.fixture(scope="module")
+def result() -> dict:
+    return compare(N, seed=0)
+
+
+def test_success_rates_agree_within_one_point(result) -> None:
+    assert result["success_rate_difference_pp"] <= 1.0
+    assert result["outcome_agreement"] >= 1.0 - 1.0 / N - 1e-9
+    # Not a trivial agreement: RAPTOR recovers most, but not all, of these airframes.
+    assert 0.3 < result["success_rate_l2f"] < 1.0
+
+
+def test_final_positions_agree_where_both_succeed(result) -> None:
+    # float32 in both simulators, different operation order: trajectories drift apart slowly.
+    assert result["final_error_abs_diff_median_m"] < 1e-3
+
+
+def test_reference_reads_back_l2fs_initial_states() -> None:
+    airframes = fidelity_airframes(4, seed=5)
+    run = run_reference(airframes, RECOVER, seed=5, metrics=False)
+    s = run.initial_states
+    assert s.position.shape == (4, 3) and np.all(np.abs(s.position) <= 0.5)
+    np.testing.assert_allclose(np.linalg.norm(s.quaternion, axis=1), 1.0, atol=1e-5)
+    assert np.all((s.rotor_state >= 0) & (s.rotor_state <= 0.5))

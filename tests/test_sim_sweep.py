@@ -1,0 +1,153 @@
+"""Closed loop, scenarios, crash accounting and the ``jaxfly sweep`` command."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfly.cli import main
+from jaxfly.dynamics import crazyflie, hover_state, sample_airframes, stack_airframes
+from jaxfly.dynamics.backends import get_backend
+from jaxfly.dynamics.scene import EMPTY_SCENE
+from jaxfly.policy.registry import get_policy
+from jaxfly.sim import rollout
+from jaxfly.sim.initial_state import L2F_INIT, sample_initial_state
+from jaxfly.sim.metrics import summarize
+from jaxfly.sim.references import Lissajous
+from jaxfly.sim.report import SUMMARY_KEYS
+from jaxfly.sim.scenarios import RECOVER, get_scenario
+from jaxfly.sim.sweep import run_episodes
+from tests.policy_fixtures import shared_raptor_dir
+
+BACKEND = get_backend("analytic")
+
+
+@pytest.fixture(scope="module")
+def raptor_policy():
+    return get_policy("raptor", checkpoint=shared_raptor_dir() / "raptor_checkpoint.h5")
+
+
+def test_initial_states_follow_l2fs_distribution() -> None:
+    airframe = crazyflie()
+    keys = jax.random.split(jax.random.key(0), 4000)
+    states = jax.vmap(lambda k: sample_initial_state(k, airframe, L2F_INIT))(keys)
+    p, v, w = map(np.asarray, (states.position, states.velocity, states.angular_velocity))
+    assert np.all(np.abs(p) <= 0.5) and np.all(np.abs(v) <= 1.0) and np.all(np.abs(w) <= 1.0)
+    angle = 2 * np.arccos(np.clip(np.abs(np.asarray(states.quaternion)[:, 0]), 0, 1))
+    assert np.all(angle <= math.pi / 2 + 1e-5) and np.max(angle) > 1.4
+    guided = np.all(p == 0, axis=1)
+    assert 0.08 < guided.mean() < 0.12  # l2f's guidance probability 0.1
+    assert np.all(np.asarray(states.rotor_state) <= 0.5) and np.all(np.asarray(states.rotor_state) >= 0)
+
+
+def test_lissajous_feedforward_is_the_derivative_of_the_position() -> None:
+    ref = Lissajous()
+    t = jnp.linspace(0.0, 10.0, 401)
+    dt = 1e-3
+    p = lambda s: jax.vmap(ref)(s).position  # noqa: E731
+    sp = jax.vmap(ref)(t)
+    np.testing.assert_allclose(sp.velocity, (p(t + dt) - p(t - dt)) / (2 * dt), atol=2e-3)
+    v = lambda s: jax.vmap(ref)(s).velocity  # noqa: E731
+    np.testing.assert_allclose(sp.acceleration, (v(t + dt) - v(t - dt)) / (2 * dt), atol=2e-2)
+    np.testing.assert_allclose(sp.velocity[0], 0.0, atol=1e-7)  # starts at rest
+
+
+@pytest.mark.parametrize("factory,name", [(get_policy, "autopilot"), (get_scenario, "hover")])
+def test_unknown_names_list_the_choices(factory, name) -> None:
+    with pytest.raises(ValueError, match="choose one of"):
+        factory(name)
+
+
+def test_cli_errors_are_actionable(capsys, tmp_path) -> None:
+    assert main(["sweep", "--policy", "pid", "--airframes", "2", "--out", str(tmp_path)]) == 2
+    assert "choose one of: raptor, cascade" in capsys.readouterr().err
+    assert main(["sweep", "--scenario", "loop", "--out", str(tmp_path)]) == 2
+    assert "recover, step, figure8" in capsys.readouterr().err
+    assert main(["sweep", "--checkpoint", str(tmp_path / "missing.h5"), "--airframes", "2",
+                 "--out", str(tmp_path)]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_a_nan_state_is_a_crash_and_never_averaged(raptor_policy) -> None:
+    policy, shared = raptor_policy
+    airframes = stack_airframes([crazyflie()] * 3)
+    states = jax.vmap(hover_state)(airframes)
+    poisoned = states.velocity.at[1, 0].set(jnp.nan)
+    states = states.replace(velocity=poisoned)
+    scenario = RECOVER
+    run = run_episodes(policy, shared, BACKEND, scenario,
+                       jax.tree_util.tree_map(np.asarray, airframes),
+                       jax.tree_util.tree_map(lambda x: np.asarray(x)[:, None], states))
+    e = {k: v[:, 0] for k, v in run.episodes.items()}
+    assert e["crashed"].tolist() == [False, True, False]
+    assert e["nonfinite"].tolist() == [False, True, False]
+    assert np.isnan(e["final_error_m"][1]) and np.isnan(e["track_error_m"][1])
+    summary = summarize(e, scenario)
+    assert summary["crash_rate"] == pytest.approx(1 / 3)
+    assert math.isfinite(summary["pos_err_median_m"]) and math.isfinite(summary["track_err_mean_m"])
+    assert summary["pos_err_median_m"] == pytest.approx(np.median(e["final_error_m"][[0, 2]]))
+
+
+def test_summary_of_all_crashed_reports_no_error_numbers() -> None:
+    crashed = {"crashed": np.array([True, True]), "final_error_m": np.full(2, np.nan),
+               "track_error_m": np.full(2, np.nan)}
+    s = summarize(crashed, RECOVER)
+    assert s["success_rate"] == 0.0 and s["crash_rate"] == 1.0
+    assert s["pos_err_median_m"] is None and s["track_err_mean_m"] is None
+
+
+def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
+    policy, shared = raptor_policy
+    airframes = sample_airframes(jax.random.key(1), 3)
+    keys = jax.random.split(jax.random.key(2), 3)
+    states = jax.vmap(rollout.initial_state, in_axes=(0, None, 0))(keys, RECOVER, airframes)
+    world = BACKEND.make_params(airframes, EMPTY_SCENE, 0.01)
+
+    def carry_after(segments: tuple[int, ...], i: int):
+        af = jax.tree_util.tree_map(lambda x: x[i], airframes)
+        st = jax.tree_util.tree_map(lambda x: x[i], states)
+        wp = jax.tree_util.tree_map(lambda x: x[i], world)
+        params = policy.bind(policy.config, shared, af)
+        c = rollout.start(policy, BACKEND, params, wp, af, st)
+        for n in segments:
+            c = rollout.advance(policy, BACKEND, RECOVER, n, params, wp, c)
+        return c
+
+    one = jax.jit(carry_after, static_argnums=(0, 1))
+    whole = one((40,), 0)
+    pieces = one((10, 30), 0)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(pieces)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    batched = jax.jit(jax.vmap(lambda af, st, wp: rollout.advance(
+        policy, BACKEND, RECOVER, 40, policy.bind(policy.config, shared, af), wp,
+        rollout.start(policy, BACKEND, policy.bind(policy.config, shared, af), wp, af, st))))
+    many = batched(airframes, states, world)
+    for i in range(3):
+        single = one((40,), i)
+        np.testing.assert_allclose(many.world.position[i], single.world.position, atol=1e-5)
+        np.testing.assert_allclose(many.error_sum[i], single.error_sum, rtol=1e-5)
+
+
+def test_sweep_cli_end_to_end(tmp_path) -> None:
+    out = tmp_path / "sweep"
+    code = main(["sweep", "--airframes", "6", "--policy", "raptor", "--scenario", "recover",
+                 "--seed", "3", "--out", str(out), "--no-progress",
+                 "--checkpoint", str(shared_raptor_dir() / "raptor_checkpoint.h5")])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert tuple(summary) == SUMMARY_KEYS
+    assert summary["airframes"] == 6 and summary["seed"] == 3 and summary["policy"] == "raptor"
+    assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps_per_s"] > 0
+    with (out / "airframes.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 6 and {"mass_kg", "thrust_to_weight", "success_rate"} <= set(rows[0])
+    for name in ("error_vs_mass_kg", "error_vs_thrust_to_weight", "error_vs_motor_tau_rise_s",
+                 "error_vs_torque_to_inertia", "success_map"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert "success rate" in (out / "report.md").read_text()
