@@ -36,7 +36,7 @@ def raptor_policy():
 def test_initial_states_follow_l2fs_distribution() -> None:
     airframe = crazyflie()
     keys = jax.random.split(jax.random.key(0), 4000)
-    states = jax.vmap(lambda k: sample_initial_state(k, airframe, L2F_INIT))(keys)
+    states = jax.jit(jax.vmap(lambda k: sample_initial_state(k, airframe, L2F_INIT)))(keys)
     p, v, w = map(np.asarray, (states.position, states.velocity, states.angular_velocity))
     assert np.all(np.abs(p) <= 0.5) and np.all(np.abs(v) <= 1.0) and np.all(np.abs(w) <= 1.0)
     angle = 2 * np.arccos(np.clip(np.abs(np.asarray(states.quaternion)[:, 0]), 0, 1))
@@ -50,11 +50,15 @@ def test_lissajous_feedforward_is_the_derivative_of_the_position() -> None:
     ref = Lissajous()
     t = jnp.linspace(0.0, 10.0, 401)
     dt = 1e-3
-    p = lambda s: jax.vmap(ref)(s).position  # noqa: E731
-    sp = jax.vmap(ref)(t)
+    batched = jax.jit(jax.vmap(ref))
+    p = lambda s: batched(s).position  # noqa: E731
+    sp = batched(t)
     np.testing.assert_allclose(sp.velocity, (p(t + dt) - p(t - dt)) / (2 * dt), atol=2e-3)
-    v = lambda s: jax.vmap(ref)(s).velocity  # noqa: E731
-    np.testing.assert_allclose(sp.acceleration, (v(t + dt) - v(t - dt)) / (2 * dt), atol=2e-2)
+    v = lambda s: batched(s).velocity  # noqa: E731
+    # The phase acceleration steps at the end of the ramp; central differences straddle it there.
+    smooth = np.abs(np.asarray(t) - ref.ramp_s) > 2 * dt
+    np.testing.assert_allclose(sp.acceleration[smooth], ((v(t + dt) - v(t - dt)) / (2 * dt))[smooth],
+                               atol=2e-2)
     np.testing.assert_allclose(sp.velocity[0], 0.0, atol=1e-7)  # starts at rest
 
 
@@ -109,29 +113,32 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
     states = jax.vmap(rollout.initial_state, in_axes=(0, None, 0))(keys, RECOVER, airframes)
     world = BACKEND.make_params(airframes, EMPTY_SCENE, 0.01)
 
-    def carry_after(segments: tuple[int, ...], i: int):
-        af = jax.tree_util.tree_map(lambda x: x[i], airframes)
-        st = jax.tree_util.tree_map(lambda x: x[i], states)
-        wp = jax.tree_util.tree_map(lambda x: x[i], world)
-        params = policy.bind(policy.config, shared, af)
-        c = rollout.start(policy, BACKEND, params, wp, af, st)
-        for n in segments:
-            c = rollout.advance(policy, BACKEND, RECOVER, n, params, wp, c)
-        return c
+    def start(af, st, wp):
+        return rollout.start(policy, BACKEND, policy.bind(policy.config, shared, af), wp, af, st)
 
-    one = jax.jit(carry_after, static_argnums=(0, 1))
-    whole = one((40,), 0)
-    pieces = one((10, 30), 0)
+    def advance(n, af, wp, carry):
+        params = policy.bind(policy.config, shared, af)
+        return rollout.advance(policy, BACKEND, RECOVER, n, params, wp, carry)
+
+    start_b = jax.jit(jax.vmap(start))
+    advance_b = jax.jit(jax.vmap(advance, in_axes=(None, 0, 0, 0)), static_argnums=0)
+    carry0 = start_b(airframes, states, world)
+    whole = advance_b(40, airframes, world, carry0)
+    pieces = carry0
+    for _ in range(4):
+        pieces = advance_b(10, airframes, world, pieces)
     for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(pieces)):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
-    batched = jax.jit(jax.vmap(lambda af, st, wp: rollout.advance(
-        policy, BACKEND, RECOVER, 40, policy.bind(policy.config, shared, af), wp,
-        rollout.start(policy, BACKEND, policy.bind(policy.config, shared, af), wp, af, st))))
-    many = batched(airframes, states, world)
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)  # one scan == scan segments
+    assert advance_b._cache_size() == 2  # n=40 and n=10; the repeated n=10 calls reuse it
+    # vmap == loop: every drone alone (replicated into the same batch shape, so no new
+    # compilation) gives its row of the batched result.
     for i in range(3):
-        single = one((40,), i)
-        np.testing.assert_allclose(many.world.position[i], single.world.position, atol=1e-5)
-        np.testing.assert_allclose(many.error_sum[i], single.error_sum, rtol=1e-5)
+        alone = jax.tree_util.tree_map(lambda x, i=i: jnp.stack([x[i]] * 3),
+                                       (airframes, states, world))
+        single = advance_b(40, alone[0], alone[2], start_b(*alone))
+        for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(single)):
+            np.testing.assert_array_equal(a[i], b[0])
+    assert advance_b._cache_size() == 2
 
 
 def test_sweep_cli_end_to_end(tmp_path) -> None:

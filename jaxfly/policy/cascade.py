@@ -41,6 +41,8 @@ class CascadeConfig:
         position_ratio: ``k_pos = k_vel * position_ratio``.
         velocity_integral_ratio: ``ki_vel = k_vel * velocity_integral_ratio`` [1/s].
         integral_limit: Per-axis clamp of the integral term [m/s^2] (anti-windup).
+        integral_zone_m: The integral only runs while the position error is below this [m]
+            (conditional integration: it is for steady disturbances, not for transients).
         yaw_weight: Share of the yaw error in the attitude loop (PX4 default 0.4).
         max_tilt: Largest commanded tilt [rad].
         max_speed: Largest commanded speed [m/s].
@@ -51,11 +53,12 @@ class CascadeConfig:
     control_rate_hz: int = 100
     rate_bandwidth_per_sample: float = 0.2
     rate_bandwidth_per_lag: float = 3.0
-    attitude_ratio: float = 0.3
-    velocity_ratio: float = 0.3
+    attitude_ratio: float = 0.4
+    velocity_ratio: float = 0.35
     position_ratio: float = 0.45
     velocity_integral_ratio: float = 0.25
-    integral_limit: float = 3.0
+    integral_limit: float = 1.0
+    integral_zone_m: float = 0.3
     yaw_weight: float = 0.4
     max_tilt: float = 0.7853981633974483
     max_speed: float = 3.0
@@ -133,12 +136,15 @@ def _acceleration_setpoint(
 ) -> tuple[jax.Array, jax.Array]:
     """Position P and velocity PI: ``(world acceleration setpoint, next integral)``."""
     dt = 1.0 / config.control_rate_hz
-    velocity_sp = setpoint.velocity + gains.k_pos * (setpoint.position - state.position)
+    position_err = setpoint.position - state.position
+    velocity_sp = setpoint.velocity + gains.k_pos * position_err
     speed = jnp.linalg.norm(velocity_sp)
     velocity_sp = velocity_sp * jnp.minimum(1.0, config.max_speed / jnp.maximum(speed, 1e-9))
     velocity_err = velocity_sp - state.velocity
     limit = config.integral_limit / jnp.maximum(gains.ki_vel, 1e-9)
-    integral = jnp.clip(carry.velocity_integral + velocity_err * dt, -limit, limit)
+    near = jnp.linalg.norm(position_err) < config.integral_zone_m
+    integral = carry.velocity_integral + jnp.where(near, velocity_err * dt, 0.0)
+    integral = jnp.clip(integral, -limit, limit)
     accel = setpoint.acceleration + gains.k_vel * velocity_err + gains.ki_vel * integral
     g = jnp.linalg.norm(gains.gravity)
     accel_z = jnp.maximum(accel[2], -config.max_descent_accel * g)

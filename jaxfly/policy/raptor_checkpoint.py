@@ -163,8 +163,8 @@ def load_checkpoint(path: str | Path | None = None) -> RaptorCheckpoint:
         weights = {}
         for field, (layer, dataset, shape) in table.items():
             array = _dataset(layer, dataset, "parameters")
-            if field == "gru_h0":
-                array = array.reshape(-1)  # stored as (1, 16)
+            if len(shape) == 1 and array.ndim == 2 and array.shape[0] == 1:
+                array = array[0]  # RLtools stores vectors as (1, n) matrices
             weights[field] = _expect_shape(f"{layer.name}/{dataset}", array, shape)
         example_input = example_output = None
         if "example" in f and "input" in f["example"] and "output" in f["example"]:
