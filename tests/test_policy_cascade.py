@@ -37,8 +37,10 @@ def test_mixer_keeps_rotors_in_range_and_prioritises_roll_pitch() -> None:
     mixer = make_mixer(airframe)
     huge = jnp.array([1.0, 0.0, 1.0])  # far more roll and yaw than the rotors can give
     thrusts = rotor_thrusts(mixer, jnp.asarray(0.9 * float(airframe.max_thrust())), huge)
-    assert np.all(thrusts >= mixer.thrust_min - 1e-9) and np.all(thrusts <= mixer.thrust_max + 1e-9)
-    _, torque = rotor_forces(airframe, action_to_command(airframe, thrust_to_action(mixer, thrusts)))
+    assert np.all(thrusts >= mixer.thrust_min - 1e-9)
+    assert np.all(thrusts <= mixer.thrust_max + 1e-9)
+    command = action_to_command(airframe, thrust_to_action(mixer, thrusts))
+    _, torque = rotor_forces(airframe, command)
     assert float(torque[0]) > 0  # roll kept, with the requested sign
     assert abs(float(torque[2])) < abs(float(torque[0]))  # yaw gave way first
 

@@ -99,8 +99,9 @@ def test_observation_layout_matches_l2f() -> None:
     prev = jnp.array([0.1, 0.2, 0.3, 0.4])
     obs = raptor.observation(state, hold(target), prev, raptor.L2F_CONFIG)
     # l2f (40_observe.h): p - p_target, R row-major, v - v_target, omega, newest action.
-    expected = np.concatenate([state.position - target, np.asarray(rotation_matrix(state.quaternion)).ravel(),
-                               state.velocity, state.angular_velocity, prev])
+    rot = np.asarray(rotation_matrix(state.quaternion)).ravel()
+    expected = np.concatenate([state.position - target, rot, state.velocity,
+                               state.angular_velocity, prev])
     np.testing.assert_allclose(obs, expected, atol=1e-6)
 
 

@@ -1,4 +1,9 @@
-"""``--devices all``: the airframe axis sharded over 8 (virtual CPU) devices gives the same results."""
+"""``--devices all``: the airframe axis sharded over 8 (virtual CPU) devices gives the same results.
+
+XLA compiles a 2-airframe shard and a 13-airframe batch into differently vectorised CPU code, so
+float metrics agree to float32 rounding rather than bit for bit; every discrete outcome (crash,
+NaN, success) and the summary rates must be identical.
+"""
 
 from __future__ import annotations
 
@@ -8,30 +13,40 @@ import sys
 import textwrap
 from pathlib import Path
 
+from tests.policy_fixtures import shared_raptor_dir
+
 REPO = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent(
     """
+    import sys
     import jax, numpy as np
     from jaxfly.sim.sweep import SweepConfig, run_sweep
     assert len(jax.devices()) == 8, jax.devices()
-    common = dict(policy="cascade", scenario="recover", airframes=13, initial_states=2, seed=4)
+    common = dict(policy="raptor", scenario="recover", airframes=13, initial_states=2, seed=4,
+                  checkpoint=sys.argv[1])
     one = run_sweep(SweepConfig(devices="1", **common))
     many = run_sweep(SweepConfig(devices="all", **common))
     assert one.n_devices == 1 and many.n_devices == 8
-    for key in one.episodes:
+    assert one.episodes["crashed"].shape == (13, 2)
+    for key in ("crashed", "nonfinite"):
         np.testing.assert_array_equal(one.episodes[key], many.episodes[key], err_msg=key)
-    for key in ("success_rate", "crash_rate", "pos_err_median_m", "track_err_mean_m"):
+    np.testing.assert_array_equal(one.success, many.success)
+    for key in ("crash_time_s", "final_error_m", "track_error_m", "max_error_m"):
+        np.testing.assert_allclose(one.episodes[key], many.episodes[key], rtol=1e-4, atol=1e-6,
+                                   err_msg=key)
+    for key in ("success_rate", "crash_rate"):
         assert one.summary[key] == many.summary[key], key
-    print("IDENTICAL", one.summary["success_rate"])
+    print("SAME", one.summary["success_rate"])
     """
 )
 
 
 def test_sharded_sweep_equals_single_device_sweep() -> None:
+    checkpoint = shared_raptor_dir() / "raptor_checkpoint.h5"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
                JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(checkpoint)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "IDENTICAL" in proc.stdout
+    assert "SAME" in proc.stdout

@@ -43,7 +43,8 @@ def test_initial_states_follow_l2fs_distribution() -> None:
     assert np.all(angle <= math.pi / 2 + 1e-5) and np.max(angle) > 1.4
     guided = np.all(p == 0, axis=1)
     assert 0.08 < guided.mean() < 0.12  # l2f's guidance probability 0.1
-    assert np.all(np.asarray(states.rotor_state) <= 0.5) and np.all(np.asarray(states.rotor_state) >= 0)
+    rotors = np.asarray(states.rotor_state)
+    assert np.all(rotors <= 0.5) and np.all(rotors >= 0)
 
 
 def test_lissajous_feedforward_is_the_derivative_of_the_position() -> None:
@@ -57,8 +58,8 @@ def test_lissajous_feedforward_is_the_derivative_of_the_position() -> None:
     v = lambda s: batched(s).velocity  # noqa: E731
     # The phase acceleration steps at the end of the ramp; central differences straddle it there.
     smooth = np.abs(np.asarray(t) - ref.ramp_s) > 2 * dt
-    np.testing.assert_allclose(sp.acceleration[smooth], ((v(t + dt) - v(t - dt)) / (2 * dt))[smooth],
-                               atol=2e-2)
+    numeric = (v(t + dt) - v(t - dt)) / (2 * dt)
+    np.testing.assert_allclose(sp.acceleration[smooth], numeric[smooth], atol=2e-2)
     np.testing.assert_allclose(sp.velocity[0], 0.0, atol=1e-7)  # starts at rest
 
 
@@ -127,7 +128,8 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
     pieces = carry0
     for _ in range(4):
         pieces = advance_b(10, airframes, world, pieces)
-    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(pieces)):
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(whole), leaves(pieces), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)  # one scan == scan segments
     assert advance_b._cache_size() == 2  # n=40 and n=10; the repeated n=10 calls reuse it
     # vmap == loop: every drone alone (replicated into the same batch shape, so no new
@@ -136,7 +138,8 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
         alone = jax.tree_util.tree_map(lambda x, i=i: jnp.stack([x[i]] * 3),
                                        (airframes, states, world))
         single = advance_b(40, alone[0], alone[2], start_b(*alone))
-        for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(single)):
+        for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(single),
+                        strict=True):
             np.testing.assert_array_equal(a[i], b[0])
     assert advance_b._cache_size() == 2
 

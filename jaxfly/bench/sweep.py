@@ -27,13 +27,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-reference", action="store_true",
                         help="skip the l2f head-to-head (scaling only)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint", default=None,
+                        help="RAPTOR checkpoint.h5 (default: foundation-policy's)")
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
-def _scaling_row(n: int, seed: int, devices: str) -> dict:
+def _scaling_row(n: int, args: argparse.Namespace) -> dict:
     from jaxfly.sim.sweep import SweepConfig, run_sweep
 
-    result = run_sweep(SweepConfig(airframes=n, seed=seed, devices=devices))
+    result = run_sweep(SweepConfig(airframes=n, seed=args.seed, devices=args.devices,
+                                   checkpoint=args.checkpoint))
     s = result.summary
     return {"airframes": n, "steps": result.n_steps, "wall_s": s["wall_s"],
             "compile_s": result.compile_s, "policy_steps_per_s": s["env_steps_per_s"],
@@ -46,14 +49,15 @@ def run(args: argparse.Namespace) -> int:
     if not args.skip_reference:
         from jaxfly.bench.fidelity import compare
 
-        head = compare(args.airframes, seed=args.seed, devices=args.devices)
+        head = compare(args.airframes, seed=args.seed, checkpoint=args.checkpoint,
+                       devices=args.devices)
         head["ratio_jaxfly_over_l2f"] = head["wall_s_jaxfly"] / head["wall_s_l2f"]
         head["ratio_with_compile"] = ((head["wall_s_jaxfly"] + head["compile_s_jaxfly"])
                                       / head["wall_s_l2f"])
         report["head_to_head"] = head
         print_table([head], ["airframes", "wall_s_jaxfly", "compile_s_jaxfly", "wall_s_l2f",
                              "ratio_jaxfly_over_l2f", "success_rate_jaxfly", "success_rate_l2f"])
-    rows = [_scaling_row(n, args.seed, args.devices) for n in parse_list(args.scale, int)]
+    rows = [_scaling_row(n, args) for n in parse_list(args.scale, int)]
     report["scaling"] = rows
     print_table(rows, ["airframes", "steps", "wall_s", "compile_s", "policy_steps_per_s",
                        "success_rate", "devices"])

@@ -56,9 +56,9 @@ class CascadeConfig:
     attitude_ratio: float = 0.4
     velocity_ratio: float = 0.35
     position_ratio: float = 0.45
-    velocity_integral_ratio: float = 0.25
-    integral_limit: float = 1.0
-    integral_zone_m: float = 0.3
+    velocity_integral_ratio: float = 0.5
+    integral_limit: float = 5.0
+    integral_zone_m: float = 1.0
     yaw_weight: float = 0.4
     max_tilt: float = 0.7853981633974483
     max_speed: float = 3.0

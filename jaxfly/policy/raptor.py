@@ -24,8 +24,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics import Airframe, QuadState, quaternion_multiply, rotation_matrix
-from jaxfly.dynamics import yaw_quaternion
+from jaxfly.dynamics import (
+    Airframe,
+    QuadState,
+    quaternion_multiply,
+    rotation_matrix,
+    yaw_quaternion,
+)
 from jaxfly.policy.raptor_checkpoint import (
     ACTION_DIM,
     HIDDEN_DIM,

@@ -139,7 +139,9 @@ def load_checkpoint(path: str | Path | None = None) -> RaptorCheckpoint:
     try:
         handle = h5py.File(path, "r")
     except OSError as err:
-        raise ValueError(f"{path} is not an HDF5 file ({err}); expected a RAPTOR checkpoint.h5")
+        raise ValueError(
+            f"{path} is not an HDF5 file ({err}); expected a RAPTOR checkpoint.h5"
+        ) from err
     with handle as f:
         if "actor" not in f or "layers" not in f["actor"]:
             raise ValueError(f"not a RAPTOR checkpoint: {path} has no actor/layers group")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -88,19 +87,11 @@ def write_csv(result: SweepResult, out: Path) -> Path:
     columns = {"airframe": np.arange(result.config.airframes), **airframe_table(result.airframes),
                **airframe_metrics(result)}
     path = out / "airframes.csv"
-    with path.open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(columns)
-        for i in range(result.config.airframes):
-            writer.writerow([_format(columns[name][i]) for name in columns])
+    table = np.column_stack([np.asarray(v, float) for v in columns.values()])
+    # Vectorised (a million rows take seconds); NaN (crashed: no error) is written as "nan".
+    np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="",
+               fmt=["%d"] + ["%.6g"] * (table.shape[1] - 1))
     return path
-
-
-def _format(value: object) -> str:
-    if isinstance(value, (np.integer, int)):
-        return str(int(value))
-    value = float(value)  # type: ignore[arg-type]
-    return "" if math.isnan(value) else f"{value:.6g}"
 
 
 def write_plots(result: SweepResult, out: Path) -> list[Path]:

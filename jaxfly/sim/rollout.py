@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics import Airframe, QuadState, hover_state
+from jaxfly.dynamics import Airframe, QuadState, hover_state, sample_disturbance
 from jaxfly.dynamics.backends import Backend
 from jaxfly.dynamics.termination import crashed, is_nan
 from jaxfly.policy.registry import Policy
@@ -79,8 +79,7 @@ def initial_state(key: jax.Array, scenario: Scenario, airframe: Airframe) -> Qua
     start = scenario.reference(jnp.zeros((), airframe.mass.dtype)).position
     if scenario.initial is None:
         state = hover_state(airframe, start)
-        return state.replace(disturbance_force=jax.random.normal(key, (3,), state.position.dtype)
-                             * airframe.disturbance_force_std)
+        return state.replace(disturbance_force=sample_disturbance(key, airframe))
     return sample_initial_state(key, airframe, scenario.initial, start)
 
 
@@ -169,7 +168,9 @@ def advance(
     return carry
 
 
-def finish(policy: Policy, backend: Backend, scenario: Scenario, carry: LoopCarry) -> EpisodeMetrics:
+def finish(
+    policy: Policy, backend: Backend, scenario: Scenario, carry: LoopCarry
+) -> EpisodeMetrics:
     """Episode metrics from the final carry."""
     dt = 1.0 / policy.control_rate_hz
     quad = backend.observe(carry.world)

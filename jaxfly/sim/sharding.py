@@ -36,7 +36,9 @@ def resolve_devices(spec: str) -> list[jax.Device]:
     except ValueError:
         raise ValueError(f"--devices must be 'all' or a positive integer, got {spec!r}") from None
     if not 1 <= count <= len(devices):
-        raise ValueError(f"--devices {count}: {len(devices)} device(s) available ({devices[0].platform})")
+        raise ValueError(
+            f"--devices {count}: only {len(devices)} {devices[0].platform} device(s) available"
+        )
     return devices[:count]
 
 
