@@ -24,6 +24,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("out/fidelity_l2f.json"))
     args = parser.parse_args()
 
+    # Run from a checkout without installing jaxfly: the repository root holds the package.
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from jaxfly.bench.fidelity import compare
 
     result = compare(args.airframes, seed=args.seed, checkpoint=args.checkpoint)

@@ -104,7 +104,9 @@ def run_reference(
     foundation_policy = _import_foundation_policy()
     n = int(np.shape(airframes.mass)[0])
     n_steps = scenario.n_steps(L2F_RATE_HZ) if metrics else 0
-    judge = jax.jit(jax.vmap(lambda s: crashed(s, scenario.limits)))
+    # One compiled call per step: rebuild the states from the observation and judge them.
+    judge = jax.jit(lambda obs: jax.vmap(lambda s: crashed(s, scenario.limits))(
+        _states_from_observation(obs)))
     policy = foundation_policy.QuadrotorPolicy()
 
     initial, episodes, wall, offset = [], [], 0.0, 0
@@ -146,7 +148,7 @@ class _Accumulator:
 
     def update(self, obs: np.ndarray, step: int) -> None:
         """Books the state after ``step`` steps."""
-        bad = np.asarray(self.judge(_states_from_observation(obs)))
+        bad = np.asarray(self.judge(obs))
         newly = bad & ~self.crashed
         self.crashed |= bad
         self.nonfinite |= newly & ~np.all(np.isfinite(obs[:, :18]), axis=1)
