@@ -7,6 +7,10 @@ l2f-sampled initial states, same crash predicates and metrics. Reported: both wa
 
 Part 2 (``--scale``): closed-loop policy steps per second of the jaxfly sweep for growing airframe
 counts (one H100: up to >= 1M airframes, target >= 1e9 steps/s).
+
+Part 3 (``--scaling-devices 1,2,4,8``, optional): weak scaling over the local devices with
+``--per-device`` airframes on each (issue 7: >= 90 % efficiency at >= 1M airframes per GPU);
+efficiency = steps/s on d devices / (d x steps/s on 1 device).
 """
 
 from __future__ import annotations
@@ -29,13 +33,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint", default=None,
                         help="RAPTOR checkpoint.h5 (default: foundation-policy's)")
+    parser.add_argument("--scaling-devices", default=None,
+                        help="comma-separated device counts for weak scaling, e.g. 1,2,4,8")
+    parser.add_argument("--per-device", type=int, default=1048576,
+                        help="airframes per device in the weak-scaling runs (1048576)")
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
-def _scaling_row(n: int, args: argparse.Namespace) -> dict:
+def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -> dict:
     from jaxfly.sim.sweep import SweepConfig, run_sweep
 
-    result = run_sweep(SweepConfig(airframes=n, seed=args.seed, devices=args.devices,
+    result = run_sweep(SweepConfig(airframes=n, seed=args.seed, devices=devices or args.devices,
                                    checkpoint=args.checkpoint))
     s = result.summary
     return {"airframes": n, "steps": result.n_steps, "wall_s": s["wall_s"],
@@ -61,5 +69,14 @@ def run(args: argparse.Namespace) -> int:
     report["scaling"] = rows
     print_table(rows, ["airframes", "steps", "wall_s", "compile_s", "policy_steps_per_s",
                        "success_rate", "devices"])
+    if args.scaling_devices:
+        weak = [_scaling_row(d * args.per_device, args, str(d))
+                for d in parse_list(args.scaling_devices, int)]
+        base = next((r["policy_steps_per_s"] for r in weak if r["devices"] == 1), None)
+        for row in weak:
+            row["efficiency"] = (row["policy_steps_per_s"] / (row["devices"] * base)
+                                 if base else None)
+        report["weak_scaling"] = weak
+        print_table(weak, ["devices", "airframes", "wall_s", "policy_steps_per_s", "efficiency"])
     write_report(args.out, report)
     return 0

@@ -122,7 +122,10 @@ def policy_step(params: dict, hidden: jax.Array, obs: jax.Array) -> tuple[jax.Ar
     Returns:
         ``(next_hidden, raw_action)``; the action is unclipped, motor order FR, BR, BL, FL.
     """
-    return RaptorNetwork().apply(params, hidden, obs)
+    # Full float32 matmuls on every platform (GPUs default to TF32, ~1e-3 relative error, which
+    # would break the 1e-5 agreement with the official test vectors); the net is tiny anyway.
+    with jax.default_matmul_precision("float32"):
+        return RaptorNetwork().apply(params, hidden, obs)
 
 
 def initial_hidden(params: dict) -> jax.Array:
