@@ -6,6 +6,10 @@ l2f (``l2f.parameters_to_json`` / ``parameters_from_json``) writes one document 
 ``mass``, ``gravity``, full ``J`` and ``J_inv``, ``action_limit``) plus the random-force std in
 ``disturbances``. Export fills the other sections from the l2f 2.0.18 defaults shipped in
 ``data/l2f_parameters_template.json`` (as written by l2f itself), or from a template you pass.
+
+Precision: jaxfly writes full precision. l2f 2.0.18's own writer prints six fixed decimals, so a
+file written *by l2f* carries small values (a micro quadrotor's inertia) with few significant
+digits; such files load, with the digits they have.
 """
 
 from __future__ import annotations
@@ -66,7 +70,9 @@ def airframe_from_l2f(source: dict[str, Any] | str | Path) -> Airframe:
         raise ValueError(f"l2f parameters: dynamics.J must be 3x3, got shape {inertia.shape}")
     off_diagonal = inertia - np.diag(np.diag(inertia))
     if np.any(np.abs(off_diagonal) > 1e-12 * np.max(np.abs(inertia))):
-        raise ValueError("l2f parameters: dynamics.J has off-diagonal terms; jaxfly needs a diagonal inertia")
+        raise ValueError(
+            "l2f parameters: dynamics.J has off-diagonal terms; jaxfly needs a diagonal inertia"
+        )
     limits = _require(dyn, "action_limit", "dynamics")
     force_std = doc.get("disturbances", {}).get("random_force", {}).get("std", 0.0)
     return make_airframe(
@@ -117,8 +123,10 @@ def airframe_to_l2f(
         J=np.diag(inertia).tolist(),
         J_inv=np.diag(1.0 / inertia).tolist(),
         hovering_throttle_relative=float(np.asarray(airframe.hover_command())),
-        action_limit={"min": float(np.asarray(airframe.action_min)),
-                      "max": float(np.asarray(airframe.action_max))},
+        action_limit={
+            "min": float(np.asarray(airframe.action_min)),
+            "max": float(np.asarray(airframe.action_max)),
+        },
     )
     doc.setdefault("disturbances", {}).setdefault("random_force", {"mean": 0.0, "std": 0.0})
     doc["disturbances"]["random_force"]["std"] = float(np.asarray(airframe.disturbance_force_std))
