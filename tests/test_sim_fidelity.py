@@ -34,8 +34,15 @@ def test_final_positions_agree_where_both_succeed(result) -> None:
 
 def test_reference_reads_back_l2fs_initial_states() -> None:
     airframes = fidelity_airframes(4, seed=5)
-    run = run_reference(airframes, RECOVER, seed=5, metrics=False)
+    run = run_reference(airframes, RECOVER, seed=5)
     s = run.initial_states
     assert s.position.shape == (4, 3) and np.all(np.abs(s.position) <= 0.5)
     np.testing.assert_allclose(np.linalg.norm(s.quaternion, axis=1), 1.0, atol=1e-5)
     assert np.all((s.rotor_state >= 0) & (s.rotor_state <= 0.5))
+    assert run.wall_s > 0 and run.episodes["crashed"].shape == (4,)
+
+
+def test_reference_refuses_what_l2f_cannot_represent() -> None:
+    airframes = fidelity_airframes(2, seed=0)
+    with pytest.raises(ValueError, match="disturbance"):
+        run_reference(airframes.replace(disturbance_force_std=np.ones(2)), RECOVER)
