@@ -1,4 +1,4 @@
-"""``--devices all``: the airframe axis sharded over 8 (virtual CPU) devices gives the same results.
+"""``--devices all`` and ``--distributed``: sharded sweeps give the single-device results.
 
 XLA compiles a 2-airframe shard and a 13-airframe batch into differently vectorised CPU code, so
 float metrics agree to float32 rounding rather than bit for bit; every discrete outcome (crash,
@@ -7,12 +7,17 @@ NaN, success) and the summary rates must be identical.
 
 from __future__ import annotations
 
+import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
+
+from jaxfly.cli import main
 from tests.policy_fixtures import shared_raptor_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,3 +55,40 @@ def test_sharded_sweep_equals_single_device_sweep() -> None:
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "SAME" in proc.stdout
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_distributed_sweep_matches_one_process(tmp_path) -> None:
+    """``--distributed``: 2 processes x 2 CPU devices over loopback == one plain process."""
+    checkpoint = str(shared_raptor_dir() / "raptor_checkpoint.h5")
+    common = ["sweep", "--airframes", "10", "--seed", "2", "--checkpoint", checkpoint,
+              "--no-progress"]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "jaxfly", *common, "--out", str(tmp_path / "multi"),
+             "--devices", "all", "--distributed", "--coordinator", f"127.0.0.1:{port}",
+             "--num-processes", "2", "--process-id", str(i)],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)
+    ]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for proc, (_, err) in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, err[-4000:]
+    assert main([*common, "--out", str(tmp_path / "single")]) == 0
+    multi = json.loads((tmp_path / "multi" / "summary.json").read_text())
+    single = json.loads((tmp_path / "single" / "summary.json").read_text())
+    for key in ("success_rate", "crash_rate", "airframes", "seed"):
+        assert multi[key] == single[key], key
+    assert abs(multi["pos_err_median_m"] - single["pos_err_median_m"]) < 1e-5
+    csv_multi = np.genfromtxt(tmp_path / "multi" / "airframes.csv", delimiter=",", names=True)
+    csv_single = np.genfromtxt(tmp_path / "single" / "airframes.csv", delimiter=",", names=True)
+    np.testing.assert_array_equal(csv_multi["mass_kg"], csv_single["mass_kg"])
+    np.testing.assert_array_equal(csv_multi["success_rate"], csv_single["success_rate"])

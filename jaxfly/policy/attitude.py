@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxfly.dynamics import quaternion_multiply, rotation_matrix
 
-_CONJUGATE = jnp.array([1.0, -1.0, -1.0, -1.0])
+# NumPy, not jnp: a module-level device array would start the XLA backend at import time, before
+# jax.distributed.initialize() can run.
+_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def conjugate(q: jax.Array) -> jax.Array:
