@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see docs/benchmarks.md).
 # Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan]   (writes JSON under $OUT)
+# Carry .whl/ (mujoco + mujoco-mjx wheels for Python 3.12, and raptor_checkpoint.h5).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-out}"
@@ -20,6 +21,14 @@ for job in "${@:-sim}"; do
       python3 -m jaxfly bench sim --backend analytic --batch 4096,65536,1048576,4194304 --steps 100 \
         --json "$out/sim_analytic.json"
       python3 -m jaxfly bench sim --backend mjx --batch 4096,65536 --steps 20 --json "$out/sim_mjx.json"
+      ;;
+    sweep)
+      # foundation-policy and l2f are not installed there: the checkpoint travels with the wheels.
+      python3 -m jaxfly bench sweep --skip-reference --checkpoint .whl/raptor_checkpoint.h5 \
+        --scale 4096,65536,262144,1048576 --out "$out/sweep.json"
+      ;;
+    plan)
+      python3 -m jaxfly bench plan --batch 1,256,4096,16384 --density low,mid,high --json "$out/plan.json"
       ;;
     *) echo "unknown job $job"; exit 2 ;;
   esac
