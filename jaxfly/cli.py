@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "sitl": "jaxfly.hw.sitl.cli",
     "onboard": "jaxfly.hw.onboard.cli",
     "ground": "jaxfly.ground_cli",
+    "sweep": "jaxfly.sim.cli",
 }
 
 

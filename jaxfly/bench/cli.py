@@ -10,6 +10,7 @@ BENCHMARKS: dict[str, str] = {
     "sim": "jaxfly.bench.sim",
     "onboard": "jaxfly.bench.onboard",
     "ground": "jaxfly.bench.ground",
+    "sweep": "jaxfly.bench.sweep",
 }
 
 
