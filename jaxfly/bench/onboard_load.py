@@ -124,19 +124,35 @@ class Loads:
         return {task.name: task.stop() for task in self.tasks}
 
 
+def _build(name: str, factory: Callable[[], Callable[[int], None]]) -> Callable[[int], None]:
+    try:
+        return factory()
+    except ImportError as err:
+        flag = f"--{name}-hz 0"
+        raise ValueError(f"the {name} load needs the {name} package ({err}); pass {flag}") from err
+
+
 def start_loads(planner_hz: float, grounding_hz: float) -> Loads:
-    """Compiles and starts the planner and grounding tasks (a rate of 0 leaves one out)."""
+    """Compiles and starts the planner and grounding tasks (a rate of 0 leaves one out).
+
+    Raises:
+        ValueError: If a requested task's package is not installed.
+    """
     tasks = []
     if planner_hz > 0:
-        tasks.append(PeriodicTask("planner", planner_hz, planner_task()))
+        tasks.append(PeriodicTask("planner", planner_hz, _build("planner", planner_task)))
     if grounding_hz > 0:
-        tasks.append(PeriodicTask("grounding", grounding_hz, grounding_task()))
+        tasks.append(PeriodicTask("grounding", grounding_hz, _build("grounding", grounding_task)))
     return Loads(tasks)
 
 
-def _load_process(planner_hz: float, grounding_hz: float, ready: Any, stop: Any, out: Any) -> None:
-    loads = start_loads(planner_hz, grounding_hz)
-    ready.set()
+def _load_process(planner_hz: float, grounding_hz: float, status: Any, stop: Any, out: Any) -> None:
+    try:
+        loads = start_loads(planner_hz, grounding_hz)
+    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
+        status.put(("error", f"{type(err).__name__}: {err}"))
+        return
+    status.put(("ready", ""))
     stop.wait(timeout=3600.0)
     out.put(loads.stop())
 
@@ -149,19 +165,31 @@ class ProcessLoads:
     """
 
     def __init__(self, planner_hz: float, grounding_hz: float, timeout_s: float = 300.0) -> None:
+        """Starts the child and waits until its tasks are compiled and running.
+
+        Raises:
+            ValueError: If the child could not start its tasks (e.g. a package is missing).
+            RuntimeError: If it did not report within ``timeout_s``.
+        """
         import multiprocessing  # noqa: PLC0415
+        import queue  # noqa: PLC0415
 
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs JAX threads
-        self._ready, self._stop, self._out = ctx.Event(), ctx.Event(), ctx.Queue()
+        status, self._stop, self._out = ctx.Queue(), ctx.Event(), ctx.Queue()
         self._proc = ctx.Process(
             target=_load_process,
-            args=(planner_hz, grounding_hz, self._ready, self._stop, self._out),
+            args=(planner_hz, grounding_hz, status, self._stop, self._out),
             daemon=True,
         )
         self._proc.start()
-        if not self._ready.wait(timeout=timeout_s):
+        try:
+            kind, message = status.get(timeout=timeout_s)
+        except queue.Empty:
             self._proc.terminate()
-            raise RuntimeError(f"the load process did not start within {timeout_s} s")
+            raise RuntimeError(f"the load process did not start within {timeout_s} s") from None
+        if kind == "error":
+            self._proc.join(timeout=10.0)
+            raise ValueError(f"the load process failed: {message}")
 
     def stop(self) -> dict[str, Any]:
         """Stops the child; returns its tasks' statistics."""
