@@ -8,6 +8,7 @@ import importlib
 # benchmark name -> module exposing add_arguments(parser) and run(args) -> int
 BENCHMARKS: dict[str, str] = {
     "sim": "jaxfly.bench.sim",
+    "plan": "jaxfly.bench.plan",
 }
 
 

@@ -1,1 +1,75 @@
-"""EGO-Planner in JAX: B-splines, the occupancy map, the optimiser, replanning and the bridge."""
+"""EGO-Planner in JAX: B-splines, the occupancy map, the optimiser, replanning and the bridge.
+
+Written for one problem (one map, one request); ``jax.vmap`` batches it. Uses only plain arrays and
+``jaxfly.dynamics``-free types, so the simulator, the stack and the benchmarks can share it.
+
+Typical use::
+
+    grid = occupancy.grid_from_scene(MapConfig(...), scene, origin)
+    result = jax.jit(plan, static_argnums=0)(EgoConfig(), grid, make_request(cfg, start, goal))
+"""
+
+from jaxfly.planner.bridge import BridgeConfig, BridgeState, Setpoint, bridge_init, bridge_step
+from jaxfly.planner.bspline import Spline, hover_spline, make_spline
+from jaxfly.planner.config import EgoConfig, InitMode, Status
+from jaxfly.planner.ego import PlanRequest, PlanResult, make_request, plan
+from jaxfly.planner.forest import DENSITIES, ForestProblem, ForestSpec, forest_problems, random_forest
+from jaxfly.planner.lbfgs import LbfgsConfig
+from jaxfly.planner.occupancy import (
+    LogOddsMap,
+    MapConfig,
+    OccupancyGrid,
+    empty_map,
+    fuse_depth,
+    grid_from_scene,
+    inflate,
+    is_occupied,
+    recenter,
+)
+from jaxfly.planner.replan import FsmConfig, FsmInput, FsmOutput, FsmState, Mode, Report, fsm_init, fsm_step
+from jaxfly.planner.scene import Intrinsics, Scene, make_scene, render_depth
+
+__all__ = [
+    "DENSITIES",
+    "BridgeConfig",
+    "BridgeState",
+    "EgoConfig",
+    "ForestProblem",
+    "ForestSpec",
+    "FsmConfig",
+    "FsmInput",
+    "FsmOutput",
+    "FsmState",
+    "InitMode",
+    "Intrinsics",
+    "LbfgsConfig",
+    "LogOddsMap",
+    "MapConfig",
+    "Mode",
+    "OccupancyGrid",
+    "PlanRequest",
+    "PlanResult",
+    "Report",
+    "Scene",
+    "Setpoint",
+    "Spline",
+    "Status",
+    "bridge_init",
+    "bridge_step",
+    "empty_map",
+    "forest_problems",
+    "fuse_depth",
+    "grid_from_scene",
+    "hover_spline",
+    "inflate",
+    "is_occupied",
+    "make_request",
+    "make_scene",
+    "make_spline",
+    "plan",
+    "random_forest",
+    "recenter",
+    "render_depth",
+    "fsm_init",
+    "fsm_step",
+]

@@ -1,0 +1,176 @@
+"""EGO planner on seeded random forests: success, clearance, path ratio, latency, plans/s.
+
+For each density a fixed set of ``--problems`` forest problems (start at x = 0, goal 7 m ahead,
+inside EGO's 7.5 m horizon) is planned in batches of each ``--batch`` size with one jitted
+``vmap(plan)``. Batch 1 gives the single-problem latency (median/p90 over the problems, after
+compilation); larger batches give plans/s. Quality figures come from the exact distance to the
+primitives along the trajectory, not from the planner's own grid.
+
+JSON: ``{"device", "rows": [{"batch", "density", "problems", "success_rate", "clearance_min_m",
+"path_ratio", "latency_ms_median", "latency_ms_p90", "plans_per_s", ...}], "config": {...}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Adds the benchmark's options."""
+    parser.add_argument("--batch", default="1,256,4096", help="comma-separated batch sizes")
+    parser.add_argument("--density", default="low,mid,high", help="comma-separated densities")
+    parser.add_argument("--problems", type=int, default=1024, help="problems per density (>= 1000)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes per batch size (> 1)")
+    parser.add_argument("--json", default=None, help="write the report here")
+
+
+def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
+    from jaxfly.planner.forest import DENSITIES
+
+    try:
+        batches = [int(b) for b in args.batch.split(",") if b]
+    except ValueError as err:
+        raise ValueError(f"--batch must be comma-separated integers, got {args.batch!r}") from err
+    densities = [d for d in args.density.split(",") if d]
+    unknown = [d for d in densities if d not in DENSITIES]
+    if unknown or not densities:
+        raise ValueError(f"--density must be among {sorted(DENSITIES)}, got {args.density!r}")
+    if not batches or min(batches) < 1 or args.problems < 1:
+        raise ValueError("--batch sizes and --problems must be positive")
+    return batches, densities
+
+
+def _quality(problems, result) -> dict:  # noqa: ANN001
+    """Success rate, worst clearance and median path ratio over the successful plans."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxfly.planner import bspline, scene
+    from jaxfly.planner.config import Status
+
+    def one(sc, sp, start, goal):  # noqa: ANN001, ANN202
+        t = jnp.linspace(0.0, 1.0, 800) * sp.duration
+        pts = bspline.sample(sp, t)
+        clearance = jnp.min(scene.distances(sc, pts))
+        length = jnp.sum(jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1))
+        return clearance, length / jnp.linalg.norm(goal - start)
+
+    clearance, ratio = jax.jit(jax.vmap(one))(problems.scene, result.spline, problems.start, problems.goal)
+    ok = np.asarray(result.status) == Status.OK
+    status = np.asarray(result.status)
+    return {
+        "success_rate": float(ok.mean()),
+        "clearance_min_m": float(np.asarray(clearance)[ok].min()) if ok.any() else float("nan"),
+        "clearance_median_m": float(np.median(np.asarray(clearance)[ok])) if ok.any() else float("nan"),
+        "path_ratio": float(np.median(np.asarray(ratio)[ok])) if ok.any() else float("nan"),
+        "status_counts": {s.name: int((status == s).sum()) for s in Status},
+        "refined_rate": float(np.asarray(result.refined).mean()),
+    }
+
+
+def _chunks(count: int, batch: int) -> list:
+    """Index chunks of ``batch`` problems covering the set (tiled when batch > count)."""
+    import numpy as np
+
+    reps = -(-batch // count)
+    idx = np.concatenate([np.arange(count)] * reps)
+    return [idx[i : i + batch] for i in range(0, len(idx) - batch + 1, batch)]
+
+
+def _take(tree, idx):  # noqa: ANN001, ANN202
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
+    """Plans every problem once (chunks of up to 256) for the quality figures."""
+    import jax
+    import numpy as np
+
+    size = min(count, 256)
+    outs = []
+    for start in range(0, count, size):
+        idx = np.arange(start, min(start + size, count))
+        idx = np.resize(idx, size)  # pad the last chunk to keep one compiled shape
+        out = batched(_take(grids, idx), _take(requests, idx))
+        outs.append(_take(out, np.arange(min(size, count - start))))
+    return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *outs)
+
+
+def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
+    """Wall time per call of ``fn`` on each chunk, after one untimed (compiling) call."""
+    import jax
+    import numpy as np
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(_take(grids, chunks[0]), _take(requests, chunks[0])))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        for c in chunks:
+            g, r = jax.block_until_ready((_take(grids, c), _take(requests, c)))
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(g, r))
+            times.append(time.perf_counter() - t0)
+    return np.asarray(times), compile_s
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the benchmark, prints a table, writes the JSON report."""
+    batches, densities = _parse(args)
+    import jax
+    import numpy as np
+
+    from jaxfly.planner import ego, forest
+    from jaxfly.planner.config import EgoConfig
+
+    cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
+    device = jax.devices()[0]
+    single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
+    batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
+    rows = []
+    for d_i, density in enumerate(densities):
+        key = jax.random.PRNGKey(args.seed * 1000 + d_i)
+        problems = forest.forest_problems(key, forest.DENSITIES[density], args.problems)
+        grids = jax.jit(jax.vmap(forest.forest_grid))(problems.scene)
+        requests = jax.jit(jax.vmap(lambda s, g: ego.make_request(cfg, s, g)))(
+            problems.start, problems.goal
+        )
+        quality = _quality(problems, _solve_all(batched, grids, requests, args.problems))
+        for batch in batches:
+            chunks = _chunks(args.problems, batch)
+            fn = single if batch == 1 else batched
+            repeats = 1 if batch == 1 else max(args.repeats, 1)
+            times, compile_s = _timings(fn, grids, requests, chunks, repeats)
+            row = {
+                "batch": batch,
+                "density": density,
+                "problems": args.problems,
+                **quality,
+                "latency_ms_median": float(np.median(times) * 1e3),
+                "latency_ms_p90": float(np.percentile(times, 90) * 1e3),
+                "plans_per_s": float(batch / np.median(times)),
+                "compile_s": compile_s,
+            }
+            rows.append(row)
+            print(_format_row(row), flush=True)
+    report = {"device": str(device), "rows": rows, "config": dataclasses.asdict(cfg)}
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(report, fh, indent=2, default=str)
+    return 0
+
+
+def _format_row(row: dict) -> str:
+    return (
+        f"batch {row['batch']:>5}  {row['density']:>4}  success {row['success_rate']:.3f}  "
+        f"clear_min {row['clearance_min_m']:.3f} m  path x{row['path_ratio']:.3f}  "
+        f"lat {row['latency_ms_median']:.2f}/{row['latency_ms_p90']:.2f} ms  "
+        f"{row['plans_per_s']:.0f} plans/s"
+    )

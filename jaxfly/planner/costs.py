@@ -1,0 +1,226 @@
+"""EGO-Planner's cost terms over control points, as ``bspline_optimizer.cpp`` computes them.
+
+All terms take the padded control points ``q`` (N, 3) and the number ``n`` of valid ones; stencils
+that reach past ``n`` are masked out. Gradients come from ``jax.grad`` (every term is a local
+stencil, so the gradient is O(N)); ``tests/test_planner_costs.py`` checks values against loop
+transcriptions of the C++ and gradients against finite differences.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxfly.planner.bspline import ORDER
+
+
+def free_mask(n: jax.Array, capacity: int) -> jax.Array:
+    """Control points the optimiser moves: ``ORDER <= i < n - ORDER`` (first/last 3 fixed)."""
+    i = jnp.arange(capacity)
+    return (i >= ORDER) & (i < n - ORDER)
+
+
+def smoothness(q: jax.Array, n: jax.Array) -> jax.Array:
+    """Jerk smoothness ``sum_i |Q_{i+3} - 3 Q_{i+2} + 3 Q_{i+1} - Q_i|^2`` (no 1/dt^3, as the code)."""
+    jerk = q[3:] - 3.0 * q[2:-1] + 3.0 * q[1:-2] - q[:-3]
+    valid = jnp.arange(jerk.shape[0]) < n - 3
+    return jnp.sum(jnp.where(valid, jnp.sum(jerk * jerk, axis=-1), 0.0))
+
+
+def collision(
+    q: jax.Array,
+    n: jax.Array,
+    pair_p: jax.Array,
+    pair_v: jax.Array,
+    pair_valid: jax.Array,
+    clearance: float,
+) -> jax.Array:
+    """The {p, v} collision penalty on the free control points (``calcDistanceCostRebound``).
+
+    With ``d = (Q_i - p_ij) . v_ij`` and ``e = clearance - d``: 0 for ``e <= 0``, ``e^3`` up to
+    ``e = clearance``, then the C2 quadratic ``3 s e^2 - 3 s^2 e + s^3``.
+
+    Args:
+        q: Control points (N, 3).
+        n: Number of valid control points.
+        pair_p: Anchor points (N, K, 3).
+        pair_v: Unit push directions (N, K, 3).
+        pair_valid: Which pairs exist (N, K).
+        clearance: EGO's ``dist0`` [m].
+    """
+    d = jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
+    e = clearance - d
+    s = clearance
+    cubic = e * e * e
+    quad = 3.0 * s * e * e - 3.0 * s * s * e + s * s * s
+    cost = jnp.where(e <= 0.0, 0.0, jnp.where(e <= s, cubic, quad))
+    use = pair_valid & free_mask(n, q.shape[0])[:, None]
+    return jnp.sum(jnp.where(use, cost, 0.0))
+
+
+def feasibility(
+    q: jax.Array, n: jax.Array, dt: jax.Array, max_vel: float, max_acc: float
+) -> jax.Array:
+    """Per-axis quadratic hinges on velocity and acceleration control points.
+
+    Velocity: ``(|v| - v_max)^2 / dt^2`` (the C++'s extra 1/dt^2 balances the magnitudes);
+    acceleration: ``(|a| - a_max)^2``. No jerk term and no elastic margin, as the code.
+    """
+    vel = (q[1:] - q[:-1]) / dt
+    acc = (q[2:] - 2.0 * q[1:-1] + q[:-2]) / (dt * dt)
+    v_over = jnp.maximum(jnp.abs(vel) - max_vel, 0.0)
+    a_over = jnp.maximum(jnp.abs(acc) - max_acc, 0.0)
+    v_valid = (jnp.arange(vel.shape[0]) < n - 1)[:, None]
+    a_valid = (jnp.arange(acc.shape[0]) < n - 2)[:, None]
+    cost_v = jnp.sum(jnp.where(v_valid, v_over * v_over, 0.0)) / (dt * dt)
+    cost_a = jnp.sum(jnp.where(a_valid, a_over * a_over, 0.0))
+    return cost_v + cost_a
+
+
+def fitness(
+    q: jax.Array, n: jax.Array, ref: jax.Array, along_sq: float = 25.0, across_sq: float = 1.0
+) -> jax.Array:
+    """Anisotropic curve fitting to reference points (refinement, ``calcFitnessCost``).
+
+    For ``i = 2 .. n - 3``: ``x = (Q_{i-1} + 4 Q_i + Q_{i+1}) / 6 - ref_{i-1}`` (the curve at a
+    knot minus the reference there), tangent ``t = normalize(ref_i - ref_{i-2})``, cost
+    ``(x.t)^2 / a^2 + |x cross t|^2 / b^2`` with ``a^2 = 25, b^2 = 1``.
+
+    Args:
+        q: Control points (N, 3).
+        n: Number of valid control points.
+        ref: Reference points (N - 2, 3), sampled from the time-stretched curve at its knots.
+        along_sq: a^2 (along-tangent tolerance squared).
+        across_sq: b^2 (cross-tangent tolerance squared).
+    """
+    cap = q.shape[0]
+    i = jnp.arange(2, cap - 1)  # i + 1 <= cap - 1
+    knot = (q[i - 1] + 4.0 * q[i] + q[i + 1]) / 6.0
+    x = knot - ref[i - 1]
+    tangent = ref[jnp.minimum(i, ref.shape[0] - 1)] - ref[i - 2]
+    norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
+    t = tangent / jnp.where(norm > 1e-12, norm, 1.0)
+    along = jnp.sum(x * t, axis=-1)
+    across = jnp.cross(x, t)
+    f = along * along / along_sq + jnp.sum(across * across, axis=-1) / across_sq
+    valid = i <= n - ORDER
+    return jnp.sum(jnp.where(valid, f, 0.0))
+
+
+def combined_cost(
+    q: jax.Array,
+    n: jax.Array,
+    dt: jax.Array,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+    ref: jax.Array,
+    lambda_collision: jax.Array,
+    lambda_fitness: jax.Array,
+    weights: tuple[float, float],
+    clearance: float,
+    limits: tuple[float, float],
+) -> tuple[jax.Array, jax.Array]:
+    """``ls Js + lc Jc + ld Jd + lf Jf``; returns (cost, smoothness).
+
+    ``combineCostRebound`` is ``lf = 0``; ``combineCostRefine`` is ``lc = 0``. One function for
+    both stages lets the planner compile a single solver.
+    """
+    lambda_smooth, lambda_feas = weights
+    j_s = smoothness(q, n)
+    total = (
+        lambda_smooth * j_s
+        + lambda_collision * collision(q, n, *pairs, clearance)
+        + lambda_feas * feasibility(q, n, dt, *limits)
+        + lambda_fitness * fitness(q, n, ref)
+    )
+    return total, j_s
+
+
+def _spread(parts: list[tuple[int, jax.Array]], size: int) -> jax.Array:
+    """Sums stencil contributions: each (offset, rows) adds ``rows`` at rows offset.. of a
+    (size, 3) gradient (zero padding, fused by XLA)."""
+    out = None
+    for offset, rows in parts:
+        padded = jnp.pad(rows, ((offset, size - offset - rows.shape[0]), (0, 0)))
+        out = padded if out is None else out + padded
+    return out
+
+
+def combined_value_and_grad(
+    q: jax.Array,
+    n: jax.Array,
+    dt: jax.Array,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+    ref: jax.Array,
+    lambda_collision: jax.Array,
+    lambda_fitness: jax.Array,
+    weights: tuple[float, float],
+    clearance: float,
+    limits: tuple[float, float],
+) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+    """:func:`combined_cost` and its gradient in closed form, as the C++ computes them.
+
+    Every term is a short stencil over control points, so the gradient is a handful of fused
+    elementwise operations; this is the planner's hot loop (``jax.grad`` of
+    :func:`combined_cost` gives the same numbers, see the tests, at about twice the cost).
+
+    Returns:
+        ``((cost, smoothness), gradient)`` with the gradient over all N control points.
+    """
+    cap = q.shape[0]
+    lambda_smooth, lambda_feas = weights
+    max_vel, max_acc = limits
+    idx = jnp.arange(cap)
+    # Smoothness: jerk stencil (-1, 3, -3, 1).
+    jerk = q[3:] - 3.0 * q[2:-1] + 3.0 * q[1:-2] - q[:-3]
+    jerk = jnp.where((idx[: cap - 3] < n - 3)[:, None], jerk, 0.0)
+    j_s = jnp.sum(jerk * jerk)
+    g_s = _spread([(0, -2.0 * jerk), (1, 6.0 * jerk), (2, -6.0 * jerk), (3, 2.0 * jerk)], cap)
+    # Feasibility: per-axis hinges on velocity and acceleration control points.
+    inv = 1.0 / dt
+    vel = (q[1:] - q[:-1]) * inv
+    acc = (q[2:] - 2.0 * q[1:-1] + q[:-2]) * inv * inv
+    v_over = jnp.where((idx[: cap - 1] < n - 1)[:, None], jnp.maximum(jnp.abs(vel) - max_vel, 0.0), 0.0)
+    a_over = jnp.where((idx[: cap - 2] < n - 2)[:, None], jnp.maximum(jnp.abs(acc) - max_acc, 0.0), 0.0)
+    j_d = jnp.sum(v_over * v_over) * inv * inv + jnp.sum(a_over * a_over)
+    dv = 2.0 * v_over * jnp.sign(vel) * inv**3  # d/dq through v = dq / dt
+    da = 2.0 * a_over * jnp.sign(acc) * inv * inv
+    g_d = _spread([(0, -dv), (1, dv), (0, da), (1, -2.0 * da), (2, da)], cap)
+    # Collision: hinge on clearance - (Q - p) . v.
+    pair_p, pair_v, pair_valid = pairs
+    use = pair_valid & free_mask(n, cap)[:, None]
+    e = clearance - jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
+    sc = clearance
+    cubic = e <= sc
+    cost_c = jnp.where(cubic, e * e * e, 3.0 * sc * e * e - 3.0 * sc * sc * e + sc**3)
+    slope = jnp.where(cubic, 3.0 * e * e, 6.0 * sc * e - 3.0 * sc * sc)
+    active = use & (e > 0.0)
+    j_c = jnp.sum(jnp.where(active, cost_c, 0.0))
+    g_c = -jnp.sum(jnp.where(active, slope, 0.0)[..., None] * pair_v, axis=1)
+    # Fitness (refinement): anisotropic distance of the knot points to the reference.
+    i = jnp.arange(2, cap - 1)
+    x = (q[1:-2] + 4.0 * q[2:-1] + q[3:]) / 6.0 - ref[1 : cap - 2]
+    tangent = ref[jnp.minimum(i, ref.shape[0] - 1)] - ref[i - 2]
+    norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
+    t = tangent / jnp.where(norm > 1e-12, norm, 1.0)
+    along = jnp.sum(x * t, axis=-1, keepdims=True)
+    fit_valid = (i <= n - ORDER)[:, None]
+    across = jnp.cross(x, t)
+    per_knot = along[:, 0] ** 2 / 25.0 + jnp.sum(across * across, axis=-1)
+    j_f = jnp.sum(jnp.where(fit_valid[:, 0], per_knot, 0.0))
+    # C++: df/dx = 2 (x.t) t / a^2 + 2 / b^2 t x (x x t).
+    df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * jnp.cross(t, across), 0.0) / 6.0
+    g_f = _spread([(1, df), (2, 4.0 * df), (3, df)], cap)
+    total = lambda_smooth * j_s + lambda_collision * j_c + lambda_feas * j_d + lambda_fitness * j_f
+    grad = lambda_smooth * g_s + lambda_collision * g_c + lambda_feas * g_d + lambda_fitness * g_f
+    return (total, j_s), grad
+
+
+def masked_value_and_grad(fun, mask: jax.Array):  # noqa: ANN001, ANN201 - thin helper
+    """``value_and_grad`` of ``fun(q) -> (cost, aux)`` with the gradient zeroed on fixed points."""
+    vg = jax.value_and_grad(fun, has_aux=True)
+
+    def wrapped(q: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+        (value, aux), grad = vg(q)
+        return (value, aux), jnp.where(mask[:, None], grad, 0.0)
+
+    return wrapped

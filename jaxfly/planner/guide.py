@@ -1,0 +1,170 @@
+"""{p, v} pairs from the guide path around each colliding segment (EGO's ``initControlPoints``).
+
+For each control point inside a segment, the plane through it normal to ``Q_{j+1} - Q_{j-1}`` cuts
+the guide path (:mod:`jaxfly.planner.wavefront`); ``v`` points from the control point to the cut,
+and ``p`` is the obstacle surface found by marching from the cut back toward the control point,
+one voxel at a time, to the first occupied spot and one voxel back. Points of the segment without a
+cut copy their neighbour's pair, as the C++ does.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxfly.planner import wavefront
+from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
+
+
+def _cut(
+    nodes: jax.Array, count: jax.Array, point: jax.Array, normal: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Where the plane through ``point`` with ``normal`` cuts the path, walking from the middle
+    node the way EGO does; returns (intersection, found)."""
+    length = nodes.shape[0]
+    val = (nodes - point) @ normal
+    k = jnp.arange(1, length)
+    valid = k < count
+    cross = valid & (val[k - 1] * val[k] <= 0.0) & ((val[k - 1] != 0.0) | (val[k] != 0.0))
+    mid = count // 2
+    down = val[jnp.clip(mid, 0, length - 1)] >= 0.0
+    # Walking down from mid meets crossings (k-1, k) with k <= mid first at the largest such k;
+    # walking up meets those with k >= mid + 1 at the smallest.
+    cand_down = jnp.where(cross & (k <= mid), k, -1)
+    cand_up = jnp.where(cross & (k >= mid + 1), k, length)
+    kd, ku = jnp.max(cand_down), jnp.min(cand_up)
+    kk = jnp.where(down, kd, ku)
+    found = jnp.where(down, kd >= 1, ku < length)
+    kk = jnp.clip(kk, 1, length - 1)
+    a, b = nodes[kk], nodes[kk - 1]
+    denom = jnp.dot(normal, a - b)
+    t = jnp.dot(normal, point - a) / jnp.where(jnp.abs(denom) > 1e-12, denom, 1e-12)
+    return a + (a - b) * t, found
+
+
+def _anchor(
+    cfg: EgoConfig, grid: OccupancyGrid, cut: jax.Array, point: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """EGO's base point: march from the cut toward the control point in steps of one voxel to the
+    first occupied spot, then step back; returns (p, v, ok)."""
+    res = grid.resolution
+    diff = cut - point
+    length = jnp.linalg.norm(diff)
+    a = length - jnp.arange(cfg.march_steps, dtype=point.dtype) * res
+    frac = a / jnp.maximum(length, 1e-9)
+    pts = frac[:, None] * cut + (1.0 - frac)[:, None] * point
+    occ = is_occupied(grid, pts)
+    stop = (occ | (a < res)) & (a >= 0.0)
+    first = jnp.argmax(stop)
+    a_stop = jnp.where(occ[first], a[first] + res, a[first])
+    frac_stop = a_stop / jnp.maximum(length, 1e-9)
+    p = frac_stop * cut + (1.0 - frac_stop) * point
+    v = diff / jnp.maximum(length, 1e-9)
+    return p, v, (length > 1e-5) & jnp.any(stop)
+
+
+def segment_pairs(
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    q: jax.Array,
+    segment: jax.Array,
+    span: jax.Array,
+    active: jax.Array,
+    short_case: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """New {p, v} pairs for the control points of one segment ``[in_id, out_id]``.
+
+    Args:
+        cfg: Planner configuration.
+        grid: Inflated occupancy.
+        q: Control points (N, 3).
+        segment: ``[in_id, out_id]`` as detected (the search ends and the interior points).
+        span: The segment after :func:`jaxfly.planner.segments.separate` (the points that may
+            receive copied pairs).
+        active: Whether the segment is real.
+        short_case: Apply EGO's corner case for segments one index long (initControlPoints
+            only; a traced bool).
+
+    Returns:
+        ``(p, v, has)``: per control point (N, 3), (N, 3), (N,) bool.
+    """
+    cap = q.shape[0]
+    seg_in, seg_out = segment[0], segment[1]
+    nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out])
+    j = jnp.arange(cap)
+    jm, jp = jnp.clip(j - 1, 0, cap - 1), jnp.clip(j + 1, 0, cap - 1)
+    normals = q[jp] - q[jm]
+    cuts, found = jax.vmap(lambda pt, nm: _cut(nodes, count, pt, nm))(q, normals)
+    p, v, anchored = jax.vmap(lambda c, pt: _anchor(cfg, grid, c, pt))(cuts, q)
+    interior = (j > seg_in) & (j < seg_out)
+    own = interior & found & anchored
+    mid = 0.5 * (q[seg_in] + q[seg_out])
+    cut_m, found_m = _cut(nodes, count, mid, q[seg_out] - q[seg_in])
+    gap = jnp.linalg.norm(cut_m - mid)
+    use = short_case & (seg_out - seg_in == 1) & found_m & (gap > 0.01)
+    v_m = (cut_m - mid) / jnp.maximum(gap, 1e-9)
+    at_in = use & (j == seg_in)
+    p = jnp.where(at_in[:, None], q[seg_in], p)
+    v = jnp.where(at_in[:, None], v_m, v)
+    own = own | at_in
+    # EGO step 3: points of [in_id, out_id] without their own pair copy the nearest one
+    # (after the last intersected point: the last; before it: the next one to the right).
+    in_span = (j >= span[0]) & (j <= span[1])
+    own = own & in_span
+    last = jnp.max(jnp.where(own, j, -1))
+    right = lax.cummin(jnp.where(own, j, cap), reverse=True)
+    source = jnp.where(j > last, last, right)
+    has = in_span & (last >= 0) & ok & active
+    source = jnp.clip(jnp.where(own, j, source), 0, cap - 1)
+    return p[source], v[source], has
+
+
+def append_pairs(
+    pairs: tuple[jax.Array, jax.Array, jax.Array, jax.Array],
+    p_new: jax.Array,
+    v_new: jax.Array,
+    has: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Adds one pair per flagged control point into its next slot (overwriting the oldest)."""
+    pair_p, pair_v, pair_valid, pair_count = pairs
+    slots = pair_p.shape[1]
+    slot = pair_count % slots
+    write = has[:, None] & (jnp.arange(slots)[None, :] == slot[:, None])
+    pair_p = jnp.where(write[..., None], p_new[:, None, :], pair_p)
+    pair_v = jnp.where(write[..., None], v_new[:, None, :], pair_v)
+    return pair_p, pair_v, pair_valid | write, pair_count + has.astype(pair_count.dtype)
+
+
+def pairs_for_segments(
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    q: jax.Array,
+    segments: jax.Array,
+    spans: jax.Array,
+    valid: jax.Array,
+    short_case: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """All segments' new pairs merged per control point (spans do not overlap).
+
+    Segments run one after another (``lax.map``), skipping empty slots, so a single problem pays
+    only for its real segments; under ``vmap`` the skip becomes a select and all slots run.
+    """
+    cap = q.shape[0]
+
+    def one(args: tuple) -> tuple[jax.Array, jax.Array, jax.Array]:
+        seg, span, active = args
+
+        def run(_: None) -> tuple:
+            return segment_pairs(cfg, grid, q, seg, span, active, short_case)
+
+        def skip(_: None) -> tuple:
+            return jnp.zeros_like(q), jnp.zeros_like(q), jnp.zeros((cap,), bool)
+
+        return lax.cond(active, run, skip, None)
+
+    p, v, has = lax.map(one, (segments, spans, valid))
+    pick = jnp.argmax(has, axis=0)
+    cols = jnp.arange(cap)
+    return p[pick, cols], v[pick, cols], jnp.any(has, axis=0)

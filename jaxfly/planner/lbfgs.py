@@ -1,0 +1,253 @@
+"""A small fixed-memory L-BFGS in one ``lax.while_loop``, shaped after LBFGS-Lite's settings.
+
+Why not ``optax.lbfgs``: the planner runs a few hundred L-BFGS iterations per plan on ~100
+variables, where per-iteration overhead, not arithmetic, sets the latency and the compile time.
+optax applies the memory with two sequential ``scan``s over the history, its zoom line search is
+its own ``while_loop`` with a large state, and every step evaluates the objective in two places
+(the update and the line search), i.e. two compiled copies of the objective. This solver is one
+flat loop with **one objective evaluation per loop iteration** (a trial step; accepted trials
+become iterations), the inverse-Hessian product in compact form (Byrd, Nocedal & Schnabel 1994)
+with the small Gram matrices updated incrementally, and the weak-Wolfe bisection line search of
+Lewis & Overton (the one LBFGS-Lite ships), which nearly always accepts the first trial.
+``jaxfly bench plan --solver optax`` runs the same plans through ``optax.lbfgs`` for comparison
+(docs/planner.md has the figures).
+
+Stopping follows LBFGS-Lite: ``|g| / max(1, |x|) < g_epsilon`` (|x| over the free variables), an
+iteration cap, a failed line search, or a user ``stop_fn`` (EGO's early exit when a new obstacle
+appears).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.linalg import solve_triangular
+
+ValueAndGrad = Callable[[jax.Array], tuple[tuple[jax.Array, jax.Array], jax.Array]]
+StopFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class LbfgsConfig:
+    """Solver settings (EGO rebound stage: memory 16, 200 iterations, g_epsilon 0.01).
+
+    Attributes:
+        memory: Number of stored correction pairs.
+        max_iterations: Iteration cap per run.
+        g_epsilon: Convergence threshold on ``|g| / max(1, |x|)``.
+        max_linesearch: Trial steps per line search.
+        armijo: Sufficient-decrease coefficient c1.
+        wolfe: Curvature coefficient c2 (weak Wolfe).
+    """
+
+    memory: int = 16
+    max_iterations: int = 200
+    g_epsilon: float = 0.01
+    max_linesearch: int = 40
+    armijo: float = 1e-4
+    wolfe: float = 0.9
+
+
+class LbfgsResult(NamedTuple):
+    """Outcome of one run.
+
+    Attributes:
+        x: Final point (same shape as x0).
+        value: Objective at x.
+        aux: Auxiliary output of the objective at x.
+        iterations: Accepted iterations.
+        evaluations: Objective evaluations (including the initial one).
+        stopped: True if ``stop_fn`` ended the run.
+        converged: True if the gradient test ended the run.
+    """
+
+    x: jax.Array
+    value: jax.Array
+    aux: jax.Array
+    iterations: jax.Array
+    evaluations: jax.Array
+    stopped: jax.Array
+    converged: jax.Array
+
+
+class Memory(NamedTuple):
+    """Correction pairs, chronological (newest last), with their Gram matrices.
+
+    ``sy[i, j] = s_i . y_j`` and ``yy[i, j] = y_i . y_j``; the last ``count`` rows are valid.
+    """
+
+    s: jax.Array
+    y: jax.Array
+    sy: jax.Array
+    yy: jax.Array
+    count: jax.Array
+
+
+def empty_memory(m: int, dim: int, dtype: jnp.dtype) -> Memory:
+    """No correction pairs."""
+    zm, zg = jnp.zeros((m, dim), dtype), jnp.zeros((m, m), dtype)
+    return Memory(zm, zm, zg, zg, jnp.zeros((), jnp.int32))
+
+
+def push(mem: Memory, s: jax.Array, y: jax.Array) -> Memory:
+    """Adds a pair, dropping the oldest; updates the Gram matrices with four mat-vecs."""
+    m = mem.s.shape[0]
+    s_all = jnp.concatenate([mem.s[1:], s[None]])
+    y_all = jnp.concatenate([mem.y[1:], y[None]])
+    s_dot_y = s_all @ y  # new column of S'Y: s_i . y
+    y_dot_s = y_all @ s  # new row: s . y_j
+    y_dot_y = y_all @ y
+    sy = jnp.zeros_like(mem.sy).at[: m - 1, : m - 1].set(mem.sy[1:, 1:])
+    sy = sy.at[:, m - 1].set(s_dot_y).at[m - 1, :].set(y_dot_s)
+    yy = jnp.zeros_like(mem.yy).at[: m - 1, : m - 1].set(mem.yy[1:, 1:])
+    yy = yy.at[:, m - 1].set(y_dot_y).at[m - 1, :].set(y_dot_y)
+    return Memory(s_all, y_all, sy, yy, jnp.minimum(mem.count + 1, m))
+
+
+def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
+    """``H g`` for the L-BFGS inverse Hessian in compact form.
+
+    ``H = cI + [S cY] [[R^-T (D + c Y'Y) R^-1, -R^-T], [-R^-1, 0]] [S'; cY']`` with ``R`` the
+    upper triangle of ``S'Y``, ``D`` its diagonal and ``c = s'y / y'y`` of the newest pair.
+    Unused (zero) rows get a unit diagonal in ``R`` so the solves stay regular; they contribute 0.
+    """
+    m = mem.s.shape[0]
+    used = jnp.arange(m) >= m - mem.count
+    eye = jnp.eye(m, dtype=g.dtype)
+    r = jnp.where(used[:, None], jnp.triu(mem.sy), 0.0) + jnp.where(used, 0.0, 1.0)[:, None] * eye
+    diag = jnp.where(used, jnp.diagonal(mem.sy), 0.0)
+    gamma = jnp.where(mem.count > 0, mem.sy[-1, -1] / jnp.maximum(mem.yy[-1, -1], 1e-30), 1.0)
+    p = mem.s @ g
+    q = mem.y @ g
+    a = solve_triangular(r, p, lower=False)
+    rhs = diag * a + gamma * (mem.yy @ a) - gamma * q
+    b = solve_triangular(r, rhs, lower=False, trans="T")
+    return gamma * g + b @ mem.s - gamma * (a @ mem.y)
+
+
+def _vdot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Inner product as multiply + reduce, which XLA:CPU fuses (a 1-D dot is a library call)."""
+    return jnp.sum(a * b)
+
+
+class _State(NamedTuple):
+    x: jax.Array  # accepted point (flat)
+    f: jax.Array
+    aux: jax.Array
+    g: jax.Array
+    d: jax.Array  # search direction
+    gd: jax.Array  # g . d
+    alpha: jax.Array  # next trial step
+    lo: jax.Array
+    hi: jax.Array
+    trials: jax.Array  # trials of the current line search
+    mem: Memory
+    it: jax.Array
+    evals: jax.Array
+    fresh: jax.Array  # the next evaluation is the initial point
+    done: jax.Array
+    stopped: jax.Array
+    converged: jax.Array
+
+
+def minimize(
+    vg: ValueAndGrad,
+    x0: jax.Array,
+    cfg: LbfgsConfig,
+    stop_fn: StopFn | None = None,
+    active: jax.Array | bool = True,
+    variables: jax.Array | None = None,
+    g_epsilon: jax.Array | float | None = None,
+    x_scale: float | None = None,
+) -> LbfgsResult:
+    """Minimises with L-BFGS from x0.
+
+    Args:
+        vg: ``x -> ((f, aux), grad)``; fixed variables must already have zero gradient.
+        x0: Start point (any shape; flattened internally).
+        cfg: Solver settings.
+        stop_fn: ``(x, aux, evaluations) -> bool`` checked after each iteration; True ends the run
+            with ``stopped`` set.
+        active: When False the run ends without evaluating (masking inside a vmapped batch).
+        variables: Bool mask (broadcastable to x0) of the free variables; the convergence test's
+            |x| counts only these, as LBFGS-Lite sees only the free variables.
+        g_epsilon: Overrides ``cfg.g_epsilon`` (may be traced, so one compiled solver can serve
+            stages with different tolerances).
+        x_scale: If given, the convergence test uses this constant instead of ``|x|``
+            (``|g| < g_epsilon * x_scale``), making it independent of where the origin is.
+
+    Returns:
+        The :class:`LbfgsResult`.
+    """
+    shape = x0.shape
+    x = x0.reshape(-1)
+    dtype = x.dtype
+    dim = x.shape[0]
+    var = jnp.ones((dim,), bool) if variables is None else jnp.broadcast_to(variables, shape).reshape(-1)
+    eps = jnp.asarray(cfg.g_epsilon if g_epsilon is None else g_epsilon, dtype)
+    zero = jnp.zeros((), dtype)
+    aux_shape = jax.eval_shape(vg, x0)[0][1]
+    st = _State(
+        x=x, f=zero, aux=jnp.zeros(aux_shape.shape, aux_shape.dtype), g=jnp.zeros_like(x),
+        d=jnp.zeros_like(x), gd=zero, alpha=zero, lo=zero, hi=jnp.asarray(jnp.inf, dtype),
+        trials=jnp.zeros((), jnp.int32), mem=empty_memory(cfg.memory, dim, dtype),
+        it=jnp.zeros((), jnp.int32), evals=jnp.zeros((), jnp.int32), fresh=jnp.asarray(True),
+        done=~jnp.asarray(active), stopped=jnp.asarray(False), converged=jnp.asarray(False),
+    )
+
+    def body(st: _State) -> _State:
+        x_t = st.x + st.alpha * st.d
+        (f_t, aux_t), g_t = vg(x_t.reshape(shape))
+        g_t = g_t.reshape(-1)
+        armijo = jnp.isfinite(f_t) & (f_t <= st.f + cfg.armijo * st.alpha * st.gd)
+        curvature = _vdot(g_t, st.d) >= cfg.wolfe * st.gd
+        accept = st.fresh | (armijo & curvature)
+        # Rejected trial: bisect (or expand while no upper bound).
+        hi = jnp.where(armijo, st.hi, st.alpha)
+        lo = jnp.where(armijo & ~curvature, st.alpha, st.lo)
+        retry_alpha = jnp.where(jnp.isinf(hi), 2.0 * st.alpha, 0.5 * (lo + hi))
+        trials = st.trials + 1
+        ls_failed = ~accept & (trials >= cfg.max_linesearch)
+        # Accepted trial: store the pair, take the quasi-Newton direction from the new point.
+        s, y = x_t - st.x, g_t - st.g
+        keep = accept & ~st.fresh & (_vdot(s, y) > 1e-10 * jnp.maximum(_vdot(y, y), 1e-30))
+        # Both are cheap next to the objective; plain selects beat lax.cond's dispatch here.
+        mem = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), push(st.mem, s, y), st.mem)
+        hg = inverse_hessian_product(g_t, mem)
+        descent = _vdot(hg, g_t) > 0.0
+        d_new = jnp.where(descent, -hg, -g_t)
+        # A memory that lost positive definiteness is dropped (steepest descent this time).
+        mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
+        gd_new = _vdot(g_t, d_new)
+        # LBFGS-Lite: the first step (and one after a reset) has unit length.
+        unit = 1.0 / jnp.maximum(jnp.linalg.norm(d_new), 1e-30)
+        alpha_new = jnp.where(st.fresh | ~descent, unit, 1.0).astype(dtype)
+        it = st.it + (accept & ~st.fresh).astype(jnp.int32)
+        x_norm = jnp.linalg.norm(jnp.where(var, x_t, 0.0)) if x_scale is None else x_scale
+        converged = accept & (jnp.linalg.norm(g_t) / jnp.maximum(1.0, x_norm) < eps)
+        stopped = accept & ~st.fresh & ~converged
+        if stop_fn is not None:
+            stopped = stopped & stop_fn(x_t.reshape(shape), aux_t, st.evals + 1)
+        else:
+            stopped = jnp.zeros_like(stopped)
+        capped = accept & (it >= cfg.max_iterations)
+        pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        return _State(
+            x=pick(x_t, st.x), f=pick(f_t, st.f), aux=pick(aux_t, st.aux), g=pick(g_t, st.g),
+            d=pick(d_new, st.d), gd=pick(gd_new, st.gd),
+            alpha=pick(alpha_new, retry_alpha), lo=pick(zero, lo), hi=pick(jnp.inf, hi),
+            trials=pick(jnp.zeros_like(trials), trials), mem=mem, it=it, evals=st.evals + 1,
+            fresh=jnp.asarray(False), done=converged | stopped | capped | ls_failed,
+            stopped=stopped, converged=converged,
+        )
+
+    st = lax.while_loop(lambda s: ~s.done, body, st)
+    return LbfgsResult(
+        x=st.x.reshape(shape), value=st.f, aux=st.aux, iterations=st.it,
+        evaluations=st.evals, stopped=st.stopped, converged=st.converged,
+    )

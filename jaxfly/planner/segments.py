@@ -1,0 +1,157 @@
+"""Finding the colliding stretches of a control polygon (EGO's segment detection), vectorised.
+
+A segment is a pair ``(in_id, out_id)`` of control-point indices bracketing a collision; the
+points strictly between receive {p, v} pairs. Two detectors, as in ``bspline_optimizer.cpp``:
+
+* :func:`polyline_segments` (``initControlPoints``): dense samples of the polygon over the checked
+  span, with EGO's ``ENOUGH_INTERVAL`` debouncing (free gaps of at most ``enough + 1`` samples
+  inside an obstacle merge; a segment counts once ``enough + 2`` free samples follow it).
+* :func:`new_obstacle_segments` (``check_collision_and_rebound``): control points in the inflated
+  map that no existing pair handles yet (all their pairs have ``d >= resolution``); the segment
+  runs from the nearest free point before to the nearest free point after.
+
+Fixed shapes: at most ``max_segments`` segments, in order along the curve, with a validity mask.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxfly.planner.bspline import ORDER
+from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
+
+
+def check_end(n: jax.Array, fraction: float) -> jax.Array:
+    """Last control-point index of the checked span: EGO's ``i_end`` for ``fraction`` = 2/3."""
+    free = jnp.asarray(n) - 2 * ORDER
+    skipped = jnp.floor(free.astype(jnp.float32) * (1.0 - fraction) + 1e-4).astype(jnp.int32)
+    return n - ORDER - skipped
+
+
+def _kth(flags: jax.Array, count: int) -> tuple[jax.Array, jax.Array]:
+    """Positions of the first ``count`` True entries (and whether each exists)."""
+    rank = jnp.cumsum(flags) - 1
+    match = flags[None, :] & (rank[None, :] == jnp.arange(count)[:, None])
+    return jnp.argmax(match, axis=1), jnp.any(match, axis=1)
+
+
+def polyline_segments(
+    cfg: EgoConfig, q: jax.Array, n: jax.Array, grid: OccupancyGrid
+) -> tuple[jax.Array, jax.Array]:
+    """``initControlPoints``' segmentation of the polygon ``q[:n]``.
+
+    Returns:
+        ``(segments, valid)``: (S, 2) int32 ``[in_id, out_id]`` and (S,) bool.
+    """
+    cap = q.shape[0]
+    m = cfg.samples_per_interval
+    a = 1.0 - jnp.arange(m, dtype=q.dtype) / m  # EGO walks a = 1 -> 0 (excluded)
+    pts = a[None, :, None] * q[:-1, None, :] + (1.0 - a)[None, :, None] * q[1:, None, :]
+    interval = jnp.arange(1, cap)  # block b holds interval i = b + 1: [Q_{i-1}, Q_i]
+    i_end = check_end(n, cfg.check_fraction)
+    in_range = jnp.repeat((interval >= ORDER) & (interval <= i_end), m)
+    occ = is_occupied(grid, pts).reshape(-1) & in_range
+    length = occ.shape[0]
+    idx = jnp.arange(length)
+    prev_occ = lax.cummax(jnp.where(occ, idx, -1))
+    next_occ = lax.cummin(jnp.where(occ, idx, length), reverse=True)
+    gap = cfg.enough_interval + 1
+    filled = ~occ & (prev_occ >= 0) & (next_occ < length) & (next_occ - prev_occ - 1 <= gap)
+    run = occ | filled
+    before = jnp.concatenate([jnp.zeros(1, bool), run[:-1]])
+    starts = run & ~before
+    ends = ~run & before & in_range
+    # An end counts once enough + 2 free in-range samples follow it (or it lies in the last
+    # checked interval, EGO's "i == cols - order" flush).
+    range_stop = lax.cummax(jnp.where(in_range, idx, -1))[-1] + 1
+    block = idx // m + 1
+    long_gap = (next_occ - idx >= gap + 1) & (idx + gap < range_stop)
+    closed = ends & (long_gap | (block == n - ORDER))
+    s_pos, s_ok = _kth(starts, cfg.max_segments)
+    e_pos, e_ok = _kth(ends, cfg.max_segments)
+    seg_in = s_pos // m  # interval i = s // m + 1, in_id = i - 1
+    seg_out = e_pos // m + 1
+    valid = s_ok & e_ok & closed[e_pos]
+    # Drop everything after the first unclosed segment (EGO stops recording there).
+    valid = jnp.cumprod(valid.astype(jnp.int32)).astype(bool)
+    return jnp.stack([seg_in, seg_out], axis=1).astype(jnp.int32), valid
+
+
+def _new_obstacles(
+    cfg: EgoConfig,
+    q: jax.Array,
+    n: jax.Array,
+    grid: OccupancyGrid,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+) -> tuple[jax.Array, jax.Array]:
+    """(occupied, new): control points in the map, and those no pair handles (checked span)."""
+    pair_p, pair_v, pair_valid = pairs
+    idx = jnp.arange(q.shape[0])
+    occ = is_occupied(grid, q) & (idx < n)
+    d = jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
+    handled = jnp.any(pair_valid & (d < grid.resolution), axis=1)
+    in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.check_fraction))
+    return occ, occ & ~handled & in_range
+
+
+def has_new_obstacle(
+    cfg: EgoConfig,
+    q: jax.Array,
+    n: jax.Array,
+    grid: OccupancyGrid,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+) -> jax.Array:
+    """Whether a control point entered an obstacle no pair handles (the rebound trigger)."""
+    return jnp.any(_new_obstacles(cfg, q, n, grid, pairs)[1])
+
+
+def new_obstacle_segments(
+    cfg: EgoConfig,
+    q: jax.Array,
+    n: jax.Array,
+    grid: OccupancyGrid,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``check_collision_and_rebound``'s detection of obstacles no pair handles yet.
+
+    Returns:
+        ``(segments, valid, found, terminal)``: segments (S, 2) and validity as in
+        :func:`polyline_segments`; ``found`` is True if any new obstacle exists; ``terminal`` is
+        True if a new obstacle has no free control point after it (EGO's "terminal point in
+        obstacle", which ends the plan).
+    """
+    cap = q.shape[0]
+    idx = jnp.arange(cap)
+    occ, new = _new_obstacles(cfg, q, n, grid, pairs)
+    free = (idx < n) & ~occ
+    prev_free = lax.cummax(jnp.where(free, idx, -1))
+    prev_free = jnp.concatenate([jnp.full(1, -1), prev_free[:-1]])  # strictly before
+    next_free = lax.cummin(jnp.where(free, idx, cap), reverse=True)
+    next_free = jnp.concatenate([next_free[1:], jnp.full(1, cap)])  # strictly after
+    last_new = lax.cummax(jnp.where(new, idx, -1))
+    last_new = jnp.concatenate([jnp.full(1, -1), last_new[:-1]])
+    head = new & (last_new < prev_free)  # first new point of its occupied run
+    pos, ok = _kth(head, cfg.max_segments)
+    seg_in = jnp.maximum(prev_free[pos], 0)  # EGO: "the drone is in obstacle" -> in_id = 0
+    seg_out = next_free[pos]
+    terminal = jnp.any(new & (next_free >= n))
+    valid = ok & (seg_out < n)
+    segments = jnp.stack([seg_in, jnp.minimum(seg_out, n - 1)], axis=1).astype(jnp.int32)
+    return segments, valid, jnp.any(new), terminal
+
+
+def separate(segments: jax.Array, valid: jax.Array) -> jax.Array:
+    """EGO's "avoid overlap": consecutive segments sharing points meet in the middle."""
+    seg = segments
+    for k in range(1, seg.shape[0]):
+        prev_out, cur_in = seg[k - 1, 1], seg[k, 0]
+        clash = valid[k - 1] & valid[k] & (prev_out >= cur_in)
+        middle = 0.5 * (prev_out + cur_in).astype(jnp.float32)
+        new_prev = jnp.floor(middle - 0.1).astype(jnp.int32)
+        new_cur = jnp.floor(middle + 1.1).astype(jnp.int32)
+        seg = seg.at[k - 1, 1].set(jnp.where(clash, new_prev, prev_out))
+        seg = seg.at[k, 0].set(jnp.where(clash, new_cur, cur_in))
+    return seg

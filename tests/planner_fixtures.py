@@ -1,0 +1,69 @@
+"""Shared, cached planner objects for the planner tests (one compilation per function)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfly.planner import bspline, ego, forest, scene
+from jaxfly.planner.config import EgoConfig
+
+# Single-shot problems have no later replan, so check the whole trajectory (EGO checks 2/3).
+EGO = EgoConfig(check_fraction=1.0)
+MAP = forest.FOREST_MAP
+
+
+@functools.cache
+def plan_one():  # noqa: ANN201 - a jitted callable
+    """``plan`` jitted for one problem."""
+    return jax.jit(ego.plan, static_argnums=0)
+
+
+@functools.cache
+def plan_many():  # noqa: ANN201
+    """``plan`` vmapped over grids and requests, jitted."""
+    return jax.jit(jax.vmap(ego.plan, in_axes=(None, 0, 0)), static_argnums=0)
+
+
+@functools.cache
+def _grids():  # noqa: ANN201
+    return jax.jit(jax.vmap(forest.forest_grid))
+
+
+@functools.cache
+def _requests():  # noqa: ANN201
+    return jax.jit(jax.vmap(lambda s, g: ego.make_request(EGO, s, g)))
+
+
+@functools.cache
+def forest_set(density: str, count: int, seed: int, x64: bool = False) -> tuple:
+    """(problems, grids, requests) of ``count`` seeded forest problems, batched.
+
+    ``x64`` is only a cache key: call it inside ``jax.enable_x64(True)`` for float64 inputs.
+    """
+    problems = forest.forest_problems(jax.random.PRNGKey(seed), forest.DENSITIES[density], count)
+    return problems, _grids()(problems.scene), _requests()(problems.start, problems.goal)
+
+
+def index(tree, i: int):  # noqa: ANN001, ANN201
+    """Element i of a batched pytree."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def dense_samples(spline: bspline.Spline, count: int = 600) -> jnp.ndarray:
+    """Positions along the whole span."""
+    times = jnp.linspace(0.0, 1.0, count) * spline.duration
+    return bspline.sample(spline, times)
+
+
+def min_clearance(problem_scene: scene.Scene, spline: bspline.Spline) -> float:
+    """Exact minimum distance from the sampled trajectory to the scene's primitives."""
+    return float(jnp.min(scene.distances(problem_scene, dense_samples(spline))))
+
+
+def path_length(spline: bspline.Spline) -> float:
+    pts = np.asarray(dense_samples(spline))
+    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))

@@ -1,0 +1,183 @@
+"""Cost terms against loop transcriptions of bspline_optimizer.cpp, gradients against finite
+differences, and the L-BFGS solver against the two-loop recursion and scipy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+
+from jaxfly.planner import costs, lbfgs
+
+N, K = 14, 3  # capacity 14, 12 valid points
+N_VALID = 12
+DT = 0.25
+
+
+@pytest.fixture(scope="module")
+def problem() -> dict:
+    rng = np.random.default_rng(0)
+    t = np.arange(N) * DT
+    q = np.stack([2.2 * t, np.sin(2.0 * t), 0.5 * np.cos(3.0 * t)], axis=1) + 0.05 * rng.normal(size=(N, 3))
+    q[N_VALID:] = q[N_VALID - 1]
+    p = q[:, None, :] + 0.3 * rng.normal(size=(N, K, 3))
+    v = rng.normal(size=(N, K, 3))
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    valid = rng.random((N, K)) < 0.7
+    ref = q[:-2] + 0.05 * rng.normal(size=(N - 2, 3))
+    return dict(q=q, p=p, v=v, valid=valid, ref=ref)
+
+
+def _smooth_ref(q: np.ndarray, n: int) -> float:
+    return sum(float(np.sum((q[i + 3] - 3 * q[i + 2] + 3 * q[i + 1] - q[i]) ** 2)) for i in range(n - 3))
+
+
+def _collision_ref(q, p, v, valid, n, s) -> float:
+    a, b, c = 3 * s, -3 * s * s, s**3
+    cost = 0.0
+    for i in range(3, n - 3):
+        for j in range(p.shape[1]):
+            if not valid[i, j]:
+                continue
+            e = s - float(np.dot(q[i] - p[i, j], v[i, j]))
+            if e < 0:
+                continue
+            cost += e**3 if e < s else a * e * e + b * e + c
+    return cost
+
+
+def _feasibility_ref(q, n, dt, vmax, amax) -> float:
+    cost = 0.0
+    for i in range(n - 1):
+        vi = (q[i + 1] - q[i]) / dt
+        for x in vi:
+            if abs(x) > vmax:
+                cost += (abs(x) - vmax) ** 2 / dt**2
+    for i in range(n - 2):
+        ai = (q[i + 2] - 2 * q[i + 1] + q[i]) / dt**2
+        for x in ai:
+            if abs(x) > amax:
+                cost += (abs(x) - amax) ** 2
+    return cost
+
+
+def _fitness_ref(q, n, ref) -> float:
+    cost = 0.0
+    for i in range(2, n - 2):
+        x = (q[i - 1] + 4 * q[i] + q[i + 1]) / 6 - ref[i - 1]
+        t = ref[i] - ref[i - 2]
+        t = t / np.linalg.norm(t)
+        cost += np.dot(x, t) ** 2 / 25 + np.sum(np.cross(x, t) ** 2)
+    return cost
+
+
+def _terms(problem: dict) -> dict:
+    pr = problem
+    return {
+        "smoothness": (lambda q: costs.smoothness(q, N_VALID), _smooth_ref(pr["q"], N_VALID)),
+        "collision": (
+            lambda q: costs.collision(q, N_VALID, jnp.asarray(pr["p"]), jnp.asarray(pr["v"]), jnp.asarray(pr["valid"]), 0.5),
+            _collision_ref(pr["q"], pr["p"], pr["v"], pr["valid"], N_VALID, 0.5),
+        ),
+        "feasibility": (
+            lambda q: costs.feasibility(q, N_VALID, DT, 2.0, 3.0),
+            _feasibility_ref(pr["q"], N_VALID, DT, 2.0, 3.0),
+        ),
+        "fitness": (lambda q: costs.fitness(q, N_VALID, jnp.asarray(pr["ref"])), _fitness_ref(pr["q"], N_VALID, pr["ref"])),
+    }
+
+
+@pytest.mark.parametrize("name", ["smoothness", "collision", "feasibility", "fitness"])
+def test_cost_matches_cpp_loops(problem: dict, name: str) -> None:
+    fun, want = _terms(problem)[name]
+    assert want > 0.0, "the fixture must activate every term"
+    got = float(jax.jit(fun)(jnp.asarray(problem["q"], jnp.float32)))
+    np.testing.assert_allclose(got, want, rtol=2e-4)
+
+
+@pytest.mark.parametrize("name", ["smoothness", "collision", "feasibility", "fitness"])
+def test_gradient_matches_finite_differences(problem: dict, name: str) -> None:
+    fun, _ = _terms(problem)[name]
+    q = jnp.asarray(problem["q"], jnp.float32)
+    grad = np.asarray(jax.jit(jax.grad(fun))(q))
+    assert np.all(np.isfinite(grad))
+    rng = np.random.default_rng(1)
+    f = jax.jit(fun)
+    eps = 1e-3  # float32: central differences accurate to ~1e-4 relative on these scales
+    for _ in range(6):
+        direction = rng.normal(size=q.shape).astype(np.float32)
+        fd = (float(f(q + eps * direction)) - float(f(q - eps * direction))) / (2 * eps)
+        an = float(np.sum(grad * direction))
+        np.testing.assert_allclose(an, fd, rtol=2e-2, atol=2e-2 * max(1.0, abs(fd)) * 1e-1)
+
+
+def _two_loop(g, s_list, y_list):
+    q = g.copy()
+    alphas = []
+    for s, y in reversed(list(zip(s_list, y_list))):
+        rho = 1.0 / np.dot(y, s)
+        a = rho * np.dot(s, q)
+        alphas.append(a)
+        q -= a * y
+    s, y = s_list[-1], y_list[-1]
+    r = np.dot(s, y) / np.dot(y, y) * q
+    for (s, y), a in zip(zip(s_list, y_list), reversed(alphas)):
+        rho = 1.0 / np.dot(y, s)
+        b = rho * np.dot(y, r)
+        r += s * (a - b)
+    return r
+
+
+def test_compact_product_equals_two_loop_recursion() -> None:
+    rng = np.random.default_rng(2)
+    dim, m, used = 12, 6, 4
+    a = rng.normal(size=(dim, dim))
+    hess = a @ a.T + dim * np.eye(dim)
+    s_list = [rng.normal(size=dim) for _ in range(used)]
+    y_list = [hess @ s for s in s_list]
+    g = rng.normal(size=dim)
+    mem = lbfgs.empty_memory(m, dim, jnp.float32)
+    for s, y in zip(s_list, y_list):
+        mem = lbfgs.push(mem, jnp.asarray(s, jnp.float32), jnp.asarray(y, jnp.float32))
+    # The incrementally updated Gram matrices equal the direct products.
+    np.testing.assert_allclose(mem.sy, np.asarray(mem.s) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(mem.yy, np.asarray(mem.y) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3)
+    got = jax.jit(lbfgs.inverse_hessian_product)(jnp.asarray(g, jnp.float32), mem)
+    np.testing.assert_allclose(got, _two_loop(g, s_list, y_list), rtol=2e-4, atol=1e-5)
+
+
+def test_lbfgs_matches_scipy_on_rosenbrock() -> None:
+    def rosen(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = x.reshape(-1)
+        f = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+        return f, f
+
+    x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
+    vg = jax.value_and_grad(rosen, has_aux=True)
+    cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-5)
+    res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg))(x0)
+    x_init = np.asarray(x0, np.float64).ravel()
+    ref = scipy.optimize.minimize(scipy.optimize.rosen, x_init, jac=scipy.optimize.rosen_der, method="L-BFGS-B")
+    assert ref.success
+    assert bool(res.converged)
+    np.testing.assert_allclose(np.asarray(res.x).ravel(), ref.x, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(res.x).ravel(), np.ones(6), atol=2e-3)
+
+
+def test_lbfgs_stop_fn_and_fixed_variables() -> None:
+    target = jnp.arange(6.0).reshape(2, 3)
+    mask = jnp.array([[True, True, False], [True, False, True]])
+
+    def quad(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        f = jnp.sum((x - target) ** 2)
+        return f, f
+
+    def vg(x):
+        (f, aux), g = jax.value_and_grad(quad, has_aux=True)(x)
+        return (f, aux), jnp.where(mask, g, 0.0)
+
+    x0 = jnp.zeros((2, 3))
+    res = lbfgs.minimize(vg, x0, lbfgs.LbfgsConfig(g_epsilon=1e-6), variables=mask)
+    np.testing.assert_allclose(res.x, jnp.where(mask, target, 0.0), atol=1e-4)
+    stopped = lbfgs.minimize(vg, x0, lbfgs.LbfgsConfig(g_epsilon=1e-6), stop_fn=lambda x, a, e: e >= 2)
+    assert bool(stopped.stopped) and int(stopped.iterations) == 1
