@@ -16,6 +16,8 @@ from collections.abc import Sequence
 # One plain registry: subcommand name -> module that registers it.
 COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
+    "ground": "jaxfly.ground_cli",
+    "sweep": "jaxfly.sim.cli",
 }
 
 
