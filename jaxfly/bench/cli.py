@@ -8,7 +8,6 @@ import importlib
 # benchmark name -> module exposing add_arguments(parser) and run(args) -> int
 BENCHMARKS: dict[str, str] = {
     "sim": "jaxfly.bench.sim",
-    "sim": "jaxfly.bench.sim",
     "ground": "jaxfly.bench.ground",
     "sweep": "jaxfly.bench.sweep",
     "plan": "jaxfly.bench.plan",
