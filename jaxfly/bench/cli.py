@@ -11,6 +11,7 @@ BENCHMARKS: dict[str, str] = {
     "onboard": "jaxfly.bench.onboard",
     "ground": "jaxfly.bench.ground",
     "sweep": "jaxfly.bench.sweep",
+    "plan": "jaxfly.bench.plan",
 }
 
 
