@@ -34,15 +34,16 @@ class FailsafeConfig(NamedTuple):
     Attributes:
         link_timeout_s: No message at all from the vehicle for this long is a lost link. Telemetry
             arrives at >= 20 Hz, so 0.3 s is several missed messages yet well inside 0.5 s.
-        odometry_timeout_s: No position telemetry for this long is lost odometry (EKF2 itself
-            rejects vision below ~30 Hz; 0.25 s is ~10 missed messages at 50 Hz).
+        odometry_timeout_s: No position telemetry for this long is lost odometry: 25 missed
+            messages at 50 Hz. Tighter values false-trigger under CPU contention: a loaded
+            companion showed position gaps of 0.26 s while the link itself was alive.
         heartbeat_timeout_s: No vehicle HEARTBEAT for this long is a lost link as well, even if
             other messages arrive (three missed 1 Hz heartbeats: the vehicle's state is unknown).
         hold_s: How long to hold before commanding the landing.
     """
 
     link_timeout_s: float = 0.3
-    odometry_timeout_s: float = 0.25
+    odometry_timeout_s: float = 0.5
     heartbeat_timeout_s: float = 3.0
     hold_s: float = 2.0
 
