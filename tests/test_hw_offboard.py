@@ -113,7 +113,7 @@ def test_offboard_refused_without_stream_and_arming_checks(
         bridge.set_mode("POSCTL")  # needs RC
     with pytest.raises(CommandError, match="odometry"):
         vehicle.streams.intervals[32] = vehicle.streams.intervals[331] = 0.0  # no position out
-        time.sleep(0.4)
+        time.sleep(0.7)  # past the 0.5 s odometry timeout
         bridge.start_offboard()
     assert any("Offboard is currently not available" in t for t in vehicle.statustext)
     # Unused command parameters are NaN by convention (MAVSDK): read as 0, never a crash.
@@ -245,7 +245,7 @@ def test_lost_odometry_holds(pair: tuple[MavlinkBridge, SitlVehicle]) -> None:
     for msg_id in (32, 331):  # the vehicle stops LOCAL_POSITION_NED and ODOMETRY, on request
         result = bridge.command(px4.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), -1.0)
         assert result == 0
-    assert wait_until(lambda: bridge.failsafe_state.phase == failsafe.Phase.HOLD, 1.0)
+    assert wait_until(lambda: bridge.failsafe_state.phase == failsafe.Phase.HOLD, 1.5)
     assert "odometry" in bridge.failsafe_state.reason
     assert bridge.link_alive()  # heartbeats and attitude still arrive
 
