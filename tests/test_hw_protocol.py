@@ -171,11 +171,19 @@ def test_failsafe_hold_then_land_and_never_back() -> None:
     np.testing.assert_array_equal(s.hold_position, [1.0, 2.0, 3.0])
     s = failsafe.failsafe_step(cfg, s, _inputs(2.0))  # odometry back: still holding
     assert s.phase == failsafe.Phase.HOLD
-    s = failsafe.failsafe_step(cfg, s, _inputs(3.0, link=1.0))
+    s = failsafe.failsafe_step(cfg, s, _inputs(3.0, link=1.1))
     assert s.phase == failsafe.Phase.LAND
     assert any("link" in e for e in s.events)
     s = failsafe.failsafe_step(cfg, s, _inputs(9.0))
     assert s.phase == failsafe.Phase.LAND
+
+
+def test_failsafe_short_link_gaps_are_reported_not_acted_on() -> None:
+    cfg = failsafe.FailsafeConfig(link_timeout_s=0.3, link_failsafe_s=1.0)
+    s = failsafe.failsafe_step(cfg, failsafe.FailsafeState(), _inputs(0.0, link=0.9))
+    assert s.phase == failsafe.Phase.NOMINAL  # the bridge reports it (link_lost), rides it out
+    s = failsafe.failsafe_step(cfg, s, _inputs(0.1, link=1.05))
+    assert s.phase == failsafe.Phase.HOLD and "link lost" in s.reason
 
 
 def test_failsafe_missing_heartbeats_are_a_lost_link() -> None:

@@ -32,8 +32,12 @@ class FailsafeConfig(NamedTuple):
     """Thresholds of the bridge failsafe.
 
     Attributes:
-        link_timeout_s: No message at all from the vehicle for this long is a lost link. Telemetry
-            arrives at >= 20 Hz, so 0.3 s is several missed messages yet well inside 0.5 s.
+        link_timeout_s: No message at all from the vehicle for this long is reported as a lost
+            link (a ``link_lost`` event). Telemetry arrives at >= 20 Hz, so 0.3 s is several
+            missed messages yet well inside 0.5 s.
+        link_failsafe_s: No message for this long triggers the failsafe. It is PX4's own
+            offboard-loss default (COM_OF_LOSS_T = 1 s): a gap the vehicle rides out must not end
+            the mission, while a longer one has already made PX4 leave OFFBOARD.
         odometry_timeout_s: No position telemetry for this long is lost odometry: 25 missed
             messages at 50 Hz. Tighter values false-trigger under CPU contention: a loaded
             companion showed position gaps of 0.26 s while the link itself was alive.
@@ -43,6 +47,7 @@ class FailsafeConfig(NamedTuple):
     """
 
     link_timeout_s: float = 0.3
+    link_failsafe_s: float = 1.0
     odometry_timeout_s: float = 0.5
     heartbeat_timeout_s: float = 3.0
     hold_s: float = 2.0
@@ -87,7 +92,7 @@ def trigger_reason(config: FailsafeConfig, inputs: FailsafeInputs) -> str:
         return f"abort: {inputs.abort_reason}"
     if not inputs.engaged:
         return ""
-    if inputs.link_age_s > config.link_timeout_s:
+    if inputs.link_age_s > config.link_failsafe_s:
         return f"link lost ({inputs.link_age_s:.2f} s without a message)"
     if inputs.heartbeat_age_s > config.heartbeat_timeout_s:
         return f"link lost ({inputs.heartbeat_age_s:.2f} s without a heartbeat)"
