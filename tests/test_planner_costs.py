@@ -108,7 +108,23 @@ def test_gradient_matches_finite_differences(problem: dict, name: str) -> None:
         direction = rng.normal(size=q.shape).astype(np.float32)
         fd = (float(f(q + eps * direction)) - float(f(q - eps * direction))) / (2 * eps)
         an = float(np.sum(grad * direction))
-        np.testing.assert_allclose(an, fd, rtol=2e-2, atol=2e-2 * max(1.0, abs(fd)) * 1e-1)
+        assert abs(an - fd) <= 1e-2 * max(1.0, abs(fd)), (an, fd)
+
+
+def test_closed_form_gradient_equals_autodiff(problem: dict) -> None:
+    # The planner's hot loop uses hand-written gradients (as the C++); they must equal jax.grad.
+    pr = problem
+    pairs = (jnp.asarray(pr["p"]), jnp.asarray(pr["v"]), jnp.asarray(pr["valid"]))
+    ref = jnp.asarray(pr["ref"])
+    args = (N_VALID, DT, pairs, ref, 0.7, 0.9, (1.0, 0.1), 0.5, (2.0, 3.0))
+    q = jnp.asarray(pr["q"], jnp.float32)
+    (value, smooth), grad = jax.jit(lambda x: costs.combined_value_and_grad(x, *args))(q)
+    (want, want_smooth), want_grad = jax.jit(
+        jax.value_and_grad(lambda x: costs.combined_cost(x, *args), has_aux=True)
+    )(q)
+    np.testing.assert_allclose(value, want, rtol=1e-5)
+    np.testing.assert_allclose(smooth, want_smooth, rtol=1e-6)
+    np.testing.assert_allclose(grad, want_grad, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(want_grad))))
 
 
 def _two_loop(g, s_list, y_list):
@@ -177,7 +193,9 @@ def test_lbfgs_stop_fn_and_fixed_variables() -> None:
         return (f, aux), jnp.where(mask, g, 0.0)
 
     x0 = jnp.zeros((2, 3))
-    res = lbfgs.minimize(vg, x0, lbfgs.LbfgsConfig(g_epsilon=1e-6), variables=mask)
+    cfg = lbfgs.LbfgsConfig(g_epsilon=1e-6)
+    res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg, variables=mask))(x0)
     np.testing.assert_allclose(res.x, jnp.where(mask, target, 0.0), atol=1e-4)
-    stopped = lbfgs.minimize(vg, x0, lbfgs.LbfgsConfig(g_epsilon=1e-6), stop_fn=lambda x, a, e: e >= 2)
+    stop = lambda x, a, e: e >= 2  # noqa: E731 - stop after the first accepted step
+    stopped = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg, stop_fn=stop))(x0)
     assert bool(stopped.stopped) and int(stopped.iterations) == 1

@@ -4,12 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from planner_fixtures import EGO, MAP, dense_samples, forest_set, index, min_clearance, plan_many, plan_one
+from planner_fixtures import EGO, MAP, forest_set, index, plan_many, plan_one
 
 from jaxfly.planner import bspline, ego, forest, guide, occupancy, scene, segments, wavefront
 from jaxfly.planner.config import Status
 
-N_FOREST = 9  # plus three simple scenes: one batch of 12, one compilation
+N_FOREST = 16
 SIMPLE = [
     [],  # empty
     [[3.0, 0.0, 0.5, 0.0, 3.0]],  # one pillar
@@ -30,54 +30,58 @@ def _simple_set() -> tuple:
 
 @pytest.fixture(scope="module")
 def batch() -> dict:
+    """Forest problems, each planned by the single-problem function (fast on the CPU)."""
     problems, grids, requests = forest_set("mid", N_FOREST, 7)
-    simple = _simple_set()
-    cat = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)  # noqa: E731
-    problems, grids, requests = cat(problems, simple[0]), cat(grids, simple[1]), cat(requests, simple[2])
-    result = plan_many()(EGO, grids, requests)
-    jax.block_until_ready(result)
+    single = plan_one()
+    results = [single(EGO, index(grids, i), index(requests, i)) for i in range(N_FOREST)]
+    result = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *results)
     return dict(problems=problems, grids=grids, requests=requests, result=result)
 
 
 def test_forest_success_rate(batch: dict) -> None:
-    status = np.asarray(batch["result"].status)[:N_FOREST]
+    status = np.asarray(batch["result"].status)
     assert np.all(np.isin(status, [s.value for s in Status]))
     # EGO-Planner reports 0.89 on its random maps; ours are at least as sparse.
     assert np.mean(status == Status.OK) >= 0.75, status
 
 
+@jax.jit
+def _quality(sc: scene.Scene, sp: bspline.Spline) -> tuple:
+    """Samples, exact clearance, per-axis peak speed and acceleration along the whole span."""
+    t = jnp.linspace(0.0, 1.0, 600) * sp.duration
+    pts = bspline.sample(sp, t)
+    clearance = jnp.min(scene.distances(sc, pts))
+    vel = jnp.max(jnp.abs(bspline.sample(sp, t, 1)))
+    acc = jnp.max(jnp.abs(bspline.sample(sp, t, 2)))
+    feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)
+    return pts, clearance, vel, acc, feasible
+
+
 def test_successful_plans_keep_clearance_and_limits(batch: dict) -> None:
     res, probs = batch["result"], batch["problems"]
-    ok = np.flatnonzero(np.asarray(res.status) == Status.OK)  # forest and simple scenes
+    ok = np.flatnonzero(np.asarray(res.status) == Status.OK)
     assert ok.size > 0
     for i in ok:
-        sp = index(res.spline, i)
-        pts = np.asarray(dense_samples(sp))
+        pts, clearance, vel, acc, feasible = _quality(index(probs.scene, i), index(res.spline, i))
+        pts = np.asarray(pts)
         assert np.all(np.isfinite(pts))
         np.testing.assert_allclose(pts[0], probs.start[i], atol=1e-3)
         np.testing.assert_allclose(pts[-1], probs.goal[i], atol=2e-3)
         # The map inflates obstacles by the clearance radius; sampling and voxels cost <= 1 voxel.
-        assert min_clearance(index(probs.scene, i), sp) >= MAP.inflation - MAP.resolution
-        feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)
+        assert float(clearance) >= MAP.inflation - MAP.resolution
         assert bool(feasible)
         # Convex hull: the curve's per-axis speed is bounded by its velocity control points.
-        t = jnp.linspace(0.0, 1.0, 400) * sp.duration
-        vel = np.abs(np.asarray(bspline.sample(sp, t, 1)))
-        acc = np.abs(np.asarray(bspline.sample(sp, t, 2)))
-        assert vel.max() <= EGO.max_vel * (1 + EGO.feasibility_tolerance) + 1e-3
-        assert acc.max() <= EGO.max_acc * (1 + EGO.feasibility_tolerance) + 1e-3
+        assert float(vel) <= EGO.max_vel * (1 + EGO.feasibility_tolerance) + 1e-3
+        assert float(acc) <= EGO.max_acc * (1 + EGO.feasibility_tolerance) + 1e-3
 
 
 def test_obstacles_bend_the_path(batch: dict) -> None:
-    res = batch["result"]
-    iters = np.asarray(res.iterations)
-    bent = [i for i in range(N_FOREST) if int(res.status[i]) == Status.OK]
-    assert iters.max() > 0
+    res, probs = batch["result"], batch["problems"]
+    assert int(np.max(np.asarray(res.iterations))) > 0
     # At least one successful plan detours: its samples leave the straight start-goal line.
-    probs = batch["problems"]
     offsets = []
-    for i in bent:
-        pts = np.asarray(dense_samples(index(res.spline, i)))
+    for i in np.flatnonzero(np.asarray(res.status) == Status.OK):
+        pts = np.asarray(_quality(index(probs.scene, i), index(res.spline, i))[0])
         a, b = np.asarray(probs.start[i]), np.asarray(probs.goal[i])
         u = (b - a) / np.linalg.norm(b - a)
         rel = pts - a
@@ -85,34 +89,44 @@ def test_obstacles_bend_the_path(batch: dict) -> None:
     assert max(offsets) > 0.3
 
 
-def test_vmap_equals_loop_first_round(batch: dict) -> None:
-    # The deterministic front end (initial spline, colliding segments, guide paths, pairs).
-    def first_round(grid, req):  # noqa: ANN001, ANN202
-        sp, _ = ego.initial_spline(EGO, req)
-        seg, ok = segments.polyline_segments(EGO, sp.ctrl, sp.n, grid)
-        spans = segments.separate(seg, ok)
-        return sp.ctrl, seg, ok, guide.pairs_for_segments(EGO, grid, sp.ctrl, seg, spans, ok, True)
+def test_vmap_equals_loop_pairs(batch: dict) -> None:
+    # The deterministic front end: colliding segments, guide paths and {p, v} pairs, batched
+    # over problems against one problem at a time.
+    init = jax.jit(lambda r: ego.initial_spline(EGO, r)[0])
+    splines = [init(index(batch["requests"], i)) for i in range(6)]
+    ctrl = jnp.stack([sp.ctrl for sp in splines])
+    n = jnp.stack([sp.n for sp in splines])
+    grids = jax.tree_util.tree_map(lambda x: x[:6], batch["grids"])
 
-    batched = jax.jit(jax.vmap(first_round))(batch["grids"], batch["requests"])
-    single = jax.jit(first_round)
-    assert bool(jnp.any(batched[2])), "some problem must have a colliding segment"
-    for i in range(N_FOREST):
-        one = single(index(batch["grids"], i), index(batch["requests"], i))
-        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(index(batched, i))):
+    def front(grid, q, count):  # noqa: ANN001, ANN202
+        seg, ok = segments.polyline_segments(EGO, q, count, grid)
+        spans = segments.separate(seg, ok)
+        return seg, ok, guide.pairs_for_segments(EGO, grid, q, seg, spans, ok, jnp.asarray(True))
+
+    batched = jax.jit(jax.vmap(front))(grids, ctrl, n)
+    single = jax.jit(front)
+    assert bool(jnp.any(batched[1])), "some problem must have a colliding segment"
+    for i in range(6):
+        one = single(index(grids, i), ctrl[i], n[i])
+        pairs = zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(index(batched, i)))
+        for a, b in pairs:
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-5)
 
 
-def test_vmap_equals_loop_plans(batch: dict) -> None:
+def test_vmap_equals_loop_plans() -> None:
     # Whole plans: batched and single programs differ in the last bits (float reassociation), and
     # a few hundred ill-conditioned L-BFGS iterations amplify that (float64 too: the jerk cost is
     # nearly flat along the path and the solver stops at |g| < 0.5), so two runs end a few
-    # centimetres apart (measured: up to 8 cm). Same status, same route: 1.5 voxels.
+    # centimetres apart (measured: up to 8 cm). Same status, same route: 1.5 voxels. The simple
+    # scenes keep the outcome unambiguous (no near-symmetric choice of side).
+    _, grids, requests = _simple_set()
+    batched = plan_many()(EGO, grids, requests)
     single = plan_one()
-    for i in range(N_FOREST, N_FOREST + len(SIMPLE)):
-        one = single(EGO, index(batch["grids"], i), index(batch["requests"], i))
-        assert int(one.status) == int(batch["result"].status[i]) == Status.OK
-        np.testing.assert_allclose(one.spline.ctrl, batch["result"].spline.ctrl[i], atol=0.15)
-        np.testing.assert_allclose(one.spline.dt, batch["result"].spline.dt[i], rtol=1e-2)
+    for i in range(len(SIMPLE)):
+        one = single(EGO, index(grids, i), index(requests, i))
+        assert int(one.status) == int(batched.status[i]) == Status.OK
+        np.testing.assert_allclose(one.spline.ctrl, batched.spline.ctrl[i], atol=0.15)
+        np.testing.assert_allclose(one.spline.dt, batched.spline.dt[i], rtol=1e-2)
 
 
 def test_no_recompilation(batch: dict) -> None:
@@ -149,10 +163,12 @@ def test_bad_requests_return_a_status(pillar_grid, start, goal, expected) -> Non
 def test_pillar_is_avoided(pillar_grid) -> None:
     res = plan_one()(EGO, pillar_grid, ego.make_request(EGO, [0.0, 0.05, 1.0], [6.0, 0.0, 1.0]))
     assert int(res.status) == Status.OK
-    sp = res.spline
-    pts = np.asarray(dense_samples(sp))
-    assert np.min(np.hypot(pts[:, 0] - 3.0, pts[:, 1])) >= 0.5 + MAP.inflation - MAP.resolution
-    assert int(res.rebounds) + int(res.restarts) >= 0 and int(res.iterations) > 0
+    pillar = scene.make_scene(cylinders=[[3.0, 0.0, 0.5, 0.0, 3.0]])
+    pts, clearance, *_ = _quality(pillar, res.spline)
+    assert float(clearance) >= MAP.inflation - MAP.resolution
+    # The straight line would cross the pillar's axis; the plan passes beside it.
+    near = np.asarray(pts)[np.abs(np.asarray(pts)[:, 0] - 3.0) < 0.1]
+    assert np.all(np.abs(near[:, 1]) > 0.5 + MAP.inflation - MAP.resolution)
 
 
 def test_wavefront_path_goes_around_a_wall() -> None:
@@ -167,7 +183,7 @@ def test_wavefront_path_goes_around_a_wall() -> None:
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     assert steps.max() <= 0.2 * np.sqrt(3) + 0.2  # neighbouring cells (ends: exact points)
     inner = jnp.asarray(path[1:-1])
-    assert not np.any(np.asarray(occupancy.is_occupied(grid, inner)))
+    assert not np.any(np.asarray(jax.jit(occupancy.is_occupied)(grid, inner)))
     # The wall reaches above the ceiling, so the detour must leave its y-span (1.5 + 0.2 m).
     crossing = path[np.abs(path[:, 0] - 3.0) < 0.3]
     assert np.all(np.abs(crossing[:, 1]) > 1.6)

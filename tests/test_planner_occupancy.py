@@ -49,12 +49,12 @@ def test_dilate_matches_scipy() -> None:
 
 def test_free_voxels_keep_the_inflation_distance(primitives: scene.Scene) -> None:
     cfg = MapConfig(resolution=RES, shape=SHAPE, inflation=0.2, ceiling_height=10.0, ground_height=-10.0)
-    grid = occupancy.grid_from_scene(cfg, primitives, jnp.asarray(ORIGIN))
+    grid = jax.jit(occupancy.grid_from_scene, static_argnums=0)(cfg, primitives, jnp.asarray(ORIGIN))
     rng = np.random.default_rng(1)
     lo, hi = ORIGIN, ORIGIN + np.array(SHAPE) * RES
     pts = rng.uniform(lo, hi, size=(20000, 3)).astype(np.float32)
-    free = ~np.asarray(occupancy.is_occupied(grid, jnp.asarray(pts)))
-    sdf = np.asarray(scene.distances(primitives, jnp.asarray(pts[free])))
+    free = ~np.asarray(jax.jit(occupancy.is_occupied)(grid, jnp.asarray(pts)))
+    sdf = np.asarray(jax.jit(scene.distances)(primitives, jnp.asarray(pts[free])))
     assert free.sum() > 10000
     assert sdf.min() >= 0.2 - 1e-5, "a point in a free voxel is at least the inflation away"
 

@@ -23,6 +23,7 @@ BRIDGE = bridge.BridgeConfig()
 LONG_MAP = dataclasses.replace(forest.FOREST_MAP, shape=(180, 80, 30))
 ORIGIN = jnp.asarray(forest.FOREST_ORIGIN, jnp.float32)
 CHUNK = 100  # ticks per jitted call (1 s)
+_EVAL = jax.jit(bspline.evaluate, static_argnums=2)
 
 
 @functools.cache
@@ -119,18 +120,18 @@ def test_bridge_resumes_from_nearest_point_and_streams_at_100hz() -> None:
     vehicle = jnp.array([1.3, 0.2, 1.0])  # beside the path, 1.3 m along it
     step = jax.jit(bridge.bridge_step, static_argnums=0)
     st, sp, _ = step(BRIDGE, st, out, vehicle)
-    t0 = float(bridge.nearest_time(BRIDGE, traj, vehicle))
+    t0 = float(jax.jit(bridge.nearest_time, static_argnums=0)(BRIDGE, traj, vehicle))
     np.testing.assert_allclose(sp.position[0], 1.3, atol=0.03)
-    np.testing.assert_allclose(sp.position, bspline.evaluate(traj, t0), atol=1e-6)
+    np.testing.assert_allclose(sp.position, _EVAL(traj, t0, 0), atol=1e-6)
     keep = out._replace(new_trajectory=jnp.asarray(False))
     for k in range(1, 5):
         st, sp, _ = step(BRIDGE, st, keep, vehicle)
-        np.testing.assert_allclose(sp.position, bspline.evaluate(traj, t0 + 0.01 * k), atol=1e-5)
-        np.testing.assert_allclose(sp.velocity, bspline.evaluate(traj, t0 + 0.01 * k, 1), atol=1e-4)
+        np.testing.assert_allclose(sp.position, _EVAL(traj, t0 + 0.01 * k, 0), atol=1e-5)
+        np.testing.assert_allclose(sp.velocity, _EVAL(traj, t0 + 0.01 * k, 1), atol=1e-4)
     st = st.replace(time=jnp.asarray(traj.duration + 0.5))
     _, sp, _ = step(BRIDGE, st, keep, vehicle)
     np.testing.assert_allclose(sp.velocity, 0.0)
-    np.testing.assert_allclose(sp.position, bspline.evaluate(traj, traj.duration), atol=1e-6)
+    np.testing.assert_allclose(sp.position, _EVAL(traj, traj.duration, 0), atol=1e-6)
 
 
 def test_bridge_yaw_turns_at_most_pi_per_second() -> None:
