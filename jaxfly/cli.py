@@ -16,6 +16,8 @@ from collections.abc import Sequence
 # One plain registry: subcommand name -> module that registers it.
 COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
+    "sitl": "jaxfly.hw.sitl.cli",
+    "onboard": "jaxfly.hw.onboard.cli",
     "ground": "jaxfly.ground_cli",
     "sweep": "jaxfly.sim.cli",
 }

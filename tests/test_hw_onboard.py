@@ -1,0 +1,109 @@
+"""The onboard runtime's own pieces: replayable recordings, the run log, the stand-off."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jaxfly.grounding.imageio", reason="needs the grounding package")
+
+from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera  # noqa: E402
+from jaxfly.hw.onboard.runlog import RunLog, read_log  # noqa: E402
+from jaxfly.hw.onboard.stages import standoff  # noqa: E402
+
+
+def _frame(rng: np.random.Generator, t: float) -> Frame:
+    from jaxfly.grounding.camera import make_intrinsics
+
+    rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.3, 5.0, (24, 32)).astype(np.float32)
+    depth[0, :5] = np.nan  # no data
+    seg = rng.random((24, 32)) < 0.2
+    return Frame(t, rgb, depth, make_intrinsics(30.0, 31.0, 15.5, 11.5), seg)
+
+
+def test_recording_replays_frame_for_frame(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    frames = [_frame(rng, 10.0 + 0.1 * k) for k in range(3)]
+    recorder = FrameRecorder(tmp_path)
+    for f in frames:
+        recorder.write(f)
+    recorder.close()
+    replay = ReplayCamera(tmp_path, realtime=False)
+    for f in frames:
+        got = replay.read()
+        np.testing.assert_array_equal(got.rgb, f.rgb)  # lossless PNG
+        # 16-bit millimetres: half a unit of rounding; no-data stays no-data.
+        np.testing.assert_allclose(got.depth, f.depth, atol=0.5e-3 + 1e-6)
+        np.testing.assert_array_equal(np.isnan(got.depth), np.isnan(f.depth))
+        np.testing.assert_array_equal(got.segmentation, f.segmentation)
+        assert float(got.intrinsics.fy) == pytest.approx(31.0)
+    assert replay.read() is None  # end of the recording
+
+
+def test_replay_errors_are_actionable(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="frames.jsonl"):
+        ReplayCamera(tmp_path)
+    (tmp_path / "frames.jsonl").write_text('{"t": 0, "rgb": "a.png"}\n')
+    with pytest.raises(ValueError, match="line 1"):
+        ReplayCamera(tmp_path)
+    with pytest.raises(ValueError, match="sim, realsense or replay:DIR"):
+        open_camera("webcam", lambda: (np.zeros(3), np.array([1.0, 0, 0, 0])))
+
+
+def test_realsense_without_pyrealsense2_says_how_to_install() -> None:
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        with pytest.raises(ValueError, match="pip install pyrealsense2"):
+            open_camera("realsense", lambda: (np.zeros(3), np.array([1.0, 0, 0, 0])))
+    else:
+        pytest.skip("pyrealsense2 is installed: the error path cannot be reached")
+
+
+def test_run_log_is_json_lines_without_nan(tmp_path: Path) -> None:
+    log = RunLog(tmp_path / "run.jsonl")
+    log.record("grounding", "ok", stage="ok", confidence=math.nan, goal=np.array([1.0, 2.0, 3.0]))
+    log.record("bridge", "link_lost", detail="0.31 s")
+    log.close()
+    records = read_log(tmp_path / "run.jsonl")
+    assert [r["stage"] for r in records] == ["grounding", "bridge"]
+    assert records[0]["stage_"] == "ok" and records[0]["confidence"] is None
+    assert records[0]["goal"] == [1.0, 2.0, 3.0]
+    assert log.counts == {"grounding": 1, "bridge": 1}
+
+
+def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
+    goal = standoff(np.array([3.0, 4.0, 1.2]), np.array([0.0, 0.0, 1.0]), 1.0)
+    np.testing.assert_allclose(goal, [2.4, 3.2, 1.2])  # 5 m away -> 4 m, height kept
+    near = standoff(np.array([0.3, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]), 1.0)
+    np.testing.assert_allclose(near, [0.0, 0.0, 1.0])
+
+
+def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
+    from jaxfly.hw.onboard.camera import SimCamera, default_scene
+    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
+
+    position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
+    camera = SimCamera(lambda: (position, quaternion), defects=False)
+    frame = camera.read()
+    assert frame.rgb.shape == (240, 320, 3) and frame.segmentation.any()
+    stage = GroundingStage(make_backend("oracle"), GroundingConfig(standoff_m=0.6, seed=3))
+    pose = make_camera_pose(position, quaternion, *camera_extrinsic())
+    referent = default_scene().objects[0]
+    for _ in range(30):  # the oracle reports the present referent not visible ~half the time
+        result, raw = stage.query(frame, pose)
+        if raw.valid:
+            break
+    assert raw.valid, raw.reason
+    # The raw goal is the cell centre's ray at the cell's median depth: near the bin, not on its
+    # axis (a 3 x 3 cell of 320 x 240 spans ~0.8 m at 2.4 m).
+    offset = np.hypot(raw.goal[0] - referent.x, raw.goal[1] - referent.y)
+    assert offset < 0.6
+    # The stand-off pulls it 0.6 m back towards the camera, keeping its height.
+    pulled = np.subtract(raw.goal[:2], result.goal[:2])
+    assert np.linalg.norm(pulled) == pytest.approx(0.6, abs=1e-6)
+    assert result.goal[2] == raw.goal[2]
