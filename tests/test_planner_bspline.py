@@ -32,7 +32,9 @@ def test_evaluate_matches_scipy(derivative: int) -> None:
     sp, ctrl = _random_spline(0, n=11, cap=16, dt=0.25)
     ref = _scipy(ctrl, 0.25)
     times = np.linspace(0.0, float(sp.duration), 97)
-    got = np.asarray(jax.jit(lambda t: bspline.sample(sp, t, derivative))(jnp.asarray(times, jnp.float32)))
+    got = np.asarray(
+        jax.jit(lambda t: bspline.sample(sp, t, derivative))(jnp.asarray(times, jnp.float32))
+    )
     want = ref.derivative(derivative)(times) if derivative else ref(times)
     np.testing.assert_allclose(got, want, atol=_TOL[derivative] * np.abs(want).max(), rtol=0)
 
@@ -40,7 +42,9 @@ def test_evaluate_matches_scipy(derivative: int) -> None:
 def test_jit_equals_eager() -> None:
     sp, _ = _random_spline(1, n=9, cap=12, dt=0.3)
     t = jnp.float32(1.234)
-    np.testing.assert_allclose(bspline.evaluate(sp, t, 1), jax.jit(bspline.evaluate, static_argnums=2)(sp, t, 1), rtol=1e-6)
+    np.testing.assert_allclose(
+        bspline.evaluate(sp, t, 1), jax.jit(bspline.evaluate, static_argnums=2)(sp, t, 1), rtol=1e-6
+    )
 
 
 def test_derivative_points_match_scipy() -> None:
@@ -53,7 +57,9 @@ def test_derivative_points_match_scipy() -> None:
 def test_times_outside_span_clamp() -> None:
     sp, _ = _random_spline(3, n=8, cap=8, dt=0.2)
     np.testing.assert_allclose(bspline.evaluate(sp, -1.0), bspline.evaluate(sp, 0.0), atol=1e-6)
-    np.testing.assert_allclose(bspline.evaluate(sp, 99.0), bspline.evaluate(sp, sp.duration), atol=1e-6)
+    np.testing.assert_allclose(
+        bspline.evaluate(sp, 99.0), bspline.evaluate(sp, sp.duration), atol=1e-6
+    )
 
 
 def _fit_reference(points: np.ndarray, ts: float, derivs: np.ndarray) -> np.ndarray:
@@ -78,7 +84,9 @@ def test_fit_waypoints_matches_least_squares_with_padding() -> None:
     derivs = rng.normal(size=(4, 3)) * 0.5  # start v, end v, start a, end a
     padded = np.concatenate([points, np.zeros((kmax - k, 3))]).astype(np.float32)
     got = np.asarray(
-        jax.jit(bspline.fit_waypoints)(jnp.asarray(padded), k, jnp.float32(ts), *jnp.asarray(derivs, jnp.float32))
+        jax.jit(bspline.fit_waypoints)(
+            jnp.asarray(padded), k, jnp.float32(ts), *jnp.asarray(derivs, jnp.float32)
+        )
     )
     want = _fit_reference(points, ts, derivs)
     np.testing.assert_allclose(got[: k + 2], want, atol=2e-4)
@@ -118,7 +126,9 @@ def test_lengthen_and_evaluate_knots_match_scipy() -> None:
     np.testing.assert_allclose(knots[: 12 + 4], want_knots, rtol=1e-6, atol=1e-6)
     ref = BSpline(want_knots, ctrl.astype(np.float64), 3)
     times = np.linspace(0.0, want_knots[12] - want_knots[3], 53)
-    evaluate = jax.jit(jax.vmap(lambda t: bspline.evaluate_knots(sp.ctrl, jnp.asarray(knots), sp.n, t)))
+    evaluate = jax.jit(
+        jax.vmap(lambda t: bspline.evaluate_knots(sp.ctrl, jnp.asarray(knots), sp.n, t))
+    )
     got = evaluate(jnp.asarray(times, jnp.float32))
     np.testing.assert_allclose(got, ref(times + want_knots[3]), atol=3e-5)
 

@@ -1,5 +1,8 @@
-"""Cost terms against loop transcriptions of bspline_optimizer.cpp, gradients against finite
-differences, and the L-BFGS solver against the two-loop recursion and scipy."""
+"""Cost terms and the L-BFGS solver against independent references.
+
+Costs against loop transcriptions of bspline_optimizer.cpp, gradients against finite differences
+and autodiff, the solver against the two-loop recursion and scipy.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +21,9 @@ DT = 0.25
 def problem() -> dict:
     rng = np.random.default_rng(0)
     t = np.arange(N) * DT
-    q = np.stack([2.2 * t, np.sin(2.0 * t), 0.5 * np.cos(3.0 * t)], axis=1) + 0.05 * rng.normal(size=(N, 3))
+    q = np.stack([2.2 * t, np.sin(2.0 * t), 0.5 * np.cos(3.0 * t)], axis=1) + 0.05 * rng.normal(
+        size=(N, 3)
+    )
     q[N_VALID:] = q[N_VALID - 1]
     p = q[:, None, :] + 0.3 * rng.normal(size=(N, K, 3))
     v = rng.normal(size=(N, K, 3))
@@ -29,7 +34,9 @@ def problem() -> dict:
 
 
 def _smooth_ref(q: np.ndarray, n: int) -> float:
-    return sum(float(np.sum((q[i + 3] - 3 * q[i + 2] + 3 * q[i + 1] - q[i]) ** 2)) for i in range(n - 3))
+    return sum(
+        float(np.sum((q[i + 3] - 3 * q[i + 2] + 3 * q[i + 1] - q[i]) ** 2)) for i in range(n - 3)
+    )
 
 
 def _collision_ref(q, p, v, valid, n, s) -> float:
@@ -76,14 +83,24 @@ def _terms(problem: dict) -> dict:
     return {
         "smoothness": (lambda q: costs.smoothness(q, N_VALID), _smooth_ref(pr["q"], N_VALID)),
         "collision": (
-            lambda q: costs.collision(q, N_VALID, jnp.asarray(pr["p"]), jnp.asarray(pr["v"]), jnp.asarray(pr["valid"]), 0.5),
+            lambda q: costs.collision(
+                q,
+                N_VALID,
+                jnp.asarray(pr["p"]),
+                jnp.asarray(pr["v"]),
+                jnp.asarray(pr["valid"]),
+                0.5,
+            ),
             _collision_ref(pr["q"], pr["p"], pr["v"], pr["valid"], N_VALID, 0.5),
         ),
         "feasibility": (
             lambda q: costs.feasibility(q, N_VALID, DT, 2.0, 3.0),
             _feasibility_ref(pr["q"], N_VALID, DT, 2.0, 3.0),
         ),
-        "fitness": (lambda q: costs.fitness(q, N_VALID, jnp.asarray(pr["ref"])), _fitness_ref(pr["q"], N_VALID, pr["ref"])),
+        "fitness": (
+            lambda q: costs.fitness(q, N_VALID, jnp.asarray(pr["ref"])),
+            _fitness_ref(pr["q"], N_VALID, pr["ref"]),
+        ),
     }
 
 
@@ -124,20 +141,22 @@ def test_closed_form_gradient_equals_autodiff(problem: dict) -> None:
     )(q)
     np.testing.assert_allclose(value, want, rtol=1e-5)
     np.testing.assert_allclose(smooth, want_smooth, rtol=1e-6)
-    np.testing.assert_allclose(grad, want_grad, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(want_grad))))
+    np.testing.assert_allclose(
+        grad, want_grad, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(want_grad)))
+    )
 
 
 def _two_loop(g, s_list, y_list):
     q = g.copy()
     alphas = []
-    for s, y in reversed(list(zip(s_list, y_list))):
+    for s, y in reversed(list(zip(s_list, y_list, strict=True))):
         rho = 1.0 / np.dot(y, s)
         a = rho * np.dot(s, q)
         alphas.append(a)
         q -= a * y
     s, y = s_list[-1], y_list[-1]
     r = np.dot(s, y) / np.dot(y, y) * q
-    for (s, y), a in zip(zip(s_list, y_list), reversed(alphas)):
+    for (s, y), a in zip(zip(s_list, y_list, strict=True), reversed(alphas), strict=True):
         rho = 1.0 / np.dot(y, s)
         b = rho * np.dot(y, r)
         r += s * (a - b)
@@ -153,11 +172,15 @@ def test_compact_product_equals_two_loop_recursion() -> None:
     y_list = [hess @ s for s in s_list]
     g = rng.normal(size=dim)
     mem = lbfgs.empty_memory(m, dim, jnp.float32)
-    for s, y in zip(s_list, y_list):
+    for s, y in zip(s_list, y_list, strict=True):
         mem = lbfgs.push(mem, jnp.asarray(s, jnp.float32), jnp.asarray(y, jnp.float32))
     # The incrementally updated Gram matrices equal the direct products.
-    np.testing.assert_allclose(mem.sy, np.asarray(mem.s) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3)
-    np.testing.assert_allclose(mem.yy, np.asarray(mem.y) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(
+        mem.sy, np.asarray(mem.s) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
+    )
+    np.testing.assert_allclose(
+        mem.yy, np.asarray(mem.y) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
+    )
     got = jax.jit(lbfgs.inverse_hessian_product)(jnp.asarray(g, jnp.float32), mem)
     np.testing.assert_allclose(got, _two_loop(g, s_list, y_list), rtol=2e-4, atol=1e-5)
 
@@ -173,7 +196,9 @@ def test_lbfgs_matches_scipy_on_rosenbrock() -> None:
     cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-5)
     res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg))(x0)
     x_init = np.asarray(x0, np.float64).ravel()
-    ref = scipy.optimize.minimize(scipy.optimize.rosen, x_init, jac=scipy.optimize.rosen_der, method="L-BFGS-B")
+    ref = scipy.optimize.minimize(
+        scipy.optimize.rosen, x_init, jac=scipy.optimize.rosen_der, method="L-BFGS-B"
+    )
     assert ref.success
     assert bool(res.converged)
     np.testing.assert_allclose(np.asarray(res.x).ravel(), ref.x, atol=2e-3)

@@ -108,7 +108,11 @@ def test_vmap_equals_loop_pairs(batch: dict) -> None:
     assert bool(jnp.any(batched[1])), "some problem must have a colliding segment"
     for i in range(6):
         one = single(index(grids, i), ctrl[i], n[i])
-        pairs = zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(index(batched, i)))
+        pairs = zip(
+            jax.tree_util.tree_leaves(one),
+            jax.tree_util.tree_leaves(index(batched, i)),
+            strict=True,
+        )
         for a, b in pairs:
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-5)
 

@@ -1,5 +1,8 @@
-"""Occupancy map: rasterisation against exact distances, inflation against scipy, look-up rules,
-and depth fusion from synthetic depth images of a known wall."""
+"""Occupancy map: rasterisation, inflation, look-ups and depth fusion.
+
+Rasterisation against exact distances, inflation against scipy, the look-up rules, and fusion
+from synthetic depth images of a known wall.
+"""
 
 import dataclasses
 
@@ -31,11 +34,17 @@ def _centres() -> np.ndarray:
 
 
 def test_rasterize_is_conservative_and_tight(primitives: scene.Scene) -> None:
-    occ = np.asarray(jax.jit(scene.rasterize, static_argnums=(2, 3))(primitives, jnp.asarray(ORIGIN), SHAPE, RES))
-    sdf = np.asarray(jax.jit(scene.distances)(primitives, jnp.asarray(_centres().reshape(-1, 3)))).reshape(SHAPE)
+    occ = np.asarray(
+        jax.jit(scene.rasterize, static_argnums=(2, 3))(primitives, jnp.asarray(ORIGIN), SHAPE, RES)
+    )
+    sdf = np.asarray(
+        jax.jit(scene.distances)(primitives, jnp.asarray(_centres().reshape(-1, 3)))
+    ).reshape(SHAPE)
     half_diag = RES * np.sqrt(3) / 2
     assert np.all(occ[sdf < 0.0]), "a voxel whose centre is inside a primitive must be occupied"
-    assert not np.any(occ[sdf > half_diag + 1e-6]), "a voxel farther than its half diagonal must be free"
+    assert not np.any(occ[sdf > half_diag + 1e-6]), (
+        "a voxel farther than its half diagonal must be free"
+    )
     assert occ.sum() > 100
 
 
@@ -48,8 +57,12 @@ def test_dilate_matches_scipy() -> None:
 
 
 def test_free_voxels_keep_the_inflation_distance(primitives: scene.Scene) -> None:
-    cfg = MapConfig(resolution=RES, shape=SHAPE, inflation=0.2, ceiling_height=10.0, ground_height=-10.0)
-    grid = jax.jit(occupancy.grid_from_scene, static_argnums=0)(cfg, primitives, jnp.asarray(ORIGIN))
+    cfg = MapConfig(
+        resolution=RES, shape=SHAPE, inflation=0.2, ceiling_height=10.0, ground_height=-10.0
+    )
+    grid = jax.jit(occupancy.grid_from_scene, static_argnums=0)(
+        cfg, primitives, jnp.asarray(ORIGIN)
+    )
     rng = np.random.default_rng(1)
     lo, hi = ORIGIN, ORIGIN + np.array(SHAPE) * RES
     pts = rng.uniform(lo, hi, size=(20000, 3)).astype(np.float32)
@@ -60,9 +73,13 @@ def test_free_voxels_keep_the_inflation_distance(primitives: scene.Scene) -> Non
 
 
 def test_lookup_rules() -> None:
-    cfg = MapConfig(resolution=RES, shape=SHAPE, inflation=0.0, ground_height=0.0, ceiling_height=2.0)
+    cfg = MapConfig(
+        resolution=RES, shape=SHAPE, inflation=0.0, ground_height=0.0, ceiling_height=2.0
+    )
     grid = occupancy.grid_from_scene(cfg, scene.make_scene(), jnp.asarray(ORIGIN))
-    pts = jnp.array([[1.0, 0.0, 1.0], [1.0, 0.0, -0.05], [1.0, 0.0, 2.0], [-0.6, 0.0, 1.0], [1.0, 2.05, 1.0]])
+    pts = jnp.array(
+        [[1.0, 0.0, 1.0], [1.0, 0.0, -0.05], [1.0, 0.0, 2.0], [-0.6, 0.0, 1.0], [1.0, 2.05, 1.0]]
+    )
     np.testing.assert_array_equal(occupancy.is_occupied(grid, pts), [False, True, True, True, True])
 
 
@@ -95,7 +112,14 @@ def fused() -> dict:
     maps = [m0]
     for _ in range(6):
         maps.append(fuse(cfg, maps[-1], depth, cam_pos, cam_rot, intr))
-    return dict(maps=maps, depth=np.asarray(depth), cfg=cfg, intr=intr, cam_pos=np.asarray(cam_pos), cam_rot=np.asarray(cam_rot))
+    return dict(
+        maps=maps,
+        depth=np.asarray(depth),
+        cfg=cfg,
+        intr=intr,
+        cam_pos=np.asarray(cam_pos),
+        cam_rot=np.asarray(cam_rot),
+    )
 
 
 def _endpoint_voxels(f: dict) -> set:
@@ -132,7 +156,10 @@ def test_depth_fusion_clears_free_space_and_leaves_the_unseen(fused: dict) -> No
     cfg = fused["cfg"]
     lo = np.asarray(fused["maps"][6].log_odds)
     # Straight ahead of the camera, between it and the wall: observed free, clamped low.
-    ahead = [tuple(np.floor((np.array([x, 0.03, 1.01]) - ORIGIN) / RES).astype(int)) for x in np.arange(0.5, 2.7, 0.1)]
+    ahead = [
+        tuple(np.floor((np.array([x, 0.03, 1.01]) - ORIGIN) / RES).astype(int))
+        for x in np.arange(0.5, 2.7, 0.1)
+    ]
     assert all(lo[i] == pytest.approx(cfg.clamp_min) for i in ahead)
     # Behind the wall and outside the view: never observed.
     behind = tuple(np.floor((np.array([4.5, 0.0, 1.0]) - ORIGIN) / RES).astype(int))

@@ -31,7 +31,13 @@ def _chunk():  # noqa: ANN201
     def run(fs, bs, pos, vel, grid, goal, new_goal):
         def tick(carry, k):
             fs, bs, pos, vel = carry
-            obs = FsmInput(position=pos, velocity=vel, traj_time=bs.time, goal=goal, new_goal=new_goal & (k == 0))
+            obs = FsmInput(
+                position=pos,
+                velocity=vel,
+                traj_time=bs.time,
+                goal=goal,
+                new_goal=new_goal & (k == 0),
+            )
             fs, out = replan.fsm_step(FSM, EGO, fs, obs, grid)
             bs, sp, report = bridge.bridge_step(BRIDGE, bs, out, pos)
             return (fs, bs, sp.position, sp.velocity), (sp.position, report, out.planned, fs.mode)
@@ -51,9 +57,11 @@ def _fly(start, goal, grids, seconds: int) -> dict:
     traces = []
     for sec in range(seconds):
         grid = grids[min(sec, len(grids) - 1)] if isinstance(grids, list) else grids
-        fs, bs, pos, vel, trace = _chunk()(fs, bs, pos, vel, grid, jnp.asarray(goal, jnp.float32), jnp.asarray(sec == 0))
+        fs, bs, pos, vel, trace = _chunk()(
+            fs, bs, pos, vel, grid, jnp.asarray(goal, jnp.float32), jnp.asarray(sec == 0)
+        )
         traces.append(jax.tree_util.tree_map(np.asarray, trace))
-    path, reports, planned, modes = (np.concatenate(x) for x in zip(*traces))
+    path, reports, planned, modes = (np.concatenate(x) for x in zip(*traces, strict=True))
     return dict(path=path, reports=reports, planned=planned, modes=modes, fsm=fs)
 
 
@@ -81,7 +89,9 @@ def test_replans_along_the_way_and_keeps_clearance(forest_flight: dict) -> None:
     n_plans = int(forest_flight["planned"].sum())
     # 14 m with a replan every 1.5 m of travel: at least 8 plans (first plan included).
     assert n_plans >= 8
-    clearance = np.asarray(scene.distances(forest_flight["scene"], jnp.asarray(forest_flight["path"])))
+    clearance = np.asarray(
+        scene.distances(forest_flight["scene"], jnp.asarray(forest_flight["path"]))
+    )
     assert clearance.min() >= LONG_MAP.inflation - LONG_MAP.resolution
 
 
@@ -115,8 +125,13 @@ def test_bridge_resumes_from_nearest_point_and_streams_at_100hz() -> None:
     ctrl = np.stack([np.linspace(0.0, 4.0, 12), np.zeros(12), np.ones(12)], 1).astype(np.float32)
     traj = bspline.make_spline(ctrl, 12, 0.25)
     st = bridge.bridge_init(bspline.hover_spline(jnp.zeros(3), 12))
-    out = replan.FsmOutput(new_trajectory=jnp.asarray(True), trajectory=traj, report=jnp.asarray(0),
-                           planned=jnp.asarray(True), status=jnp.asarray(0))
+    out = replan.FsmOutput(
+        new_trajectory=jnp.asarray(True),
+        trajectory=traj,
+        report=jnp.asarray(0),
+        planned=jnp.asarray(True),
+        status=jnp.asarray(0),
+    )
     vehicle = jnp.array([1.3, 0.2, 1.0])  # beside the path, 1.3 m along it
     step = jax.jit(bridge.bridge_step, static_argnums=0)
     st, sp, _ = step(BRIDGE, st, out, vehicle)
@@ -139,8 +154,13 @@ def test_bridge_yaw_turns_at_most_pi_per_second() -> None:
     ctrl = np.stack([np.linspace(0.0, -4.0, 12), np.zeros(12), np.ones(12)], 1).astype(np.float32)
     traj = bspline.make_spline(ctrl, 12, 0.25)
     st = bridge.bridge_init(traj, yaw=0.0)
-    out = replan.FsmOutput(new_trajectory=jnp.asarray(False), trajectory=traj, report=jnp.asarray(0),
-                           planned=jnp.asarray(False), status=jnp.asarray(0))
+    out = replan.FsmOutput(
+        new_trajectory=jnp.asarray(False),
+        trajectory=traj,
+        report=jnp.asarray(0),
+        planned=jnp.asarray(False),
+        status=jnp.asarray(0),
+    )
     step = jax.jit(bridge.bridge_step, static_argnums=0)
     yaws = []
     for _ in range(150):

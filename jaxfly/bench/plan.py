@@ -26,6 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=3, help="timed passes per batch size (> 1)")
     parser.add_argument("--json", default=None, help="write the report here")
+    parser.add_argument(
+        "--optax-problems",
+        type=int,
+        default=32,
+        help="problems for the L-BFGS vs optax.lbfgs comparison (0: skip)",
+    )
 
 
 def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
@@ -60,13 +66,17 @@ def _quality(problems, result) -> dict:  # noqa: ANN001
         length = jnp.sum(jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1))
         return clearance, length / jnp.linalg.norm(goal - start)
 
-    clearance, ratio = jax.jit(jax.vmap(one))(problems.scene, result.spline, problems.start, problems.goal)
+    clearance, ratio = jax.jit(jax.vmap(one))(
+        problems.scene, result.spline, problems.start, problems.goal
+    )
     ok = np.asarray(result.status) == Status.OK
     status = np.asarray(result.status)
     return {
         "success_rate": float(ok.mean()),
         "clearance_min_m": float(np.asarray(clearance)[ok].min()) if ok.any() else float("nan"),
-        "clearance_median_m": float(np.median(np.asarray(clearance)[ok])) if ok.any() else float("nan"),
+        "clearance_median_m": float(np.median(np.asarray(clearance)[ok]))
+        if ok.any()
+        else float("nan"),
         "path_ratio": float(np.median(np.asarray(ratio)[ok])) if ok.any() else float("nan"),
         "status_counts": {s.name: int((status == s).sum()) for s in Status},
         "refined_rate": float(np.asarray(result.refined).mean()),
@@ -127,11 +137,11 @@ def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
+    from jaxfly.bench.common import device_description
     from jaxfly.planner import ego, forest
     from jaxfly.planner.config import EgoConfig
 
     cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
-    device = jax.devices()[0]
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
     batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
     rows = []
@@ -160,7 +170,20 @@ def run(args: argparse.Namespace) -> int:
             }
             rows.append(row)
             print(_format_row(row), flush=True)
-    report = {"device": str(device), "rows": rows, "config": dataclasses.asdict(cfg)}
+    report = {"device": device_description(), "rows": rows, "config": dataclasses.asdict(cfg)}
+    if args.optax_problems > 0:
+        problems = forest.forest_problems(
+            jax.random.PRNGKey(args.seed), forest.DENSITIES[densities[0]], args.optax_problems
+        )
+        requests = jax.vmap(lambda s, g: ego.make_request(cfg, s, g))(problems.start, problems.goal)
+        report["solver_comparison"] = compare_optax(requests, cfg, args.optax_problems)
+        cmp = report["solver_comparison"]
+        print(
+            f"L-BFGS, first rebound run: jaxfly {cmp['jaxfly']['time_ms_median']:.2f} ms "
+            f"({cmp['jaxfly']['iterations_median']:.0f} it), optax.lbfgs "
+            f"{cmp['optax']['time_ms_median']:.2f} ms ({cmp['optax']['iterations_median']:.0f} it)"
+            f": optax/jaxfly = {cmp['optax_over_jaxfly_time']:.2f}"
+        )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=2, default=str)
@@ -174,3 +197,95 @@ def _format_row(row: dict) -> str:
         f"lat {row['latency_ms_median']:.2f}/{row['latency_ms_p90']:.2f} ms  "
         f"{row['plans_per_s']:.0f} plans/s"
     )
+
+
+def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
+    """Our L-BFGS against ``optax.lbfgs`` (zoom line search) on EGO's first run.
+
+    The objective is the rebound cost without collision pairs (smoothness + feasibility) from the
+    initial spline of each problem, with the same fixed points, memory (16), iteration cap (200)
+    and gradient tolerance; both get the objective through ``jax.value_and_grad``, so only the
+    solvers differ. Returns median single-problem times, iterations and the final-cost ratio.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+    import optax.tree_utils as otu
+
+    from jaxfly.planner import costs, ego, lbfgs
+
+    tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
+
+    def setup(req):  # noqa: ANN001, ANN202
+        sp, _ = ego.initial_spline(cfg, req)
+        free = costs.free_mask(sp.n, cfg.capacity)[:, None]
+        pairs = ego._empty_pairs(cfg, sp.ctrl.dtype)[:3]
+        ref = jnp.zeros((cfg.capacity - 2, 3), sp.ctrl.dtype)
+
+        def fun(x):  # noqa: ANN001, ANN202
+            q = jnp.where(free, x, sp.ctrl)
+            return costs.combined_cost(
+                q,
+                sp.n,
+                sp.dt,
+                pairs,
+                ref,
+                0.0,
+                0.0,
+                (cfg.lambda_smooth, cfg.lambda_feasibility),
+                cfg.clearance,
+                (cfg.max_vel, cfg.max_acc),
+            )[0]
+
+        return sp.ctrl, free, fun
+
+    def ours(req):  # noqa: ANN001, ANN202
+        x0, free, fun = setup(req)
+        vg = jax.value_and_grad(lambda x: (fun(x), fun(x)), has_aux=True)
+        res = lbfgs.minimize(vg, x0, cfg.rebound, variables=free, x_scale=cfg.gradient_scale)
+        return fun(res.x), res.iterations
+
+    def theirs(req):  # noqa: ANN001, ANN202
+        x0, _, fun = setup(req)
+        opt = optax.lbfgs(memory_size=cfg.rebound.memory)
+        vg = optax.value_and_grad_from_state(fun)
+
+        def step(carry):  # noqa: ANN001, ANN202
+            x, state = carry
+            value, grad = vg(x, state=state)
+            updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
+            return optax.apply_updates(x, updates), state
+
+        def going(carry):  # noqa: ANN001, ANN202
+            _, state = carry
+            k = otu.tree_get(state, "count")
+            err = otu.tree_l2_norm(otu.tree_get(state, "grad"))
+            return (k == 0) | ((k < cfg.rebound.max_iterations) & (err >= tol))
+
+        x, state = jax.lax.while_loop(going, step, (x0, opt.init(x0)))
+        return fun(x), otu.tree_get(state, "count")
+
+    out = {}
+    for name, solver in (("jaxfly", ours), ("optax", theirs)):
+        fn = jax.jit(solver)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(jax.tree_util.tree_map(lambda x: x[0], problems)))
+        compile_s = time.perf_counter() - t0
+        times, iters, values = [], [], []
+        for i in range(count):
+            req = jax.tree_util.tree_map(lambda x, i=i: x[i], problems)
+            jax.block_until_ready(fn(req))
+            t0 = time.perf_counter()
+            value, its = jax.block_until_ready(fn(req))
+            times.append(time.perf_counter() - t0)
+            iters.append(int(its))
+            values.append(float(value))
+        out[name] = {
+            "time_ms_median": float(np.median(times) * 1e3),
+            "iterations_median": float(np.median(iters)),
+            "cost_median": float(np.median(values)),
+            "compile_s": compile_s,
+        }
+    out["optax_over_jaxfly_time"] = out["optax"]["time_ms_median"] / out["jaxfly"]["time_ms_median"]
+    return out

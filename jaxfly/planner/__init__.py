@@ -13,7 +13,13 @@ from jaxfly.planner.bridge import BridgeConfig, BridgeState, Setpoint, bridge_in
 from jaxfly.planner.bspline import Spline, hover_spline, make_spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.ego import PlanRequest, PlanResult, make_request, plan
-from jaxfly.planner.forest import DENSITIES, ForestProblem, ForestSpec, forest_problems, random_forest
+from jaxfly.planner.forest import (
+    DENSITIES,
+    ForestProblem,
+    ForestSpec,
+    forest_problems,
+    random_forest,
+)
 from jaxfly.planner.lbfgs import LbfgsConfig
 from jaxfly.planner.occupancy import (
     LogOddsMap,
@@ -26,7 +32,16 @@ from jaxfly.planner.occupancy import (
     is_occupied,
     recenter,
 )
-from jaxfly.planner.replan import FsmConfig, FsmInput, FsmOutput, FsmState, Mode, Report, fsm_init, fsm_step
+from jaxfly.planner.replan import (
+    FsmConfig,
+    FsmInput,
+    FsmOutput,
+    FsmState,
+    Mode,
+    Report,
+    fsm_init,
+    fsm_step,
+)
 from jaxfly.planner.scene import Intrinsics, Scene, make_scene, render_depth
 
 __all__ = [

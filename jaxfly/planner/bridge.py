@@ -83,7 +83,10 @@ def bridge_init(traj: Spline, yaw: jax.Array | float = 0.0) -> BridgeState:
     """A bridge at the start of ``traj`` (e.g. a hover spline) with heading ``yaw``."""
     dtype = traj.dt.dtype
     return BridgeState(
-        traj=traj, time=jnp.zeros((), dtype), yaw=jnp.asarray(yaw, dtype), yaw_rate=jnp.zeros((), dtype)
+        traj=traj,
+        time=jnp.zeros((), dtype),
+        yaw=jnp.asarray(yaw, dtype),
+        yaw_rate=jnp.zeros((), dtype),
     )
 
 
@@ -149,4 +152,12 @@ def bridge_step(
     return st, setpoint, jnp.asarray(fsm.report, jnp.int32)
 
 
-__all__ = ["BridgeConfig", "BridgeState", "Report", "Setpoint", "bridge_init", "bridge_step", "load"]
+__all__ = [
+    "BridgeConfig",
+    "BridgeState",
+    "Report",
+    "Setpoint",
+    "bridge_init",
+    "bridge_step",
+    "load",
+]

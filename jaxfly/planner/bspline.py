@@ -176,7 +176,10 @@ def fit_waypoints(
     a = a.at[kmax + 2, three].set(arow)
     a = a.at[kmax + 3, k - 1 + three].set(arow)
     b = jnp.concatenate(
-        [jnp.where(valid[:, None], points, 0.0), jnp.stack([start_vel, end_vel, start_acc, end_acc])]
+        [
+            jnp.where(valid[:, None], points, 0.0),
+            jnp.stack([start_vel, end_vel, start_acc, end_acc]),
+        ]
     )
     q, r = jnp.linalg.qr(a)
     ctrl = jax.scipy.linalg.solve_triangular(r, q.T @ b, lower=False)

@@ -21,7 +21,7 @@ def free_mask(n: jax.Array, capacity: int) -> jax.Array:
 
 
 def smoothness(q: jax.Array, n: jax.Array) -> jax.Array:
-    """Jerk smoothness ``sum_i |Q_{i+3} - 3 Q_{i+2} + 3 Q_{i+1} - Q_i|^2`` (no 1/dt^3, as the code)."""
+    """Jerk smoothness ``sum |Q_{i+3} - 3 Q_{i+2} + 3 Q_{i+1} - Q_i|^2`` (no 1/dt^3, as the C++)."""
     jerk = q[3:] - 3.0 * q[2:-1] + 3.0 * q[1:-2] - q[:-3]
     valid = jnp.arange(jerk.shape[0]) < n - 3
     return jnp.sum(jnp.where(valid, jnp.sum(jerk * jerk, axis=-1), 0.0))
@@ -136,8 +136,10 @@ def combined_cost(
 
 
 def _spread(parts: list[tuple[int, jax.Array]], size: int) -> jax.Array:
-    """Sums stencil contributions: each (offset, rows) adds ``rows`` at rows offset.. of a
-    (size, 3) gradient (zero padding, fused by XLA)."""
+    """Sums stencil contributions into a (size, 3) gradient.
+
+    Each (offset, rows) adds ``rows`` starting at row ``offset`` (zero padding, fused by XLA).
+    """
     out = None
     for offset, rows in parts:
         padded = jnp.pad(rows, ((offset, size - offset - rows.shape[0]), (0, 0)))
@@ -179,8 +181,12 @@ def combined_value_and_grad(
     inv = 1.0 / dt
     vel = (q[1:] - q[:-1]) * inv
     acc = (q[2:] - 2.0 * q[1:-1] + q[:-2]) * inv * inv
-    v_over = jnp.where((idx[: cap - 1] < n - 1)[:, None], jnp.maximum(jnp.abs(vel) - max_vel, 0.0), 0.0)
-    a_over = jnp.where((idx[: cap - 2] < n - 2)[:, None], jnp.maximum(jnp.abs(acc) - max_acc, 0.0), 0.0)
+    v_over = jnp.where(
+        (idx[: cap - 1] < n - 1)[:, None], jnp.maximum(jnp.abs(vel) - max_vel, 0.0), 0.0
+    )
+    a_over = jnp.where(
+        (idx[: cap - 2] < n - 2)[:, None], jnp.maximum(jnp.abs(acc) - max_acc, 0.0), 0.0
+    )
     j_d = jnp.sum(v_over * v_over) * inv * inv + jnp.sum(a_over * a_over)
     dv = 2.0 * v_over * jnp.sign(vel) * inv**3  # d/dq through v = dq / dt
     da = 2.0 * a_over * jnp.sign(acc) * inv * inv

@@ -113,7 +113,9 @@ def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]
     """The fitted initial B-spline and its boundary derivatives (4, 3)."""
     poly = init.polynomial(cfg, req.start, req.target)
     rand = init.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
-    prev = init.from_previous(cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon)
+    prev = init.from_previous(
+        cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
+    )
     use_prev = (req.mode == InitMode.PREVIOUS) & prev.ok
     use_rand = req.mode == InitMode.RANDOM_POLYNOMIAL
     path = jax.tree_util.tree_map(
@@ -229,7 +231,12 @@ def optimize(
 
         g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
         res = lbfgs.minimize(
-            vg, st.q, cfg.rebound, stop, variables=free[:, None], g_epsilon=g_eps,
+            vg,
+            st.q,
+            cfg.rebound,
+            stop,
+            variables=free[:, None],
+            g_epsilon=g_eps,
             x_scale=cfg.gradient_scale,
         )
         q = res.x
@@ -256,7 +263,9 @@ def optimize(
             lambda _: (q, st.dt, st.ref),
             None,
         )
-        refine_status = jnp.where(hit, Status.FAILED, jnp.where(feasible, Status.OK, Status.INFEASIBLE))
+        refine_status = jnp.where(
+            hit, Status.FAILED, jnp.where(feasible, Status.OK, Status.INFEASIBLE)
+        )
         status = jnp.where(rebound, jnp.where(clear, Status.OK, Status.FAILED), refine_status)
         done = jnp.where(rebound, rebound_fail | (clear & feasible), True)
         return _Loop(
@@ -330,5 +339,11 @@ def plan(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
         return hover, pre, zero, zero, zero, jnp.asarray(False)
 
     sp, status, rebounds, restarts, iters, refined = lax.cond(pre == Status.OK, run, skip, None)
-    return PlanResult(spline=sp, status=status, rebounds=rebounds, restarts=restarts,
-                      iterations=iters, refined=refined)
+    return PlanResult(
+        spline=sp,
+        status=status,
+        rebounds=rebounds,
+        restarts=restarts,
+        iterations=iters,
+        refined=refined,
+    )

@@ -95,9 +95,15 @@ def random_forest(key: jax.Array, spec: ForestSpec, keep_out: jax.Array) -> Scen
     lo = jnp.array([spec.x_range[0], spec.y_range[0]])
     hi = jnp.array([spec.x_range[1], spec.y_range[1]])
     xy = jax.random.uniform(k_xy, (m_w + m_c, 2), minval=lo, maxval=hi)
-    radius = jax.random.uniform(k_r, (m_c,), minval=spec.radius_range[0], maxval=spec.radius_range[1])
-    length = jax.random.uniform(k_len, (m_w,), minval=spec.wall_length_range[0], maxval=spec.wall_length_range[1])
-    w_height = jax.random.uniform(k_h, (m_w,), minval=spec.wall_height_range[0], maxval=spec.wall_height_range[1])
+    radius = jax.random.uniform(
+        k_r, (m_c,), minval=spec.radius_range[0], maxval=spec.radius_range[1]
+    )
+    length = jax.random.uniform(
+        k_len, (m_w,), minval=spec.wall_length_range[0], maxval=spec.wall_length_range[1]
+    )
+    w_height = jax.random.uniform(
+        k_h, (m_w,), minval=spec.wall_height_range[0], maxval=spec.wall_height_range[1]
+    )
     yaw = jax.random.uniform(k_yaw, (m_w,), minval=0.0, maxval=jnp.pi)
     half_t = 0.5 * spec.wall_thickness
     wall_half = jnp.stack([0.5 * length, jnp.full_like(length, half_t)], axis=1)
@@ -126,7 +132,10 @@ def random_forest(key: jax.Array, spec: ForestSpec, keep_out: jax.Array) -> Scen
         acc_r = jnp.where(ok, acc_r.at[slot].set(bound[i]), acc_r)
         acc_ok = jnp.where(ok, acc_ok.at[slot].set(True), acc_ok)
         src = jnp.where(ok, i, -1)
-        return (acc_xy, acc_r, acc_ok, n_walls + (ok & is_wall[i]), n_cyls + (ok & ~is_wall[i])), (slot, src)
+        return (acc_xy, acc_r, acc_ok, n_walls + (ok & is_wall[i]), n_cyls + (ok & ~is_wall[i])), (
+            slot,
+            src,
+        )
 
     init = (jnp.zeros((cap, 2)), jnp.zeros((cap,)), jnp.zeros((cap,), bool), 0, 0)
     (acc_xy, _, acc_ok, _, _), (slots, srcs) = lax.scan(place, init, jnp.arange(m_w + m_c))
@@ -135,14 +144,27 @@ def random_forest(key: jax.Array, spec: ForestSpec, keep_out: jax.Array) -> Scen
     wall_src = jnp.clip(filled[:n_w], 0, max(m_w - 1, 0))
     cyl_src = jnp.clip(filled[n_w:] - m_w, 0, m_c - 1)
     cylinders = jnp.stack(
-        [acc_xy[n_w:, 0], acc_xy[n_w:, 1], radius[cyl_src], jnp.zeros(n_c), jnp.full(n_c, spec.height)],
+        [
+            acc_xy[n_w:, 0],
+            acc_xy[n_w:, 1],
+            radius[cyl_src],
+            jnp.zeros(n_c),
+            jnp.full(n_c, spec.height),
+        ],
         axis=1,
     )
     if n_w:
         h = w_height[wall_src]
         boxes = jnp.stack(
-            [acc_xy[:n_w, 0], acc_xy[:n_w, 1], 0.5 * h, 0.5 * length[wall_src],
-             jnp.full(n_w, half_t), 0.5 * h, yaw[wall_src]],
+            [
+                acc_xy[:n_w, 0],
+                acc_xy[:n_w, 1],
+                0.5 * h,
+                0.5 * length[wall_src],
+                jnp.full(n_w, half_t),
+                0.5 * h,
+                yaw[wall_src],
+            ],
             axis=1,
         )
         box_mask = acc_ok[:n_w]

@@ -21,8 +21,10 @@ from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 def _cut(
     nodes: jax.Array, count: jax.Array, point: jax.Array, normal: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """Where the plane through ``point`` with ``normal`` cuts the path, walking from the middle
-    node the way EGO does; returns (intersection, found)."""
+    """Where the plane through ``point`` with ``normal`` cuts the path.
+
+    Walks from the middle node the way EGO does; returns (intersection, found).
+    """
     length = nodes.shape[0]
     val = (nodes - point) @ normal
     k = jnp.arange(1, length)
@@ -47,8 +49,11 @@ def _cut(
 def _anchor(
     cfg: EgoConfig, grid: OccupancyGrid, cut: jax.Array, point: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """EGO's base point: march from the cut toward the control point in steps of one voxel to the
-    first occupied spot, then step back; returns (p, v, ok)."""
+    """EGO's base point p and direction v for one control point.
+
+    Marches from the cut toward the control point in steps of one voxel to the first occupied
+    spot, then steps back one voxel; returns (p, v, ok).
+    """
     res = grid.resolution
     diff = cut - point
     length = jnp.linalg.norm(diff)

@@ -13,6 +13,7 @@ One deliberate deviation: the polynomial is sampled at ``K`` uniform times that 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -41,9 +42,19 @@ class InitialPath(NamedTuple):
     ok: jax.Array
 
 
-def quintic(p0: jax.Array, v0: jax.Array, a0: jax.Array, p1: jax.Array, v1: jax.Array,
-            a1: jax.Array, duration: jax.Array) -> jax.Array:
-    """Coefficients c0..c5 (6, 3) of the quintic meeting both boundary states (one_segment_traj_gen)."""
+def quintic(
+    p0: jax.Array,
+    v0: jax.Array,
+    a0: jax.Array,
+    p1: jax.Array,
+    v1: jax.Array,
+    a1: jax.Array,
+    duration: jax.Array,
+) -> jax.Array:
+    """Coefficients c0..c5 (6, 3) of the quintic meeting both boundary states.
+
+    EGO's ``PolynomialTraj::one_segment_traj_gen``.
+    """
     t = duration
     h = p1 - p0 - v0 * t - 0.5 * a0 * t * t
     dv = v1 - v0 - a0 * t
@@ -72,9 +83,14 @@ def trapezoid_time(cfg: EgoConfig, dist: jax.Array) -> jax.Array:
     return jnp.where(v * v / a > dist, jnp.sqrt(dist / a), (dist - v * v / a) / v + 2.0 * v / a)
 
 
-def _sample_uniform(cfg: EgoConfig, position, duration: jax.Array) -> tuple:  # noqa: ANN001
-    """Samples ``position(t)`` at K uniform times on [0, duration], choosing K like EGO's
-    "divide ts by 1.5 until >= 7 points and no step longer than 1.5 ctrl_pt_dist" loop."""
+def _sample_uniform(
+    cfg: EgoConfig, position: Callable[[jax.Array], jax.Array], duration: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Samples ``position(t)`` at K uniform times on [0, duration].
+
+    K follows EGO's loop "divide ts by 1.5 until there are >= 7 points and no step is longer than
+    1.5 ctrl_pt_dist"; returns (points, K, time step).
+    """
     kmax = cfg.max_waypoints
     ts0 = cfg.knot_interval
     halvings = jnp.arange(cfg.max_dt_halvings + 1)
@@ -166,7 +182,11 @@ def random_polynomial(
     vertical = vertical / jnp.maximum(jnp.linalg.norm(vertical), 1e-9)
     scale = -0.978 / (failures.astype(diff.dtype) + 0.989) + 0.989
     u = jax.random.uniform(key, (2,), diff.dtype) - 0.5
-    mid = 0.5 * (p0 + p1) + u[0] * dist * horizontal * 0.8 * scale + u[1] * dist * vertical * 0.4 * scale
+    mid = (
+        0.5 * (p0 + p1)
+        + u[0] * dist * horizontal * 0.8 * scale
+        + u[1] * dist * vertical * 0.4 * scale
+    )
     duration = jnp.maximum(trapezoid_time(cfg, dist), 1e-3)
     half = 0.5 * duration
     zero = jnp.zeros(3, diff.dtype)
@@ -202,8 +222,15 @@ def from_previous(
     old_pts = bspline.sample(previous, jnp.minimum(t_old, t_last))
     p_last, v_last, a_last = bspline.state_at(previous, t_last)
     poly_time = jnp.linalg.norm(p_last - target[0]) / cfg.max_vel * 2.0
-    coeffs = quintic(p_last, v_last, a_last, target[0], target[1], jnp.zeros(3, p_last.dtype),
-                     jnp.maximum(poly_time, ts))
+    coeffs = quintic(
+        p_last,
+        v_last,
+        a_last,
+        target[0],
+        target[1],
+        jnp.zeros(3, p_last.dtype),
+        jnp.maximum(poly_time, ts),
+    )
     t_new = (jnp.arange(m) + 1) * ts
     new_ok = (t_new < poly_time) & (poly_time > ts)
     new_pts = jax.vmap(lambda t: poly_eval(coeffs, t))(t_new)
@@ -233,4 +260,6 @@ def from_previous(
     _, v_cur, a_cur = bspline.state_at(previous, t_cur)
     derivs = jnp.stack([v_cur, target[1], a_cur, jnp.zeros(3, v_cur.dtype)])
     fits = (count <= horizon / cfg.ctrl_pt_dist * 3.0) & (count <= kmax)
-    return InitialPath(samples, jnp.minimum(count, kmax), jnp.asarray(ts, samples.dtype), derivs, fits)
+    return InitialPath(
+        samples, jnp.minimum(count, kmax), jnp.asarray(ts, samples.dtype), derivs, fits
+    )

@@ -188,16 +188,32 @@ def minimize(
     x = x0.reshape(-1)
     dtype = x.dtype
     dim = x.shape[0]
-    var = jnp.ones((dim,), bool) if variables is None else jnp.broadcast_to(variables, shape).reshape(-1)
+    var = (
+        jnp.ones((dim,), bool)
+        if variables is None
+        else jnp.broadcast_to(variables, shape).reshape(-1)
+    )
     eps = jnp.asarray(cfg.g_epsilon if g_epsilon is None else g_epsilon, dtype)
     zero = jnp.zeros((), dtype)
     aux_shape = jax.eval_shape(vg, x0)[0][1]
     st = _State(
-        x=x, f=zero, aux=jnp.zeros(aux_shape.shape, aux_shape.dtype), g=jnp.zeros_like(x),
-        d=jnp.zeros_like(x), gd=zero, alpha=zero, lo=zero, hi=jnp.asarray(jnp.inf, dtype),
-        trials=jnp.zeros((), jnp.int32), mem=empty_memory(cfg.memory, dim, dtype),
-        it=jnp.zeros((), jnp.int32), evals=jnp.zeros((), jnp.int32), fresh=jnp.asarray(True),
-        done=~jnp.asarray(active), stopped=jnp.asarray(False), converged=jnp.asarray(False),
+        x=x,
+        f=zero,
+        aux=jnp.zeros(aux_shape.shape, aux_shape.dtype),
+        g=jnp.zeros_like(x),
+        d=jnp.zeros_like(x),
+        gd=zero,
+        alpha=zero,
+        lo=zero,
+        hi=jnp.asarray(jnp.inf, dtype),
+        trials=jnp.zeros((), jnp.int32),
+        mem=empty_memory(cfg.memory, dim, dtype),
+        it=jnp.zeros((), jnp.int32),
+        evals=jnp.zeros((), jnp.int32),
+        fresh=jnp.asarray(True),
+        done=~jnp.asarray(active),
+        stopped=jnp.asarray(False),
+        converged=jnp.asarray(False),
     )
 
     def body(st: _State) -> _State:
@@ -238,16 +254,32 @@ def minimize(
         capped = accept & (it >= cfg.max_iterations)
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         return _State(
-            x=pick(x_t, st.x), f=pick(f_t, st.f), aux=pick(aux_t, st.aux), g=pick(g_t, st.g),
-            d=pick(d_new, st.d), gd=pick(gd_new, st.gd),
-            alpha=pick(alpha_new, retry_alpha), lo=pick(zero, lo), hi=pick(jnp.inf, hi),
-            trials=pick(jnp.zeros_like(trials), trials), mem=mem, it=it, evals=st.evals + 1,
-            fresh=jnp.asarray(False), done=converged | stopped | capped | ls_failed,
-            stopped=stopped, converged=converged,
+            x=pick(x_t, st.x),
+            f=pick(f_t, st.f),
+            aux=pick(aux_t, st.aux),
+            g=pick(g_t, st.g),
+            d=pick(d_new, st.d),
+            gd=pick(gd_new, st.gd),
+            alpha=pick(alpha_new, retry_alpha),
+            lo=pick(zero, lo),
+            hi=pick(jnp.inf, hi),
+            trials=pick(jnp.zeros_like(trials), trials),
+            mem=mem,
+            it=it,
+            evals=st.evals + 1,
+            fresh=jnp.asarray(False),
+            done=converged | stopped | capped | ls_failed,
+            stopped=stopped,
+            converged=converged,
         )
 
     st = lax.while_loop(lambda s: ~s.done, body, st)
     return LbfgsResult(
-        x=st.x.reshape(shape), value=st.f, aux=st.aux, iterations=st.it,
-        evaluations=st.evals, stopped=st.stopped, converged=st.converged,
+        x=st.x.reshape(shape),
+        value=st.f,
+        aux=st.aux,
+        iterations=st.it,
+        evaluations=st.evals,
+        stopped=st.stopped,
+        converged=st.converged,
     )

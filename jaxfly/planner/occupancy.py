@@ -20,7 +20,6 @@ from jax import lax
 
 from jaxfly.planner.scene import Intrinsics, Scene, rasterize
 
-
 _RAY_CHUNK = 4096  # rays per scan step in the fusion (bounds the (rays, samples) temporaries)
 
 

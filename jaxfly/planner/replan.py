@@ -168,18 +168,27 @@ def fsm_init(ego: EgoConfig, position: jax.Array, key: jax.Array) -> FsmState:
     position = jnp.asarray(position, jnp.result_type(float))
     i32 = jnp.int32
     return FsmState(
-        mode=jnp.asarray(Mode.INIT, i32), goal=position, line_start=position,
-        line_param=jnp.zeros((), position.dtype), traj=bspline.hover_spline(position, ego.capacity),
-        traj_start=position, traj_to_goal=jnp.asarray(False), failures=jnp.asarray(0, i32),
-        tries=jnp.asarray(0, i32), tick=jnp.asarray(0, i32), key=key, stop_sent=jnp.asarray(False),
+        mode=jnp.asarray(Mode.INIT, i32),
+        goal=position,
+        line_start=position,
+        line_param=jnp.zeros((), position.dtype),
+        traj=bspline.hover_spline(position, ego.capacity),
+        traj_start=position,
+        traj_to_goal=jnp.asarray(False),
+        failures=jnp.asarray(0, i32),
+        tries=jnp.asarray(0, i32),
+        tick=jnp.asarray(0, i32),
+        key=key,
+        stop_sent=jnp.asarray(False),
     )
 
 
 def local_target(
     ego: EgoConfig, st: FsmState, start: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """EGO ``getLocalTarget`` on the straight reference: the first point at least
-    ``planning_horizon`` from ``start``, or the goal.
+    """EGO ``getLocalTarget`` on the straight reference.
+
+    The local target is the first point at least ``planning_horizon`` from ``start``, or the goal.
 
     Returns:
         (position, velocity, is_goal, arc length along the reference).
@@ -214,11 +223,23 @@ def first_collision(
     return jnp.any(occ), times[jnp.argmax(occ)]
 
 
-def _request(ego: EgoConfig, st: FsmState, start: jax.Array, target: tuple, mode: jax.Array,
-             key: jax.Array, t_cur: jax.Array) -> PlanRequest:
+def _request(
+    ego: EgoConfig,
+    st: FsmState,
+    start: jax.Array,
+    target: tuple,
+    mode: jax.Array,
+    key: jax.Array,
+    t_cur: jax.Array,
+) -> PlanRequest:
     return PlanRequest(
-        start=start, target=jnp.stack(target[:2]), mode=mode.astype(jnp.int32), key=key,
-        failures=st.failures, previous=st.traj, previous_time=t_cur,
+        start=start,
+        target=jnp.stack(target[:2]),
+        mode=mode.astype(jnp.int32),
+        key=key,
+        failures=st.failures,
+        previous=st.traj,
+        previous_time=t_cur,
     )
 
 
@@ -238,7 +259,9 @@ def fsm_step(
         tries=jnp.where(new_goal, 0, st.tries),
     )
     executing = (mode == Mode.EXEC_TRAJ) | (mode == Mode.REPLAN_TRAJ)
-    mode = jnp.where(new_goal, jnp.where(executing, Mode.REPLAN_TRAJ, Mode.GEN_NEW_TRAJ), mode).astype(i32)
+    mode = jnp.where(
+        new_goal, jnp.where(executing, Mode.REPLAN_TRAJ, Mode.GEN_NEW_TRAJ), mode
+    ).astype(i32)
     t_cur = jnp.minimum(obs.traj_time, st.traj.duration)
     pos_cur = bspline.evaluate(st.traj, t_cur)
     # EXEC_TRAJ bookkeeping.
@@ -249,9 +272,13 @@ def fsm_step(
     exec_now = mode == Mode.EXEC_TRAJ
     done = exec_now & at_end & st.traj_to_goal
     want_replan = exec_now & ~done & (at_end | (~near_goal & (travelled | timed)))
-    mode = jnp.where(done, Mode.WAIT_TARGET, jnp.where(want_replan, Mode.REPLAN_TRAJ, mode)).astype(i32)
+    mode = jnp.where(done, Mode.WAIT_TARGET, jnp.where(want_replan, Mode.REPLAN_TRAJ, mode)).astype(
+        i32
+    )
     # 20 Hz safety check of the flown trajectory.
-    check = ((st.tick % cfg.safety_every) == 0) & ((mode == Mode.EXEC_TRAJ) | (mode == Mode.REPLAN_TRAJ))
+    check = ((st.tick % cfg.safety_every) == 0) & (
+        (mode == Mode.EXEC_TRAJ) | (mode == Mode.REPLAN_TRAJ)
+    )
     hit, t_hit = first_collision(cfg, ego, grid, st.traj, t_cur)
     danger = check & hit
     # One plan per tick.
@@ -264,7 +291,9 @@ def fsm_step(
     traj_state = jnp.stack([traj_p, traj_v, traj_a])
     start = jnp.where(plan_gen, odom_start, traj_state)
     lt_pos, lt_vel, lt_goal, lt_param = local_target(ego, st, start[0])
-    replan_modes = jnp.array([InitMode.PREVIOUS, InitMode.POLYNOMIAL, InitMode.RANDOM_POLYNOMIAL], i32)
+    replan_modes = jnp.array(
+        [InitMode.PREVIOUS, InitMode.POLYNOMIAL, InitMode.RANDOM_POLYNOMIAL], i32
+    )
     gen_mode = jnp.where(st.failures > 0, InitMode.RANDOM_POLYNOMIAL, InitMode.POLYNOMIAL)
     init_mode = jnp.where(plan_gen, gen_mode, replan_modes[st.tries % 3])
     req = _request(ego, st, start, (lt_pos, lt_vel), init_mode, sub, t_cur)
@@ -313,8 +342,11 @@ def fsm_step(
         stop_sent=jnp.where(in_stop, st.stop_sent | send_stop, False),
     )
     out = FsmOutput(
-        new_trajectory=ok | hold, trajectory=traj, report=report.astype(i32),
-        planned=need_plan, status=jnp.where(need_plan, status, Status.OK).astype(i32),
+        new_trajectory=ok | hold,
+        trajectory=traj,
+        report=report.astype(i32),
+        planned=need_plan,
+        status=jnp.where(need_plan, status, Status.OK).astype(i32),
     )
     return st_new, out
 

@@ -54,7 +54,9 @@ def make_scene(
     box = _rows(boxes, 7, "boxes must be rows [cx, cy, cz, hx, hy, hz, yaw]")
     c_cap, b_cap = capacity if capacity is not None else (max(len(cyl), 1), max(len(box), 1))
     if len(cyl) > c_cap or len(box) > b_cap:
-        raise ValueError(f"scene has {len(cyl)} cylinders / {len(box)} boxes, capacity {c_cap}/{b_cap}")
+        raise ValueError(
+            f"scene has {len(cyl)} cylinders / {len(box)} boxes, capacity {c_cap}/{b_cap}"
+        )
     cyl_pad = np.zeros((c_cap, 5), np.float32)
     box_pad = np.zeros((b_cap, 7), np.float32)
     cyl_pad[: len(cyl)], box_pad[: len(box)] = cyl, box
@@ -158,14 +160,16 @@ def rasterize(
     zmask = (zs[None, :] + half >= z_lo[:, None]) & (zs[None, :] - half <= z_hi[:, None])
     # any_p foot[p, x, y] & zmask[p, z] as one small matmul (P is tens, the grid is 1e5-1e6).
     hits = jnp.einsum(
-        "pxy,pz->xyz", foot.astype(jnp.float32), zmask.astype(jnp.float32),
+        "pxy,pz->xyz",
+        foot.astype(jnp.float32),
+        zmask.astype(jnp.float32),
         precision=lax.Precision.HIGHEST,
     )
     return hits > 0.5
 
 
 def raycast(scene: Scene, origin: jax.Array, direction: jax.Array) -> jax.Array:
-    """Smallest ray parameter ``t > 0`` with ``origin + t * direction`` on a primitive (inf if none).
+    """Smallest ray parameter ``t > 0`` with ``origin + t * direction`` on a primitive (or inf).
 
     ``direction`` need not be unit length; t is in units of it.
     """
@@ -200,7 +204,9 @@ def raycast(scene: Scene, origin: jax.Array, direction: jax.Array) -> jax.Array:
     box = scene.boxes
     lo = _box_local(box, o)
     cs, sn = jnp.cos(box[:, 6]), jnp.sin(box[:, 6])
-    ld = jnp.stack([cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], jnp.broadcast_to(d[2], cs.shape)], 1)
+    ld = jnp.stack(
+        [cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], jnp.broadcast_to(d[2], cs.shape)], 1
+    )
     ld_safe = jnp.where(jnp.abs(ld) > 1e-12, ld, 1e-12)
     t1 = (-box[:, 3:6] - lo) / ld_safe
     t2 = (box[:, 3:6] - lo) / ld_safe
@@ -255,7 +261,11 @@ def render_depth(
         indexing="ij",
     )
     rays = jnp.stack(
-        [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, jnp.ones_like(u)],
+        [
+            (u - intrinsics.cx) / intrinsics.fx,
+            (v - intrinsics.cy) / intrinsics.fy,
+            jnp.ones_like(u),
+        ],
         axis=-1,
     )
     dirs = rays.reshape(-1, 3) @ cam_rot.T  # unit optical z, so t is the z-depth

@@ -32,7 +32,7 @@ from jaxfly.planner.occupancy import OccupancyGrid
 def window_dims(cfg: EgoConfig, grid: OccupancyGrid) -> tuple[int, int, int]:
     """Search-window shape in cells, clipped to what the map holds."""
     st = cfg.search_stride
-    return tuple(min(w, s // st) for w, s in zip(cfg.search_window, grid.shape))
+    return tuple(min(w, s // st) for w, s in zip(cfg.search_window, grid.shape, strict=True))
 
 
 def free_window(
@@ -57,7 +57,9 @@ def free_window(
 
 def _word_dtype(depth: int) -> jnp.dtype:
     if depth > 32:
-        raise ValueError(f"search_window z must be <= 32 cells (one bit word per column), got {depth}")
+        raise ValueError(
+            f"search_window z must be <= 32 cells (one bit word per column), got {depth}"
+        )
     return jnp.uint16 if depth <= 16 else jnp.uint32
 
 
@@ -112,8 +114,10 @@ def search(
     dtype = words.dtype
     mask = jnp.asarray((1 << free.shape[2]) - 1, dtype)
     steps = cfg.search_steps
-    seed = jnp.zeros_like(words).at[g_cell[0], g_cell[1]].set(
-        jnp.left_shift(jnp.ones((), dtype), g_cell[2].astype(dtype))
+    seed = (
+        jnp.zeros_like(words)
+        .at[g_cell[0], g_cell[1]]
+        .set(jnp.left_shift(jnp.ones((), dtype), g_cell[2].astype(dtype)))
     )
     seed = jnp.where(inside, seed, jnp.zeros_like(seed))
     planes = jnp.zeros((3,) + words.shape, dtype).at[0].set(seed)  # distance mod 3
@@ -128,7 +132,9 @@ def search(
         r = (k + 1) % 3
         return k + 1, visited | new, new, planes.at[r].set(planes[r] | new)
 
-    k_end, visited, _, planes = lax.while_loop(grow_cond, grow, (jnp.asarray(0), seed, seed, planes))
+    k_end, visited, _, planes = lax.while_loop(
+        grow_cond, grow, (jnp.asarray(0), seed, seed, planes)
+    )
     reached = inside & _bit(visited, s_cell)
     depth = jnp.where(reached, k_end, 0)  # the start lies k_end steps from the goal
     nodes = _descend(planes, s_cell, g_cell, depth, free.shape[2], steps + 1)
@@ -141,7 +147,11 @@ def search(
 
 
 def _descend(
-    planes: jax.Array, s_cell: jax.Array, g_cell: jax.Array, depth: jax.Array, z_cells: int,
+    planes: jax.Array,
+    s_cell: jax.Array,
+    g_cell: jax.Array,
+    depth: jax.Array,
+    z_cells: int,
     length: int,
 ) -> jax.Array:
     """Cells of the path: from the start (distance ``depth``) one step closer at a time."""

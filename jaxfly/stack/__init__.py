@@ -1,0 +1,1 @@
+"""Loops that join the stack's stages (planner, policy, dynamics) for simulation."""
