@@ -305,15 +305,7 @@ def optimize(
     )
     st = lax.while_loop(lambda s: ~s.done, body, st)
     out = Spline(bspline.pad_after(st.q, n), n, st.dt)
-    # The refinement pulls the curve toward the reallocated reference but does not enforce the
-    # limits (short hops came out ~20 % over a_max). A last uniform time stretch by the remaining
-    # ratio meets them without moving the path: velocity scales with 1/r and acceleration with
-    # 1/r^2, so the collision check of the refined curve still holds.
-    feasible, ratio = _feasible(cfg, out)
-    stretch = (st.status == Status.INFEASIBLE) & st.refined & ~feasible & (ratio > 1.0)
-    out = Spline(out.ctrl, n, jnp.where(stretch, out.dt * ratio * (1.0 + 1e-3), out.dt))
-    status = jnp.where(stretch, Status.OK, st.status).astype(jnp.int32)
-    return out, status, st.rebounds, st.restarts, st.iterations, st.refined
+    return out, st.status, st.rebounds, st.restarts, st.iterations, st.refined
 
 
 def _validity(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> jax.Array:
