@@ -237,7 +237,7 @@ class CellWindow:
         lo: (2,) int32 first (row, col) that belongs to the cell.
         hi: (2,) int32 one past the last (row, col) that belongs to the cell.
         centre: (2,) float32 pixel (u, v) that is back-projected.
-        cell_ok: bool, False when no cell was selected (the window is then a placeholder).
+        cell_ok: bool, False when no cell was selected (the window then holds unused filler values).
     """
 
     start: jnp.ndarray
