@@ -1,16 +1,16 @@
 """A small fixed-memory L-BFGS in one ``lax.while_loop``, shaped after LBFGS-Lite's settings.
 
-Why not ``optax.lbfgs``: the planner runs a few hundred L-BFGS iterations per plan on ~100
-variables, where per-iteration overhead, not arithmetic, sets the latency and the compile time.
-optax applies the memory with two sequential ``scan``s over the history, its zoom line search is
-its own ``while_loop`` with a large state, and every step evaluates the objective in two places
-(the update and the line search), i.e. two compiled copies of the objective. This solver is one
-flat loop with **one objective evaluation per loop iteration** (a trial step; accepted trials
-become iterations), the inverse-Hessian product in compact form (Byrd, Nocedal & Schnabel 1994)
-with the small Gram matrices updated incrementally, and the weak-Wolfe bisection line search of
-Lewis & Overton (the one LBFGS-Lite ships), which nearly always accepts the first trial.
-``jaxfly bench plan --solver optax`` runs the same plans through ``optax.lbfgs`` for comparison
-(docs/planner.md has the figures).
+Why not ``optax.lbfgs``: on one problem on the CPU it is as fast (same iterations, same cost;
+``jaxfly bench plan`` measures both on the same objective, ``solver_comparison``), but the planner
+needs the solver shaped differently. This one is a single flat loop with **one objective
+evaluation per loop iteration** (a trial step; accepted trials become iterations), so the planner
+has exactly one place where its cost is compiled, serving both optimisation stages with a traced
+tolerance, and the rebound exit test runs inside the same loop. Its inverse-Hessian product is
+the compact representation (Byrd, Nocedal & Schnabel 1994) with incrementally updated Gram
+matrices, a fixed handful of operations, where optax applies the memory with two sequential
+16-step ``scan``s: on a GPU every sequential step is a kernel launch inside a loop that runs
+thousands of times per plan. The line search is the weak-Wolfe bisection of Lewis & Overton (the
+one LBFGS-Lite ships), which nearly always accepts the first trial.
 
 Stopping follows LBFGS-Lite: ``|g| / max(1, |x|) < g_epsilon`` (|x| over the free variables), an
 iteration cap, a failed line search, or a user ``stop_fn`` (EGO's early exit when a new obstacle
