@@ -191,3 +191,20 @@ def test_wavefront_path_goes_around_a_wall() -> None:
     # The wall reaches above the ceiling, so the detour must leave its y-span (1.5 + 0.2 m).
     crossing = path[np.abs(path[:, 0] - 3.0) < 0.3]
     assert np.all(np.abs(crossing[:, 1]) > 1.6)
+
+
+def test_bad_settings_raise_value_error() -> None:
+    import argparse
+
+    from jaxfly.bench import plan as bench_plan
+    from jaxfly.planner.config import EgoConfig
+
+    with pytest.raises(ValueError, match="search_window z"):
+        EgoConfig(search_window=(8, 8, 40)).validate()
+    with pytest.raises(ValueError, match="check_fraction"):
+        EgoConfig(check_fraction=0.0).validate()
+    bad = argparse.Namespace(batch="1,x", density="mid", problems=4)
+    with pytest.raises(ValueError, match="--batch"):
+        bench_plan._parse(bad)
+    with pytest.raises(ValueError, match="--density"):
+        bench_plan._parse(argparse.Namespace(batch="1", density="dense", problems=4))

@@ -1,7 +1,8 @@
 """EGO-Planner in JAX: B-splines, the occupancy map, the optimiser, replanning and the bridge.
 
-Written for one problem (one map, one request); ``jax.vmap`` batches it. Uses only plain arrays and
-``jaxfly.dynamics``-free types, so the simulator, the stack and the benchmarks can share it.
+Written for one problem (one map, one request); ``jax.vmap`` batches it. Uses only plain arrays
+(never :mod:`jaxfly.policy` or :mod:`jaxfly.grounding`), so the simulator, the stack and the
+benchmarks can share it. See docs/planner.md.
 
 Typical use::
 

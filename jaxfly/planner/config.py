@@ -131,4 +131,6 @@ class EgoConfig:
             raise ValueError("max_vel, max_acc, ctrl_pt_dist and clearance must be positive")
         if self.search_stride < 1 or min(self.search_window) < 3:
             raise ValueError("search_stride must be >= 1 and the search window >= 3 cells")
+        if self.search_window[2] > 32:
+            raise ValueError(f"search_window z must be <= 32 cells, got {self.search_window[2]}")
         return self

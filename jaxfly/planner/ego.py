@@ -320,7 +320,12 @@ def _validity(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> jax.Arra
 
 
 def plan(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
-    """Plans one trajectory (jit with ``cfg`` static; vmap over ``grid`` and/or ``req``)."""
+    """Plans one trajectory (jit with ``cfg`` static; vmap over ``grid`` and/or ``req``).
+
+    Raises:
+        ValueError: At trace time, for settings the fixed shapes cannot hold.
+    """
+    cfg.validate()
     i32 = jnp.int32
     pre = _validity(cfg, grid, req)
     # Rejected requests still flow through the (vmapped) optimiser; keep them finite and
