@@ -5,9 +5,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("jaxfly.policy.registry", reason="needs the policy package (RAPTOR)")
 
-from jaxfly.cli import main  # noqa: E402
+from jaxfly.cli import main
 
 
 def test_bench_onboard_report_structure(tmp_path: Path) -> None:

@@ -6,11 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("jaxfly.grounding.imageio", reason="needs the grounding package")
 
-from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera  # noqa: E402
-from jaxfly.hw.onboard.runlog import RunLog, read_log  # noqa: E402
-from jaxfly.hw.onboard.stages import standoff  # noqa: E402
+from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera
+from jaxfly.hw.onboard.runlog import RunLog, read_log
+from jaxfly.hw.onboard.stages import standoff
 
 
 def _frame(rng: np.random.Generator, t: float) -> Frame:

@@ -14,11 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("jaxfly.planner.replan", reason="needs the planner package")
-pytest.importorskip("jaxfly.policy.registry", reason="needs the policy package")
 
-from jaxfly.hw.onboard.camera import default_scene  # noqa: E402
-from jaxfly.hw.onboard.runlog import read_log  # noqa: E402
+from jaxfly.hw.onboard.camera import default_scene
+from jaxfly.hw.onboard.runlog import read_log
 
 SUCCESS_RADIUS_M = 0.2  # the paper's goal-reaching criterion
 
@@ -30,12 +28,6 @@ def _free_udp_port() -> int:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (issues 4/6): EGO's refinement leaves short hops (< ~3 m) ~20 % over a_max, "
-    "so plan() reports INFEASIBLE and the mission times out into hold-and-land as designed; a final "
-    "uniform time stretch fixes the mission but changes replanning timing (test_planner_replan)",
-)
 def test_onboard_cli_flies_the_instruction_against_sitl(tmp_path: Path) -> None:
     """Take-off, consensus, plan, track, done within 0.2 m, clear of the bin, landed."""
     port = _free_udp_port()

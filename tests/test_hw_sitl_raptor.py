@@ -12,11 +12,10 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("jaxfly.policy.registry", reason="needs the policy package (RAPTOR)")
 
-from jaxfly.hw.mavlink import MavlinkBridge  # noqa: E402
-from jaxfly.hw.telemetry import make_setpoint  # noqa: E402
-from tests.onboard_fixtures import wait_until  # noqa: E402
+from jaxfly.hw.mavlink import MavlinkBridge
+from jaxfly.hw.telemetry import make_setpoint
+from tests.onboard_fixtures import wait_until
 
 TRACK_TOL_M = 0.1
 

@@ -153,3 +153,35 @@ def test_reallocate_stretches_and_keeps_ends() -> None:
     middle = slice(4, 9)
     v_new = np.abs(np.asarray(bspline.velocity_points(new.ctrl, new.dt))[middle, 0])
     assert v_new.max() < 3.0 / float(ratio) * 1.15
+
+
+def test_stretch_uniformly_scales_derivatives_and_keeps_ends() -> None:
+    dt, n = 0.15, 9
+    t = np.arange(n) * dt
+    # A short hop: three equal control points at each end (zero v and a there).
+    s = 0.5 * (1 - np.cos(np.pi * np.clip((t - 2 * dt) / (t[-1] - 4 * dt), 0, 1)))
+    ctrl = np.stack([1.0 * s, 0.3 * s, np.ones_like(s)], axis=1).astype(np.float32)
+    sp = bspline.make_spline(ctrl, n, dt)
+    start = jnp.stack(bspline.state_at(sp, 0.0))
+    end = jnp.stack(bspline.state_at(sp, sp.duration))
+    new = jax.jit(bspline.stretch_uniformly)(sp, jnp.float32(1.7), start, end)
+    np.testing.assert_allclose(new.duration, float(sp.duration) * 1.7, rtol=1e-5)
+    # At rest at both ends, a uniform stretch is exactly dt * ratio on the same control points.
+    np.testing.assert_allclose(new.ctrl, sp.ctrl, atol=1e-6)
+    # Every interval slows down (EGO's reallocation leaves the five boundary knots alone).
+    vel = lambda s_: np.abs(np.asarray(bspline.velocity_points(s_.ctrl, s_.dt))[: n - 1])  # noqa: E731
+    acc = lambda s_: np.abs(np.asarray(bspline.acceleration_points(s_.ctrl, s_.dt))[: n - 2])  # noqa: E731
+    np.testing.assert_allclose(vel(new).max(), vel(sp).max() / 1.7, rtol=1e-5)
+    np.testing.assert_allclose(acc(new).max(), acc(sp).max() / 1.7**2, rtol=1e-5)
+
+
+def test_stretch_uniformly_imposes_moving_end_states_exactly() -> None:
+    sp, _ = _random_spline(11, n=12, cap=15, dt=0.2)
+    start = jnp.array([[0.1, -0.2, 1.0], [1.2, 0.3, 0.0], [0.5, -0.4, 0.1]])
+    end = jnp.array([[4.0, 1.0, 1.5], [0.0, 0.2, 0.0], [0.0, 0.0, 0.0]])
+    new = jax.jit(bspline.stretch_uniformly)(sp, jnp.float32(1.3), start, end)
+    for t, want in ((0.0, start), (new.duration, end)):
+        got = np.stack([np.asarray(x) for x in bspline.state_at(new, t)])
+        np.testing.assert_allclose(got, want, atol=1e-4)
+    # Interior control points are untouched.
+    np.testing.assert_allclose(new.ctrl[3:9], sp.ctrl[3:9], atol=0)

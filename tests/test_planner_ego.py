@@ -208,3 +208,24 @@ def test_bad_settings_raise_value_error() -> None:
         bench_plan._parse(bad)
     with pytest.raises(ValueError, match="--density"):
         bench_plan._parse(argparse.Namespace(batch="1", density="dense", problems=4))
+
+
+@pytest.mark.parametrize(
+    "hop, start_vel",
+    [(0.5, 0.0), (1.0, 0.0), (1.5, 0.0), (2.0, 0.0), (1.5, 1.0), (2.5, 1.5)],
+)
+def test_short_hops_plan_within_the_limits(hop: float, start_vel: float) -> None:
+    """One EGO reallocation leaves short hops up to 2.5x over a_max; the extra rounds fix it."""
+    empty = occupancy.grid_from_scene(MAP, scene.make_scene(), jnp.asarray([-1.5, -4.0, 0.0]))
+    start = jnp.array([0.0, 0.0, 1.0])
+    goal = start + jnp.array([hop, 0.3 * hop, 0.2])
+    req = ego.make_request(EGO, start, goal, start_vel=[start_vel, 0.0, 0.0])
+    res = plan_one()(EGO, empty, req)
+    assert int(res.status) == Status.OK, Status(int(res.status)).name
+    sp = res.spline
+    feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)
+    assert bool(feasible)
+    p0, v0, _ = bspline.state_at(sp, 0.0)
+    np.testing.assert_allclose(p0, start, atol=2e-2)  # least-squares refit, as EGO's
+    np.testing.assert_allclose(v0, [start_vel, 0.0, 0.0], atol=0.05)  # no jump in velocity
+    np.testing.assert_allclose(bspline.evaluate(sp, sp.duration), goal, atol=2e-2)

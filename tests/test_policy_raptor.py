@@ -34,8 +34,9 @@ def _run_sequences(params: dict, inputs: np.ndarray) -> np.ndarray:
     return np.asarray(jax.jit(jax.vmap(one_sequence, in_axes=1, out_axes=1))(jnp.asarray(inputs)))
 
 
-@pytest.mark.parametrize("vectors", ["raptor_weights_and_test_vectors.npz",
-                                     "raptor_test_vectors_px4blob.npz"])
+@pytest.mark.parametrize(
+    "vectors", ["raptor_weights_and_test_vectors.npz", "raptor_test_vectors_px4blob.npz"]
+)
 def test_official_test_vectors(vectors: str) -> None:
     data = np.load(shared_raptor_dir() / vectors)
     output = _run_sequences(raptor_params(), data["example_input"])
@@ -46,16 +47,22 @@ def test_official_test_vectors(vectors: str) -> None:
 def test_checkpoint_weights_match_the_independent_npz_extraction() -> None:
     ckpt = load_checkpoint(shared_raptor_dir() / "raptor_checkpoint.h5")
     npz = np.load(shared_raptor_dir() / "raptor_weights_and_test_vectors.npz")
-    for field, key in [("dense0_w", "dense0_W"), ("gru_w_ih", "gru_W_ih"), ("gru_w_hh", "gru_W_hh"),
-                       ("gru_b_ih", "gru_b_ih"), ("gru_b_hh", "gru_b_hh"), ("gru_h0", "gru_h0"),
-                       ("dense2_w", "dense2_W"), ("dense2_b", "dense2_b"),
-                       ("dense0_b", "dense0_b")]:
+    for field, key in [
+        ("dense0_w", "dense0_W"),
+        ("gru_w_ih", "gru_W_ih"),
+        ("gru_w_hh", "gru_W_hh"),
+        ("gru_b_ih", "gru_b_ih"),
+        ("gru_b_hh", "gru_b_hh"),
+        ("gru_h0", "gru_h0"),
+        ("dense2_w", "dense2_W"),
+        ("dense2_b", "dense2_b"),
+        ("dense0_b", "dense0_b"),
+    ]:
         np.testing.assert_array_equal(getattr(ckpt, field), npz[key])
     assert ckpt.meta["environment"]["name"] == "l2f"
 
 
 def test_default_checkpoint_is_foundation_policys_and_equal() -> None:
-    pytest.importorskip("foundation_policy")
     installed = load_checkpoint()
     shared = load_checkpoint(shared_raptor_dir() / "raptor_checkpoint.h5")
     assert installed.path.endswith("checkpoint.h5") and "foundation_policy" in installed.path
@@ -100,8 +107,9 @@ def test_observation_layout_matches_l2f() -> None:
     obs = raptor.observation(state, hold(target), prev, raptor.L2F_CONFIG)
     # l2f (40_observe.h): p - p_target, R row-major, v - v_target, omega, newest action.
     rot = np.asarray(rotation_matrix(state.quaternion)).ravel()
-    expected = np.concatenate([state.position - target, rot, state.velocity,
-                               state.angular_velocity, prev])
+    expected = np.concatenate(
+        [state.position - target, rot, state.velocity, state.angular_velocity, prev]
+    )
     np.testing.assert_allclose(obs, expected, atol=1e-6)
 
 
@@ -109,8 +117,12 @@ def test_observation_clips_like_px4_in_the_target_yaw_frame() -> None:
     state = jax.tree_util.tree_map(lambda x: x[0], _random_states(jax.random.key(1), 1))
     state = state.replace(position=jnp.array([3.0, 0.0, -2.0]), velocity=jnp.array([0.0, 5.0, 0.1]))
     yaw = math.pi / 2
-    sp = Setpoint(position=jnp.zeros(3), velocity=jnp.zeros(3), acceleration=jnp.zeros(3),
-                  yaw=jnp.asarray(yaw))
+    sp = Setpoint(
+        position=jnp.zeros(3),
+        velocity=jnp.zeros(3),
+        acceleration=jnp.zeros(3),
+        yaw=jnp.asarray(yaw),
+    )
     obs = raptor.observation(state, sp, jnp.zeros(4), raptor.PX4_CONFIG)
     # World +x is the target frame's -y when the target faces +y; clipped to 0.5 m and 1 m/s.
     np.testing.assert_allclose(obs[0:3], [0.0, -0.5, -0.5], atol=1e-6)
@@ -124,11 +136,18 @@ def test_observation_is_invariant_to_a_common_yaw_rotation() -> None:
     rot_z = rotation_matrix(q_z)
     from jaxfly.dynamics import quaternion_multiply
 
-    turned = state.replace(position=rot_z @ state.position, velocity=rot_z @ state.velocity,
-                           quaternion=quaternion_multiply(q_z, state.quaternion))
+    turned = state.replace(
+        position=rot_z @ state.position,
+        velocity=rot_z @ state.velocity,
+        quaternion=quaternion_multiply(q_z, state.quaternion),
+    )
     sp0 = hold(jnp.array([0.2, 0.1, 0.0]))
-    sp1 = Setpoint(position=rot_z @ sp0.position, velocity=sp0.velocity,
-                   acceleration=sp0.acceleration, yaw=jnp.asarray(psi))
+    sp1 = Setpoint(
+        position=rot_z @ sp0.position,
+        velocity=sp0.velocity,
+        acceleration=sp0.acceleration,
+        yaw=jnp.asarray(psi),
+    )
     a = raptor.observation(state, sp0, jnp.zeros(4), raptor.L2F_CONFIG)
     b = raptor.observation(turned, sp1, jnp.zeros(4), raptor.L2F_CONFIG)
     np.testing.assert_allclose(a, b, atol=1e-5)
@@ -154,8 +173,9 @@ def test_initial_carry_reproduces_l2f_action_history() -> None:
     carry = raptor.init_carry(raptor.L2F_CONFIG, raptor_params(), airframe, state)
     np.testing.assert_allclose(carry.previous_action, 2 * state.rotor_state - 1, atol=1e-6)
     np.testing.assert_array_equal(carry.hidden, np.zeros(16))
-    zero = raptor.init_carry(raptor.RaptorConfig(initial_previous_action=0.0), raptor_params(),
-                             airframe, state)
+    zero = raptor.init_carry(
+        raptor.RaptorConfig(initial_previous_action=0.0), raptor_params(), airframe, state
+    )
     np.testing.assert_array_equal(zero.previous_action, np.zeros(4))
 
 

@@ -5,12 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("l2f", reason="the l2f reference simulator (pip install l2f==2.0.18)")
-pytest.importorskip("foundation_policy", reason="pip install foundation-policy")
-
-from jaxfly.bench.fidelity import compare, fidelity_airframes  # noqa: E402
-from jaxfly.bench.l2f_reference import run_reference  # noqa: E402
-from jaxfly.sim.scenarios import RECOVER  # noqa: E402
+from jaxfly.bench.fidelity import compare, fidelity_airframes
+from jaxfly.bench.l2f_reference import run_reference
+from jaxfly.sim.scenarios import RECOVER
 
 N = 128  # one outcome flip is 0.78 percentage points
 

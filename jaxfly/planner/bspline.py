@@ -280,8 +280,49 @@ def reallocate(
     and refitted with :func:`fit_waypoints` and the original boundary derivatives, giving the same
     number of control points on the new uniform interval ``dt' = T' / (n - 3)``.
     """
+    knots = lengthen_knots(uniform_knots(spline), spline.n, ratio)
+    return _refit_on_knots(spline, knots, start_vel, end_vel, start_acc, end_acc)
+
+
+def boundary_points(
+    position: jax.Array, velocity: jax.Array, acc: jax.Array, dt: jax.Array
+) -> jax.Array:
+    """The three control points (3, 3) that give a curve end exactly this state.
+
+    At a uniform cubic spline's start ``p = (Q0 + 4 Q1 + Q2) / 6``, ``v = (Q2 - Q0) / (2 dt)``
+    and ``a = (Q0 - 2 Q1 + Q2) / dt^2``; the same holds for the last three points at its end.
+    """
+    q1 = position - acc * dt * dt / 6.0
+    return jnp.stack(
+        [q1 - velocity * dt + acc * dt * dt / 2.0, q1, q1 + velocity * dt + acc * dt * dt / 2.0]
+    )
+
+
+def stretch_uniformly(spline: Spline, ratio: jax.Array, start: jax.Array, end: jax.Array) -> Spline:
+    """Every knot interval times ``ratio``, the end states re-imposed exactly.
+
+    Unlike :func:`reallocate` (which leaves the first and last five knots alone, so a short
+    curve that is all boundary barely slows down), this slows the whole curve: the interior
+    control points stay, so velocity drops by ``ratio`` and acceleration by ``ratio**2``; the
+    first and last three are solved from the boundary states (rows position, velocity,
+    acceleration), so the curve still starts and ends exactly there (no least-squares drift).
+    """
+    dt = spline.dt * jnp.maximum(ratio, 1.0)
+    ctrl = spline.ctrl.at[:ORDER].set(boundary_points(*start, dt))
+    ctrl = lax.dynamic_update_slice(ctrl, boundary_points(*end, dt), (spline.n - ORDER, 0))
+    return Spline(ctrl=ctrl, n=spline.n, dt=dt)
+
+
+def _refit_on_knots(
+    spline: Spline,
+    knots: jax.Array,
+    start_vel: jax.Array,
+    end_vel: jax.Array,
+    start_acc: jax.Array,
+    end_acc: jax.Array,
+) -> Spline:
+    """Samples the curve on ``knots`` at ``n - 2`` uniform times and refits a uniform spline."""
     n = spline.n
-    knots = lengthen_knots(uniform_knots(spline), n, ratio)
     new_duration = knots[n] - knots[ORDER]
     new_dt = new_duration / (n - ORDER).astype(spline.dt.dtype)
     cap = spline.ctrl.shape[0]

@@ -55,6 +55,8 @@ class EgoConfig:
         check_fraction: Fraction of the trajectory checked for collisions (EGO: 2/3).
         max_rebounds: Rebound cap (EGO's ``rebound_times <= 20``).
         max_restarts: Restart cap (EGO's ``MAX_RESART_NUMS_SET``).
+        max_refines: Time reallocations + refinements before a plan is INFEASIBLE (EGO runs
+            one and flies whatever it gives; more rounds bring short hops within the limits).
         rebound: L-BFGS settings of the rebound stage.
         refine: L-BFGS settings of the refinement (only its g_epsilon differs; one solver runs
             both stages).
@@ -93,6 +95,7 @@ class EgoConfig:
     check_fraction: float = 2.0 / 3.0
     max_rebounds: int = 20
     max_restarts: int = 3
+    max_refines: int = 4
     rebound: LbfgsConfig = LbfgsConfig(memory=16, max_iterations=200, g_epsilon=0.01)
     refine: LbfgsConfig = LbfgsConfig(memory=16, max_iterations=200, g_epsilon=0.001)
     gradient_scale: float | None = 50.0

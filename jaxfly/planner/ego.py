@@ -150,6 +150,7 @@ class _Loop(NamedTuple):
     short: jax.Array  # apply EGO's one-index-segment corner case (initControlPoints only)
     iterations: jax.Array
     refined: jax.Array
+    refines: jax.Array  # refinement rounds so far
     done: jax.Array
     status: jax.Array
 
@@ -164,9 +165,25 @@ def _empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
     )
 
 
-def _refine_setup(cfg: EgoConfig, spline: Spline, ratio: jax.Array, derivs: jax.Array) -> tuple:
-    """``reparamBspline`` + the reference points of ``refineTrajAlgo``: (ctrl, dt, ref)."""
-    stretched = bspline.reallocate(spline, ratio, *derivs)
+def _refine_setup(
+    cfg: EgoConfig,
+    spline: Spline,
+    ratio: jax.Array,
+    derivs: jax.Array,
+    ends: jax.Array,
+    first: jax.Array,
+) -> tuple:
+    """``reparamBspline`` + the reference points of ``refineTrajAlgo``: (ctrl, dt, ref).
+
+    The first reallocation is EGO's; later ones (``first`` False) stretch every interval, since
+    EGO's leaves the boundary knots, where short hops violate the limits, untouched. ``ends``
+    holds the start and end states, (2, 3, 3).
+    """
+    stretched = lax.cond(
+        first,
+        lambda: bspline.reallocate(spline, ratio, *derivs),
+        lambda: bspline.stretch_uniformly(spline, ratio, ends[0], ends[1]),
+    )
     j = jnp.arange(cfg.capacity - 2)
     times = jnp.minimum(j, stretched.n - 3).astype(stretched.dt.dtype) * stretched.dt
     return stretched.ctrl, stretched.dt, bspline.sample(stretched, times)
@@ -177,7 +194,7 @@ def _feasible(cfg: EgoConfig, spline: Spline) -> tuple[jax.Array, jax.Array]:
 
 
 def optimize(
-    cfg: EgoConfig, grid: OccupancyGrid, spline: Spline, derivs: jax.Array
+    cfg: EgoConfig, grid: OccupancyGrid, spline: Spline, derivs: jax.Array, ends: jax.Array
 ) -> tuple[Spline, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """``initControlPoints`` + ``rebound_optimize`` + (if needed) ``refineTrajAlgo``.
 
@@ -188,8 +205,12 @@ def optimize(
       stopped by a new obstacle -> rebound (pending = its segments); converged and the curve
       hits -> restart (pending = polyline segments, lc doubled); converged and clear -> done if
       feasible, else stretch time and go to REFINE.
-    * REFINE round: minimise ``ls Js + lf Jf + ld Jd``; a hit fails the plan, limits still
-      exceeded make it INFEASIBLE.
+    * REFINE round: minimise ``ls Js + lf Jf + ld Jd``; a hit fails the plan; limits still
+      exceeded: stretch all intervals (``ends`` re-imposed exactly) and refine again, at most
+      ``max_refines`` rounds in all, then INFEASIBLE.
+
+    ``ends`` holds the requested start and end states (rows position, velocity, acceleration),
+    shape (2, 3, 3).
 
     Returns:
         (spline, status, rebounds, restarts, L-BFGS iterations, refined).
@@ -256,10 +277,14 @@ def optimize(
         )
         clear = rebound & ~res.stopped & ~hit
         feasible, ratio = _feasible(cfg, current)
-        to_refine = clear & ~feasible
+        # The fitness term pulls a refined curve back toward its reference, so one refinement
+        # can leave the limits exceeded (short hops: up to 2.5x a_max); reallocate again from
+        # the refined curve, a bounded number of times, before calling the plan infeasible.
+        again = ~rebound & ~hit & ~feasible & (st.refines < cfg.max_refines)
+        to_refine = (clear & ~feasible) | again
         ctrl_r, dt_r, ref_r = lax.cond(
             to_refine,
-            lambda _: _refine_setup(cfg, current, ratio, derivs),
+            lambda _: _refine_setup(cfg, current, ratio, derivs, ends, st.refines == 0),
             lambda _: (q, st.dt, st.ref),
             None,
         )
@@ -267,7 +292,7 @@ def optimize(
             hit, Status.FAILED, jnp.where(feasible, Status.OK, Status.INFEASIBLE)
         )
         status = jnp.where(rebound, jnp.where(clear, Status.OK, Status.FAILED), refine_status)
-        done = jnp.where(rebound, rebound_fail | (clear & feasible), True)
+        done = jnp.where(rebound, rebound_fail | (clear & feasible), ~again)
         return _Loop(
             q=ctrl_r,
             dt=dt_r,
@@ -282,6 +307,7 @@ def optimize(
             short=~res.stopped,
             iterations=st.iterations + res.iterations,
             refined=st.refined | to_refine,
+            refines=st.refines + to_refine.astype(i32),
             done=done,
             status=status.astype(i32),
         )
@@ -300,6 +326,7 @@ def optimize(
         short=jnp.asarray(True),
         iterations=jnp.asarray(0, i32),
         refined=jnp.asarray(False),
+        refines=jnp.asarray(0, i32),
         done=jnp.asarray(False),
         status=jnp.asarray(Status.FAILED, i32),
     )
@@ -336,7 +363,8 @@ def plan(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
     spline0, derivs = initial_spline(cfg, req.replace(start=start, target=target))
 
     def run(_: None) -> tuple:
-        return optimize(cfg, grid, spline0, derivs)
+        goal_state = jnp.concatenate([target, jnp.zeros((1, 3), target.dtype)])
+        return optimize(cfg, grid, spline0, derivs, jnp.stack([start, goal_state]))
 
     def skip(_: None) -> tuple:
         zero = jnp.asarray(0, i32)
