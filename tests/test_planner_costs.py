@@ -193,7 +193,8 @@ def test_lbfgs_matches_scipy_on_rosenbrock() -> None:
 
     x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
     vg = jax.value_and_grad(rosen, has_aux=True)
-    cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-5)
+    # float32: a gradient test at 1e-5 sits on the rounding floor near the optimum.
+    cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-4)
     res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg))(x0)
     x_init = np.asarray(x0, np.float64).ravel()
     ref = scipy.optimize.minimize(
@@ -224,3 +225,15 @@ def test_lbfgs_stop_fn_and_fixed_variables() -> None:
     stop = lambda x, a, e: e >= 2  # noqa: E731 - stop after the first accepted step
     stopped = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg, stop_fn=stop))(x0)
     assert bool(stopped.stopped) and int(stopped.iterations) == 1
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_solve_upper_matches_numpy(transposed: bool) -> None:
+    rng = np.random.default_rng(4)
+    r = np.triu(rng.normal(size=(16, 16))) + 4.0 * np.eye(16)
+    b = rng.normal(size=16)
+    got = jax.jit(lbfgs.solve_upper, static_argnums=2)(
+        jnp.asarray(r, jnp.float32), jnp.asarray(b, jnp.float32), transposed
+    )
+    want = np.linalg.solve(r.T if transposed else r, b)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)

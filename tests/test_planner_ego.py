@@ -229,3 +229,21 @@ def test_short_hops_plan_within_the_limits(hop: float, start_vel: float) -> None
     np.testing.assert_allclose(p0, start, atol=2e-2)  # least-squares refit, as EGO's
     np.testing.assert_allclose(v0, [start_vel, 0.0, 0.0], atol=0.05)  # no jump in velocity
     np.testing.assert_allclose(bspline.evaluate(sp, sp.duration), goal, atol=2e-2)
+
+
+def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
+    import json
+
+    from jaxfly.cli import main
+
+    out = tmp_path / "plan.json"
+    argv = ["bench", "plan", "--batch", "1,4", "--density", "low", "--problems", "8"]
+    assert main([*argv, "--repeats", "2", "--optax-problems", "0", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert isinstance(report["device"], str) and isinstance(report["xla_small_loops"], bool)
+    keys = {"batch", "density", "problems", "success_rate", "clearance_min_m", "path_ratio"}
+    keys |= {"latency_ms_median", "latency_ms_p90", "plans_per_s"}
+    assert [row["batch"] for row in report["rows"]] == [1, 4]
+    for row in report["rows"]:
+        assert keys <= set(row)
+        assert 0.0 <= row["success_rate"] <= 1.0 and row["plans_per_s"] > 0.0

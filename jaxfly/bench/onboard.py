@@ -197,6 +197,9 @@ def _start_vehicle(bridge_port: int) -> subprocess.Popen:
 
 def run(args: argparse.Namespace) -> int:
     """Runs both phases and reports."""
+    from jaxfly import xla_cpu  # noqa: PLC0415
+
+    xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
     from jaxfly.bench.onboard_load import ProcessLoads, start_loads  # noqa: PLC0415
 
     if args.rate not in (100, 400) or args.duration <= 0:

@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed passes per batch size (> 1)")
     parser.add_argument("--json", default=None, help="write the report here")
     parser.add_argument(
+        "--small-loops",
+        choices=("on", "off"),
+        default="on",
+        help="XLA:CPU small while-loop hoisting (jaxfly.xla_cpu; on: as jaxfly onboard runs)",
+    )
+    parser.add_argument(
         "--optax-problems",
         type=int,
         default=32,
@@ -134,6 +140,9 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints a table, writes the JSON report."""
     batches, densities = _parse(args)
+    from jaxfly import xla_cpu
+
+    small_loops = args.small_loops == "on" and xla_cpu.hoist_small_loops()
     import jax
     import numpy as np
 
@@ -170,7 +179,12 @@ def run(args: argparse.Namespace) -> int:
             }
             rows.append(row)
             print(_format_row(row), flush=True)
-    report = {"device": device_description(), "rows": rows, "config": dataclasses.asdict(cfg)}
+    report = {
+        "device": device_description(),
+        "rows": rows,
+        "config": dataclasses.asdict(cfg),
+        "xla_small_loops": small_loops,
+    }
     if args.optax_problems > 0:
         problems = forest.forest_problems(
             jax.random.PRNGKey(args.seed), forest.DENSITIES[densities[0]], args.optax_problems

@@ -26,7 +26,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax.scipy.linalg import solve_triangular
 
 ValueAndGrad = Callable[[jax.Array], tuple[tuple[jax.Array, jax.Array], jax.Array]]
 StopFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -124,10 +123,26 @@ def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
     gamma = jnp.where(mem.count > 0, mem.sy[-1, -1] / jnp.maximum(mem.yy[-1, -1], 1e-30), 1.0)
     p = mem.s @ g
     q = mem.y @ g
-    a = solve_triangular(r, p, lower=False)
+    a = solve_upper(r, p)
     rhs = diag * a + gamma * (mem.yy @ a) - gamma * q
-    b = solve_triangular(r, rhs, lower=False, trans="T")
+    b = solve_upper(r, rhs, transposed=True)
     return gamma * g + b @ mem.s - gamma * (a @ mem.y)
+
+
+def solve_upper(r: jax.Array, b: jax.Array, transposed: bool = False) -> jax.Array:
+    """Solves ``r x = b`` (or ``r^T x = b``) for a small upper-triangular ``r`` by substitution.
+
+    Unrolled over the (static, ~16) rows instead of LAPACK's ``trsm``: a library call is a
+    custom call, and a while loop containing one cannot be compiled by XLA:CPU into a single
+    function (its small-loop hoisting), which halves the per-iteration cost of a lone plan.
+    """
+    m = r.shape[0]
+    mat = r.T if transposed else r
+    rows = range(m) if transposed else range(m - 1, -1, -1)
+    x = jnp.zeros_like(b)
+    for i in rows:
+        x = x.at[i].set((b[i] - mat[i] @ x) / mat[i, i])
+    return x
 
 
 def _vdot(a: jax.Array, b: jax.Array) -> jax.Array:

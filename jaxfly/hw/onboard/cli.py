@@ -70,6 +70,9 @@ def _parse_bounds(text: str) -> tuple[float, float, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Runs one mission and prints its outcome as JSON."""
+    from jaxfly import xla_cpu  # noqa: PLC0415
+
+    xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
     from jaxfly.grounding.backends import make_backend  # noqa: PLC0415 - heavy imports here
     from jaxfly.grounding.camera import camera_extrinsic  # noqa: PLC0415
     from jaxfly.grounding.supervisor import SupervisorConfig  # noqa: PLC0415

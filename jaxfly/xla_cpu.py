@@ -1,0 +1,74 @@
+"""Process-level XLA:CPU settings for latency-bound work (one plan, one policy step at a time).
+
+XLA:CPU runs a compiled program as a sequence of *thunks*, one per fused kernel, with a
+dispatch cost each; a ``while_loop`` whose body is a few dozen tiny kernels (an L-BFGS
+iteration on 32 control points) pays that cost every iteration. XLA can instead compile a
+small loop, kernels and all, into one function ("small while-loop hoisting"), but only for
+loops that touch fewer bytes than a threshold (1 KiB by default) and contain no library call.
+Raising the threshold to a few MiB covers one planning problem (its occupancy grid included)
+and none of the batched workloads, which stay on the parallel thunk runtime.
+
+The setting is read when JAX starts its CPU backend, so it must be applied before the first
+computation: the CLI's latency-bound commands (``jaxfly onboard``, ``jaxfly bench plan``,
+``jaxfly bench onboard``) call :func:`hoist_small_loops` first. ``JAXFLY_SMALL_LOOPS=0``
+turns it off.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import MutableMapping
+
+SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+DEFAULT_THRESHOLD_BYTES = 8 << 20  # one plan touches ~1 MiB; a batch of 16 plans already more
+_EXTRA = "--xla_backend_extra_options="
+
+
+def _backends_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge
+
+    return bool(xla_bridge.backends_are_initialized())
+
+
+def small_loop_flags(flags: str, threshold_bytes: int) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with the hoisting threshold set, other options kept."""
+    parts = flags.split()
+    option = f"{SMALL_LOOP_OPTION}={threshold_bytes}"
+    for i, part in enumerate(parts):
+        if part.startswith(_EXTRA):
+            kept = [
+                kv
+                for kv in part[len(_EXTRA) :].split(",")
+                if kv and not kv.startswith(SMALL_LOOP_OPTION + "=")
+            ]
+            parts[i] = _EXTRA + ",".join([*kept, option])
+            return " ".join(parts)
+    return " ".join([*parts, _EXTRA + option])
+
+
+def hoist_small_loops(
+    threshold_bytes: int = DEFAULT_THRESHOLD_BYTES,
+    environ: MutableMapping[str, str] | None = None,
+) -> bool:
+    """Sets the small-loop threshold in ``XLA_FLAGS`` unless turned off or too late.
+
+    Args:
+        threshold_bytes: Loops touching fewer bytes become one compiled function.
+        environ: The environment to edit (``os.environ`` by default).
+
+    Returns:
+        True if the setting is (now) in ``XLA_FLAGS`` and JAX has not started its backends yet.
+
+    Raises:
+        ValueError: If ``threshold_bytes`` is negative.
+    """
+    if threshold_bytes < 0:
+        raise ValueError(f"threshold_bytes must be >= 0, got {threshold_bytes}")
+    env = os.environ if environ is None else environ
+    if env.get("JAXFLY_SMALL_LOOPS", "1") == "0":
+        return False
+    env["XLA_FLAGS"] = small_loop_flags(env.get("XLA_FLAGS", ""), threshold_bytes)
+    return environ is not None or not _backends_started()
