@@ -12,6 +12,12 @@ The setting is read when JAX starts its CPU backend, so it must be applied befor
 computation: the CLI's latency-bound commands (``jaxfly onboard``, ``jaxfly bench plan``,
 ``jaxfly bench onboard``) call :func:`hoist_small_loops` first. ``JAXFLY_SMALL_LOOPS=0``
 turns it off.
+
+:func:`synchronous_dispatch` is the second setting for a fixed-rate loop: with JAX's default
+asynchronous CPU dispatch a call hands the work to a worker thread and the result comes back
+through it, and after the loop has slept between ticks those threads have to be woken first
+(measured here: policy step p50 590 us after a 2 ms pause, 285 us with synchronous dispatch,
+82 us back to back).
 """
 
 from __future__ import annotations
@@ -72,3 +78,18 @@ def hoist_small_loops(
         return False
     env["XLA_FLAGS"] = small_loop_flags(env.get("XLA_FLAGS", ""), threshold_bytes)
     return environ is not None or not _backends_started()
+
+
+def synchronous_dispatch() -> bool:
+    """Runs CPU computations in the calling thread (``jax_cpu_enable_async_dispatch`` off).
+
+    Returns:
+        True if applied before JAX created its CPU client (otherwise it has no effect).
+    """
+    if os.environ.get("JAXFLY_SYNC_DISPATCH", "1") == "0":
+        return False
+    started = _backends_started()
+    import jax
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    return not started

@@ -6,7 +6,11 @@ schedule. Each tick sleeps, then spins the last ``--spin-us`` to the scheduled i
 
 - the wake-up jitter (actual minus scheduled),
 - the policy step latency (jitted ``step`` plus fetching the action),
-- the whole tick.
+- the whole tick,
+- after the deadline check, two references: the same policy step again on the same inputs
+  (``policy_hot``: caches and the core warm, as back-to-back calls are) and a no-op jitted call
+  of 4 floats (``floor``: what dispatch alone costs on this machine). The tick's policy step
+  runs first after a sleep, which on a virtual machine costs more than the computation.
 
 A tick that ends after the next scheduled instant is a deadline miss.
 
@@ -34,7 +38,7 @@ from jaxfly.bench.common import device_description, print_table, write_report
 
 COLUMNS = (
     "phase", "ticks", "policy_p50_us", "policy_p99_us", "jitter_p99_us", "tick_p99_us",
-    "misses", "miss_pct", "bridge_hz", "bridge_gap_p99_ms",
+    "misses", "miss_pct", "hot_p99_us", "floor_p99_us", "bridge_hz", "bridge_gap_p99_ms",
 )  # fmt: skip
 
 
@@ -125,6 +129,9 @@ class ClosedLoop:
             self.params, self.carry, self.state, self.setpoint).compile()  # fmt: skip
         action = jax.device_put(np.zeros(4, np.float32), self.device)
         self._dynamics = jax.jit(dynamics_fn).lower(self.airframe, self.state, action).compile()
+        # The reference: the cheapest possible call (4 floats in, 4 out) under the same schedule.
+        self._floor = jax.jit(lambda a: a + 1.0).lower(action).compile()
+        self._floor_input = action
         self.tick()  # first calls outside the timed loop
         self.tick()
 
@@ -137,12 +144,21 @@ class ClosedLoop:
         self.state = self._dynamics(self.airframe, self.state, action)
         return latency
 
+    def reference_calls(self) -> tuple[float, float]:
+        """Latencies [s] of the policy step again, hot (result dropped), and of a no-op call."""
+        t0 = time.perf_counter()
+        np.asarray(self._policy(self.params, self.carry, self.state, self.setpoint)[1])
+        t1 = time.perf_counter()
+        np.asarray(self._floor(self._floor_input))
+        return t1 - t0, time.perf_counter() - t1
+
 
 def run_phase(loop: ClosedLoop, rate: int, duration: float, spin_s: float) -> dict[str, Any]:
     """Runs the fixed-rate loop for ``duration`` s and returns its timing statistics."""
     period = 1.0 / rate
     n = int(duration * rate)
     jitter, policy, tick = np.zeros(n), np.zeros(n), np.zeros(n)
+    hot, floor = np.zeros(n), np.zeros(n)
     misses = 0
     start = time.perf_counter() + 0.01
     for k in range(n):
@@ -158,11 +174,14 @@ def run_phase(loop: ClosedLoop, rate: int, duration: float, spin_s: float) -> di
         jitter[k], tick[k] = woke - scheduled, done - woke
         if done > scheduled + period:
             misses += 1
+        hot[k], floor[k] = loop.reference_calls()  # after the deadline check: not in the tick
     return {
         "ticks": n,
         "policy_us": _stats(policy),
         "jitter_us": _stats(jitter),
         "tick_us": _stats(tick),
+        "policy_hot_us": _stats(hot),
+        "floor_us": _stats(floor),
         "deadline_misses": misses,
         "miss_rate": misses / n,
     }
@@ -200,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly import xla_cpu  # noqa: PLC0415
 
     xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
+    # A fixed-rate loop: no worker-thread wake-up per call.
+    args.synchronous_dispatch = xla_cpu.synchronous_dispatch()
     from jaxfly.bench.onboard_load import ProcessLoads, start_loads  # noqa: PLC0415
 
     if args.rate not in (100, 400) or args.duration <= 0:
@@ -260,6 +281,8 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
         "switch_interval_us": args.switch_interval_us,
         "phases": phases,
         "policy_p99_loaded_over_idle": loaded_p99 / idle_p99,
+        "policy_p99_over_floor_p99": idle_p99 / phases["idle"]["floor_us"]["p99"],
+        "synchronous_dispatch": args.synchronous_dispatch,
         "targets": {"policy_p99_us": 100.0, "miss_rate": 0.001},
         "bridge_events": []
         if bridge is None
@@ -267,6 +290,7 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
     }
     print_table(rows, COLUMNS)
     print(f"policy p99 loaded / idle: {report['policy_p99_loaded_over_idle']:.2f}")
+    print(f"policy p99 / no-op call p99 (idle): {report['policy_p99_over_floor_p99']:.2f}")
     write_report(args.json, report)
     return 0
 
@@ -282,6 +306,8 @@ def _row(phase: str, r: dict[str, Any]) -> dict[str, Any]:
         "tick_p99_us": round(r["tick_us"]["p99"], 1),
         "misses": r["deadline_misses"],
         "miss_pct": round(100.0 * r["miss_rate"], 3),
+        "hot_p99_us": round(r["policy_hot_us"]["p99"], 1),
+        "floor_p99_us": round(r["floor_us"]["p99"], 1),
         "bridge_hz": round(bridge["hz"], 1),
         "bridge_gap_p99_ms": round(bridge["gap_p99_ms"], 2),
     }

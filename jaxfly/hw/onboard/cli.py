@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly import xla_cpu  # noqa: PLC0415
 
     xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
+    xla_cpu.synchronous_dispatch()  # fixed-rate loop: no worker-thread wake-up per call
     from jaxfly.grounding.backends import make_backend  # noqa: PLC0415 - heavy imports here
     from jaxfly.grounding.camera import camera_extrinsic  # noqa: PLC0415
     from jaxfly.grounding.supervisor import SupervisorConfig  # noqa: PLC0415

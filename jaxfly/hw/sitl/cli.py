@@ -52,6 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the vehicle until Ctrl-C or ``--duration``."""
+    from jaxfly import xla_cpu  # noqa: PLC0415
+
+    xla_cpu.synchronous_dispatch()  # a fixed-rate loop (see jaxfly.xla_cpu)
     from jaxfly.dynamics import get_preset  # noqa: PLC0415 - heavy imports inside the handler
     from jaxfly.hw.link import parse_host_port  # noqa: PLC0415
     from jaxfly.hw.sitl.controllers import get_controller  # noqa: PLC0415
