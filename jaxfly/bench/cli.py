@@ -1,4 +1,4 @@
-"""``jaxfly bench NAME``: one registry of benchmarks, each a module with ``add_arguments``/``run``."""
+"""``jaxfly bench NAME``: a registry of benchmarks (modules with ``add_arguments`` and ``run``)."""
 
 from __future__ import annotations
 

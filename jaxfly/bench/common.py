@@ -100,9 +100,9 @@ def print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
     widths = [
         max(len(c), *(len(r[i]) for r in cells)) if cells else len(c) for i, c in enumerate(columns)
     ]
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
     for r in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(r, widths)))
+        print("  ".join(v.rjust(w) for v, w in zip(r, widths, strict=True)))
 
 
 def write_report(path: str | None, report: dict[str, Any]) -> None:

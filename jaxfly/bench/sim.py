@@ -62,7 +62,7 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
     # Everything is an argument, not a closed-over constant: XLA would otherwise embed (and
     # constant-fold) the batch into the program.
     @jax.jit
-    def rollout(params, states, actions):
+    def rollout(params: Any, states: Any, actions: Any) -> Any:
         body = lambda s, _: (batched_step(params, s, actions), None)  # noqa: E731
         return jax.lax.scan(body, states, None, length=steps)[0]
 
@@ -107,7 +107,8 @@ def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int
     with tempfile.NamedTemporaryFile("w", suffix=".json") as f:
         json.dump({"documents": docs, "actions": actions.tolist()}, f)
         f.flush()
-        cmd = [sys.executable, "-m", "jaxfly.bench.l2f_worker", f.name, str(steps), str(min_seconds)]
+        worker = "jaxfly.bench.l2f_worker"
+        cmd = [sys.executable, "-m", worker, f.name, str(steps), str(min_seconds)]
         result = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"l2f timing failed:\n{result.stderr[-2000:]}")
@@ -151,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 continue
             if name == "l2f":
-                rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds, args.l2f_threads))
+                row = _l2f_row(batch, args.steps, args.seed, args.min_seconds, args.l2f_threads)
+                rows.append(row)
             else:
                 rows.append(_jaxfly_row(name, batch, args.steps, args.seed, args.min_seconds))
             print_table(rows[-1:], COLUMNS)

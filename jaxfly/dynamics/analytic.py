@@ -116,7 +116,7 @@ def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
 
 
 def _axpy(a: float, x: Scalars, y: Scalars) -> Scalars:
-    return [yi + a * xi for xi, yi in zip(x, y)]
+    return [yi + a * xi for xi, yi in zip(x, y, strict=True)]
 
 
 def _unpack(state: QuadState) -> Scalars:

@@ -19,8 +19,13 @@ from mujoco import mjx
 
 from jaxfly.dynamics.airframe import N_ROTORS, Airframe, index_airframe
 from jaxfly.dynamics.analytic import action_to_command
-from jaxfly.dynamics.mjx_model import HULL_GEOM, QUAD_BODY, build_mjcf, hull_half_extents
-from jaxfly.dynamics.mjx_model import rotor_gears
+from jaxfly.dynamics.mjx_model import (
+    HULL_GEOM,
+    QUAD_BODY,
+    build_mjcf,
+    hull_half_extents,
+    rotor_gears,
+)
 from jaxfly.dynamics.scene import EMPTY_SCENE, Scene
 from jaxfly.dynamics.state import QuadState, rotation_matrix
 
@@ -129,8 +134,11 @@ def init_state(params: MjxParams, state: QuadState) -> MjxState:
 
 
 def quad_state(state: MjxState) -> QuadState:
-    """The kinematic :class:`QuadState` view of an MJX state (free joint: world linear velocity,
-    body-frame angular velocity, as in the analytic model)."""
+    """The kinematic :class:`QuadState` view of an MJX state.
+
+    The free joint holds the world-frame linear velocity and the body-frame angular velocity, as
+    the analytic model does.
+    """
     qpos, qvel = state.data.qpos, state.data.qvel
     return QuadState(
         position=qpos[0:3],
