@@ -1,0 +1,166 @@
+"""jaxfly's dynamics as a brax environment: train or evaluate policies with ``brax.training``.
+
+:class:`HoverEnv` is the recovery task RAPTOR was trained on, reduced to its core: every episode
+draws an airframe from the domain-randomisation ranges (``sample_airframes``) and a random
+initial state around the setpoint (the origin); the policy sees the setpoint-relative state and
+outputs the four raw motor actions in [-1, 1]; an episode ends early on a crash
+(``jaxfly.dynamics.termination``). It is a plain brax ``Env``, so brax's wrappers
+(``brax.envs.wrappers.training.wrap``: episode length, auto-reset, ``vmap``) and trainers
+(``brax.training.agents.ppo``) take it as they take brax's own environments:
+
+    env = HoverEnv()
+    train_fn = functools.partial(ppo.train, num_timesteps=..., episode_length=500)
+    make_policy, params, metrics = train_fn(environment=env)
+
+The airframe travels in ``pipeline_state`` next to the quadrotor state, so a batch of
+environments is a batch of different vehicles, as in ``jaxfly sweep``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from jaxfly.dynamics import (
+    RAPTOR_RANGES,
+    Airframe,
+    QuadState,
+    RandomizationRanges,
+    crazyflie,
+    hover_state,
+    index_airframe,
+    rotation_matrix,
+    sample_airframes,
+    step,
+)
+from jaxfly.dynamics.state import quaternion_from_axis_angle
+from jaxfly.dynamics.termination import CrashLimits, crashed
+
+OBSERVATION_SIZE = 18  # position error (3), rotation matrix (9), velocity (3), body rates (3)
+
+
+@dataclasses.dataclass(frozen=True)
+class HoverConfig:
+    """Task settings (resolved once, when the environment is built).
+
+    Attributes:
+        dt: Control and integration step [s] (RAPTOR: 10 ms).
+        ranges: Airframe distribution of each episode.
+        init_position: Half-width of the uniform initial position offset [m].
+        init_velocity: Half-width of the uniform initial velocity [m/s].
+        init_tilt: Largest initial tilt angle [rad] (random axis).
+        init_rates: Half-width of the uniform initial body rates [rad/s].
+        crash: Limits whose violation ends the episode.
+        weights: Reward weights of (position^2, velocity^2, rates^2, tilt (1 - R_zz), action^2).
+    """
+
+    dt: float = 0.01
+    ranges: RandomizationRanges = RAPTOR_RANGES
+    init_position: float = 1.0
+    init_velocity: float = 1.0
+    init_tilt: float = 0.5
+    init_rates: float = 1.0
+    crash: CrashLimits = CrashLimits(
+        max_tilt=2.0, max_speed=10.0, bounds_half_extent=(3.0, 3.0, 3.0)
+    )
+    weights: tuple[float, float, float, float, float] = (1.0, 0.1, 0.02, 0.5, 0.01)
+
+
+class HoverPipeline(NamedTuple):
+    """The simulated world of one environment: the vehicle and its state."""
+
+    airframe: Airframe
+    quad: QuadState
+
+
+def observe(quad: QuadState) -> jax.Array:
+    """The setpoint-relative observation (the setpoint is the origin, at rest)."""
+    rot = rotation_matrix(quad.quaternion).reshape(-1)
+    return jnp.concatenate([quad.position, rot, quad.velocity, quad.angular_velocity])
+
+
+def reward(cfg: HoverConfig, quad: QuadState, action: jax.Array) -> jax.Array:
+    """A survival bonus of 1 minus weighted squared errors (bounded below by -1)."""
+    w_pos, w_vel, w_rate, w_tilt, w_act = cfg.weights
+    up = rotation_matrix(quad.quaternion)[2, 2]
+    cost = (
+        w_pos * jnp.sum(quad.position**2)
+        + w_vel * jnp.sum(quad.velocity**2)
+        + w_rate * jnp.sum(quad.angular_velocity**2)
+        + w_tilt * (1.0 - up)
+        + w_act * jnp.sum(action**2)
+    )
+    return 1.0 - jnp.minimum(cost, 2.0)
+
+
+class HoverEnv(Env):
+    """Recover to and hold the origin on a randomly drawn airframe (see the module docstring)."""
+
+    def __init__(self, config: HoverConfig | None = None, nominal: Airframe | None = None) -> None:
+        """Builds the task.
+
+        Args:
+            config: Task settings.
+            nominal: Airframe the randomisation starts from (default: the Crazyflie, as l2f).
+        """
+        self.config = HoverConfig() if config is None else config
+        # Built here, outside any trace: presets validate their values with NumPy.
+        self.nominal = crazyflie() if nominal is None else nominal
+
+    def reset(self, rng: jax.Array) -> State:
+        """A new airframe and a random initial state."""
+        cfg = self.config
+        k_air, k_pos, k_vel, k_axis, k_tilt, k_rate = jax.random.split(rng, 6)
+        airframe = index_airframe(sample_airframes(k_air, 1, cfg.ranges, self.nominal), 0)
+        axis = jax.random.normal(k_axis, (3,))
+        tilt = jax.random.uniform(k_tilt, (), maxval=cfg.init_tilt)
+        quad = hover_state(airframe).replace(
+            position=jax.random.uniform(k_pos, (3,), minval=-1.0, maxval=1.0) * cfg.init_position,
+            velocity=jax.random.uniform(k_vel, (3,), minval=-1.0, maxval=1.0) * cfg.init_velocity,
+            quaternion=quaternion_from_axis_angle(axis / jnp.linalg.norm(axis), tilt),
+            angular_velocity=jax.random.uniform(k_rate, (3,), minval=-1.0, maxval=1.0)
+            * cfg.init_rates,
+        )
+        zero = jnp.zeros(())
+        return State(
+            pipeline_state=HoverPipeline(airframe, quad),
+            obs=observe(quad),
+            reward=zero,
+            done=zero,
+            metrics={"position_error": jnp.linalg.norm(quad.position)},
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One ``dt`` of the dynamics under the raw action; done (1.0) once crashed."""
+        cfg = self.config
+        airframe, quad = state.pipeline_state
+        action = jnp.clip(action, -1.0, 1.0)
+        quad = step(airframe, quad, action, cfg.dt)
+        done = crashed(quad, cfg.crash)
+        obs = jnp.nan_to_num(observe(quad))  # a NaN state is a crash; keep the learner finite
+        return state.replace(
+            pipeline_state=HoverPipeline(airframe, quad),
+            obs=obs,
+            reward=jnp.where(done, -1.0, reward(cfg, quad, action)),
+            done=done.astype(jnp.float32),
+            metrics={"position_error": jnp.linalg.norm(quad.position)},
+        )
+
+    @property
+    def observation_size(self) -> int:
+        """Length of the observation vector."""
+        return OBSERVATION_SIZE
+
+    @property
+    def action_size(self) -> int:
+        """Four raw motor actions."""
+        return 4
+
+    @property
+    def backend(self) -> str:
+        """The name of the model: jaxfly's analytic (l2f-exact) one, not a brax pipeline."""
+        return "jaxfly-analytic"
