@@ -106,3 +106,18 @@ def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
     pulled = np.subtract(raw.goal[:2], result.goal[:2])
     assert np.linalg.norm(pulled) == pytest.approx(0.6, abs=1e-6)
     assert result.goal[2] == raw.goal[2]
+
+
+def test_rerun_recording_holds_the_logged_entities(tmp_path: Path) -> None:
+    rrd = tmp_path / "run.rrd"
+    log = RunLog(tmp_path / "run.jsonl", rrd)
+    log.points("world/vehicle", [0.0, 0.0, 1.0])
+    log.points("world/setpoint", [[0.5, 0.0, 1.0]])
+    log.image("camera/rgb", np.zeros((24, 32, 3), np.uint8))
+    log.record("runtime", "start")
+    log.close()
+    data = rrd.read_bytes()
+    assert data[:4] == b"RRF2"  # rerun's file format
+    for entity in (b"world/vehicle", b"world/setpoint", b"camera/rgb"):
+        assert entity in data
+    assert read_log(tmp_path / "run.jsonl")[0]["stage"] == "runtime"

@@ -81,9 +81,11 @@ class RunLog:
             self._rr.log(name, self._rr.Image(rgb))
 
     def close(self) -> None:
-        """Closes the log."""
+        """Closes the log (and flushes the rerun recording to its file)."""
         with self._lock:
             self._file.close()
+        if self._rr is not None:
+            self._rr.disconnect()
 
 
 def read_log(path: str | Path) -> list[dict[str, Any]]:
