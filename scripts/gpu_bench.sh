@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see docs/benchmarks.md).
 # Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan]   (writes JSON under $OUT)
-# JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH overrides the planner's batch sizes
+# JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md).
 # Carry .whl/ (mujoco + mujoco-mjx wheels for Python 3.12, and raptor_checkpoint.h5).
 set -uo pipefail
@@ -46,7 +46,7 @@ for job in "${@:-sim}"; do
         --scale 4096,65536,262144,1048576 --out "$out/sweep.json"
       ;;
     plan)
-      timeout "$limit" python3 -m jaxfly bench plan --batch "${PLAN_BATCH:-256,4096,16384}" --density low,mid,high \
+      timeout "$limit" python3 -m jaxfly bench plan --batch "${PLAN_BATCH:-256,4096,16384}" --density "${PLAN_DENSITY:-low,mid,high}" \
         --problems 1024 --optax-problems 0 --json "$out/plan.json"
       ;;
     *) echo "unknown job $job"; exit 2 ;;

@@ -165,24 +165,26 @@ def _two_loop(g, s_list, y_list):
 
 def test_compact_product_equals_two_loop_recursion() -> None:
     rng = np.random.default_rng(2)
-    dim, m, used = 12, 6, 4
+    dim, m = 12, 6
     a = rng.normal(size=(dim, dim))
     hess = a @ a.T + dim * np.eye(dim)
-    s_list = [rng.normal(size=dim) for _ in range(used)]
-    y_list = [hess @ s for s in s_list]
     g = rng.normal(size=dim)
-    mem = lbfgs.empty_memory(m, dim, jnp.float32)
-    for s, y in zip(s_list, y_list, strict=True):
-        mem = lbfgs.push(mem, jnp.asarray(s, jnp.float32), jnp.asarray(y, jnp.float32))
-    # The incrementally updated Gram matrices equal the direct products.
-    np.testing.assert_allclose(
-        mem.sy, np.asarray(mem.s) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
-    )
-    np.testing.assert_allclose(
-        mem.yy, np.asarray(mem.y) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
-    )
-    got = jax.jit(lbfgs.inverse_hessian_product)(jnp.asarray(g, jnp.float32), mem)
-    np.testing.assert_allclose(got, _two_loop(g, s_list, y_list), rtol=2e-4, atol=1e-5)
+    for used in (4, 9):  # part-filled, and wrapped around the ring
+        s_list = [rng.normal(size=dim) for _ in range(used)]
+        y_list = [hess @ s for s in s_list]
+        mem = lbfgs.empty_memory(m, dim, jnp.float32)
+        for s, y in zip(s_list, y_list, strict=True):
+            mem = lbfgs.push(mem, jnp.asarray(s, jnp.float32), jnp.asarray(y, jnp.float32))
+        # The incrementally updated Gram matrices equal the direct products.
+        np.testing.assert_allclose(
+            mem.sy, np.asarray(mem.s) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
+        )
+        np.testing.assert_allclose(
+            mem.yy, np.asarray(mem.y) @ np.asarray(mem.y).T, rtol=1e-5, atol=1e-3
+        )
+        got = jax.jit(lbfgs.inverse_hessian_product)(jnp.asarray(g, jnp.float32), mem)
+        want = _two_loop(g, s_list[-m:], y_list[-m:])
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-5)
 
 
 def test_lbfgs_matches_scipy_on_rosenbrock() -> None:
@@ -227,13 +229,30 @@ def test_lbfgs_stop_fn_and_fixed_variables() -> None:
     assert bool(stopped.stopped) and int(stopped.iterations) == 1
 
 
-@pytest.mark.parametrize("transposed", [False, True])
-def test_solve_upper_matches_numpy(transposed: bool) -> None:
+def test_inverse_factor_is_kept_exact_through_pushes_and_reset() -> None:
+    """``r_inv`` stays the inverse of R (S'Y's upper triangle, chronological) as pairs roll."""
     rng = np.random.default_rng(4)
-    r = np.triu(rng.normal(size=(16, 16))) + 4.0 * np.eye(16)
-    b = rng.normal(size=16)
-    got = jax.jit(lbfgs.solve_upper, static_argnums=2)(
-        jnp.asarray(r, jnp.float32), jnp.asarray(b, jnp.float32), transposed
-    )
-    want = np.linalg.solve(r.T if transposed else r, b)
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    dim, m = 10, 4
+    a = rng.normal(size=(dim, dim))
+    hess = a @ a.T + dim * np.eye(dim)
+    mem = lbfgs.empty_memory(m, dim, jnp.float32)
+    push = jax.jit(lbfgs.push)
+    history = []
+    for step in range(7):  # fills the ring, then overwrites the oldest pairs
+        s = rng.normal(size=dim)
+        history.append((s, hess @ s))
+        mem = push(mem, jnp.asarray(s, jnp.float32), jnp.asarray(hess @ s, jnp.float32))
+        count, head = int(mem.count), int(mem.head)
+        chrono = [(head - count + i) % m for i in range(count)]  # oldest first
+        for slot, (s_ref, _) in zip(chrono, history[-count:], strict=True):
+            np.testing.assert_allclose(mem.s[slot], s_ref, rtol=1e-6)
+        sy = np.asarray(mem.s, np.float64)[chrono] @ np.asarray(mem.y, np.float64)[chrono].T
+        r_inv = np.asarray(mem.r_inv, np.float64)[np.ix_(chrono, chrono)]
+        np.testing.assert_allclose(r_inv @ np.triu(sy), np.eye(count), atol=2e-4, err_msg=f"{step}")
+    # A pair that is not kept leaves the memory as it was.
+    skipped = jax.jit(lbfgs.push)(mem, jnp.ones(dim), jnp.ones(dim), jnp.asarray(False))
+    for before, after in zip(mem, skipped, strict=True):
+        np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-6)
+    # After a reset the stale rows must not contribute: H g is the plain gradient again.
+    g = jnp.asarray(rng.normal(size=dim), jnp.float32)
+    np.testing.assert_allclose(lbfgs.inverse_hessian_product(g, lbfgs.reset(mem)), g, atol=1e-6)

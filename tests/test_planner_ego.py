@@ -78,6 +78,10 @@ def test_successful_plans_keep_clearance_and_limits(batch: dict) -> None:
 def test_obstacles_bend_the_path(batch: dict) -> None:
     res, probs = batch["result"], batch["problems"]
     assert int(np.max(np.asarray(res.iterations))) > 0
+    # Every accepted iteration is an evaluation; a planned problem runs at least one round.
+    planned = np.asarray(res.iterations) > 0
+    assert np.all(np.asarray(res.evaluations) >= np.asarray(res.iterations))
+    assert np.all(np.asarray(res.rounds)[planned] >= 1)
     # At least one successful plan detours: its samples leave the straight start-goal line.
     offsets = []
     for i in np.flatnonzero(np.asarray(res.status) == Status.OK):
@@ -247,3 +251,26 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     for row in report["rows"]:
         assert keys <= set(row)
         assert 0.0 <= row["success_rate"] <= 1.0 and row["plans_per_s"] > 0.0
+    breakdown = report["rows"][0]["time_breakdown"]  # batch 1 only
+    assert breakdown["evaluations_median"] > 0 and breakdown["rounds_median"] >= 1
+    assert "time_breakdown" not in report["rows"][1]
+    # The flat batch driver plans the same problems with the same outcomes.
+    flat = tmp_path / "flat.json"
+    argv = ["bench", "plan", "--batch", "4", "--density", "low", "--problems", "8", "--batched"]
+    assert main([*argv, "flat", "--repeats", "2", "--optax-problems", "0", "--json", str(flat)]) == 0
+    flat_report = json.loads(flat.read_text())
+    assert flat_report["batched"] == "flat" and report["batched"] == "vmap"
+    assert flat_report["rows"][0]["success_rate"] == report["rows"][1]["success_rate"]
+
+
+def test_time_breakdown_recovers_a_known_split() -> None:
+    from jaxfly.bench.plan import time_breakdown
+
+    rng = np.random.default_rng(0)
+    work = np.column_stack([rng.integers(50, 700, 40), rng.integers(1, 9, 40)]).astype(float)
+    times = (600.0 + 220.0 * work[:, 1] + 8.5 * work[:, 0]) * 1e-6
+    got = time_breakdown(times, work)
+    np.testing.assert_allclose(
+        [got["fixed_us"], got["per_round_us"], got["per_evaluation_us"]], [600, 220, 8.5], rtol=1e-6
+    )
+    assert got["evaluations_median"] == np.median(work[:, 0])

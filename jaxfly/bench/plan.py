@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="XLA:CPU small while-loop hoisting (jaxfly.xla_cpu; on: as jaxfly onboard runs)",
     )
     parser.add_argument(
+        "--batched",
+        choices=("vmap", "flat"),
+        default="vmap",
+        help="batch > 1: vmap(plan) (lock-step), or planner.batch.plan_batch (one flat loop)",
+    )
+    parser.add_argument(
         "--optax-problems",
         type=int,
         default=32,
@@ -120,21 +126,44 @@ def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
 
 
 def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
-    """Wall time per call of ``fn`` on each chunk, after one untimed (compiling) call."""
+    """Wall time per call of ``fn`` on each chunk, after one untimed (compiling) call.
+
+    Also returns each call's (cost evaluations, optimiser rounds), summed over its problems.
+    """
     import jax
     import numpy as np
 
     t0 = time.perf_counter()
     jax.block_until_ready(fn(_take(grids, chunks[0]), _take(requests, chunks[0])))
     compile_s = time.perf_counter() - t0
-    times = []
+    times, work = [], []
     for _ in range(repeats):
         for c in chunks:
             g, r = jax.block_until_ready((_take(grids, c), _take(requests, c)))
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(g, r))
+            out = jax.block_until_ready(fn(g, r))
             times.append(time.perf_counter() - t0)
-    return np.asarray(times), compile_s
+            work.append((int(np.sum(out.evaluations)), int(np.sum(out.rounds))))
+    return np.asarray(times), compile_s, np.asarray(work, float)
+
+
+def time_breakdown(times_s, work) -> dict:  # noqa: ANN001
+    """Least-squares split of single-plan times into fixed, per-round and per-evaluation parts.
+
+    ``time = fixed + per_round * rounds + per_evaluation * evaluations`` over the problems, with
+    the medians of both counts: where a plan's time goes, measured from the same calls.
+    """
+    import numpy as np
+
+    design = np.column_stack([np.ones(len(times_s)), work[:, 1], work[:, 0]])
+    fixed, per_round, per_eval = np.linalg.lstsq(design, np.asarray(times_s) * 1e6, rcond=None)[0]
+    return {
+        "fixed_us": float(fixed),
+        "per_round_us": float(per_round),
+        "per_evaluation_us": float(per_eval),
+        "evaluations_median": float(np.median(work[:, 0])),
+        "rounds_median": float(np.median(work[:, 1])),
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -152,7 +181,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
-    batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
+    if args.batched == "flat":
+        from jaxfly.planner import batch as flat
+
+        batched = jax.jit(lambda g, r: flat.plan_batch(cfg, g, r))
+    else:
+        batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
     rows = []
     for d_i, density in enumerate(densities):
         key = jax.random.PRNGKey(args.seed * 1000 + d_i)
@@ -166,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
             chunks = _chunks(args.problems, batch)
             fn = single if batch == 1 else batched
             repeats = 1 if batch == 1 else max(args.repeats, 1)
-            times, compile_s = _timings(fn, grids, requests, chunks, repeats)
+            times, compile_s, work = _timings(fn, grids, requests, chunks, repeats)
             row = {
                 "batch": batch,
                 "density": density,
@@ -177,13 +211,24 @@ def run(args: argparse.Namespace) -> int:
                 "plans_per_s": float(batch / np.median(times)),
                 "compile_s": compile_s,
             }
+            if batch == 1 and len(times) >= 3:
+                row["time_breakdown"] = time_breakdown(times, work)
             rows.append(row)
             print(_format_row(row), flush=True)
+            if "time_breakdown" in row:
+                tb = row["time_breakdown"]
+                print(
+                    f"  per plan: {tb['evaluations_median']:.0f} evaluations x "
+                    f"{tb['per_evaluation_us']:.1f} us + {tb['rounds_median']:.0f} rounds x "
+                    f"{tb['per_round_us']:.0f} us + {tb['fixed_us']:.0f} us fixed (least squares)",
+                    flush=True,
+                )
     report = {
         "device": device_description(),
         "rows": rows,
         "config": dataclasses.asdict(cfg),
         "xla_small_loops": small_loops,
+        "batched": args.batched,
     }
     if args.optax_problems > 0:
         problems = forest.forest_problems(
@@ -227,14 +272,14 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     import optax
     import optax.tree_utils as otu
 
-    from jaxfly.planner import costs, ego, lbfgs
+    from jaxfly.planner import costs, ego, lbfgs, rounds
 
     tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
 
     def setup(req):  # noqa: ANN001, ANN202
         sp, _ = ego.initial_spline(cfg, req)
         free = costs.free_mask(sp.n, cfg.capacity)[:, None]
-        pairs = ego._empty_pairs(cfg, sp.ctrl.dtype)[:3]
+        pairs = rounds._empty_pairs(cfg, sp.ctrl.dtype)[:3]
         ref = jnp.zeros((cfg.capacity - 2, 3), sp.ctrl.dtype)
 
         def fun(x):  # noqa: ANN001, ANN202

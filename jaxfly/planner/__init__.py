@@ -1,6 +1,7 @@
 """EGO-Planner in JAX: B-splines, the occupancy map, the optimiser, replanning and the bridge.
 
-Written for one problem (one map, one request); ``jax.vmap`` batches it. Uses only plain arrays
+Written for one problem (one map, one request); ``jax.vmap`` batches it, and
+:func:`plan_batch` runs a batch without lock-stepping its optimiser rounds. Uses only plain arrays
 (never :mod:`jaxfly.policy` or :mod:`jaxfly.grounding`), so the simulator, the stack and the
 benchmarks can share it. See docs/planner.md.
 
@@ -10,6 +11,7 @@ Typical use::
     result = jax.jit(plan, static_argnums=0)(EgoConfig(), grid, make_request(cfg, start, goal))
 """
 
+from jaxfly.planner.batch import BatchConfig, plan_batch
 from jaxfly.planner.bridge import BridgeConfig, BridgeState, Setpoint, bridge_init, bridge_step
 from jaxfly.planner.bspline import Spline, hover_spline, make_spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
@@ -57,6 +59,7 @@ __all__ = [
     "FsmOutput",
     "FsmState",
     "InitMode",
+    "BatchConfig",
     "Intrinsics",
     "LbfgsConfig",
     "LogOddsMap",
@@ -83,6 +86,7 @@ __all__ = [
     "make_scene",
     "make_spline",
     "plan",
+    "plan_batch",
     "random_forest",
     "recenter",
     "render_depth",

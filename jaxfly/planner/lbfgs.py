@@ -75,37 +75,77 @@ class LbfgsResult(NamedTuple):
 
 
 class Memory(NamedTuple):
-    """Correction pairs, chronological (newest last), with their Gram matrices.
+    """Correction pairs in a ring buffer, with their Gram matrices and ``R^-1``.
 
-    ``sy[i, j] = s_i . y_j`` and ``yy[i, j] = y_i . y_j``; the last ``count`` rows are valid.
+    Slot ``head`` receives the next pair (overwriting the oldest once full); the ``count`` slots
+    before it, cyclically, hold valid pairs. ``sy[i, j] = s_i . y_j`` and ``yy[i, j] = y_i . y_j``
+    in slot order. ``r_inv`` is the inverse of ``R``, the upper triangle of ``S'Y`` in
+    *chronological* order (a permuted triangle in slot order), over the valid slots; its entries
+    in other slots are stale and always masked. A pair is written in place (one row of each
+    array), which keeps the solver loop free of whole-memory copies.
     """
 
     s: jax.Array
     y: jax.Array
     sy: jax.Array
     yy: jax.Array
+    r_inv: jax.Array
+    head: jax.Array
     count: jax.Array
 
 
 def empty_memory(m: int, dim: int, dtype: jnp.dtype) -> Memory:
     """No correction pairs."""
     zm, zg = jnp.zeros((m, dim), dtype), jnp.zeros((m, m), dtype)
-    return Memory(zm, zm, zg, zg, jnp.zeros((), jnp.int32))
+    zero = jnp.zeros((), jnp.int32)
+    return Memory(zm, zm, zg, zg, jnp.eye(m, dtype=dtype), zero, zero)
 
 
-def push(mem: Memory, s: jax.Array, y: jax.Array) -> Memory:
-    """Adds a pair, dropping the oldest; updates the Gram matrices with four mat-vecs."""
+def reset(mem: Memory) -> Memory:
+    """The memory emptied (stale storage is masked by ``count``)."""
+    return mem._replace(count=mem.count * 0)
+
+
+def used_rows(mem: Memory) -> jax.Array:
+    """Bool (m,): which slots hold valid pairs (the ``count`` before ``head``, cyclically)."""
     m = mem.s.shape[0]
-    s_all = jnp.concatenate([mem.s[1:], s[None]])
-    y_all = jnp.concatenate([mem.y[1:], y[None]])
-    s_dot_y = s_all @ y  # new column of S'Y: s_i . y
-    y_dot_s = y_all @ s  # new row: s . y_j
-    y_dot_y = y_all @ y
-    sy = jnp.zeros_like(mem.sy).at[: m - 1, : m - 1].set(mem.sy[1:, 1:])
-    sy = sy.at[:, m - 1].set(s_dot_y).at[m - 1, :].set(y_dot_s)
-    yy = jnp.zeros_like(mem.yy).at[: m - 1, : m - 1].set(mem.yy[1:, 1:])
-    yy = yy.at[:, m - 1].set(y_dot_y).at[m - 1, :].set(y_dot_y)
-    return Memory(s_all, y_all, sy, yy, jnp.minimum(mem.count + 1, m))
+    age = (mem.head - 1 - jnp.arange(m)) % m  # 0 for the newest slot
+    return age < mem.count
+
+
+def push(mem: Memory, s: jax.Array, y: jax.Array, keep: jax.Array | bool = True) -> Memory:
+    """Writes a pair into slot ``head``; updates the Gram matrices and ``R^-1`` with mat-vecs.
+
+    ``R^-1`` needs no refactorisation: dropping the oldest pair removes its row and column from
+    the (permuted) triangle ``R``, and the inverse of the remaining block is the matching block
+    of ``R^-1``; the new pair, chronologically last, adds the column ``(-R^-1 c / d, 1 / d)``
+    with ``c = S y`` over the kept pairs and ``d = s . y``.
+
+    With ``keep`` False the memory is unchanged. Only slot ``head``'s rows and columns are
+    written either way (the old ones back when not kept), so under ``vmap`` a skipped pair costs
+    a row, not a select over the whole memory.
+    """
+    m = mem.s.shape[0]
+    h = mem.head
+    keep = jnp.asarray(keep)
+    s_all = mem.s.at[h].set(jnp.where(keep, s, mem.s[h]))
+    y_all = mem.y.at[h].set(jnp.where(keep, y, mem.y[h]))
+    s_dot_y = s_all @ y_all[h]  # new column of S'Y: s_i . y
+    y_dot_s = y_all @ s_all[h]  # new row: s . y_j
+    y_dot_y = y_all @ y_all[h]
+    sy = mem.sy.at[:, h].set(s_dot_y).at[h, :].set(y_dot_s)
+    yy = mem.yy.at[:, h].set(y_dot_y).at[h, :].set(y_dot_y)
+    slot = jnp.arange(m)
+    kept = used_rows(mem) & (slot != h)  # the oldest pair is the one in slot h when full
+    c = jnp.where(kept, s_dot_y, 0.0)
+    d = s_dot_y[h]
+    column = jnp.where(slot == h, 1.0 / d, -(mem.r_inv @ c) / d)
+    row = jnp.where(slot == h, 1.0 / d, 0.0)
+    r_inv = mem.r_inv.at[h, :].set(jnp.where(keep, row, mem.r_inv[h, :]))
+    r_inv = r_inv.at[:, h].set(jnp.where(keep, column, mem.r_inv[:, h]))
+    head = jnp.where(keep, (h + 1) % m, h)
+    count = jnp.where(keep, jnp.minimum(mem.count + 1, m), mem.count)
+    return Memory(s_all, y_all, sy, yy, r_inv, head, count)
 
 
 def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
@@ -113,36 +153,20 @@ def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
 
     ``H = cI + [S cY] [[R^-T (D + c Y'Y) R^-1, -R^-T], [-R^-1, 0]] [S'; cY']`` with ``R`` the
     upper triangle of ``S'Y``, ``D`` its diagonal and ``c = s'y / y'y`` of the newest pair.
-    Unused (zero) rows get a unit diagonal in ``R`` so the solves stay regular; they contribute 0.
+    Every intermediate is masked to the valid slots, so stale storage contributes nothing.
     """
     m = mem.s.shape[0]
-    used = jnp.arange(m) >= m - mem.count
-    eye = jnp.eye(m, dtype=g.dtype)
-    r = jnp.where(used[:, None], jnp.triu(mem.sy), 0.0) + jnp.where(used, 0.0, 1.0)[:, None] * eye
+    used = used_rows(mem)
+    newest = (mem.head - 1) % m
     diag = jnp.where(used, jnp.diagonal(mem.sy), 0.0)
-    gamma = jnp.where(mem.count > 0, mem.sy[-1, -1] / jnp.maximum(mem.yy[-1, -1], 1e-30), 1.0)
-    p = mem.s @ g
-    q = mem.y @ g
-    a = solve_upper(r, p)
-    rhs = diag * a + gamma * (mem.yy @ a) - gamma * q
-    b = solve_upper(r, rhs, transposed=True)
+    gamma_new = mem.sy[newest, newest] / jnp.maximum(mem.yy[newest, newest], 1e-30)
+    gamma = jnp.where(mem.count > 0, gamma_new, 1.0)
+    p = jnp.where(used, mem.s @ g, 0.0)
+    q = jnp.where(used, mem.y @ g, 0.0)
+    a = jnp.where(used, mem.r_inv @ p, 0.0)
+    rhs = jnp.where(used, diag * a + gamma * (mem.yy @ a) - gamma * q, 0.0)
+    b = jnp.where(used, rhs @ mem.r_inv, 0.0)  # R^-T rhs
     return gamma * g + b @ mem.s - gamma * (a @ mem.y)
-
-
-def solve_upper(r: jax.Array, b: jax.Array, transposed: bool = False) -> jax.Array:
-    """Solves ``r x = b`` (or ``r^T x = b``) for a small upper-triangular ``r`` by substitution.
-
-    Unrolled over the (static, ~16) rows instead of LAPACK's ``trsm``: a library call is a
-    custom call, and a while loop containing one cannot be compiled by XLA:CPU into a single
-    function (its small-loop hoisting), which halves the per-iteration cost of a lone plan.
-    """
-    m = r.shape[0]
-    mat = r.T if transposed else r
-    rows = range(m) if transposed else range(m - 1, -1, -1)
-    x = jnp.zeros_like(b)
-    for i in rows:
-        x = x.at[i].set((b[i] - mat[i] @ x) / mat[i, i])
-    return x
 
 
 def _vdot(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -150,7 +174,9 @@ def _vdot(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum(a * b)
 
 
-class _State(NamedTuple):
+class SolverState(NamedTuple):
+    """One run's state between objective evaluations (see :func:`start`, :func:`trial_step`)."""
+
     x: jax.Array  # accepted point (flat)
     f: jax.Array
     aux: jax.Array
@@ -168,6 +194,8 @@ class _State(NamedTuple):
     done: jax.Array
     stopped: jax.Array
     converged: jax.Array
+    var: jax.Array  # free variables (flat bool)
+    eps: jax.Array  # gradient tolerance
 
 
 def minimize(
@@ -199,6 +227,26 @@ def minimize(
     Returns:
         The :class:`LbfgsResult`.
     """
+    st = start(vg, x0, cfg, active, variables, g_epsilon)
+    st = lax.while_loop(
+        lambda s: ~s.done, lambda s: trial_step(vg, s, cfg, x0.shape, stop_fn, x_scale), st
+    )
+    return result(st, x0.shape)
+
+
+def start(
+    vg: ValueAndGrad,
+    x0: jax.Array,
+    cfg: LbfgsConfig,
+    active: jax.Array | bool = True,
+    variables: jax.Array | None = None,
+    g_epsilon: jax.Array | float | None = None,
+) -> SolverState:
+    """The state before a run's first evaluation (arguments as :func:`minimize`).
+
+    With :func:`trial_step` and :func:`result` this is :func:`minimize` taken apart, for loops
+    that interleave several runs (the batched planner advances each lane by one evaluation).
+    """
     shape = x0.shape
     x = x0.reshape(-1)
     dtype = x.dtype
@@ -208,10 +256,9 @@ def minimize(
         if variables is None
         else jnp.broadcast_to(variables, shape).reshape(-1)
     )
-    eps = jnp.asarray(cfg.g_epsilon if g_epsilon is None else g_epsilon, dtype)
     zero = jnp.zeros((), dtype)
     aux_shape = jax.eval_shape(vg, x0)[0][1]
-    st = _State(
+    return SolverState(
         x=x,
         f=zero,
         aux=jnp.zeros(aux_shape.shape, aux_shape.dtype),
@@ -229,66 +276,13 @@ def minimize(
         done=~jnp.asarray(active),
         stopped=jnp.asarray(False),
         converged=jnp.asarray(False),
+        var=var,
+        eps=jnp.asarray(cfg.g_epsilon if g_epsilon is None else g_epsilon, dtype),
     )
 
-    def body(st: _State) -> _State:
-        x_t = st.x + st.alpha * st.d
-        (f_t, aux_t), g_t = vg(x_t.reshape(shape))
-        g_t = g_t.reshape(-1)
-        armijo = jnp.isfinite(f_t) & (f_t <= st.f + cfg.armijo * st.alpha * st.gd)
-        curvature = _vdot(g_t, st.d) >= cfg.wolfe * st.gd
-        accept = st.fresh | (armijo & curvature)
-        # Rejected trial: bisect (or expand while no upper bound).
-        hi = jnp.where(armijo, st.hi, st.alpha)
-        lo = jnp.where(armijo & ~curvature, st.alpha, st.lo)
-        retry_alpha = jnp.where(jnp.isinf(hi), 2.0 * st.alpha, 0.5 * (lo + hi))
-        trials = st.trials + 1
-        ls_failed = ~accept & (trials >= cfg.max_linesearch)
-        # Accepted trial: store the pair, take the quasi-Newton direction from the new point.
-        s, y = x_t - st.x, g_t - st.g
-        keep = accept & ~st.fresh & (_vdot(s, y) > 1e-10 * jnp.maximum(_vdot(y, y), 1e-30))
-        # Both are cheap next to the objective; plain selects beat lax.cond's dispatch here.
-        mem = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), push(st.mem, s, y), st.mem)
-        hg = inverse_hessian_product(g_t, mem)
-        descent = _vdot(hg, g_t) > 0.0
-        d_new = jnp.where(descent, -hg, -g_t)
-        # A memory that lost positive definiteness is dropped (steepest descent this time).
-        mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
-        gd_new = _vdot(g_t, d_new)
-        # LBFGS-Lite: the first step (and one after a reset) has unit length.
-        unit = 1.0 / jnp.maximum(jnp.linalg.norm(d_new), 1e-30)
-        alpha_new = jnp.where(st.fresh | ~descent, unit, 1.0).astype(dtype)
-        it = st.it + (accept & ~st.fresh).astype(jnp.int32)
-        x_norm = jnp.linalg.norm(jnp.where(var, x_t, 0.0)) if x_scale is None else x_scale
-        converged = accept & (jnp.linalg.norm(g_t) / jnp.maximum(1.0, x_norm) < eps)
-        stopped = accept & ~st.fresh & ~converged
-        if stop_fn is not None:
-            stopped = stopped & stop_fn(x_t.reshape(shape), aux_t, st.evals + 1)
-        else:
-            stopped = jnp.zeros_like(stopped)
-        capped = accept & (it >= cfg.max_iterations)
-        pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        return _State(
-            x=pick(x_t, st.x),
-            f=pick(f_t, st.f),
-            aux=pick(aux_t, st.aux),
-            g=pick(g_t, st.g),
-            d=pick(d_new, st.d),
-            gd=pick(gd_new, st.gd),
-            alpha=pick(alpha_new, retry_alpha),
-            lo=pick(zero, lo),
-            hi=pick(jnp.inf, hi),
-            trials=pick(jnp.zeros_like(trials), trials),
-            mem=mem,
-            it=it,
-            evals=st.evals + 1,
-            fresh=jnp.asarray(False),
-            done=converged | stopped | capped | ls_failed,
-            stopped=stopped,
-            converged=converged,
-        )
 
-    st = lax.while_loop(lambda s: ~s.done, body, st)
+def result(st: SolverState, shape: tuple[int, ...]) -> LbfgsResult:
+    """The :class:`LbfgsResult` of a finished state (``x`` in the original ``shape``)."""
     return LbfgsResult(
         x=st.x.reshape(shape),
         value=st.f,
@@ -297,4 +291,71 @@ def minimize(
         evaluations=st.evals,
         stopped=st.stopped,
         converged=st.converged,
+    )
+
+
+def trial_step(
+    vg: ValueAndGrad,
+    st: SolverState,
+    cfg: LbfgsConfig,
+    shape: tuple[int, ...],
+    stop_fn: StopFn | None = None,
+    x_scale: float | None = None,
+) -> SolverState:
+    """Evaluates one trial point: a line-search step, or an iteration when it is accepted."""
+    dtype = st.x.dtype
+    zero = jnp.zeros((), dtype)
+    x_t = st.x + st.alpha * st.d
+    (f_t, aux_t), g_t = vg(x_t.reshape(shape))
+    g_t = g_t.reshape(-1)
+    armijo = jnp.isfinite(f_t) & (f_t <= st.f + cfg.armijo * st.alpha * st.gd)
+    curvature = _vdot(g_t, st.d) >= cfg.wolfe * st.gd
+    accept = st.fresh | (armijo & curvature)
+    # Rejected trial: bisect (or expand while no upper bound).
+    hi = jnp.where(armijo, st.hi, st.alpha)
+    lo = jnp.where(armijo & ~curvature, st.alpha, st.lo)
+    retry_alpha = jnp.where(jnp.isinf(hi), 2.0 * st.alpha, 0.5 * (lo + hi))
+    trials = st.trials + 1
+    ls_failed = ~accept & (trials >= cfg.max_linesearch)
+    # Accepted trial: store the pair, take the quasi-Newton direction from the new point.
+    s, y = x_t - st.x, g_t - st.g
+    keep = accept & ~st.fresh & (_vdot(s, y) > 1e-10 * jnp.maximum(_vdot(y, y), 1e-30))
+    mem = push(st.mem, s, y, keep)
+    hg = inverse_hessian_product(g_t, mem)
+    descent = _vdot(hg, g_t) > 0.0
+    d_new = jnp.where(descent, -hg, -g_t)
+    # A memory that lost positive definiteness is dropped (steepest descent this time).
+    mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
+    gd_new = _vdot(g_t, d_new)
+    # LBFGS-Lite: the first step (and one after a reset) has unit length.
+    unit = 1.0 / jnp.maximum(jnp.linalg.norm(d_new), 1e-30)
+    alpha_new = jnp.where(st.fresh | ~descent, unit, 1.0).astype(dtype)
+    it = st.it + (accept & ~st.fresh).astype(jnp.int32)
+    x_norm = jnp.linalg.norm(jnp.where(st.var, x_t, 0.0)) if x_scale is None else x_scale
+    converged = accept & (jnp.linalg.norm(g_t) / jnp.maximum(1.0, x_norm) < st.eps)
+    stopped = accept & ~st.fresh & ~converged
+    if stop_fn is not None:
+        stopped = stopped & stop_fn(x_t.reshape(shape), aux_t, st.evals + 1)
+    else:
+        stopped = jnp.zeros_like(stopped)
+    capped = accept & (it >= cfg.max_iterations)
+    pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+    return st._replace(
+        x=pick(x_t, st.x),
+        f=pick(f_t, st.f),
+        aux=pick(aux_t, st.aux),
+        g=pick(g_t, st.g),
+        d=pick(d_new, st.d),
+        gd=pick(gd_new, st.gd),
+        alpha=pick(alpha_new, retry_alpha),
+        lo=pick(zero, lo),
+        hi=pick(jnp.inf, hi),
+        trials=pick(jnp.zeros_like(trials), trials),
+        mem=mem,
+        it=it,
+        evals=st.evals + 1,
+        fresh=jnp.asarray(False),
+        done=converged | stopped | capped | ls_failed,
+        stopped=stopped,
+        converged=converged,
     )

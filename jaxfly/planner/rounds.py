@@ -1,0 +1,287 @@
+"""EGO-Planner's optimiser rounds (``initControlPoints``, ``rebound_optimize``, ``refineTrajAlgo``).
+
+Every round runs one L-BFGS (a single compiled solver for both stages, the stage selecting
+weights and tolerance):
+
+* REBOUND round: add pairs for the pending segments, minimise ``ls Js + lc Jc + ld Jd``; stopped
+  by a new obstacle -> rebound (pending = its segments); converged and the curve hits -> restart
+  (pending = polyline segments, lc doubled); converged and clear -> done if feasible, else
+  stretch time and go to REFINE.
+* REFINE round: minimise ``ls Js + lf Jf + ld Jd``; a hit fails the plan; limits still exceeded:
+  stretch all intervals (the requested end states re-imposed exactly) and refine again, at most
+  ``max_refines`` rounds in all, then INFEASIBLE.
+
+A round is three pure functions, :func:`begin_round` (pairs, solver start), the solver's
+:func:`~jaxfly.planner.lbfgs.trial_step` with :func:`objective`, and :func:`end_round` (the
+decisions above), so one problem runs them as nested loops (:func:`optimize`) and a batch can
+interleave lanes that are in different rounds (:mod:`jaxfly.planner.batch`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxfly.planner import bspline, costs, guide, lbfgs, segments
+from jaxfly.planner.bspline import Spline
+from jaxfly.planner.config import EgoConfig, Status
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
+
+REBOUND, REFINE = 0, 1  # optimisation stages
+
+
+class Problem(NamedTuple):
+    """What stays fixed over one problem's rounds."""
+
+    grid: OccupancyGrid
+    n: jax.Array  # valid control points
+    derivs: jax.Array  # boundary derivatives of the initial fit (4, 3)
+    ends: jax.Array  # requested start and end states, rows p, v, a: (2, 3, 3)
+
+
+def first_hit(cfg: EgoConfig, grid: OccupancyGrid, spline: Spline) -> tuple[jax.Array, jax.Array]:
+    """Samples ``[0, check_fraction T)`` densely; returns (any hit, time of the first hit)."""
+    m = cfg.check_samples
+    times = jnp.arange(m, dtype=spline.dt.dtype) / m * (cfg.check_fraction * spline.duration)
+    occ = is_occupied(grid, bspline.sample(spline, times))
+    return jnp.any(occ), times[jnp.argmax(occ)]
+
+
+class Rounds(NamedTuple):
+    """The state carried from round to round."""
+
+    q: jax.Array  # control points
+    dt: jax.Array  # knot interval (changes when time is reallocated)
+    ref: jax.Array  # refinement reference points
+    pairs: tuple  # {p, v} pairs: anchors, directions, valid, per-point count
+    lam: jax.Array  # current collision weight (doubled on restarts)
+    stage: jax.Array  # REBOUND or REFINE
+    rebounds: jax.Array
+    restarts: jax.Array
+    pending: jax.Array  # segments whose pairs the next round adds
+    pending_ok: jax.Array
+    short: jax.Array  # apply EGO's one-index-segment corner case (initControlPoints only)
+    iterations: jax.Array
+    evaluations: jax.Array
+    rounds: jax.Array
+    refined: jax.Array
+    refines: jax.Array  # refinement rounds so far
+    done: jax.Array
+    status: jax.Array
+
+
+def _empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
+    cap, k = cfg.capacity, cfg.pairs_per_point
+    return (
+        jnp.zeros((cap, k, 3), dtype),
+        jnp.zeros((cap, k, 3), dtype),
+        jnp.zeros((cap, k), bool),
+        jnp.zeros((cap,), jnp.int32),
+    )
+
+
+def _refine_setup(
+    cfg: EgoConfig,
+    spline: Spline,
+    ratio: jax.Array,
+    derivs: jax.Array,
+    ends: jax.Array,
+    first: jax.Array,
+) -> tuple:
+    """``reparamBspline`` + the reference points of ``refineTrajAlgo``: (ctrl, dt, ref).
+
+    The first reallocation is EGO's; later ones (``first`` False) stretch every interval, since
+    EGO's leaves the boundary knots, where short hops violate the limits, untouched. ``ends``
+    holds the start and end states, (2, 3, 3).
+    """
+    stretched = lax.cond(
+        first,
+        lambda: bspline.reallocate(spline, ratio, *derivs),
+        lambda: bspline.stretch_uniformly(spline, ratio, ends[0], ends[1]),
+    )
+    j = jnp.arange(cfg.capacity - 2)
+    times = jnp.minimum(j, stretched.n - 3).astype(stretched.dt.dtype) * stretched.dt
+    return stretched.ctrl, stretched.dt, bspline.sample(stretched, times)
+
+
+def _feasible(cfg: EgoConfig, spline: Spline) -> tuple[jax.Array, jax.Array]:
+    return bspline.check_feasibility(spline, cfg.max_vel, cfg.max_acc, cfg.feasibility_tolerance)
+
+
+def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
+    """The state before the first round (pending: the initial polygon's colliding segments)."""
+    seg0, ok0 = segments.polyline_segments(cfg, spline.ctrl, problem.n, problem.grid)
+    i32 = jnp.int32
+    dtype = spline.ctrl.dtype
+    zero = jnp.asarray(0, i32)
+    return Rounds(
+        q=spline.ctrl,
+        dt=spline.dt,
+        ref=jnp.zeros((cfg.capacity - 2, 3), dtype),
+        pairs=_empty_pairs(cfg, dtype),
+        lam=jnp.asarray(cfg.lambda_collision, dtype),
+        stage=jnp.asarray(REBOUND, i32),
+        rebounds=zero,
+        restarts=zero,
+        pending=seg0,
+        pending_ok=ok0,
+        short=jnp.asarray(True),
+        iterations=zero,
+        evaluations=zero,
+        rounds=zero,
+        refined=jnp.asarray(False),
+        refines=zero,
+        done=jnp.asarray(False),
+        status=jnp.asarray(Status.FAILED, i32),
+    )
+
+
+def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
+    """This round's ``(value_and_grad, stop_fn)`` for the solver (pairs already added)."""
+    n, grid = problem.n, problem.grid
+    free = costs.free_mask(n, cfg.capacity)
+    rebound = st.stage == REBOUND
+    pv = st.pairs[:3]
+    lam_c = jnp.where(rebound, st.lam, 0.0)
+    lam_f = jnp.where(rebound, 0.0, cfg.lambda_fitness)
+    weights = (cfg.lambda_smooth, cfg.lambda_feasibility)
+    limits = (cfg.max_vel, cfg.max_acc)
+
+    def vg(x: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+        value, grad = costs.combined_value_and_grad(
+            x, n, st.dt, pv, st.ref, lam_c, lam_f, weights, cfg.clearance, limits
+        )
+        return value, jnp.where(free[:, None], grad, 0.0)
+
+    def stop(x: jax.Array, smooth: jax.Array, evals: jax.Array) -> jax.Array:
+        per_point = smooth / jnp.maximum(n - 6, 1).astype(smooth.dtype)
+        ready = rebound & (evals > cfg.rebound_min_evaluations)
+        ready = ready & (per_point < cfg.rebound_smoothness)
+        return ready & segments.has_new_obstacle(cfg, x, n, grid, pv)
+
+    return vg, stop
+
+
+def begin_round(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple[Rounds, lbfgs.SolverState]:
+    """Adds the pending segments' pairs (REBOUND) and starts the round's solver."""
+    rebound = st.stage == REBOUND
+
+    def add(pairs: tuple) -> tuple:
+        spans = segments.separate(st.pending, st.pending_ok)
+        p, v, has = guide.pairs_for_segments(
+            cfg, problem.grid, st.q, st.pending, spans, st.pending_ok, st.short
+        )
+        return guide.append_pairs(pairs, p, v, has)
+
+    pairs = lax.cond(rebound & jnp.any(st.pending_ok), add, lambda pr: pr, st.pairs)
+    st = st._replace(pairs=pairs)
+    vg, _ = objective(cfg, problem, st)
+    g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
+    free = costs.free_mask(problem.n, cfg.capacity)[:, None]
+    return st, lbfgs.start(vg, st.q, cfg.rebound, variables=free, g_epsilon=g_eps)
+
+
+def solver_step(
+    cfg: EgoConfig, problem: Problem, st: Rounds, solver: lbfgs.SolverState
+) -> lbfgs.SolverState:
+    """One objective evaluation of the round's solver."""
+    vg, stop = objective(cfg, problem, st)
+    return lbfgs.trial_step(vg, solver, cfg.rebound, st.q.shape, stop, cfg.gradient_scale)
+
+
+def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResult) -> Rounds:
+    """EGO's decisions after a solver run: rebound, restart, refine, done (with a status)."""
+    n, grid, i32 = problem.n, problem.grid, jnp.int32
+    rebound = st.stage == REBOUND
+    pv = st.pairs[:3]
+    q = res.x
+    current = Spline(q, n, st.dt)
+    hit, t_hit = first_hit(cfg, grid, current)
+    # Rebound: the run met an obstacle no pair handles.
+    seg_r, ok_r, _, terminal = segments.new_obstacle_segments(cfg, q, n, grid, pv)
+    rebounds = st.rebounds + res.stopped.astype(i32)
+    # Restart: converged, but the curve hits; add pairs along the optimised polygon.
+    seg_p, ok_p = segments.polyline_segments(cfg, q, n, grid)
+    restart = rebound & ~res.stopped & hit
+    restarts = st.restarts + restart.astype(i32)
+    rebound_fail = jnp.where(
+        res.stopped,
+        terminal | (rebounds > cfg.max_rebounds),
+        hit & ((t_hit <= st.dt) | (restarts >= cfg.max_restarts)),
+    )
+    clear = rebound & ~res.stopped & ~hit
+    feasible, ratio = _feasible(cfg, current)
+    # The fitness term pulls a refined curve back toward its reference, so one refinement
+    # can leave the limits exceeded (short hops: up to 2.5x a_max); reallocate again from
+    # the refined curve, a bounded number of times, before calling the plan infeasible.
+    again = ~rebound & ~hit & ~feasible & (st.refines < cfg.max_refines)
+    to_refine = (clear & ~feasible) | again
+    ctrl_r, dt_r, ref_r = lax.cond(
+        to_refine,
+        lambda _: _refine_setup(
+            cfg, current, ratio, problem.derivs, problem.ends, st.refines == 0
+        ),
+        lambda _: (q, st.dt, st.ref),
+        None,
+    )
+    refine_status = jnp.where(hit, Status.FAILED, jnp.where(feasible, Status.OK, Status.INFEASIBLE))
+    status = jnp.where(rebound, jnp.where(clear, Status.OK, Status.FAILED), refine_status)
+    done = jnp.where(rebound, rebound_fail | (clear & feasible), ~again)
+    return st._replace(
+        q=ctrl_r,
+        dt=dt_r,
+        ref=ref_r,
+        lam=jnp.where(restart, 2.0 * st.lam, st.lam),
+        stage=jnp.where(to_refine, REFINE, st.stage).astype(i32),
+        rebounds=rebounds,
+        restarts=restarts,
+        pending=jnp.where(res.stopped, seg_r, seg_p),
+        pending_ok=jnp.where(res.stopped, ok_r, ok_p) & ~to_refine,
+        short=~res.stopped,
+        iterations=st.iterations + res.iterations,
+        evaluations=st.evaluations + res.evaluations,
+        rounds=st.rounds + 1,
+        refined=st.refined | to_refine,
+        refines=st.refines + to_refine.astype(i32),
+        done=done,
+        status=status.astype(i32),
+    )
+
+
+def outcome(problem: Problem, st: Rounds) -> tuple[Spline, jax.Array, tuple, jax.Array]:
+    """``(spline, status, counts, refined)`` of finished rounds (see :func:`optimize`)."""
+    out = Spline(bspline.pad_after(st.q, problem.n), problem.n, st.dt)
+    counts = (st.rebounds, st.restarts, st.iterations, st.evaluations, st.rounds)
+    return out, st.status, counts, st.refined
+
+
+def optimize(
+    cfg: EgoConfig, grid: OccupancyGrid, spline: Spline, derivs: jax.Array, ends: jax.Array
+) -> tuple[Spline, jax.Array, tuple, jax.Array]:
+    """All rounds of one problem: a ``while_loop`` of rounds, each a ``while_loop`` of steps.
+
+    ``ends`` holds the requested start and end states (rows position, velocity, acceleration),
+    shape (2, 3, 3).
+
+    Returns:
+        ``(spline, status, counts, refined)`` with counts ``(rebounds, restarts, L-BFGS
+        iterations, cost evaluations, rounds)``.
+    """
+    return optimize_problem(cfg, Problem(grid, spline.n, derivs, ends), spline)
+
+
+def optimize_problem(cfg: EgoConfig, problem: Problem, spline: Spline) -> tuple:
+    """:func:`optimize` for a :class:`Problem` (the same nested loops)."""
+
+    def one_round(st: Rounds) -> Rounds:
+        st, solver = begin_round(cfg, problem, st)
+        solver = lax.while_loop(
+            lambda s: ~s.done, lambda s: solver_step(cfg, problem, st, s), solver
+        )
+        return end_round(cfg, problem, st, lbfgs.result(solver, st.q.shape))
+
+    st = lax.while_loop(lambda s: ~s.done, one_round, initial_rounds(cfg, problem, spline))
+    return outcome(problem, st)
