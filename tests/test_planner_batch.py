@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from planner_fixtures import EGO, forest_set, index, plan_many, plan_one
-from test_planner_ego import _simple_set
+from planner_fixtures import EGO, MAP, forest_set, index, plan_many, plan_one
+from test_planner_ego import _quality, _simple_set
 
 from jaxfly.planner import batch, ego
 from jaxfly.planner.config import Status
@@ -23,24 +23,33 @@ def _with_rejected_lane() -> tuple:
 
 
 @pytest.mark.parametrize(
-    "cfg", [batch.BatchConfig(), batch.BatchConfig(sync_fraction=1.0, max_wait=3)]
+    "cfg, lanes",
+    [
+        (batch.BatchConfig(), None),
+        (batch.BatchConfig(sync_fraction=1.0, max_wait=3), None),
+        (batch.BatchConfig(), 2),  # lanes take the next problem when done
+    ],
 )
-def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig) -> None:
+def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | None) -> None:
     # Same functions as ego.plan, different program: statuses equal, trajectories within the
     # float-reassociation tolerance of test_vmap_equals_loop_plans.
     grids, requests = _with_rejected_lane()
-    got, steps = jax.jit(lambda g, r: batch.plan_batch_with_steps(EGO, g, r, cfg))(grids, requests)
+    run = jax.jit(lambda g, r: batch.plan_batch_with_steps(EGO, g, r, cfg, lanes))
+    got, steps = run(grids, requests)
     single = plan_one()
-    lanes = int(got.status.shape[0])
-    for i in range(lanes):
+    for i in range(int(got.status.shape[0])):
         one = single(EGO, index(grids, i), index(requests, i))
         assert int(got.status[i]) == int(one.status), i
         np.testing.assert_allclose(got.spline.ctrl[i], one.spline.ctrl, atol=0.15)
         np.testing.assert_allclose(got.spline.dt[i], one.spline.dt, rtol=1e-2)
     assert int(got.status[-1]) == Status.GOAL_IN_OBSTACLE and int(got.evaluations[-1]) == 0
-    # The batch took about as many steps as its busiest lane had evaluations, not their sum.
     evals = np.asarray(got.evaluations)
-    assert evals.max() <= int(steps) < evals.sum()
+    if lanes is None:
+        # About as many steps as the busiest problem had evaluations, not their sum.
+        assert evals.max() <= int(steps) < evals.sum()
+    else:
+        # Two lanes: each plans two of the four problems one after the other.
+        assert max(evals[0] + evals[2], evals[1] + evals[3]) <= int(steps) < evals.sum() + 200
 
 
 def test_flat_batch_on_forests_equals_vmap() -> None:
@@ -57,8 +66,27 @@ def test_flat_batch_on_forests_equals_vmap() -> None:
     )
 
 
+def test_flat_batch_with_fewer_lanes_plans_every_problem() -> None:
+    # Four lanes for sixteen forests. Marginal problems flip between any two programs (single
+    # against vmap: 2 of these 16), so the outcome is compared in bulk, and every plan called
+    # OK is checked against the exact obstacles.
+    problems, grids, requests = forest_set("mid", 16, 7)
+    got = jax.jit(lambda g, r: batch.plan_batch(EGO, g, r, lanes=4))(grids, requests)
+    want = plan_many()(EGO, grids, requests)
+    status, expected = np.asarray(got.status), np.asarray(want.status)
+    assert np.mean(status == expected) >= 0.75, (status, expected)
+    assert abs(int(np.sum(status == Status.OK)) - int(np.sum(expected == Status.OK))) <= 2
+    assert np.all(np.asarray(got.evaluations)[status == Status.OK] > 0)
+    for i in np.flatnonzero(status == Status.OK):
+        _, clearance, _, _, feasible = _quality(index(problems.scene, i), index(got.spline, i))
+        assert float(clearance) >= MAP.inflation - MAP.resolution and bool(feasible), i
+
+
 def test_batch_config_is_validated() -> None:
     with pytest.raises(ValueError, match="sync_fraction"):
         batch.BatchConfig(sync_fraction=0.0).validate()
     with pytest.raises(ValueError, match="max_wait"):
         batch.BatchConfig(max_wait=0).validate()
+    grids, requests = _with_rejected_lane()
+    with pytest.raises(ValueError, match="lanes"):
+        batch.plan_batch(EGO, grids, requests, lanes=5)

@@ -39,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="batch > 1: vmap(plan) (lock-step), or planner.batch.plan_batch (one flat loop)",
     )
     parser.add_argument(
+        "--lanes",
+        type=int,
+        default=0,
+        help="--batched flat: problems in flight per call (0: the whole batch; fewer refill)",
+    )
+    parser.add_argument(
         "--optax-problems",
         type=int,
         default=32,
@@ -59,6 +65,8 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
         raise ValueError(f"--density must be among {sorted(DENSITIES)}, got {args.density!r}")
     if not batches or min(batches) < 1 or args.problems < 1:
         raise ValueError("--batch sizes and --problems must be positive")
+    if getattr(args, "lanes", 0) < 0:
+        raise ValueError(f"--lanes must be >= 0 (0: the whole batch), got {args.lanes}")
     return batches, densities
 
 
@@ -184,7 +192,11 @@ def run(args: argparse.Namespace) -> int:
     if args.batched == "flat":
         from jaxfly.planner import batch as flat
 
-        batched = jax.jit(lambda g, r: flat.plan_batch(cfg, g, r))
+        def batched_flat(g, r):  # noqa: ANN001, ANN202
+            lanes = min(args.lanes, g.occupied.shape[0]) if args.lanes > 0 else None
+            return flat.plan_batch(cfg, g, r, lanes=lanes)
+
+        batched = jax.jit(batched_flat)
     else:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
     rows = []
@@ -229,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
         "config": dataclasses.asdict(cfg),
         "xla_small_loops": small_loops,
         "batched": args.batched,
+        "lanes": args.lanes,
     }
     if args.optax_problems > 0:
         problems = forest.forest_problems(

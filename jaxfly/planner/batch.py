@@ -60,13 +60,30 @@ def plan_batch(
     grids: OccupancyGrid,
     requests: ego.PlanRequest,
     batch_cfg: BatchConfig = BatchConfig(),
+    lanes: int | None = None,
 ) -> ego.PlanResult:
     """Plans a batch (leading axis of ``grids`` and ``requests``) like ``vmap(plan)``.
 
+    Args:
+        cfg: Planner configuration.
+        grids: One inflated occupancy grid per problem (leading axis P).
+        requests: One request per problem (leading axis P).
+        batch_cfg: When waiting lanes change round.
+        lanes: Problems in flight at once (default: all P). With fewer lanes than problems, a
+            lane that finishes its plan takes the next problem (lane i plans problems i, i +
+            lanes, ...), so the batch pays about the mean problem rather than the worst.
+
     Returns:
-        The :class:`~jaxfly.planner.ego.PlanResult` of every lane (leading batch axis).
+        The :class:`~jaxfly.planner.ego.PlanResult` of every problem (leading axis P).
+
+    Raises:
+        ValueError: For settings that cannot work (at trace time).
     """
-    return plan_batch_with_steps(cfg, grids, requests, batch_cfg)[0]
+    return plan_batch_with_steps(cfg, grids, requests, batch_cfg, lanes)[0]
+
+
+def _take(tree, idx: jax.Array):  # noqa: ANN001, ANN202
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
 def plan_batch_with_steps(
@@ -74,51 +91,79 @@ def plan_batch_with_steps(
     grids: OccupancyGrid,
     requests: ego.PlanRequest,
     batch_cfg: BatchConfig = BatchConfig(),
+    lanes: int | None = None,
 ) -> tuple[ego.PlanResult, jax.Array]:
     """:func:`plan_batch` and the number of batch steps (evaluations per lane) it took."""
     cfg.validate()
     batch_cfg.validate()
-    prep = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
-    problem = prep.problem
-    st0 = jax.vmap(lambda p, s: rounds.initial_rounds(cfg, p, s))(problem, prep.spline)
-    st0 = st0._replace(done=prep.pre != Status.OK)
-    st0, solver0 = jax.vmap(lambda p, s: rounds.begin_round(cfg, p, s))(problem, st0)
-    shape = st0.q.shape[1:]
+    prep_all = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
+    total = int(prep_all.pre.shape[0])
+    lanes = total if lanes is None else lanes
+    if not 1 <= lanes <= total:
+        raise ValueError(f"lanes must be in [1, {total}] (the number of problems), got {lanes}")
+    shape = prep_all.spline.ctrl.shape[1:]
+
+    def load(prep: ego.Prepared) -> tuple:
+        st = rounds.initial_rounds(cfg, prep.problem, prep.spline)
+        return prep.problem, st._replace(done=prep.pre != Status.OK)
 
     def advance(p: rounds.Problem, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:
         stepped = rounds.solver_step(cfg, p, st, sv)
         return _where(sv.done | st.done, sv, stepped)
 
-    def change_round(p: rounds.Problem, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:
-        ended = rounds.end_round(cfg, p, st, lbfgs.result(sv, shape))
-        begun, fresh = rounds.begin_round(cfg, p, ended)
-        waiting = sv.done & ~st.done
-        st_new = _where(waiting, _where(ended.done, ended, begun), st)
-        sv_new = _where(waiting & ~ended.done, fresh, sv)
-        return st_new, sv_new
-
-    def cond(c: tuple) -> jax.Array:
-        return jnp.any(~c[1].done)
+    def change_round(p, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane
+        waiting = active & (sv.done | st.done)
+        ended = _where(st.done, st, rounds.end_round(cfg, p, st, lbfgs.result(sv, shape)))
+        finished = waiting & ended.done
+        nxt = pid + lanes
+        refill = finished & (nxt < total)
+        next_prep = _take(prep_all, jnp.minimum(nxt, total - 1))
+        next_problem, next_st = load(next_prep)
+        p_new = _where(refill, next_problem, p)
+        begun, fresh = rounds.begin_round(cfg, p_new, _where(refill, next_st, ended))
+        begin = waiting & (refill | ~ended.done)
+        st_new = _where(begin, begun, _where(waiting, ended, st))
+        sv_new = _where(begin, fresh, sv)
+        write = finished & optimised
+        lane = (
+            p_new,
+            st_new,
+            sv_new,
+            jnp.where(refill, nxt, pid),
+            jnp.where(refill, next_prep.pre == Status.OK, optimised),
+            active & ~(finished & ~refill),
+        )
+        return lane, (write, pid, rounds.outcome(p, ended))
 
     def body(c: tuple) -> tuple:
-        k, st, sv, waited = c
-        sv = jax.vmap(advance)(problem, st, sv)
-        waiting = sv.done & ~st.done
-        unfinished = jnp.maximum(jnp.sum(~st.done), 1)
+        k, lane, waited, out = c
+        p, st, sv, pid, optimised, active = lane
+        sv = jax.vmap(advance)(p, st, sv)
+        waiting = active & (sv.done | st.done)
         waited = jnp.where(jnp.any(waiting), waited + 1, 0)
-        sync = (jnp.sum(waiting) >= batch_cfg.sync_fraction * unfinished) | (
-            waited >= batch_cfg.max_wait
-        )
-        st, sv = lax.cond(
-            sync & jnp.any(waiting),
-            lambda: jax.vmap(change_round)(problem, st, sv),
-            lambda: (st, sv),
-        )
-        return k + 1, st, sv, jnp.where(sync, 0, waited)
+        enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(active), 1)
+        sync = jnp.any(waiting) & (enough | (waited >= batch_cfg.max_wait))
 
+        def change(lane: tuple, out: tuple) -> tuple:
+            lane, (write, at, done_outcome) = jax.vmap(change_round)(*lane)
+            at = jnp.where(write, at, total)  # out of range: dropped
+            out = jax.tree_util.tree_map(
+                lambda buf, x: buf.at[at].set(x, mode="drop"), out, done_outcome
+            )
+            return lane, out
+
+        lane, out = lax.cond(
+            sync, change, lambda lane, out: (lane, out), (p, st, sv, pid, optimised, active), out
+        )
+        return k + 1, lane, jnp.where(sync, 0, waited), out
+
+    first = prep_all if lanes == total else _take(prep_all, jnp.arange(lanes))
+    p0, st0 = jax.vmap(load)(first)
+    st0, sv0 = jax.vmap(lambda p, s: rounds.begin_round(cfg, p, s))(p0, st0)
+    lane0 = (p0, st0, sv0, jnp.arange(lanes), first.pre == Status.OK, jnp.ones(lanes, bool))
+    out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
     zero = jnp.asarray(0, jnp.int32)
-    steps, st, _, _ = lax.while_loop(cond, body, (zero, st0, solver0, zero))
-    optimised = jax.vmap(rounds.outcome)(problem, st)
-    rejected = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep)
-    outcome = _where(prep.pre == Status.OK, optimised, rejected)
-    return ego.to_result(outcome), steps
+    steps, _, _, out = lax.while_loop(
+        lambda c: jnp.any(c[1][5]), body, (zero, lane0, zero, out0)
+    )
+    return ego.to_result(out), steps
