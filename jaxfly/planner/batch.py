@@ -102,6 +102,7 @@ def plan_batch_with_steps(
     if not 1 <= lanes <= total:
         raise ValueError(f"lanes must be in [1, {total}] (the number of problems), got {lanes}")
     shape = prep_all.spline.ctrl.shape[1:]
+    refills = lanes < total
 
     def load(prep: ego.Prepared) -> tuple:
         st = rounds.initial_rounds(cfg, prep.problem, prep.spline)
@@ -116,10 +117,14 @@ def plan_batch_with_steps(
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, lbfgs.result(sv, shape)))
         finished = waiting & ended.done
         nxt = pid + lanes
-        refill = finished & (nxt < total)
-        next_prep = _take(prep_all, jnp.minimum(nxt, total - 1))
-        next_problem, next_st = load(next_prep)
-        p_new = _where(refill, next_problem, p)
+        if refills:
+            refill = finished & (nxt < total)
+            next_prep = _take(prep_all, jnp.minimum(nxt, total - 1))
+            next_problem, next_st = load(next_prep)
+            p_new = _where(refill, next_problem, p)
+            next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
+        else:  # one lane per problem: no gather of a next problem (its grid) at every change
+            refill, p_new, next_st, next_ok = jnp.zeros_like(finished), p, ended, optimised
         begun, fresh = rounds.begin_round(cfg, p_new, _where(refill, next_st, ended))
         begin = waiting & (refill | ~ended.done)
         st_new = _where(begin, begun, _where(waiting, ended, st))
@@ -130,7 +135,7 @@ def plan_batch_with_steps(
             st_new,
             sv_new,
             jnp.where(refill, nxt, pid),
-            jnp.where(refill, next_prep.pre == Status.OK, optimised),
+            next_ok,
             active & ~(finished & ~refill),
         )
         return lane, (write, pid, rounds.outcome(p, ended))

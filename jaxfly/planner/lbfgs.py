@@ -101,11 +101,6 @@ def empty_memory(m: int, dim: int, dtype: jnp.dtype) -> Memory:
     return Memory(zm, zm, zg, zg, jnp.eye(m, dtype=dtype), zero, zero)
 
 
-def reset(mem: Memory) -> Memory:
-    """The memory emptied (stale storage is masked by ``count``)."""
-    return mem._replace(count=mem.count * 0)
-
-
 def used_rows(mem: Memory) -> jax.Array:
     """Bool (m,): which slots hold valid pairs (the ``count`` before ``head``, cyclically)."""
     m = mem.s.shape[0]
@@ -153,7 +148,8 @@ def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
 
     ``H = cI + [S cY] [[R^-T (D + c Y'Y) R^-1, -R^-T], [-R^-1, 0]] [S'; cY']`` with ``R`` the
     upper triangle of ``S'Y``, ``D`` its diagonal and ``c = s'y / y'y`` of the newest pair.
-    Every intermediate is masked to the valid slots, so stale storage contributes nothing.
+    Every intermediate is masked to the valid slots, so stale storage (after the solver empties
+    the memory by setting ``count`` to 0) contributes nothing.
     """
     m = mem.s.shape[0]
     used = used_rows(mem)
