@@ -18,6 +18,7 @@ so the test is one scalar and the round change a real branch.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +47,17 @@ class BatchConfig:
             raise ValueError(f"sync_fraction must be in (0, 1], got {self.sync_fraction}")
         if self.max_wait < 1:
             raise ValueError(f"max_wait must be >= 1, got {self.max_wait}")
+
+
+class _Lanes(NamedTuple):
+    """What each lane holds (leading lane axis)."""
+
+    problem: rounds.Problem
+    state: rounds.Rounds
+    solver: lbfgs.SolverState
+    pid: jax.Array  # index of the problem being planned
+    optimised: jax.Array  # that problem passed ego.prepare (its outcome is written when done)
+    active: jax.Array  # False once the lane has no problem left
 
 
 def _where(mask: jax.Array, a, b):  # noqa: ANN001, ANN202 - pytrees of lane-major arrays
@@ -130,26 +142,19 @@ def plan_batch_with_steps(
         st_new = _where(begin, begun, _where(waiting, ended, st))
         sv_new = _where(begin, fresh, sv)
         write = finished & optimised
-        lane = (
-            p_new,
-            st_new,
-            sv_new,
-            jnp.where(refill, nxt, pid),
-            next_ok,
-            active & ~(finished & ~refill),
-        )
+        still = active & ~(finished & ~refill)
+        lane = _Lanes(p_new, st_new, sv_new, jnp.where(refill, nxt, pid), next_ok, still)
         return lane, (write, pid, rounds.outcome(p, ended))
 
     def body(c: tuple) -> tuple:
         k, lane, waited, out = c
-        p, st, sv, pid, optimised, active = lane
-        sv = jax.vmap(advance)(p, st, sv)
-        waiting = active & (sv.done | st.done)
+        lane = lane._replace(solver=jax.vmap(advance)(lane.problem, lane.state, lane.solver))
+        waiting = lane.active & (lane.solver.done | lane.state.done)
         waited = jnp.where(jnp.any(waiting), waited + 1, 0)
-        enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(active), 1)
+        enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(lane.active), 1)
         sync = jnp.any(waiting) & (enough | (waited >= batch_cfg.max_wait))
 
-        def change(lane: tuple, out: tuple) -> tuple:
+        def change(lane: _Lanes, out: tuple) -> tuple:
             lane, (write, at, done_outcome) = jax.vmap(change_round)(*lane)
             at = jnp.where(write, at, total)  # out of range: dropped
             out = jax.tree_util.tree_map(
@@ -157,18 +162,16 @@ def plan_batch_with_steps(
             )
             return lane, out
 
-        lane, out = lax.cond(
-            sync, change, lambda lane, out: (lane, out), (p, st, sv, pid, optimised, active), out
-        )
+        lane, out = lax.cond(sync, change, lambda lane, out: (lane, out), lane, out)
         return k + 1, lane, jnp.where(sync, 0, waited), out
 
-    first = prep_all if lanes == total else _take(prep_all, jnp.arange(lanes))
+    first = _take(prep_all, jnp.arange(lanes)) if refills else prep_all
     p0, st0 = jax.vmap(load)(first)
     st0, sv0 = jax.vmap(lambda p, s: rounds.begin_round(cfg, p, s))(p0, st0)
-    lane0 = (p0, st0, sv0, jnp.arange(lanes), first.pre == Status.OK, jnp.ones(lanes, bool))
+    lane0 = _Lanes(p0, st0, sv0, jnp.arange(lanes), first.pre == Status.OK, jnp.ones(lanes, bool))
     out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
     zero = jnp.asarray(0, jnp.int32)
     steps, _, _, out = lax.while_loop(
-        lambda c: jnp.any(c[1][5]), body, (zero, lane0, zero, out0)
+        lambda c: jnp.any(c[1].active), body, (zero, lane0, zero, out0)
     )
     return ego.to_result(out), steps
