@@ -135,15 +135,22 @@ def combined_cost(
     return total, j_s
 
 
-def _spread(parts: list[tuple[int, jax.Array]], size: int) -> jax.Array:
-    """Sums stencil contributions into a (size, 3) gradient.
+def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) -> jax.Array:
+    """The transpose of a stencil: ``out[r] = sum_j coeffs[j] * rows[r - first - j]``, (size, 3).
 
-    Each (offset, rows) adds ``rows`` starting at row ``offset`` (zero padding, fused by XLA).
+    ``rows[k]`` is the stencil applied at control points ``first + k .. first + k + J - 1``, so
+    its gradient adds ``coeffs[j] * rows[k]`` to point ``first + k + j``. One zero-padded copy
+    of ``rows`` and J shifted slices of it: XLA:CPU compiles that to one loop, where padding each
+    term to full size separately (one pad per term, then a sum) costs ~4x as much in the
+    planner's hot loop.
     """
+    taps = len(coeffs)
+    before, after = first + taps - 1, size - rows.shape[0] - first
+    padded = jnp.pad(rows, ((before, after), (0, 0)))
     out = None
-    for offset, rows in parts:
-        padded = jnp.pad(rows, ((offset, size - offset - rows.shape[0]), (0, 0)))
-        out = padded if out is None else out + padded
+    for j, c in enumerate(coeffs):
+        term = c * padded[taps - 1 - j : taps - 1 - j + size]
+        out = term if out is None else out + term
     return out
 
 
@@ -176,7 +183,7 @@ def combined_value_and_grad(
     jerk = q[3:] - 3.0 * q[2:-1] + 3.0 * q[1:-2] - q[:-3]
     jerk = jnp.where((idx[: cap - 3] < n - 3)[:, None], jerk, 0.0)
     j_s = jnp.sum(jerk * jerk)
-    g_s = _spread([(0, -2.0 * jerk), (1, 6.0 * jerk), (2, -6.0 * jerk), (3, 2.0 * jerk)], cap)
+    g_s = _adjoint(jerk, (-2.0, 6.0, -6.0, 2.0), 0, cap)
     # Feasibility: per-axis hinges on velocity and acceleration control points.
     inv = 1.0 / dt
     vel = (q[1:] - q[:-1]) * inv
@@ -190,7 +197,7 @@ def combined_value_and_grad(
     j_d = jnp.sum(v_over * v_over) * inv * inv + jnp.sum(a_over * a_over)
     dv = 2.0 * v_over * jnp.sign(vel) * inv**3  # d/dq through v = dq / dt
     da = 2.0 * a_over * jnp.sign(acc) * inv * inv
-    g_d = _spread([(0, -dv), (1, dv), (0, da), (1, -2.0 * da), (2, da)], cap)
+    g_d = _adjoint(dv, (-1.0, 1.0), 0, cap) + _adjoint(da, (1.0, -2.0, 1.0), 0, cap)
     # Collision: hinge on clearance - (Q - p) . v.
     pair_p, pair_v, pair_valid = pairs
     use = pair_valid & free_mask(n, cap)[:, None]
@@ -206,7 +213,8 @@ def combined_value_and_grad(
     i = jnp.arange(2, cap - 1)
     x = (q[1:-2] + 4.0 * q[2:-1] + q[3:]) / 6.0 - ref[1 : cap - 2]
     tangent = ref[jnp.minimum(i, ref.shape[0] - 1)] - ref[i - 2]
-    norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
+    # sqrt of a sum, not jnp.linalg.norm: XLA:CPU emits the latter as a slower reduction.
+    norm = jnp.sqrt(jnp.sum(tangent * tangent, axis=-1, keepdims=True))
     t = tangent / jnp.where(norm > 1e-12, norm, 1.0)
     along = jnp.sum(x * t, axis=-1, keepdims=True)
     fit_valid = (i <= n - ORDER)[:, None]
@@ -215,7 +223,7 @@ def combined_value_and_grad(
     j_f = jnp.sum(jnp.where(fit_valid[:, 0], per_knot, 0.0))
     # C++: df/dx = 2 (x.t) t / a^2 + 2 / b^2 t x (x x t).
     df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * jnp.cross(t, across), 0.0) / 6.0
-    g_f = _spread([(1, df), (2, 4.0 * df), (3, df)], cap)
+    g_f = _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
     total = lambda_smooth * j_s + lambda_collision * j_c + lambda_feas * j_d + lambda_fitness * j_f
     grad = lambda_smooth * g_s + lambda_collision * g_c + lambda_feas * g_d + lambda_fitness * g_f
     return (total, j_s), grad

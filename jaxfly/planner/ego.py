@@ -115,17 +115,28 @@ def make_request(
 
 
 def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]:
-    """The fitted initial B-spline and its boundary derivatives (4, 3)."""
-    poly = init.polynomial(cfg, req.start, req.target)
-    rand = init.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
-    prev = init.from_previous(
-        cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
+    """The fitted initial B-spline and its boundary derivatives (4, 3).
+
+    Only the requested initialisation runs (``lax.switch``; under ``vmap`` every branch runs
+    and the lanes select): building all three paths costs a single CPU plan ~0.15 ms.
+    """
+
+    def polynomial() -> init.InitialPath:
+        return init.polynomial(cfg, req.start, req.target)
+
+    def random_polynomial() -> init.InitialPath:
+        return init.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
+
+    def previous() -> init.InitialPath:
+        prev = init.from_previous(
+            cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
+        )
+        return lax.cond(prev.ok, lambda: prev, polynomial)  # EGO's fallback: too long
+
+    branch = jnp.where(
+        req.mode == InitMode.PREVIOUS, 2, jnp.where(req.mode == InitMode.RANDOM_POLYNOMIAL, 1, 0)
     )
-    use_prev = (req.mode == InitMode.PREVIOUS) & prev.ok
-    use_rand = req.mode == InitMode.RANDOM_POLYNOMIAL
-    path = jax.tree_util.tree_map(
-        lambda a, b, c: jnp.where(use_prev, a, jnp.where(use_rand, b, c)), prev, rand, poly
-    )
+    path = lax.switch(branch, [polynomial, random_polynomial, previous])
     ctrl = bspline.fit_waypoints(path.points, path.count, path.ts, *path.derivatives)
     return Spline(ctrl=ctrl, n=path.count + 2, dt=path.ts), path.derivatives
 
@@ -160,7 +171,7 @@ def prepare(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> Prepared:
     target = jnp.where(pre == Status.OK, req.target, start[:2] + offset)
     spline0, derivs = initial_spline(cfg, req.replace(start=start, target=target))
     goal_state = jnp.concatenate([target, jnp.zeros((1, 3), target.dtype)])
-    problem = rounds.Problem(grid, spline0.n, derivs, jnp.stack([start, goal_state]))
+    problem = rounds.make_problem(cfg, grid, spline0.n, derivs, jnp.stack([start, goal_state]))
     return Prepared(pre, problem, spline0, start)
 
 

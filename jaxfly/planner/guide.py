@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import wavefront
+from jaxfly.planner import masks, wavefront
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 
@@ -78,6 +78,7 @@ def segment_pairs(
     span: jax.Array,
     active: jax.Array,
     short_case: jax.Array,
+    coarse: wavefront.CoarseMap | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """New {p, v} pairs for the control points of one segment ``[in_id, out_id]``.
 
@@ -91,13 +92,15 @@ def segment_pairs(
         active: Whether the segment is real.
         short_case: Apply EGO's corner case for segments one index long (initControlPoints
             only; a traced bool).
+        coarse: The search cells of ``grid`` (:func:`jaxfly.planner.wavefront.coarse_map`;
+            built here if not given).
 
     Returns:
         ``(p, v, has)``: per control point (N, 3), (N, 3), (N,) bool.
     """
     cap = q.shape[0]
     seg_in, seg_out = segment[0], segment[1]
-    nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out])
+    nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out], coarse)
     j = jnp.arange(cap)
     jm, jp = jnp.clip(j - 1, 0, cap - 1), jnp.clip(j + 1, 0, cap - 1)
     normals = q[jp] - q[jm]
@@ -119,7 +122,7 @@ def segment_pairs(
     in_span = (j >= span[0]) & (j <= span[1])
     own = own & in_span
     last = jnp.max(jnp.where(own, j, -1))
-    right = lax.cummin(jnp.where(own, j, cap), reverse=True)
+    right = masks.nearest_after(own, inclusive=True)
     source = jnp.where(j > last, last, right)
     has = in_span & (last >= 0) & ok & active
     source = jnp.clip(jnp.where(own, j, source), 0, cap - 1)
@@ -150,6 +153,7 @@ def pairs_for_segments(
     spans: jax.Array,
     valid: jax.Array,
     short_case: jax.Array,
+    coarse: wavefront.CoarseMap | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """All segments' new pairs merged per control point (spans do not overlap).
 
@@ -157,12 +161,13 @@ def pairs_for_segments(
     only for its real segments; under ``vmap`` the skip becomes a select and all slots run.
     """
     cap = q.shape[0]
+    coarse = wavefront.coarse_map(cfg, grid) if coarse is None else coarse
 
     def one(args: tuple) -> tuple[jax.Array, jax.Array, jax.Array]:
         seg, span, active = args
 
         def run(_: None) -> tuple:
-            return segment_pairs(cfg, grid, q, seg, span, active, short_case)
+            return segment_pairs(cfg, grid, q, seg, span, active, short_case, coarse)
 
         def skip(_: None) -> tuple:
             return jnp.zeros_like(q), jnp.zeros_like(q), jnp.zeros((cap,), bool)

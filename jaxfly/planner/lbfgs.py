@@ -165,9 +165,10 @@ def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
     return gamma * g + b @ mem.s - gamma * (a @ mem.y)
 
 
-def _vdot(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Inner product as multiply + reduce, which XLA:CPU fuses (a 1-D dot is a library call)."""
-    return jnp.sum(a * b)
+def _row_sums(*rows: jax.Array) -> tuple[jax.Array, ...]:
+    """Sums of equal-shape arrays, as one (k, n) reduction (one kernel instead of k)."""
+    sums = jnp.sum(jnp.stack([r.reshape(-1) for r in rows]), axis=1)
+    return tuple(sums[i] for i in range(len(rows)))
 
 
 class SolverState(NamedTuple):
@@ -304,8 +305,12 @@ def trial_step(
     x_t = st.x + st.alpha * st.d
     (f_t, aux_t), g_t = vg(x_t.reshape(shape))
     g_t = g_t.reshape(-1)
+    s, y = x_t - st.x, g_t - st.g
+    # Inner products as rows of one reduction (two per iteration instead of seven): XLA:CPU
+    # gives every reduction to a scalar its own kernel.
+    g_dot_d, s_dot_y, y_dot_y = _row_sums(g_t * st.d, s * y, y * y)
     armijo = jnp.isfinite(f_t) & (f_t <= st.f + cfg.armijo * st.alpha * st.gd)
-    curvature = _vdot(g_t, st.d) >= cfg.wolfe * st.gd
+    curvature = g_dot_d >= cfg.wolfe * st.gd
     accept = st.fresh | (armijo & curvature)
     # Rejected trial: bisect (or expand while no upper bound).
     hi = jnp.where(armijo, st.hi, st.alpha)
@@ -314,21 +319,23 @@ def trial_step(
     trials = st.trials + 1
     ls_failed = ~accept & (trials >= cfg.max_linesearch)
     # Accepted trial: store the pair, take the quasi-Newton direction from the new point.
-    s, y = x_t - st.x, g_t - st.g
-    keep = accept & ~st.fresh & (_vdot(s, y) > 1e-10 * jnp.maximum(_vdot(y, y), 1e-30))
+    keep = accept & ~st.fresh & (s_dot_y > 1e-10 * jnp.maximum(y_dot_y, 1e-30))
     mem = push(st.mem, s, y, keep)
     hg = inverse_hessian_product(g_t, mem)
-    descent = _vdot(hg, g_t) > 0.0
+    x_sq_rows = [] if x_scale is not None else [jnp.where(st.var, x_t, 0.0) ** 2]
+    hg_dot_g, hg_dot_hg, g_dot_g, *x_sq = _row_sums(hg * g_t, hg * hg, g_t * g_t, *x_sq_rows)
+    descent = hg_dot_g > 0.0
     d_new = jnp.where(descent, -hg, -g_t)
     # A memory that lost positive definiteness is dropped (steepest descent this time).
     mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
-    gd_new = _vdot(g_t, d_new)
+    gd_new = jnp.where(descent, -hg_dot_g, -g_dot_g)
     # LBFGS-Lite: the first step (and one after a reset) has unit length.
-    unit = 1.0 / jnp.maximum(jnp.linalg.norm(d_new), 1e-30)
+    d_norm = jnp.sqrt(jnp.where(descent, hg_dot_hg, g_dot_g))
+    unit = 1.0 / jnp.maximum(d_norm, 1e-30)
     alpha_new = jnp.where(st.fresh | ~descent, unit, 1.0).astype(dtype)
     it = st.it + (accept & ~st.fresh).astype(jnp.int32)
-    x_norm = jnp.linalg.norm(jnp.where(st.var, x_t, 0.0)) if x_scale is None else x_scale
-    converged = accept & (jnp.linalg.norm(g_t) / jnp.maximum(1.0, x_norm) < st.eps)
+    x_norm = jnp.sqrt(x_sq[0]) if x_scale is None else x_scale
+    converged = accept & (jnp.sqrt(g_dot_g) / jnp.maximum(1.0, x_norm) < st.eps)
     stopped = accept & ~st.fresh & ~converged
     if stop_fn is not None:
         stopped = stopped & stop_fn(x_t.reshape(shape), aux_t, st.evals + 1)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import bspline, costs, guide, lbfgs, segments
+from jaxfly.planner import bspline, costs, guide, lbfgs, segments, wavefront
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -40,6 +40,14 @@ class Problem(NamedTuple):
     n: jax.Array  # valid control points
     derivs: jax.Array  # boundary derivatives of the initial fit (4, 3)
     ends: jax.Array  # requested start and end states, rows p, v, a: (2, 3, 3)
+    coarse: wavefront.CoarseMap  # the guide-path search cells of ``grid``, built once
+
+
+def make_problem(
+    cfg: EgoConfig, grid: OccupancyGrid, n: jax.Array, derivs: jax.Array, ends: jax.Array
+) -> Problem:
+    """A :class:`Problem` (builds the search cells)."""
+    return Problem(grid, n, derivs, ends, wavefront.coarse_map(cfg, grid))
 
 
 def first_hit(cfg: EgoConfig, grid: OccupancyGrid, spline: Spline) -> tuple[jax.Array, jax.Array]:
@@ -172,7 +180,7 @@ def begin_round(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple[Rounds, l
     def add(pairs: tuple) -> tuple:
         spans = segments.separate(st.pending, st.pending_ok)
         p, v, has = guide.pairs_for_segments(
-            cfg, problem.grid, st.q, st.pending, spans, st.pending_ok, st.short
+            cfg, problem.grid, st.q, st.pending, spans, st.pending_ok, st.short, problem.coarse
         )
         return guide.append_pairs(pairs, p, v, has)
 
@@ -221,9 +229,7 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
     to_refine = (clear & ~feasible) | again
     ctrl_r, dt_r, ref_r = lax.cond(
         to_refine,
-        lambda _: _refine_setup(
-            cfg, current, ratio, problem.derivs, problem.ends, st.refines == 0
-        ),
+        lambda _: _refine_setup(cfg, current, ratio, problem.derivs, problem.ends, st.refines == 0),
         lambda _: (q, st.dt, st.ref),
         None,
     )
@@ -270,7 +276,7 @@ def optimize(
         ``(spline, status, counts, refined)`` with counts ``(rebounds, restarts, L-BFGS
         iterations, cost evaluations, rounds)``.
     """
-    return optimize_problem(cfg, Problem(grid, spline.n, derivs, ends), spline)
+    return optimize_problem(cfg, make_problem(cfg, grid, spline.n, derivs, ends), spline)
 
 
 def optimize_problem(cfg: EgoConfig, problem: Problem, spline: Spline) -> tuple:

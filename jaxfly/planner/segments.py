@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
+from jaxfly.planner import masks
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -29,13 +29,6 @@ def check_end(n: jax.Array, fraction: float) -> jax.Array:
     free = jnp.asarray(n) - 2 * ORDER
     skipped = jnp.floor(free.astype(jnp.float32) * (1.0 - fraction) + 1e-4).astype(jnp.int32)
     return n - ORDER - skipped
-
-
-def _kth(flags: jax.Array, count: int) -> tuple[jax.Array, jax.Array]:
-    """Positions of the first ``count`` True entries (and whether each exists)."""
-    rank = jnp.cumsum(flags) - 1
-    match = flags[None, :] & (rank[None, :] == jnp.arange(count)[:, None])
-    return jnp.argmax(match, axis=1), jnp.any(match, axis=1)
 
 
 def polyline_segments(
@@ -56,27 +49,32 @@ def polyline_segments(
     occ = is_occupied(grid, pts).reshape(-1) & in_range
     length = occ.shape[0]
     idx = jnp.arange(length)
-    prev_occ = lax.cummax(jnp.where(occ, idx, -1))
-    next_occ = lax.cummin(jnp.where(occ, idx, length), reverse=True)
     gap = cfg.enough_interval + 1
-    filled = ~occ & (prev_occ >= 0) & (next_occ < length) & (next_occ - prev_occ - 1 <= gap)
+    # A free sample is filled when the free run holding it is bounded by occupied samples on
+    # both sides and at most `gap` long: occupied at i - u and i + v with u + v - 1 <= gap.
+    filled = jnp.zeros_like(occ)
+    for u in range(1, gap + 1):
+        for v in range(1, gap + 2 - u):
+            filled = filled | (masks.shift(occ, u, False) & masks.shift(occ, -v, False))
     run = occ | filled
-    before = jnp.concatenate([jnp.zeros(1, bool), run[:-1]])
+    before = masks.shift(run, 1, False)
     starts = run & ~before
     ends = ~run & before & in_range
     # An end counts once enough + 2 free in-range samples follow it (or it lies in the last
     # checked interval, EGO's "i == cols - order" flush).
-    range_stop = lax.cummax(jnp.where(in_range, idx, -1))[-1] + 1
+    range_stop = jnp.max(jnp.where(in_range, idx, -1)) + 1
     block = idx // m + 1
-    long_gap = (next_occ - idx >= gap + 1) & (idx + gap < range_stop)
+    free_ahead = jnp.ones_like(occ)  # occ[i .. i + gap] all free
+    for k in range(gap + 1):
+        free_ahead = free_ahead & ~masks.shift(occ, -k, False)
+    long_gap = free_ahead & (idx + gap < range_stop)
     closed = ends & (long_gap | (block == n - ORDER))
-    s_pos, s_ok = _kth(starts, cfg.max_segments)
-    e_pos, e_ok = _kth(ends, cfg.max_segments)
+    s_pos, s_ok = masks.first_true(starts, cfg.max_segments)
+    e_pos, e_ok = masks.first_true(ends, cfg.max_segments)
     seg_in = s_pos // m  # interval i = s // m + 1, in_id = i - 1
     seg_out = e_pos // m + 1
-    valid = s_ok & e_ok & closed[e_pos]
     # Drop everything after the first unclosed segment (EGO stops recording there).
-    valid = jnp.cumprod(valid.astype(jnp.int32)).astype(bool)
+    valid = masks.all_so_far(s_ok & e_ok & closed[e_pos])
     return jnp.stack([seg_in, seg_out], axis=1).astype(jnp.int32), valid
 
 
@@ -117,30 +115,36 @@ def new_obstacle_segments(
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """``check_collision_and_rebound``'s detection of obstacles no pair handles yet.
 
+    EGO's loop: from the first new point, the segment runs from the nearest free control point
+    before it to the nearest free one after it, and the scan resumes two points after that one
+    (the C++ sets ``i = j + 1`` and then increments). Here that is ``max_segments`` sequential
+    steps; later segments are left for the next rebound.
+
     Returns:
         ``(segments, valid, found, terminal)``: segments (S, 2) and validity as in
         :func:`polyline_segments`; ``found`` is True if any new obstacle exists; ``terminal`` is
-        True if a new obstacle has no free control point after it (EGO's "terminal point in
-        obstacle", which ends the plan).
+        True if a detected new obstacle has no free control point after it (EGO's "terminal
+        point in obstacle", which ends the plan).
     """
     cap = q.shape[0]
     idx = jnp.arange(cap)
     occ, new = _new_obstacles(cfg, q, n, grid, pairs)
     free = (idx < n) & ~occ
-    prev_free = lax.cummax(jnp.where(free, idx, -1))
-    prev_free = jnp.concatenate([jnp.full(1, -1), prev_free[:-1]])  # strictly before
-    next_free = lax.cummin(jnp.where(free, idx, cap), reverse=True)
-    next_free = jnp.concatenate([next_free[1:], jnp.full(1, cap)])  # strictly after
-    last_new = lax.cummax(jnp.where(new, idx, -1))
-    last_new = jnp.concatenate([jnp.full(1, -1), last_new[:-1]])
-    head = new & (last_new < prev_free)  # first new point of its occupied run
-    pos, ok = _kth(head, cfg.max_segments)
-    seg_in = jnp.maximum(prev_free[pos], 0)  # EGO: "the drone is in obstacle" -> in_id = 0
-    seg_out = next_free[pos]
-    terminal = jnp.any(new & (next_free >= n))
-    valid = ok & (seg_out < n)
-    segments = jnp.stack([seg_in, jnp.minimum(seg_out, n - 1)], axis=1).astype(jnp.int32)
-    return segments, valid, jnp.any(new), terminal
+    prev_free = masks.nearest_before(free)  # strictly before
+    next_free = masks.nearest_after(free)  # strictly after
+    rows, valid, terminal = [], [], jnp.asarray(False)
+    resume = jnp.asarray(0)
+    for _ in range(cfg.max_segments):
+        first = jnp.min(jnp.where(new & (idx >= resume), idx, cap))
+        found = first < cap
+        i = jnp.minimum(first, cap - 1)
+        seg_out = next_free[i]
+        rows.append(jnp.stack([jnp.maximum(prev_free[i], 0), jnp.minimum(seg_out, n - 1)]))
+        valid.append(found & (seg_out < n))  # EGO: no free point before -> in_id = 0
+        terminal = terminal | (found & (seg_out >= n))
+        resume = seg_out + 2
+    segments = jnp.stack(rows).astype(jnp.int32)
+    return segments, jnp.stack(valid) & ~terminal, jnp.any(new), terminal
 
 
 def separate(segments: jax.Array, valid: jax.Array) -> jax.Array:

@@ -23,36 +23,56 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 from jax import lax
 
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid
 
 
-def window_dims(cfg: EgoConfig, grid: OccupancyGrid) -> tuple[int, int, int]:
-    """Search-window shape in cells, clipped to what the map holds."""
+@struct.dataclass
+class CoarseMap:
+    """The map in search cells of ``search_stride`` voxels (aligned to the map origin).
+
+    Built once per planning problem (:func:`coarse_map`); every guide-path search slices its
+    window from it, where building each window from the voxels cost ~0.1 ms per search on the
+    CPU, several times per plan.
+    """
+
+    free: jax.Array  # (X // s, Y // s, Z // s) bool: no occupied voxel, inside ground/ceiling
+    origin: jax.Array  # world position of cell (0, 0, 0)'s min corner
+    cell: float = struct.field(pytree_node=False, default=0.2)  # cell size [m] (static)
+
+
+def coarse_map(cfg: EgoConfig, grid: OccupancyGrid) -> CoarseMap:
+    """Free search cells: a cell is occupied if any of its voxels is (conservative)."""
     st = cfg.search_stride
-    return tuple(min(w, s // st) for w, s in zip(cfg.search_window, grid.shape, strict=True))
+    cells = tuple(s // st for s in grid.shape)
+    fine = grid.occupied[: cells[0] * st, : cells[1] * st, : cells[2] * st]
+    occupied = None
+    for a in range(st):  # strided ORs: one fused loop (a reshape + any is ~2x slower here)
+        for b in range(st):
+            for c in range(st):
+                part = fine[a::st, b::st, c::st]
+                occupied = part if occupied is None else occupied | part
+    # Virtual ground/ceiling: a cell is out if any of its voxel centres is.
+    res = grid.resolution
+    z_lo = grid.origin[2] + (jnp.arange(cells[2]) * st + 0.5) * res
+    z_hi = z_lo + (st - 1) * res
+    outside_z = (z_lo < grid.ground) | (z_hi >= grid.ceiling)
+    return CoarseMap(free=~(occupied | outside_z[None, None, :]), origin=grid.origin, cell=st * res)
 
 
 def free_window(
-    cfg: EgoConfig, grid: OccupancyGrid, center: jax.Array
+    cfg: EgoConfig, coarse: CoarseMap, center: jax.Array
 ) -> tuple[jax.Array, jax.Array, float]:
-    """Coarse free-space window around ``center``: (free cells, world min corner, cell size)."""
-    st = cfg.search_stride
-    dims = window_dims(cfg, grid)
-    fine = tuple(d * st for d in dims)
-    res = grid.resolution
-    start = jnp.round((center - grid.origin) / res).astype(jnp.int32) - jnp.asarray(fine) // 2
-    start = jnp.clip(start, 0, jnp.asarray(grid.shape) - jnp.asarray(fine))
-    block = lax.dynamic_slice(grid.occupied, tuple(start), fine)
-    coarse = block.reshape(dims[0], st, dims[1], st, dims[2], st).any(axis=(1, 3, 5))
-    corner = grid.origin + start.astype(center.dtype) * res
-    # Virtual ground/ceiling: a cell is out if any of its voxel centres is.
-    z_lo = corner[2] + (jnp.arange(dims[2]) * st + 0.5) * res
-    z_hi = z_lo + (st - 1) * res
-    outside_z = (z_lo < grid.ground) | (z_hi >= grid.ceiling)
-    return ~(coarse | outside_z[None, None, :]), corner, st * res
+    """Free cells of the search window centred on ``center``: (cells, world min corner, size)."""
+    dims = tuple(min(w, s) for w, s in zip(cfg.search_window, coarse.free.shape, strict=True))
+    start = jnp.floor((center - coarse.origin) / coarse.cell).astype(jnp.int32)
+    start = start - jnp.asarray(dims) // 2
+    start = jnp.clip(start, 0, jnp.asarray(coarse.free.shape) - jnp.asarray(dims))
+    free = lax.dynamic_slice(coarse.free, tuple(start), dims)
+    return free, coarse.origin + start.astype(center.dtype) * coarse.cell, coarse.cell
 
 
 def _word_dtype(depth: int) -> jnp.dtype:
@@ -93,16 +113,24 @@ def _bit(words: jax.Array, cell: jax.Array) -> jax.Array:
 
 
 def search(
-    cfg: EgoConfig, grid: OccupancyGrid, start: jax.Array, goal: jax.Array
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    start: jax.Array,
+    goal: jax.Array,
+    coarse: CoarseMap | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Guide path from ``start`` to ``goal`` (world points).
+
+    ``coarse`` is :func:`coarse_map` of ``grid``, built here when not given (a planner builds it
+    once per problem).
 
     Returns:
         ``(nodes, count, ok)``: nodes (search_steps + 1, 3) from start to goal (the first ``count``
         valid, the rest repeat the goal); ok is False when an end lies outside the window or the
         wavefront does not reach the start within ``search_steps`` steps.
     """
-    free, corner, cell = free_window(cfg, grid, 0.5 * (start + goal))
+    coarse = coarse_map(cfg, grid) if coarse is None else coarse
+    free, corner, cell = free_window(cfg, coarse, 0.5 * (start + goal))
     dims = jnp.asarray(free.shape)
     s_cell = jnp.floor((start - corner) / cell).astype(jnp.int32)
     g_cell = jnp.floor((goal - corner) / cell).astype(jnp.int32)

@@ -1,0 +1,61 @@
+"""Index queries on short boolean masks, written without cumulative operations.
+
+The segment detectors ask "nearest flagged index before/after each entry" and "positions of the
+first k flagged entries" of masks of 32 (control points) to ~400 (polygon samples) entries.
+``lax.cummax``/``jnp.cumsum`` answer that, but XLA:CPU lowers each of them to a log-depth chain
+of about eight reduce-window kernels (~20 us per call for a single plan, which pays XLA:CPU's
+per-kernel cost for each); a planner round asked ~10 of them. The forms here are one fused
+kernel each: a triangular masked reduction (O(n^2), for the 32-entry masks), a few shifted
+copies (fixed-width windows), or k sequential min-reductions (k = 4 segments).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def shift(x: jax.Array, k: int, fill: bool | int | float) -> jax.Array:
+    """``y[i] = x[i - k]`` along axis 0 (k > 0 shifts right, k < 0 left), ``fill`` outside."""
+    if k == 0:
+        return x
+    pad = jnp.full((abs(k),) + x.shape[1:], fill, x.dtype)
+    return jnp.concatenate([pad, x[:-k]]) if k > 0 else jnp.concatenate([x[-k:], pad])
+
+
+def nearest_before(flags: jax.Array, inclusive: bool = False) -> jax.Array:
+    """Largest index ``j < i`` (``<=`` if ``inclusive``) with ``flags[j]``, else -1; int32 (n,)."""
+    n = flags.shape[0]
+    idx = jnp.arange(n)
+    earlier = idx[None, :] <= idx[:, None] if inclusive else idx[None, :] < idx[:, None]
+    return jnp.max(jnp.where(earlier & flags[None, :], idx[None, :], -1), axis=1)
+
+
+def nearest_after(flags: jax.Array, inclusive: bool = False) -> jax.Array:
+    """Smallest index ``j > i`` (``>=`` if ``inclusive``) with ``flags[j]``, else n; int32 (n,)."""
+    n = flags.shape[0]
+    idx = jnp.arange(n)
+    later = idx[None, :] >= idx[:, None] if inclusive else idx[None, :] > idx[:, None]
+    return jnp.min(jnp.where(later & flags[None, :], idx[None, :], n), axis=1)
+
+
+def first_true(flags: jax.Array, count: int) -> tuple[jax.Array, jax.Array]:
+    """Positions of the first ``count`` True entries (0 where missing) and whether each exists."""
+    n = flags.shape[0]
+    idx = jnp.arange(n)
+    positions, found = [], []
+    last = jnp.asarray(-1)
+    for _ in range(count):
+        last = jnp.min(jnp.where(flags & (idx > last), idx, n))
+        positions.append(jnp.where(last < n, last, 0))
+        found.append(last < n)
+    return jnp.stack(positions), jnp.stack(found)
+
+
+def all_so_far(flags: jax.Array) -> jax.Array:
+    """``out[k] = flags[0] & ... & flags[k]`` for a short static length (a cumulative AND)."""
+    out, acc = [], jnp.asarray(True)
+    for k in range(flags.shape[0]):
+        acc = acc & flags[k]
+        out.append(acc)
+    return jnp.stack(out)

@@ -1,0 +1,178 @@
+"""Segment detection against loop transcriptions of ``bspline_optimizer.cpp``, and the mask helpers.
+
+The references below walk the samples and control points one at a time exactly as EGO's
+``initControlPoints`` and ``check_collision_and_rebound`` do (occupancy looked up with the
+planner's own ``is_occupied``, so only the loop logic is under test).
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from planner_fixtures import forest_set, index
+
+from jaxfly.planner import ego, masks, occupancy, segments
+from jaxfly.planner.bspline import ORDER
+from jaxfly.planner.config import EgoConfig
+
+CASES = 24  # forest problems; each is checked on its initial polygon and two perturbed ones
+
+
+def ego_init_segments(occ: np.ndarray, n: int, i_end: int, enough: int) -> list:
+    """``initControlPoints``' segment loop; ``occ[i - 1, k]`` is sample k of interval i."""
+    m = occ.shape[1]
+    in_id = out_id = -1
+    found = []
+    same = enough + 1
+    last_occ = got_start = got_end = end_maybe = False
+    for i in range(ORDER, i_end + 1):
+        for k in range(m):
+            o = bool(occ[i - 1, k])
+            if o and not last_occ:
+                if same > enough or i == ORDER:
+                    in_id, got_start = i - 1, True
+                same, end_maybe = 0, False
+            elif not o and last_occ:
+                out_id, end_maybe, same = i, True, 0
+            else:
+                same += 1
+            if end_maybe and (same > enough or i == n - ORDER):
+                end_maybe, got_end = False, True
+            last_occ = o
+            if got_start and got_end:
+                got_start = got_end = False
+                found.append((in_id, out_id))
+    return found
+
+
+def ego_rebound_segments(
+    occ: np.ndarray, handled: np.ndarray, n: int, i_end: int
+) -> tuple[list, bool]:
+    """``check_collision_and_rebound``'s loop: (segments, terminal point in obstacle)."""
+    found = []
+    i = ORDER - 1
+    while i <= i_end:
+        if occ[i] and not handled[i]:
+            j = i - 1
+            while j >= 0 and occ[j]:
+                j -= 1
+            in_id = j if j >= 0 else 0
+            j = i + 1
+            while j < n and occ[j]:
+                j += 1
+            if j >= n:
+                return found, True
+            found.append((in_id, j))
+            i = j + 1
+        i += 1
+    return found, False
+
+
+@functools.cache
+def _polygons() -> list:
+    """(grid, control points, n) for forest problems: initial fits and perturbed copies."""
+    cfg = EgoConfig()
+    _, grids, requests = forest_set("high", CASES, 11)
+    init = jax.jit(lambda r: ego.initial_spline(cfg, r)[0])
+    out = []
+    for i in range(CASES):
+        sp = init(index(requests, i))
+        grid = index(grids, i)
+        for scale in (0.0, 0.25, 0.5):
+            noise = jax.random.normal(jax.random.PRNGKey(100 + i), sp.ctrl.shape) * scale
+            out.append((grid, sp.ctrl + noise, sp.n))
+    return out
+
+
+@pytest.mark.parametrize("fraction", [2.0 / 3.0, 1.0])
+def test_polyline_segments_follow_init_control_points(fraction: float) -> None:
+    """Same segments as EGO's sample loop, including debounced gaps, at 2/3 and full checks."""
+    cfg = EgoConfig(check_fraction=fraction)
+    m = cfg.samples_per_interval
+    detect = jax.jit(lambda g, q, n: segments.polyline_segments(cfg, q, n, g))
+    a = 1.0 - jnp.arange(m) / m
+    total = merged = 0
+    for grid, q, n in _polygons():
+        count = int(n)
+        pts = a[None, :, None] * q[:-1, None, :] + (1.0 - a)[None, :, None] * q[1:, None, :]
+        occ = np.asarray(occupancy.is_occupied(grid, pts))
+        i_end = count - ORDER - (int((count - 2 * ORDER) * (1.0 - fraction) + 1e-4))
+        ref = ego_init_segments(occ, count, i_end, cfg.enough_interval)[: cfg.max_segments]
+        seg, ok = detect(grid, q, n)
+        got = [tuple(int(v) for v in row) for row in np.asarray(seg)[np.asarray(ok)]]
+        assert got == ref
+        total += len(ref)
+        # Coverage: short free gaps inside an obstacle that EGO's debouncing merges.
+        flat = occ[ORDER - 1 : i_end].reshape(-1)
+        runs = np.diff(np.flatnonzero(np.diff(flat.astype(int))))
+        merged += int(np.any((runs <= cfg.enough_interval + 1) & (runs > 0)))
+    assert total >= 20 and merged >= 3, (total, merged)
+
+
+def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
+    """Same segments and terminal flag as EGO's rebound scan (which skips past each segment)."""
+    cfg = EgoConfig()
+    detect = jax.jit(lambda g, q, n, pr: segments.new_obstacle_segments(cfg, q, n, g, pr))
+    total = terminals = 0
+    cases = list(_polygons())
+    for grid, q, n in cases[:6]:
+        # The end of the polygon sunk below the virtual ground: a terminal point in obstacle.
+        count = int(n)
+        tail = jnp.arange(q.shape[0]) >= count - ORDER - (count - 2 * ORDER) // 3 - 1
+        cases.append((grid, jnp.where(tail[:, None], q.at[:, 2].set(-1.0), q), n))
+    for k, (grid, q, n) in enumerate(cases):
+        count, cap = int(n), q.shape[0]
+        key = jax.random.PRNGKey(k)
+        # Random pairs: about half the points carry one, pushing some of them out of "new".
+        p = q[:, None, :] + 0.3 * jax.random.normal(key, (cap, 4, 3))
+        v = jax.random.normal(jax.random.fold_in(key, 1), (cap, 4, 3))
+        v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+        valid = jax.random.uniform(jax.random.fold_in(key, 2), (cap, 4)) < 0.15
+        occ = np.asarray(occupancy.is_occupied(grid, q)) & (np.arange(cap) < count)
+        d = np.asarray(jnp.sum((q[:, None, :] - p) * v, axis=-1))
+        handled = np.any(np.asarray(valid) & (d < float(grid.resolution)), axis=1)
+        i_end = count - ORDER - (count - 2 * ORDER) // 3
+        ref, ref_terminal = ego_rebound_segments(occ, handled, count, i_end)
+        seg, ok, _, terminal = detect(grid, q, n, (p, v, valid))
+        assert bool(terminal) == ref_terminal
+        if not ref_terminal:
+            got = [tuple(int(x) for x in row) for row in np.asarray(seg)[np.asarray(ok)]]
+            assert got == ref[: cfg.max_segments]
+        total += len(ref)
+        terminals += ref_terminal
+    assert total >= 10 and terminals >= 1, (total, terminals)
+
+
+def test_mask_helpers_match_numpy() -> None:
+    """The cumulative-op-free index helpers against plain numpy on random masks."""
+    rng = np.random.default_rng(0)
+    before = jax.jit(masks.nearest_before, static_argnums=1)
+    after = jax.jit(masks.nearest_after, static_argnums=1)
+    first = jax.jit(masks.first_true, static_argnums=1)
+    for _ in range(20):
+        flags = rng.random(32) < rng.uniform(0.0, 0.5)
+        idx = np.flatnonzero(flags)
+        for inclusive in (False, True):
+            want_b = [
+                max([j for j in idx if j < i or (inclusive and j == i)], default=-1)
+                for i in range(32)
+            ]
+            want_a = [
+                min([j for j in idx if j > i or (inclusive and j == i)], default=32)
+                for i in range(32)
+            ]
+            np.testing.assert_array_equal(before(jnp.asarray(flags), inclusive), want_b)
+            np.testing.assert_array_equal(after(jnp.asarray(flags), inclusive), want_a)
+        pos, ok = first(jnp.asarray(flags), 4)
+        np.testing.assert_array_equal(np.asarray(ok), np.arange(4) < len(idx))
+        np.testing.assert_array_equal(np.asarray(pos)[np.asarray(ok)], idx[:4])
+        np.testing.assert_array_equal(np.asarray(pos)[~np.asarray(ok)], 0)
+        np.testing.assert_array_equal(
+            np.asarray(masks.all_so_far(jnp.asarray(flags[:6]))), np.cumprod(flags[:6]) > 0
+        )
+        shifted = np.asarray(masks.shift(jnp.asarray(flags), 2, False))
+        np.testing.assert_array_equal(shifted, np.concatenate([[False, False], flags[:-2]]))
+        shifted = np.asarray(masks.shift(jnp.asarray(flags), -3, True))
+        np.testing.assert_array_equal(shifted, np.concatenate([flags[3:], [True] * 3]))
