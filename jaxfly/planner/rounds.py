@@ -207,12 +207,23 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
     pv = st.pairs[:3]
     q = res.x
     current = Spline(q, n, st.dt)
-    hit, t_hit = first_hit(cfg, grid, current)
-    # Rebound: the run met an obstacle no pair handles.
-    seg_r, ok_r, _, terminal = segments.new_obstacle_segments(cfg, q, n, grid, pv)
+
+    def after_rebound(_: None) -> tuple:
+        # The run met an obstacle no pair handles: its segments are the next round's.
+        seg, ok, _, terminal = segments.new_obstacle_segments(cfg, q, n, grid, pv)
+        return seg, ok, terminal, jnp.asarray(False), jnp.zeros((), q.dtype)
+
+    def after_convergence(_: None) -> tuple:
+        # A hit means a restart, with pairs along the optimised polygon.
+        hit, t_hit = first_hit(cfg, grid, current)
+        seg, ok = segments.polyline_segments(cfg, q, n, grid)
+        return seg, ok, jnp.asarray(False), hit, t_hit
+
+    # Only one detector's result is used, so one problem runs only that one (a batch: both).
+    pending, pending_ok, terminal, hit, t_hit = lax.cond(
+        res.stopped, after_rebound, after_convergence, None
+    )
     rebounds = st.rebounds + res.stopped.astype(i32)
-    # Restart: converged, but the curve hits; add pairs along the optimised polygon.
-    seg_p, ok_p = segments.polyline_segments(cfg, q, n, grid)
     restart = rebound & ~res.stopped & hit
     restarts = st.restarts + restart.astype(i32)
     rebound_fail = jnp.where(
@@ -244,8 +255,8 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
         stage=jnp.where(to_refine, REFINE, st.stage).astype(i32),
         rebounds=rebounds,
         restarts=restarts,
-        pending=jnp.where(res.stopped, seg_r, seg_p),
-        pending_ok=jnp.where(res.stopped, ok_r, ok_p) & ~to_refine,
+        pending=pending,
+        pending_ok=pending_ok & ~to_refine,
         short=~res.stopped,
         iterations=st.iterations + res.iterations,
         evaluations=st.evaluations + res.evaluations,
