@@ -113,9 +113,10 @@ def _chunks(count: int, batch: int) -> list:
 
 
 def _take(tree, idx):  # noqa: ANN001, ANN202
-    import jax
+    # Imported here: jax must not load before run() has set the XLA:CPU flags.
+    from jaxfly.planner.batch import take
 
-    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+    return take(tree, idx)
 
 
 def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202

@@ -94,7 +94,8 @@ def plan_batch(
     return plan_batch_with_steps(cfg, grids, requests, batch_cfg, lanes)[0]
 
 
-def _take(tree, idx: jax.Array):  # noqa: ANN001, ANN202
+def take(tree, idx: jax.Array):  # noqa: ANN001, ANN201 - any pytree of batched arrays
+    """Rows ``idx`` of every leaf (one problem, or a chunk of problems, of a batch)."""
     return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
@@ -131,7 +132,7 @@ def plan_batch_with_steps(
         nxt = pid + lanes
         if refills:
             refill = finished & (nxt < total)
-            next_prep = _take(prep_all, jnp.minimum(nxt, total - 1))
+            next_prep = take(prep_all, jnp.minimum(nxt, total - 1))
             next_problem, next_st = load(next_prep)
             p_new = _where(refill, next_problem, p)
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
@@ -165,7 +166,7 @@ def plan_batch_with_steps(
         lane, out = lax.cond(sync, change, lambda lane, out: (lane, out), lane, out)
         return k + 1, lane, jnp.where(sync, 0, waited), out
 
-    first = _take(prep_all, jnp.arange(lanes)) if refills else prep_all
+    first = take(prep_all, jnp.arange(lanes)) if refills else prep_all
     p0, st0 = jax.vmap(load)(first)
     st0, sv0 = jax.vmap(lambda p, s: rounds.begin_round(cfg, p, s))(p0, st0)
     lane0 = _Lanes(p0, st0, sv0, jnp.arange(lanes), first.pre == Status.OK, jnp.ones(lanes, bool))
