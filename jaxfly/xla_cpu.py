@@ -8,6 +8,13 @@ loops that touch fewer bytes than a threshold (1 KiB by default) and contain no 
 Raising the threshold to a few MiB covers one planning problem (its occupancy grid included)
 and none of the batched workloads, which stay on the parallel thunk runtime.
 
+"Library call" includes more than it says: LAPACK (``jnp.linalg.qr``, ``solve_triangular``), a
+sort (``argsort``), and any matrix product XLA hands to XNNPACK/YNNPACK, which a vmapped
+``vector @ matrix`` becomes, as can a broadcast multiply followed by a sum. One of them anywhere
+in a loop keeps that loop and every loop around it on the thunk runtime, so the planner avoids
+them (``planner/givens.py`` for its least squares, Horner and explicit weighted sums for curve
+evaluation); ``tests/test_xla_cpu.py`` checks that every loop of one plan compiles whole.
+
 The setting is read when JAX starts its CPU backend, so it must be applied before the first
 computation: the CLI's latency-bound commands (``jaxfly onboard``, ``jaxfly bench plan``,
 ``jaxfly bench onboard``) call :func:`hoist_small_loops` first. ``JAXFLY_SMALL_LOOPS=0``

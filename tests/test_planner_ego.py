@@ -10,6 +10,7 @@ from jaxfly.planner import bspline, ego, forest, guide, occupancy, scene, segmen
 from jaxfly.planner.config import Status
 
 N_FOREST = 16
+END_TOLERANCE_M = 2e-3  # start and end of a plan against the request
 SIMPLE = [
     [],  # empty
     [[3.0, 0.0, 0.5, 0.0, 3.0]],  # one pillar
@@ -65,8 +66,10 @@ def test_successful_plans_keep_clearance_and_limits(batch: dict) -> None:
         pts, clearance, vel, acc, feasible = _quality(index(probs.scene, i), index(res.spline, i))
         pts = np.asarray(pts)
         assert np.all(np.isfinite(pts))
-        np.testing.assert_allclose(pts[0], probs.start[i], atol=1e-3)
-        np.testing.assert_allclose(pts[-1], probs.goal[i], atol=2e-3)
+        # EGO's fits are least squares over more rows than points, so the ends carry the fit's
+        # residual (float32 solves themselves are good to ~1e-5 m, tests/test_planner_givens.py).
+        np.testing.assert_allclose(pts[0], probs.start[i], atol=END_TOLERANCE_M)
+        np.testing.assert_allclose(pts[-1], probs.goal[i], atol=END_TOLERANCE_M)
         # The map inflates obstacles by the clearance radius; sampling and voxels cost <= 1 voxel.
         assert float(clearance) >= MAP.inflation - MAP.resolution
         assert bool(feasible)

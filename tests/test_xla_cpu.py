@@ -49,3 +49,29 @@ def test_xla_compiles_a_small_loop_into_one_call_only_when_asked(hoist: bool) ->
         [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == str(hoist)
+
+
+_PLAN_PROBE = """
+import jax, jax.numpy as jnp
+from jaxfly.planner import ego, forest
+from jaxfly.planner.config import EgoConfig
+cfg = EgoConfig()
+probs = forest.forest_problems(jax.random.PRNGKey(0), forest.DENSITIES["mid"], 1)
+grid = forest.forest_grid(jax.tree_util.tree_map(lambda x: x[0], probs.scene))
+req = ego.make_request(cfg, probs.start[0], probs.goal[0])
+text = jax.jit(lambda g, r: ego.plan(cfg, g, r)).lower(grid, req).compile().as_text()
+print(text.count(" while("), text.count('xla_cpu_small_call="true"'))
+"""
+
+
+def test_every_loop_of_one_plan_compiles_whole() -> None:
+    # A library call anywhere in a loop (LAPACK, a sort, a matrix product XLA hands to
+    # XNNPACK/YNNPACK) keeps that loop, and every loop around it, on the per-kernel runtime.
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    assert xla_cpu.hoist_small_loops(environ=env)
+    out = subprocess.run(
+        [sys.executable, "-c", _PLAN_PROBE], env=env, capture_output=True, text=True, check=True
+    )
+    loops, hoisted = map(int, out.stdout.split())
+    assert loops > 5 and hoisted == loops, out.stdout

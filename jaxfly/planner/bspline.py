@@ -17,6 +17,8 @@ import numpy as np
 from flax import struct
 from jax import lax
 
+from jaxfly.planner import givens
+
 ORDER = 3  # cubic; the first and last ORDER control points pin the boundary states
 
 # Uniform cubic basis: p(u) = [1, u, u^2, u^3] @ _BASIS @ ctrl[k:k+4], u in [0, 1].
@@ -91,8 +93,11 @@ def evaluate(spline: Spline, t: jax.Array, derivative: int = 0) -> jax.Array:
         2: jnp.stack([zero, zero, 2.0 * one, 6.0 * u]),
         3: jnp.stack([zero, zero, zero, 6.0 * one]),
     }[derivative]
-    basis = jnp.asarray(_BASIS, pts.dtype)
-    return (powers @ basis @ pts) / spline.dt**derivative
+    # Weights of the four points as sums of scalars, not ``powers @ basis @ pts``: vmapped over
+    # times that is a matrix product, which XLA:CPU hands to a library and which then keeps an
+    # enclosing loop from compiling whole (see ``jaxfly.xla_cpu``).
+    weights = [sum(powers[p] * float(_BASIS[p, j]) for p in range(ORDER + 1)) for j in range(4)]
+    return sum(weights[j] * pts[j] for j in range(4)) / spline.dt**derivative
 
 
 def sample(spline: Spline, times: jax.Array, derivative: int = 0) -> jax.Array:
@@ -129,6 +134,16 @@ def jerk_points(ctrl: jax.Array, dt: jax.Array) -> jax.Array:
     return derivative_points(acceleration_points(ctrl, dt), dt)
 
 
+def _banded_rows(first: jax.Array, coeffs: jax.Array, cols: int) -> jax.Array:
+    """Dense rows with ``coeffs[r]`` at columns ``first[r] .. first[r] + 2`` (no scatter).
+
+    Built by comparison, not ``.at[].set``: a scatter inside a ``lax.cond`` inside a loop keeps
+    XLA:CPU from compiling that loop as one function (see ``jaxfly.xla_cpu``).
+    """
+    offset = jnp.arange(cols)[None, :] - first[:, None]
+    return sum(jnp.where(offset == t, coeffs[:, t : t + 1], 0.0) for t in range(3))
+
+
 def fit_waypoints(
     points: jax.Array,
     k: jax.Array,
@@ -160,29 +175,35 @@ def fit_waypoints(
     """
     kmax = points.shape[0]
     dtype = points.dtype
-    rows, cols = kmax + 4, kmax + 2
     i = jnp.arange(kmax)
     valid = i < k
-    a = jnp.zeros((rows, cols), dtype)
-    # Waypoint rows; rows i >= k pin the padding column i + 2 to zero so the system stays full rank.
-    a = a.at[i, i].set(jnp.where(valid, 1.0 / 6.0, 0.0))
-    a = a.at[i, i + 1].set(jnp.where(valid, 4.0 / 6.0, 0.0))
-    a = a.at[i, i + 2].set(jnp.where(valid, 1.0 / 6.0, 1.0))
+    sixth = jnp.asarray([1.0, 4.0, 1.0], dtype) / 6.0
     vrow = jnp.array([-1.0, 0.0, 1.0], dtype) / (2.0 * ts)
     arow = jnp.array([1.0, -2.0, 1.0], dtype) / (ts * ts)
-    three = jnp.arange(3)
-    a = a.at[kmax, three].set(vrow)
-    a = a.at[kmax + 1, k - 1 + three].set(vrow)
-    a = a.at[kmax + 2, three].set(arow)
-    a = a.at[kmax + 3, k - 1 + three].set(arow)
-    b = jnp.concatenate(
+    # Rows ordered by first column (start velocity and acceleration, waypoints, end velocity and
+    # acceleration) so the system is banded for givens.banded_lstsq; waypoint rows i >= k pin
+    # the padding column i + 2 to zero so the system stays full rank.
+    pad = jnp.asarray([0.0, 0.0, 1.0], dtype)
+    zero = jnp.zeros(2, jnp.int32)
+    first = jnp.concatenate([zero, i, zero + k - 1])
+    coeffs = jnp.concatenate(
         [
-            jnp.where(valid[:, None], points, 0.0),
-            jnp.stack([start_vel, end_vel, start_acc, end_acc]),
+            jnp.stack([vrow, arow]),
+            jnp.where(valid[:, None], sixth, pad),
+            jnp.stack([vrow, arow]),
         ]
     )
-    q, r = jnp.linalg.qr(a)
-    ctrl = jax.scipy.linalg.solve_triangular(r, q.T @ b, lower=False)
+    a = _banded_rows(first, coeffs, kmax + 2)
+    b = jnp.concatenate(
+        [
+            jnp.stack([start_vel, start_acc]),
+            jnp.where(valid[:, None], points, 0.0),
+            jnp.stack([end_vel, end_acc]),
+        ]
+    )
+    # The solver needs each row's first nonzero: padding rows start at i + 2.
+    first = jnp.concatenate([zero, jnp.where(valid, i, i + 2), zero + k - 1])
+    ctrl = givens.banded_lstsq(a, b, first)
     return pad_after(ctrl, k + 2)
 
 

@@ -66,15 +66,19 @@ def quintic(
 
 
 def poly_eval(coeffs: jax.Array, t: jax.Array, derivative: int = 0) -> jax.Array:
-    """Value (or derivative) of polynomial coefficients (6, 3) at scalar t."""
-    powers = jnp.arange(6)
-    factor = jnp.ones(6)
-    shifted = powers
+    """Value (or derivative) of polynomial coefficients (6, 3) at scalar t.
+
+    Horner's scheme on the differentiated coefficients: no powers and no product with the
+    coefficient matrix, which XLA:CPU turns into a library call (a matrix product once vmapped)
+    that keeps an enclosing loop from compiling whole (see ``jaxfly.xla_cpu``).
+    """
+    c = coeffs
     for _ in range(derivative):
-        factor = factor * shifted
-        shifted = shifted - 1
-    terms = jnp.where(shifted >= 0, factor * t ** jnp.maximum(shifted, 0), 0.0)
-    return terms @ coeffs
+        c = c[1:] * jnp.arange(1, c.shape[0], dtype=c.dtype)[:, None]
+    value = c[-1]
+    for row in range(c.shape[0] - 2, -1, -1):
+        value = value * t + c[row]
+    return value
 
 
 def trapezoid_time(cfg: EgoConfig, dist: jax.Array) -> jax.Array:
@@ -235,10 +239,12 @@ def from_previous(
     new_ok = (t_new < poly_time) & (poly_time > ts)
     new_pts = jax.vmap(lambda t: poly_eval(coeffs, t))(t_new)
     pts = jnp.concatenate([old_pts, new_pts])
-    ok = jnp.concatenate([old_ok.at[0].set(True), new_ok])
-    order = jnp.argsort(~ok, stable=True)  # valid points first, in path order
-    pts, ok = pts[order], ok[order]
-    n_pts = jnp.sum(ok)
+    # Both masks are prefixes (times increase), so the valid points are the first n_old old ones
+    # then the first n_new new ones: a gather, not a sort (a sort inside a loop keeps XLA:CPU
+    # from compiling the loop as one function, see jaxfly.xla_cpu).
+    n_pts = n_old + jnp.sum(new_ok)
+    j = jnp.arange(2 * m)
+    pts = pts[jnp.minimum(jnp.where(j < n_old, j, m + j - n_old), 2 * m - 1)]
     pts = bspline.pad_after(pts, n_pts)
     seg = jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1)
     cum = jnp.concatenate([jnp.zeros(1, seg.dtype), jnp.cumsum(seg)])
