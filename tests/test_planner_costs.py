@@ -16,6 +16,8 @@ N, K = 14, 3  # capacity 14, 12 valid points
 N_VALID = 12
 DT = 0.25
 
+FLOAT32_EPS = float(np.finfo(np.float32).eps)
+
 
 @pytest.fixture(scope="module")
 def problem() -> dict:
@@ -255,4 +257,27 @@ def test_inverse_factor_is_kept_exact_through_pushes_and_reset() -> None:
         np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-6)
     # After a reset the stale rows must not contribute: H g is the plain gradient again.
     g = jnp.asarray(rng.normal(size=dim), jnp.float32)
-    np.testing.assert_allclose(lbfgs.inverse_hessian_product(g, mem._replace(count=mem.count * 0)), g, atol=1e-6)
+    np.testing.assert_allclose(
+        lbfgs.inverse_hessian_product(g, mem._replace(count=mem.count * 0)), g, atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("rebound", [True, False])
+def test_stage_objective_equals_combined_with_the_other_weight_zero(
+    problem: dict, rebound: bool
+) -> None:
+    pr = problem
+    pairs = (jnp.asarray(pr["p"]), jnp.asarray(pr["v"]), jnp.asarray(pr["valid"]))
+    lam_c, lam_f = (0.7, 0.0) if rebound else (0.0, 0.9)
+    args = (N_VALID, DT, pairs, jnp.asarray(pr["ref"]), lam_c, lam_f, (1.0, 0.1), 0.5, (2.0, 3.0))
+    q = jnp.asarray(pr["q"], jnp.float32)
+    (value, smooth), grad = jax.jit(lambda x, r: costs.combined_value_and_grad(x, *args, r))(
+        q, jnp.asarray(rebound)
+    )
+    (want, want_smooth), want_grad = jax.jit(lambda x: costs.combined_value_and_grad(x, *args))(q)
+    assert float(want) > float(want_smooth) > 0.0  # the stage's own term is active
+    # The same sums in the same order, less an exact zero; XLA may still reduce in another
+    # order inside a different fusion (1 ulp seen).
+    np.testing.assert_allclose(value, want, rtol=4 * FLOAT32_EPS)
+    np.testing.assert_allclose(smooth, want_smooth, rtol=4 * FLOAT32_EPS)
+    np.testing.assert_allclose(grad, want_grad, rtol=4 * FLOAT32_EPS, atol=1e-6)

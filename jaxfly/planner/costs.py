@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxfly.planner.bspline import ORDER
 
@@ -154,26 +155,13 @@ def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) 
     return out
 
 
-def combined_value_and_grad(
-    q: jax.Array,
-    n: jax.Array,
-    dt: jax.Array,
-    pairs: tuple[jax.Array, jax.Array, jax.Array],
-    ref: jax.Array,
-    lambda_collision: jax.Array,
-    lambda_fitness: jax.Array,
-    weights: tuple[float, float],
-    clearance: float,
-    limits: tuple[float, float],
-) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
-    """:func:`combined_cost` and its gradient in closed form, as the C++ computes them.
+def _smooth_feasible_vg(
+    q: jax.Array, n: jax.Array, dt: jax.Array, weights: tuple, limits: tuple
+) -> tuple[jax.Array, ...]:
+    """The terms both stages share: ``(ls Js, ld Jd, Js, ls dJs, ld dJd)``.
 
-    Every term is a short stencil over control points, so the gradient is a handful of fused
-    elementwise operations; this is the planner's hot loop (``jax.grad`` of
-    :func:`combined_cost` gives the same numbers, see the tests, at about twice the cost).
-
-    Returns:
-        ``((cost, smoothness), gradient)`` with the gradient over all N control points.
+    Returned apart so that every caller sums the four terms in one order (``ls Js + lc Jc +
+    ld Jd + lf Jf``), which keeps the staged and the combined objective bit for bit equal.
     """
     cap = q.shape[0]
     lambda_smooth, lambda_feas = weights
@@ -198,9 +186,15 @@ def combined_value_and_grad(
     dv = 2.0 * v_over * jnp.sign(vel) * inv**3  # d/dq through v = dq / dt
     da = 2.0 * a_over * jnp.sign(acc) * inv * inv
     g_d = _adjoint(dv, (-1.0, 1.0), 0, cap) + _adjoint(da, (1.0, -2.0, 1.0), 0, cap)
-    # Collision: hinge on clearance - (Q - p) . v.
+    return lambda_smooth * j_s, lambda_feas * j_d, j_s, lambda_smooth * g_s, lambda_feas * g_d
+
+
+def _collision_vg(
+    q: jax.Array, n: jax.Array, pairs: tuple, clearance: float
+) -> tuple[jax.Array, jax.Array]:
+    """``Jc`` and its gradient: the hinge on ``clearance - (Q - p) . v``."""
     pair_p, pair_v, pair_valid = pairs
-    use = pair_valid & free_mask(n, cap)[:, None]
+    use = pair_valid & free_mask(n, q.shape[0])[:, None]
     e = clearance - jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
     sc = clearance
     cubic = e <= sc
@@ -209,7 +203,12 @@ def combined_value_and_grad(
     active = use & (e > 0.0)
     j_c = jnp.sum(jnp.where(active, cost_c, 0.0))
     g_c = -jnp.sum(jnp.where(active, slope, 0.0)[..., None] * pair_v, axis=1)
-    # Fitness (refinement): anisotropic distance of the knot points to the reference.
+    return j_c, g_c
+
+
+def _fitness_vg(q: jax.Array, n: jax.Array, ref: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``Jf`` and its gradient: anisotropic distance of the knot points to the reference."""
+    cap = q.shape[0]
     i = jnp.arange(2, cap - 1)
     x = (q[1:-2] + 4.0 * q[2:-1] + q[3:]) / 6.0 - ref[1 : cap - 2]
     tangent = ref[jnp.minimum(i, ref.shape[0] - 1)] - ref[i - 2]
@@ -223,9 +222,69 @@ def combined_value_and_grad(
     j_f = jnp.sum(jnp.where(fit_valid[:, 0], per_knot, 0.0))
     # C++: df/dx = 2 (x.t) t / a^2 + 2 / b^2 t x (x x t).
     df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * jnp.cross(t, across), 0.0) / 6.0
-    g_f = _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
-    total = lambda_smooth * j_s + lambda_collision * j_c + lambda_feas * j_d + lambda_fitness * j_f
-    grad = lambda_smooth * g_s + lambda_collision * g_c + lambda_feas * g_d + lambda_fitness * g_f
+    return j_f, _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
+
+
+def combined_value_and_grad(
+    q: jax.Array,
+    n: jax.Array,
+    dt: jax.Array,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+    ref: jax.Array,
+    lambda_collision: jax.Array,
+    lambda_fitness: jax.Array,
+    weights: tuple[float, float],
+    clearance: float,
+    limits: tuple[float, float],
+    rebound: jax.Array | None = None,
+) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+    """:func:`combined_cost` and its gradient in closed form, as the C++ computes them.
+
+    Every term is a short stencil over control points, so the gradient is a handful of fused
+    elementwise operations; this is the planner's hot loop (``jax.grad`` of
+    :func:`combined_cost` gives the same numbers, see the tests, at about twice the cost).
+
+    Args:
+        q: Control points (N, 3).
+        n: Number of valid control points.
+        dt: Knot interval.
+        pairs: {p, v} pairs (anchors, directions, valid) of :func:`collision`.
+        ref: Refinement reference points of :func:`fitness`.
+        lambda_collision: Collision weight.
+        lambda_fitness: Fitness weight.
+        weights: ``(lambda_smooth, lambda_feasibility)``.
+        clearance: EGO's ``dist0``.
+        limits: ``(max_vel, max_acc)``.
+        rebound: If given, only one stage's objective: ``combineCostRebound`` (collision, the
+            fitness weight taken as 0) when True, else ``combineCostRefine`` (fitness, the
+            collision weight taken as 0). Only that term is computed (``lax.cond``: one problem
+            skips ~1 us of a ~5 us evaluation; under ``vmap`` both run and lanes select).
+
+    Returns:
+        ``((cost, smoothness), gradient)`` with the gradient over all N control points.
+    """
+    smooth, feasible, j_s, g_smooth, g_feasible = _smooth_feasible_vg(q, n, dt, weights, limits)
+
+    # One order of the four sums everywhere (a zero term dropped: adding 0.0 is exact).
+    def collision() -> tuple[jax.Array, jax.Array]:
+        j_c, g_c = _collision_vg(q, n, pairs, clearance)
+        total = smooth + lambda_collision * j_c + feasible
+        return total, g_smooth + lambda_collision * g_c + g_feasible
+
+    def fit() -> tuple[jax.Array, jax.Array]:
+        j_f, g_f = _fitness_vg(q, n, ref)
+        return (
+            smooth + feasible + lambda_fitness * j_f,
+            g_smooth + g_feasible + lambda_fitness * g_f,
+        )
+
+    if rebound is not None:
+        total, grad = lax.cond(rebound, collision, fit)
+        return (total, j_s), grad
+    j_c, g_c = _collision_vg(q, n, pairs, clearance)
+    j_f, g_f = _fitness_vg(q, n, ref)
+    total = smooth + lambda_collision * j_c + feasible + lambda_fitness * j_f
+    grad = g_smooth + lambda_collision * g_c + g_feasible + lambda_fitness * g_f
     return (total, j_s), grad
 
 

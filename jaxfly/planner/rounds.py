@@ -160,7 +160,7 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
 
     def vg(x: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
         value, grad = costs.combined_value_and_grad(
-            x, n, st.dt, pv, st.ref, lam_c, lam_f, weights, cfg.clearance, limits
+            x, n, st.dt, pv, st.ref, lam_c, lam_f, weights, cfg.clearance, limits, rebound
         )
         return value, jnp.where(free[:, None], grad, 0.0)
 
@@ -168,7 +168,10 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
         per_point = smooth / jnp.maximum(n - 6, 1).astype(smooth.dtype)
         ready = rebound & (evals > cfg.rebound_min_evaluations)
         ready = ready & (per_point < cfg.rebound_smoothness)
-        return ready & segments.has_new_obstacle(cfg, x, n, grid, pv)
+        # The map lookups only when the test can pass (one problem skips them; a batch selects).
+        return lax.cond(
+            ready, lambda: segments.has_new_obstacle(cfg, x, n, grid, pv), lambda: ready
+        )
 
     return vg, stop
 

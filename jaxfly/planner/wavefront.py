@@ -157,8 +157,10 @@ def search(
     def grow(c: tuple) -> tuple:
         k, visited, front, planes = c
         new = _dilate(front, mask) & words & ~visited
-        r = (k + 1) % 3
-        return k + 1, visited | new, new, planes.at[r].set(planes[r] | new)
+        # A select over the three planes, not ``planes.at[r].set``: XLA:CPU copies the planes
+        # for the dynamic update (one plan: ~1 of ~3 us per step).
+        on_plane = (jnp.arange(3) == (k + 1) % 3)[:, None, None]
+        return k + 1, visited | new, new, jnp.where(on_plane, planes | new[None], planes)
 
     k_end, visited, _, planes = lax.while_loop(
         grow_cond, grow, (jnp.asarray(0), seed, seed, planes)
