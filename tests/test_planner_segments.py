@@ -176,3 +176,36 @@ def test_mask_helpers_match_numpy() -> None:
         np.testing.assert_array_equal(shifted, np.concatenate([[False, False], flags[:-2]]))
         shifted = np.asarray(masks.shift(jnp.asarray(flags), -3, True))
         np.testing.assert_array_equal(shifted, np.concatenate([flags[3:], [True] * 3]))
+
+
+@pytest.mark.parametrize("span", [(3, 5), (2, 11), (1, 14)])  # 1, 8 and 12 interior points
+def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
+    # guide._interior_pairs computes cuts and anchors CHUNK points at a time; the reference
+    # computes them for every control point in one vmap and keeps the interior ones.
+    from jaxfly.planner import guide, wavefront
+
+    cfg = EgoConfig()
+    _, grids, requests = forest_set("high", 1, 3)
+    grid = index(grids, 0)
+    prep = ego.prepare(cfg, grid, index(requests, 0))
+    q = (
+        prep.spline.ctrl
+        + jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacity))[:, None]
+    )
+    seg_in, seg_out = jnp.asarray(span[0]), jnp.asarray(span[1])
+    nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out], prep.problem.coarse)
+    assert bool(ok)
+    got = jax.jit(guide._interior_pairs, static_argnums=0)(
+        cfg, grid, q, nodes, count, seg_in, seg_out
+    )
+    cap = q.shape[0]
+    j = jnp.arange(cap)
+    normals = q[jnp.clip(j + 1, 0, cap - 1)] - q[jnp.clip(j - 1, 0, cap - 1)]
+    cuts, found = jax.vmap(lambda pt, nm: guide._cut(nodes, count, pt, nm))(q, normals)
+    p, v, anchored = jax.vmap(lambda c, pt: guide._anchor(cfg, grid, c, pt))(cuts, q)
+    own = (j > seg_in) & (j < seg_out) & found & anchored
+    np.testing.assert_array_equal(np.asarray(got[2]), np.asarray(own))
+    assert int(np.sum(own)) >= 1
+    keep = np.asarray(own)
+    np.testing.assert_allclose(np.asarray(got[0])[keep], np.asarray(p)[keep], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got[1])[keep], np.asarray(v)[keep], atol=1e-6)

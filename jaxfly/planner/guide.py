@@ -70,6 +70,51 @@ def _anchor(
     return p, v, (length > 1e-5) & jnp.any(stop)
 
 
+CHUNK = 8  # interior points per pass of _interior_pairs (most segments have fewer)
+
+
+def _interior_pairs(
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    q: jax.Array,
+    nodes: jax.Array,
+    count: jax.Array,
+    seg_in: jax.Array,
+    seg_out: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Cut and anchor of each interior point ``seg_in < j < seg_out``: (p, v, own) per point.
+
+    Computed ``CHUNK`` points at a time in a ``while_loop`` over the interior, not for all N
+    points: a plan's segments are a few points long, and each point's march is 80 map lookups
+    (one problem: ~50 of ~100 us per segment saved; under ``vmap`` the loop runs the batch's
+    longest interior, at most N / CHUNK passes).
+    """
+    cap = q.shape[0]
+    j = jnp.arange(cap)
+    first = seg_in + 1
+    passes = (jnp.maximum(seg_out - first, 0) + CHUNK - 1) // CHUNK
+
+    def one_pass(c: tuple) -> tuple:
+        k, p, v, own = c
+        idx = jnp.clip(first + k * CHUNK + jnp.arange(CHUNK), 0, cap - 1)
+        normals = q[jnp.minimum(idx + 1, cap - 1)] - q[jnp.maximum(idx - 1, 0)]
+        cuts, found = jax.vmap(lambda pt, nm: _cut(nodes, count, pt, nm))(q[idx], normals)
+        p_c, v_c, anchored = jax.vmap(lambda c_, pt: _anchor(cfg, grid, c_, pt))(cuts, q[idx])
+        # Scatter by gather: point j takes chunk entry j - first - k CHUNK when in this pass.
+        w = j - first - k * CHUNK
+        here = (w >= 0) & (w < CHUNK) & (j < seg_out)
+        w = jnp.clip(w, 0, CHUNK - 1)
+        p = jnp.where(here[:, None], p_c[w], p)
+        v = jnp.where(here[:, None], v_c[w], v)
+        own = jnp.where(here, (found & anchored)[w], own)
+        return k + 1, p, v, own
+
+    zero = jnp.zeros_like(q)
+    init = (jnp.asarray(0, passes.dtype), zero, zero, jnp.zeros((cap,), bool))
+    _, p, v, own = lax.while_loop(lambda c: c[0] < passes, one_pass, init)
+    return p, v, own
+
+
 def segment_pairs(
     cfg: EgoConfig,
     grid: OccupancyGrid,
@@ -102,12 +147,7 @@ def segment_pairs(
     seg_in, seg_out = segment[0], segment[1]
     nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out], coarse)
     j = jnp.arange(cap)
-    jm, jp = jnp.clip(j - 1, 0, cap - 1), jnp.clip(j + 1, 0, cap - 1)
-    normals = q[jp] - q[jm]
-    cuts, found = jax.vmap(lambda pt, nm: _cut(nodes, count, pt, nm))(q, normals)
-    p, v, anchored = jax.vmap(lambda c, pt: _anchor(cfg, grid, c, pt))(cuts, q)
-    interior = (j > seg_in) & (j < seg_out)
-    own = interior & found & anchored
+    p, v, own = _interior_pairs(cfg, grid, q, nodes, count, seg_in, seg_out)
     mid = 0.5 * (q[seg_in] + q[seg_out])
     cut_m, found_m = _cut(nodes, count, mid, q[seg_out] - q[seg_in])
     gap = jnp.linalg.norm(cut_m - mid)
