@@ -29,9 +29,11 @@ through it, and after the loop has slept between ticks those threads have to be 
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
-from collections.abc import MutableMapping
+from collections.abc import Callable, MutableMapping
+from typing import Any
 
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 DEFAULT_THRESHOLD_BYTES = 8 << 20  # one plan touches ~1 MiB; a batch of 16 plans already more
@@ -100,3 +102,40 @@ def synchronous_dispatch() -> bool:
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     return not started
+
+
+def as_one_loop(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` run as the body of a one-trip ``while_loop``, so hoisting compiles all of it.
+
+    Hoisting applies to loops only: the code between a program's loops still runs as thunks,
+    and on a small CPU each of those costs a hand-over to XLA's worker threads (one plan: ~0.1
+    of ~2.2 ms, more when the cores are busy). Inside one loop the whole program is one native
+    function. The barriers keep XLA from seeing that the loop runs exactly once (it would
+    inline the body back out). Traceable and vmappable like ``fn``; on other backends and with
+    hoisting off it only adds one loop trip.
+
+    Args:
+        fn: A traceable function of arrays / pytrees.
+
+    Returns:
+        A function with the same signature and results.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args: Any) -> Any:
+        import jax
+        import jax.numpy as jnp
+        from jax import lax
+
+        shapes = jax.eval_shape(fn, *args)
+        init = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        def body(carry: tuple) -> tuple:
+            trip, inputs, _ = carry
+            inputs = lax.optimization_barrier(inputs)
+            return trip + 1, inputs, fn(*inputs)
+
+        start = lax.optimization_barrier(jnp.zeros((), jnp.int32))
+        return lax.while_loop(lambda c: c[0] < 1, body, (start, args, init))[2]
+
+    return wrapped

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from jaxfly import xla_cpu
 from jaxfly.planner import bspline, init, rounds
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
@@ -209,12 +210,18 @@ def plan(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
         ValueError: At trace time, for settings the fixed shapes cannot hold.
     """
     cfg.validate()
-    prep = prepare(cfg, grid, req)
 
-    def run(_: None) -> tuple:
-        return rounds.optimize_problem(cfg, prep.problem, prep.spline)
+    def whole(grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
+        prep = prepare(cfg, grid, req)
 
-    def skip(_: None) -> tuple:
-        return rejected_outcome(cfg, prep)
+        def run(_: None) -> tuple:
+            return rounds.optimize_problem(cfg, prep.problem, prep.spline)
 
-    return to_result(lax.cond(prep.pre == Status.OK, run, skip, None))
+        def skip(_: None) -> tuple:
+            return rejected_outcome(cfg, prep)
+
+        return to_result(lax.cond(prep.pre == Status.OK, run, skip, None))
+
+    # One loop around everything: on XLA:CPU with small-loop hoisting the plan is then one
+    # native function, not loops joined by thunks (0.9x per plan; see jaxfly.xla_cpu).
+    return xla_cpu.as_one_loop(whole)(grid, req)
