@@ -14,6 +14,8 @@ sort (``argsort``), and any matrix product XLA hands to XNNPACK/YNNPACK, which a
 in a loop keeps that loop and every loop around it on the thunk runtime, so the planner avoids
 them (``planner/givens.py`` for its least squares, Horner and explicit weighted sums for curve
 evaluation); ``tests/test_xla_cpu.py`` checks that every loop of one plan compiles whole.
+Code between loops still runs as thunks; :func:`as_one_loop` puts a whole program (the
+planner's ``plan``) inside one loop trip so that it, too, is compiled whole.
 
 The setting is read when JAX starts its CPU backend, so it must be applied before the first
 computation: the CLI's latency-bound commands (``jaxfly onboard``, ``jaxfly bench plan``,
