@@ -223,6 +223,6 @@ def plan(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> PlanResult:
         return to_result(lax.cond(prep.pre == Status.OK, run, skip, None))
 
     # One loop around everything: on XLA:CPU with small-loop hoisting the plan is then one
-    # native function, not loops joined by thunks (0.94-1.0x per plan, less on a busy CPU;
-    # see jaxfly.xla_cpu).
+    # native function, not loops joined by thunks (0.95-1.0x per plan on an idle CPU,
+    # 0.89-0.94x on a busy one; see jaxfly.xla_cpu).
     return xla_cpu.as_one_loop(whole)(grid, req)
