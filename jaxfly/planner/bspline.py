@@ -183,9 +183,11 @@ def fit_waypoints(
     # Rows ordered by first column (start velocity and acceleration, waypoints, end velocity and
     # acceleration) so the system is banded for givens.banded_lstsq; waypoint rows i >= k pin
     # the padding column i + 2 to zero so the system stays full rank.
-    pad = jnp.asarray([0.0, 0.0, 1.0], dtype)
+    # Padding rows are a single 1 at column i + 2, which is also the first nonzero the solver
+    # needs for each row.
+    pad = jnp.asarray([1.0, 0.0, 0.0], dtype)
     zero = jnp.zeros(2, jnp.int32)
-    first = jnp.concatenate([zero, i, zero + k - 1])
+    first = jnp.concatenate([zero, jnp.where(valid, i, i + 2), zero + k - 1])
     coeffs = jnp.concatenate(
         [
             jnp.stack([vrow, arow]),
@@ -201,8 +203,6 @@ def fit_waypoints(
             jnp.stack([end_vel, end_acc]),
         ]
     )
-    # The solver needs each row's first nonzero: padding rows start at i + 2.
-    first = jnp.concatenate([zero, jnp.where(valid, i, i + 2), zero + k - 1])
     ctrl = givens.banded_lstsq(a, b, first)
     return pad_after(ctrl, k + 2)
 

@@ -153,14 +153,14 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
     free = costs.free_mask(n, cfg.capacity)
     rebound = st.stage == REBOUND
     pv = st.pairs[:3]
-    lam_c = jnp.where(rebound, st.lam, 0.0)
-    lam_f = jnp.where(rebound, 0.0, cfg.lambda_fitness)
     weights = (cfg.lambda_smooth, cfg.lambda_feasibility)
     limits = (cfg.max_vel, cfg.max_acc)
 
     def vg(x: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+        # The stage picks the term: collision (weight lam) or fitness, never both.
+        lams = (st.lam, cfg.lambda_fitness)
         value, grad = costs.combined_value_and_grad(
-            x, n, st.dt, pv, st.ref, lam_c, lam_f, weights, cfg.clearance, limits, rebound
+            x, n, st.dt, pv, st.ref, *lams, weights, cfg.clearance, limits, rebound
         )
         return value, jnp.where(free[:, None], grad, 0.0)
 
