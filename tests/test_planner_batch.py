@@ -27,6 +27,8 @@ def _with_rejected_lane() -> tuple:
     [
         (batch.BatchConfig(), None),
         (batch.BatchConfig(sync_fraction=1.0, max_wait=3), None),
+        # One lane per round change: the other waiting lanes change at later steps.
+        (batch.BatchConfig(change_fraction=0.01), None),
         (batch.BatchConfig(), 2),  # lanes take the next problem when done
     ],
 )
@@ -88,6 +90,8 @@ def test_batch_config_is_validated() -> None:
         batch.BatchConfig(sync_fraction=0.0).validate()
     with pytest.raises(ValueError, match="max_wait"):
         batch.BatchConfig(max_wait=0).validate()
+    with pytest.raises(ValueError, match="change_fraction"):
+        batch.BatchConfig(change_fraction=1.5).validate()
     grids, requests = _with_rejected_lane()
     with pytest.raises(ValueError, match="lanes"):
         batch.plan_batch(EGO, grids, requests, lanes=5)

@@ -231,6 +231,39 @@ def test_lbfgs_stop_fn_and_fixed_variables() -> None:
     assert bool(stopped.stopped) and int(stopped.iterations) == 1
 
 
+def test_run_resumed_with_its_memory_continues_the_uninterrupted_run() -> None:
+    """A run stopped early and restarted with its memory takes the uninterrupted run's steps.
+
+    The resumed run re-evaluates its start (one extra evaluation), then its first trial is the
+    full quasi-Newton step the stopped run would have taken, so both reach the same point.
+    """
+
+    def rosen(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = x.reshape(-1)
+        f = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+        return f, f
+
+    vg = jax.value_and_grad(rosen, has_aux=True)
+    cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-4)
+    x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
+
+    def run(x, memory=None, stop=None):  # noqa: ANN001, ANN202
+        st = lbfgs.start(vg, x, cfg, memory=memory)
+        step = lambda s: lbfgs.trial_step(vg, s, cfg, x.shape, stop)  # noqa: E731
+        return jax.lax.while_loop(lambda s: ~s.done, step, st)
+
+    whole = jax.jit(run)(x0)
+    first = jax.jit(lambda x: run(x, stop=lambda x, a, e: e >= 15))(x0)
+    assert bool(first.stopped) and int(first.mem.count) > 0
+    resumed = jax.jit(run)(first.x.reshape(x0.shape), first.mem)
+    assert bool(whole.converged) and bool(resumed.converged)
+    assert int(first.it) + int(resumed.it) == int(whole.it)
+    assert int(first.evals) + int(resumed.evals) == int(whole.evals) + 1
+    np.testing.assert_allclose(resumed.x, whole.x, atol=1e-5)
+    cold = jax.jit(run)(first.x.reshape(x0.shape))  # the same start without the memory
+    assert int(cold.evals) > int(resumed.evals)
+
+
 def test_inverse_factor_is_kept_exact_through_pushes_and_reset() -> None:
     """``r_inv`` stays the inverse of R (S'Y's upper triangle, chronological) as pairs roll."""
     rng = np.random.default_rng(4)

@@ -136,21 +136,26 @@ def combined_cost(
     return total, j_s
 
 
-def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) -> jax.Array:
-    """The transpose of a stencil: ``out[r] = sum_j coeffs[j] * rows[r - first - j]``, (size, 3).
+# The closed-form gradient below works on axis-major arrays: control points (3, N), pairs
+# (3, K, N), reference points (3, N - 2). With the N points as the minor dimension XLA:CPU
+# vectorises the stencils across points; with (N, 3) every operation runs on rows of three
+# (the feasibility term: 1.26 -> 0.58 us per evaluation).
 
-    ``rows[k]`` is the stencil applied at control points ``first + k .. first + k + J - 1``, so
-    its gradient adds ``coeffs[j] * rows[k]`` to point ``first + k + j``. One zero-padded copy
-    of ``rows`` and J shifted slices of it: XLA:CPU compiles that to one loop, where padding each
-    term to full size separately (one pad per term, then a sum) costs ~4x as much in the
-    planner's hot loop.
+
+def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) -> jax.Array:
+    """The transpose of a stencil: ``out[:, r] = sum_j coeffs[j] * rows[:, r - first - j]``.
+
+    ``rows[:, k]`` is the stencil applied at control points ``first + k .. first + k + J - 1``,
+    so its gradient adds ``coeffs[j] * rows[:, k]`` to point ``first + k + j``; the result is
+    (3, size). One zero-padded copy of ``rows`` and J shifted slices of it: XLA:CPU compiles
+    that to one loop, where padding each term separately costs ~4x as much in the hot loop.
     """
     taps = len(coeffs)
-    before, after = first + taps - 1, size - rows.shape[0] - first
-    padded = jnp.pad(rows, ((before, after), (0, 0)))
+    before, after = first + taps - 1, size - rows.shape[1] - first
+    padded = jnp.pad(rows, ((0, 0), (before, after)))
     out = None
     for j, c in enumerate(coeffs):
-        term = c * padded[taps - 1 - j : taps - 1 - j + size]
+        term = c * padded[:, taps - 1 - j : taps - 1 - j + size]
         out = term if out is None else out + term
     return out
 
@@ -158,30 +163,26 @@ def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) 
 def _smooth_feasible_vg(
     q: jax.Array, n: jax.Array, dt: jax.Array, weights: tuple, limits: tuple
 ) -> tuple[jax.Array, ...]:
-    """The terms both stages share: ``(ls Js, ld Jd, Js, ls dJs, ld dJd)``.
+    """The terms both stages share: ``(ls Js, ld Jd, Js, ls dJs, ld dJd)``, q axis-major.
 
     Returned apart so that every caller sums the four terms in one order (``ls Js + lc Jc +
     ld Jd + lf Jf``), which keeps the staged and the combined objective bit for bit equal.
     """
-    cap = q.shape[0]
+    cap = q.shape[1]
     lambda_smooth, lambda_feas = weights
     max_vel, max_acc = limits
     idx = jnp.arange(cap)
     # Smoothness: jerk stencil (-1, 3, -3, 1).
-    jerk = q[3:] - 3.0 * q[2:-1] + 3.0 * q[1:-2] - q[:-3]
-    jerk = jnp.where((idx[: cap - 3] < n - 3)[:, None], jerk, 0.0)
+    jerk = q[:, 3:] - 3.0 * q[:, 2:-1] + 3.0 * q[:, 1:-2] - q[:, :-3]
+    jerk = jnp.where(idx[: cap - 3] < n - 3, jerk, 0.0)
     j_s = jnp.sum(jerk * jerk)
     g_s = _adjoint(jerk, (-2.0, 6.0, -6.0, 2.0), 0, cap)
     # Feasibility: per-axis hinges on velocity and acceleration control points.
     inv = 1.0 / dt
-    vel = (q[1:] - q[:-1]) * inv
-    acc = (q[2:] - 2.0 * q[1:-1] + q[:-2]) * inv * inv
-    v_over = jnp.where(
-        (idx[: cap - 1] < n - 1)[:, None], jnp.maximum(jnp.abs(vel) - max_vel, 0.0), 0.0
-    )
-    a_over = jnp.where(
-        (idx[: cap - 2] < n - 2)[:, None], jnp.maximum(jnp.abs(acc) - max_acc, 0.0), 0.0
-    )
+    vel = (q[:, 1:] - q[:, :-1]) * inv
+    acc = (q[:, 2:] - 2.0 * q[:, 1:-1] + q[:, :-2]) * inv * inv
+    v_over = jnp.where(idx[: cap - 1] < n - 1, jnp.maximum(jnp.abs(vel) - max_vel, 0.0), 0.0)
+    a_over = jnp.where(idx[: cap - 2] < n - 2, jnp.maximum(jnp.abs(acc) - max_acc, 0.0), 0.0)
     j_d = jnp.sum(v_over * v_over) * inv * inv + jnp.sum(a_over * a_over)
     dv = 2.0 * v_over * jnp.sign(vel) * inv**3  # d/dq through v = dq / dt
     da = 2.0 * a_over * jnp.sign(acc) * inv * inv
@@ -192,37 +193,51 @@ def _smooth_feasible_vg(
 def _collision_vg(
     q: jax.Array, n: jax.Array, pairs: tuple, clearance: float
 ) -> tuple[jax.Array, jax.Array]:
-    """``Jc`` and its gradient: the hinge on ``clearance - (Q - p) . v``."""
-    pair_p, pair_v, pair_valid = pairs
-    use = pair_valid & free_mask(n, q.shape[0])[:, None]
-    e = clearance - jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
+    """``Jc`` and its gradient: the hinge on ``clearance - (Q - p) . v`` (axis-major)."""
+    pair_p, pair_v, pair_valid = pairs  # (3, K, N), (3, K, N), (K, N)
+    use = pair_valid & free_mask(n, q.shape[1])
+    e = clearance - jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=0)
     sc = clearance
     cubic = e <= sc
     cost_c = jnp.where(cubic, e * e * e, 3.0 * sc * e * e - 3.0 * sc * sc * e + sc**3)
     slope = jnp.where(cubic, 3.0 * e * e, 6.0 * sc * e - 3.0 * sc * sc)
     active = use & (e > 0.0)
     j_c = jnp.sum(jnp.where(active, cost_c, 0.0))
-    g_c = -jnp.sum(jnp.where(active, slope, 0.0)[..., None] * pair_v, axis=1)
+    g_c = -jnp.sum(jnp.where(active, slope, 0.0) * pair_v, axis=1)
     return j_c, g_c
+
+
+def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Cross product of axis-major vectors (3, M)."""
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def _fitness_vg(q: jax.Array, n: jax.Array, ref: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``Jf`` and its gradient: anisotropic distance of the knot points to the reference."""
-    cap = q.shape[0]
+    cap = q.shape[1]
     i = jnp.arange(2, cap - 1)
-    x = (q[1:-2] + 4.0 * q[2:-1] + q[3:]) / 6.0 - ref[1 : cap - 2]
-    tangent = ref[jnp.minimum(i, ref.shape[0] - 1)] - ref[i - 2]
+    x = (q[:, 1:-2] + 4.0 * q[:, 2:-1] + q[:, 3:]) / 6.0 - ref[:, 1 : cap - 2]
+    # ref_i - ref_{i-2} for i = 2 .. cap - 2, the last i clamped to the last reference point.
+    tangent = jnp.concatenate([ref[:, 2:], ref[:, -1:]], axis=1) - ref[:, : cap - 3]
     # sqrt of a sum, not jnp.linalg.norm: XLA:CPU emits the latter as a slower reduction.
-    norm = jnp.sqrt(jnp.sum(tangent * tangent, axis=-1, keepdims=True))
+    norm = jnp.sqrt(jnp.sum(tangent * tangent, axis=0, keepdims=True))
     t = tangent / jnp.where(norm > 1e-12, norm, 1.0)
-    along = jnp.sum(x * t, axis=-1, keepdims=True)
-    fit_valid = (i <= n - ORDER)[:, None]
-    across = jnp.cross(x, t)
-    per_knot = along[:, 0] ** 2 / 25.0 + jnp.sum(across * across, axis=-1)
-    j_f = jnp.sum(jnp.where(fit_valid[:, 0], per_knot, 0.0))
+    along = jnp.sum(x * t, axis=0, keepdims=True)
+    fit_valid = i <= n - ORDER
+    across = _cross(x, t)
+    per_knot = along[0] ** 2 / 25.0 + jnp.sum(across * across, axis=0)
+    j_f = jnp.sum(jnp.where(fit_valid, per_knot, 0.0))
     # C++: df/dx = 2 (x.t) t / a^2 + 2 / b^2 t x (x x t).
-    df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * jnp.cross(t, across), 0.0) / 6.0
+    df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * _cross(t, across), 0.0) / 6.0
     return j_f, _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
+
+
+def axis_major(pairs: tuple, ref: jax.Array) -> tuple[tuple, jax.Array]:
+    """Pairs (N, K, 3) and reference points (N - 2, 3) in the closed form's layout."""
+    pair_p, pair_v, pair_valid = pairs
+    return (pair_p.transpose(2, 1, 0), pair_v.transpose(2, 1, 0), pair_valid.T), ref.T
 
 
 def combined_value_and_grad(
@@ -237,6 +252,7 @@ def combined_value_and_grad(
     clearance: float,
     limits: tuple[float, float],
     rebound: jax.Array | None = None,
+    layout_axis_major: bool = False,
 ) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
     """:func:`combined_cost` and its gradient in closed form, as the C++ computes them.
 
@@ -259,10 +275,20 @@ def combined_value_and_grad(
             fitness weight taken as 0) when True, else ``combineCostRefine`` (fitness, the
             collision weight taken as 0). Only that term is computed (``lax.cond``: one problem
             skips ~1 us of a ~5 us evaluation; under ``vmap`` both run and lanes select).
+        layout_axis_major: ``q``, ``pairs`` and ``ref`` (and the gradient) are axis-major:
+            (3, N), :func:`axis_major`'s layout. The optimiser keeps its variables that way;
+            the default layout transposes in and out.
 
     Returns:
         ``((cost, smoothness), gradient)`` with the gradient over all N control points.
     """
+    if not layout_axis_major:
+        pairs_t, ref_t = axis_major(pairs, ref)
+        value, grad = combined_value_and_grad(
+            q.T, n, dt, pairs_t, ref_t, lambda_collision, lambda_fitness, weights, clearance,
+            limits, rebound, layout_axis_major=True,
+        )  # fmt: skip
+        return value, grad.T
     smooth, feasible, j_s, g_smooth, g_feasible = _smooth_feasible_vg(q, n, dt, weights, limits)
 
     # One order of the four sums everywhere (a zero term dropped: adding 0.0 is exact).

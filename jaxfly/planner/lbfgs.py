@@ -238,8 +238,12 @@ def start(
     active: jax.Array | bool = True,
     variables: jax.Array | None = None,
     g_epsilon: jax.Array | float | None = None,
+    memory: Memory | None = None,
 ) -> SolverState:
     """The state before a run's first evaluation (arguments as :func:`minimize`).
+
+    ``memory`` starts the run with these correction pairs instead of none (a warm start on an
+    objective that changed little); its first trial is then the full quasi-Newton step.
 
     With :func:`trial_step` and :func:`result` this is :func:`minimize` taken apart, for loops
     that interleave several runs (the batched planner advances each lane by one evaluation).
@@ -266,7 +270,7 @@ def start(
         lo=zero,
         hi=jnp.asarray(jnp.inf, dtype),
         trials=jnp.zeros((), jnp.int32),
-        mem=empty_memory(cfg.memory, dim, dtype),
+        mem=empty_memory(cfg.memory, dim, dtype) if memory is None else memory,
         it=jnp.zeros((), jnp.int32),
         evals=jnp.zeros((), jnp.int32),
         fresh=jnp.asarray(True),
@@ -329,10 +333,11 @@ def trial_step(
     # A memory that lost positive definiteness is dropped (steepest descent this time).
     mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
     gd_new = jnp.where(descent, -hg_dot_g, -g_dot_g)
-    # LBFGS-Lite: the first step (and one after a reset) has unit length.
+    # LBFGS-Lite: the first step (and one after a reset) has unit length; a warm start's
+    # first step is the quasi-Newton one.
     d_norm = jnp.sqrt(jnp.where(descent, hg_dot_hg, g_dot_g))
     unit = 1.0 / jnp.maximum(d_norm, 1e-30)
-    alpha_new = jnp.where(st.fresh | ~descent, unit, 1.0).astype(dtype)
+    alpha_new = jnp.where((st.fresh & (mem.count == 0)) | ~descent, unit, 1.0).astype(dtype)
     it = st.it + (accept & ~st.fresh).astype(jnp.int32)
     x_norm = jnp.sqrt(x_sq[0]) if x_scale is None else x_scale
     converged = accept & (jnp.sqrt(g_dot_g) / jnp.maximum(1.0, x_norm) < st.eps)

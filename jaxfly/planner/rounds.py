@@ -79,6 +79,7 @@ class Rounds(NamedTuple):
     refines: jax.Array  # refinement rounds so far
     done: jax.Array
     status: jax.Array
+    warm: jax.Array  # the next round keeps the solver's memory (after a rebound)
 
 
 def _empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
@@ -144,6 +145,7 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
         refines=zero,
         done=jnp.asarray(False),
         status=jnp.asarray(Status.FAILED, i32),
+        warm=jnp.asarray(False),
     )
 
 
@@ -153,6 +155,7 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
     free = costs.free_mask(n, cfg.capacity)
     rebound = st.stage == REBOUND
     pv = st.pairs[:3]
+    pv_t, ref_t = costs.axis_major(pv, st.ref)
     weights = (cfg.lambda_smooth, cfg.lambda_feasibility)
     limits = (cfg.max_vel, cfg.max_acc)
 
@@ -160,9 +163,9 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
         # The stage picks the term: collision (weight lam) or fitness, never both.
         lams = (st.lam, cfg.lambda_fitness)
         value, grad = costs.combined_value_and_grad(
-            x, n, st.dt, pv, st.ref, *lams, weights, cfg.clearance, limits, rebound
+            x, n, st.dt, pv_t, ref_t, *lams, weights, cfg.clearance, limits, rebound, True
         )
-        return value, jnp.where(free[:, None], grad, 0.0)
+        return value, jnp.where(free, grad, 0.0)
 
     def stop(x: jax.Array, smooth: jax.Array, evals: jax.Array) -> jax.Array:
         per_point = smooth / jnp.maximum(n - 6, 1).astype(smooth.dtype)
@@ -170,13 +173,15 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
         ready = ready & (per_point < cfg.rebound_smoothness)
         # The map lookups only when the test can pass (one problem skips them; a batch selects).
         return lax.cond(
-            ready, lambda: segments.has_new_obstacle(cfg, x, n, grid, pv), lambda: ready
+            ready, lambda: segments.has_new_obstacle(cfg, x.T, n, grid, pv), lambda: ready
         )
 
     return vg, stop
 
 
-def begin_round(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple[Rounds, lbfgs.SolverState]:
+def begin_round(
+    cfg: EgoConfig, problem: Problem, st: Rounds, memory: lbfgs.Memory | None = None
+) -> tuple[Rounds, lbfgs.SolverState]:
     """Adds the pending segments' pairs (REBOUND) and starts the round's solver."""
     rebound = st.stage == REBOUND
 
@@ -191,8 +196,11 @@ def begin_round(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple[Rounds, l
     st = st._replace(pairs=pairs)
     vg, _ = objective(cfg, problem, st)
     g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
-    free = costs.free_mask(problem.n, cfg.capacity)[:, None]
-    return st, lbfgs.start(vg, st.q, cfg.rebound, variables=free, g_epsilon=g_eps)
+    free = costs.free_mask(problem.n, cfg.capacity)
+    if memory is not None:
+        memory = memory._replace(count=jnp.where(st.warm, memory.count, 0))
+    x0 = st.q.T  # the solver's variables are axis-major (see costs.combined_value_and_grad)
+    return st, lbfgs.start(vg, x0, cfg.rebound, variables=free, g_epsilon=g_eps, memory=memory)
 
 
 def solver_step(
@@ -200,7 +208,15 @@ def solver_step(
 ) -> lbfgs.SolverState:
     """One objective evaluation of the round's solver."""
     vg, stop = objective(cfg, problem, st)
-    return lbfgs.trial_step(vg, solver, cfg.rebound, st.q.shape, stop, cfg.gradient_scale)
+    shape = st.q.T.shape
+    return lbfgs.trial_step(vg, solver, cfg.rebound, shape, stop, cfg.gradient_scale)
+
+
+def solver_result(solver: lbfgs.SolverState) -> lbfgs.LbfgsResult:
+    """The round's solver outcome, ``x`` as control points (N, 3) again."""
+    n_points = solver.x.shape[0] // 3
+    res = lbfgs.result(solver, (3, n_points))
+    return res._replace(x=res.x.T)
 
 
 def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResult) -> Rounds:
@@ -268,6 +284,7 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
         refines=st.refines + to_refine.astype(i32),
         done=done,
         status=status.astype(i32),
+        warm=res.stopped & cfg.rebound_keeps_memory,
     )
 
 
@@ -296,12 +313,16 @@ def optimize(
 def optimize_problem(cfg: EgoConfig, problem: Problem, spline: Spline) -> tuple:
     """:func:`optimize` for a :class:`Problem` (the same nested loops)."""
 
-    def one_round(st: Rounds) -> Rounds:
-        st, solver = begin_round(cfg, problem, st)
+    def one_round(carry: tuple) -> tuple:
+        st, mem = carry
+        st, solver = begin_round(cfg, problem, st, mem)
         solver = lax.while_loop(
             lambda s: ~s.done, lambda s: solver_step(cfg, problem, st, s), solver
         )
-        return end_round(cfg, problem, st, lbfgs.result(solver, st.q.shape))
+        return end_round(cfg, problem, st, solver_result(solver)), solver.mem
 
-    st = lax.while_loop(lambda s: ~s.done, one_round, initial_rounds(cfg, problem, spline))
+    mem0 = lbfgs.empty_memory(cfg.rebound.memory, spline.ctrl.size, spline.ctrl.dtype)
+    st, _ = lax.while_loop(
+        lambda c: ~c[0].done, one_round, (initial_rounds(cfg, problem, spline), mem0)
+    )
     return outcome(problem, st)
