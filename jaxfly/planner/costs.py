@@ -1,9 +1,10 @@
 """EGO-Planner's cost terms over control points, as ``bspline_optimizer.cpp`` computes them.
 
-All terms take the padded control points ``q`` (N, 3) and the number ``n`` of valid ones; stencils
-that reach past ``n`` are masked out. Gradients come from ``jax.grad`` (every term is a local
-stencil, so the gradient is O(N)); ``tests/test_planner_costs.py`` checks values against loop
-transcriptions of the C++ and gradients against finite differences.
+The terms take the padded control points ``q`` (N, 3) and the number ``n`` of valid ones;
+stencils that reach past ``n`` are masked out. :func:`combined_value_and_grad`, the optimiser's
+hot loop, gives the objective and its gradient in closed form (as the C++), on axis-major arrays
+inside. ``tests/test_planner_costs.py`` checks values against loop transcriptions of the C++ and
+gradients against finite differences and ``jax.grad``.
 """
 
 from __future__ import annotations
@@ -139,7 +140,7 @@ def combined_cost(
 # The closed-form gradient below works on axis-major arrays: control points (3, N), pairs
 # (3, K, N), reference points (3, N - 2). With the N points as the minor dimension XLA:CPU
 # vectorises the stencils across points; with (N, 3) every operation runs on rows of three
-# (the feasibility term: 1.26 -> 0.58 us per evaluation).
+# (in a loop of one problem: 1.8 -> 0.33 us per cost-and-gradient evaluation).
 
 
 def _adjoint(rows: jax.Array, coeffs: tuple[float, ...], first: int, size: int) -> jax.Array:
