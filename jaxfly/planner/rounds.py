@@ -182,7 +182,11 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
 def begin_round(
     cfg: EgoConfig, problem: Problem, st: Rounds, memory: lbfgs.Memory | None = None
 ) -> tuple[Rounds, lbfgs.SolverState]:
-    """Adds the pending segments' pairs (REBOUND) and starts the round's solver."""
+    """Adds the pending segments' pairs (REBOUND) and starts the round's solver.
+
+    ``memory`` is the previous run's L-BFGS memory: kept when ``st.warm`` (the previous run
+    ended in a rebound and ``cfg.rebound_keeps_memory``), emptied otherwise; None starts empty.
+    """
     rebound = st.stage == REBOUND
 
     def add(pairs: tuple) -> tuple:
