@@ -152,7 +152,7 @@ def plan_batch_with_steps(
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
         else:  # one lane per problem: no gather of a next problem (its grid) at every change
             refill, p_new, next_st, next_ok = jnp.zeros_like(finished), p, ended, optimised
-        # A refilled lane's state is not warm, so the old problem's memory is dropped.
+        # A refilled lane starts from initial_rounds (no rebound), so its memory is dropped.
         begun, fresh = rounds.begin_round(cfg, p_new, _where(refill, next_st, ended), sv.mem)
         begin = waiting & (refill | ~ended.done)
         st_new = _where(begin, begun, _where(waiting, ended, st))

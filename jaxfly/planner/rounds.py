@@ -71,7 +71,9 @@ class Rounds(NamedTuple):
     restarts: jax.Array
     pending: jax.Array  # segments whose pairs the next round adds
     pending_ok: jax.Array
-    short: jax.Array  # apply EGO's one-index-segment corner case (initControlPoints only)
+    # The previous run did not end in a rebound: the pending segments come from
+    # initControlPoints (EGO's one-index-segment corner case applies) and the memory is dropped.
+    short: jax.Array
     iterations: jax.Array
     evaluations: jax.Array
     rounds: jax.Array
@@ -79,7 +81,6 @@ class Rounds(NamedTuple):
     refines: jax.Array  # refinement rounds so far
     done: jax.Array
     status: jax.Array
-    warm: jax.Array  # the next round keeps the solver's memory (after a rebound)
 
 
 def _empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
@@ -145,7 +146,6 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
         refines=zero,
         done=jnp.asarray(False),
         status=jnp.asarray(Status.FAILED, i32),
-        warm=jnp.asarray(False),
     )
 
 
@@ -184,8 +184,8 @@ def begin_round(
 ) -> tuple[Rounds, lbfgs.SolverState]:
     """Adds the pending segments' pairs (REBOUND) and starts the round's solver.
 
-    ``memory`` is the previous run's L-BFGS memory: kept when ``st.warm`` (the previous run
-    ended in a rebound and ``cfg.rebound_keeps_memory``), emptied otherwise; None starts empty.
+    ``memory`` is the previous run's L-BFGS memory: kept when that run ended in a rebound
+    (``st.short`` False) and ``cfg.rebound_keeps_memory``, emptied otherwise; None starts empty.
     """
     rebound = st.stage == REBOUND
 
@@ -202,7 +202,8 @@ def begin_round(
     g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
     free = costs.free_mask(problem.n, cfg.capacity)
     if memory is not None:
-        memory = memory._replace(count=jnp.where(st.warm, memory.count, 0))
+        keep = ~st.short & cfg.rebound_keeps_memory
+        memory = memory._replace(count=jnp.where(keep, memory.count, 0))
     x0 = st.q.T  # the solver's variables are axis-major (see costs.combined_value_and_grad)
     return st, lbfgs.start(vg, x0, cfg.rebound, variables=free, g_epsilon=g_eps, memory=memory)
 
@@ -288,7 +289,6 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
         refines=st.refines + to_refine.astype(i32),
         done=done,
         status=status.astype(i32),
-        warm=res.stopped & cfg.rebound_keeps_memory,
     )
 
 
