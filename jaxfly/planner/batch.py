@@ -136,7 +136,8 @@ def plan_batch_with_steps(
         return lane.problem if refills else prep_all.problem
 
     def advance(p: rounds.Problem, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:
-        stepped = rounds.solver_step(cfg, p, st, sv)
+        # A lane's round changes between steps, so its objective is rebuilt at every step.
+        stepped = rounds.solver_step(cfg, rounds.objective(cfg, p, st), sv)
         return _where(sv.done | st.done, sv, stepped)
 
     def change_round(p, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane

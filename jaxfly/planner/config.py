@@ -80,8 +80,8 @@ class EgoConfig:
         rebound_keeps_memory: After a rebound (new obstacle) the next L-BFGS run keeps the
             correction pairs of the stopped one. EGO restarts with an empty memory; the
             objective has only gained terms for the new obstacle's points, so the old pairs
-            still describe it (mid forests: median evaluations per plan 279 -> 255, success
-            177 -> 180 of 200; False is EGO's rule).
+            still describe it (200 mid forests: mean evaluations per plan 343 -> 323, statuses
+            within noise, 179 vs 176 OK; False is EGO's rule).
     """
 
     capacity: int = 32

@@ -209,7 +209,10 @@ def _collision_vg(
 
 
 def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Cross product of axis-major vectors (3, M)."""
+    """Cross product of axis-major vectors (3, M).
+
+    Written out because ``jnp.cross(..., axis=0)`` moves the axis last, back to rows of three.
+    """
     return jnp.stack(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )

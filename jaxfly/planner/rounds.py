@@ -209,11 +209,15 @@ def begin_round(
 
 
 def solver_step(
-    cfg: EgoConfig, problem: Problem, st: Rounds, solver: lbfgs.SolverState
+    cfg: EgoConfig, round_objective: tuple, solver: lbfgs.SolverState
 ) -> lbfgs.SolverState:
-    """One objective evaluation of the round's solver."""
-    vg, stop = objective(cfg, problem, st)
-    shape = st.q.T.shape
+    """One objective evaluation of the round's solver (``round_objective`` from :func:`objective`).
+
+    The objective is built once per round, outside the solver's loop, so that its set-up (the
+    pairs in the axis-major layout) is not repeated at every evaluation (~4 % of one).
+    """
+    vg, stop = round_objective
+    shape = (3, solver.x.shape[0] // 3)
     return lbfgs.trial_step(vg, solver, cfg.rebound, shape, stop, cfg.gradient_scale)
 
 
@@ -320,9 +324,8 @@ def optimize_problem(cfg: EgoConfig, problem: Problem, spline: Spline) -> tuple:
     def one_round(carry: tuple) -> tuple:
         st, mem = carry
         st, solver = begin_round(cfg, problem, st, mem)
-        solver = lax.while_loop(
-            lambda s: ~s.done, lambda s: solver_step(cfg, problem, st, s), solver
-        )
+        fns = objective(cfg, problem, st)
+        solver = lax.while_loop(lambda s: ~s.done, lambda s: solver_step(cfg, fns, s), solver)
         return end_round(cfg, problem, st, solver_result(solver)), solver.mem
 
     mem0 = lbfgs.empty_memory(cfg.rebound.memory, spline.ctrl.size, spline.ctrl.dtype)
