@@ -264,6 +264,28 @@ def test_run_resumed_with_its_memory_continues_the_uninterrupted_run() -> None:
     assert int(cold.evals) > int(resumed.evals)
 
 
+def test_inactive_trial_step_leaves_the_memory_untouched() -> None:
+    """``active=False`` (a waiting lane of a batch) writes no pair and resets no memory."""
+
+    def bowl(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        f = jnp.sum((x - 1.0) ** 2 * jnp.arange(1.0, 7.0).reshape(x.shape))
+        return f, f
+
+    vg = jax.value_and_grad(bowl, has_aux=True)
+    cfg = lbfgs.LbfgsConfig(memory=4)
+    x0 = jnp.zeros((2, 3))
+    step = jax.jit(lambda s, a: lbfgs.trial_step(vg, s, cfg, x0.shape, active=a))
+    st = lbfgs.start(vg, x0, cfg)
+    for _ in range(4):  # a few accepted steps: the memory holds pairs
+        st = step(st, jnp.asarray(True))
+    assert int(st.mem.count) > 0
+    frozen = step(st, jnp.asarray(False))
+    for before, after in zip(st.mem, frozen.mem, strict=True):
+        np.testing.assert_array_equal(after, before)
+    live = step(st, jnp.asarray(True))
+    assert int(live.mem.head) != int(st.mem.head) or int(live.mem.count) != int(st.mem.count)
+
+
 def test_inverse_factor_is_kept_exact_through_pushes_and_reset() -> None:
     """``r_inv`` stays the inverse of R (S'Y's upper triangle, chronological) as pairs roll."""
     rng = np.random.default_rng(4)

@@ -178,6 +178,22 @@ def test_mask_helpers_match_numpy() -> None:
         np.testing.assert_array_equal(shifted, np.concatenate([flags[3:], [True] * 3]))
 
 
+def test_first_index_and_argmin_match_jnp() -> None:
+    """The min-reduction stand-ins for argmax/argmin: first hit, 0 when none, ties to the first."""
+    rng = np.random.default_rng(1)
+    first = jax.jit(masks.first_index, static_argnums=1)
+    for density in (0.0, 0.05, 0.5, 1.0):
+        flags = rng.random((5, 40)) < density
+        for axis in (0, 1):
+            np.testing.assert_array_equal(
+                first(jnp.asarray(flags), axis), np.argmax(flags, axis=axis)
+            )
+    values = rng.integers(0, 5, 64).astype(np.float32)  # many ties
+    values[rng.random(64) < 0.3] = np.inf
+    np.testing.assert_array_equal(jax.jit(masks.argmin)(jnp.asarray(values)), np.argmin(values))
+    assert int(masks.argmin(jnp.full(8, jnp.inf))) == 0
+
+
 @pytest.mark.parametrize("span", [(3, 5), (2, 11), (1, 14)])  # 1, 8 and 12 interior points
 def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
     # guide._interior_pairs computes cuts and anchors CHUNK points at a time; the reference

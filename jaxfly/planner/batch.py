@@ -137,8 +137,11 @@ def plan_batch_with_steps(
 
     def advance(p: rounds.Problem, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:
         # A lane's round changes between steps, so its objective is rebuilt at every step.
-        stepped = rounds.solver_step(cfg, rounds.objective(cfg, p, st), sv)
-        return _where(sv.done | st.done, sv, stepped)
+        # Waiting lanes keep their state; their memory is left untouched inside the step, so
+        # the select below skips it (it is most of the state).
+        frozen = sv.done | st.done
+        stepped = rounds.solver_step(cfg, rounds.objective(cfg, p, st), sv, ~frozen)
+        return _where(frozen, sv, stepped._replace(mem=sv.mem))._replace(mem=stepped.mem)
 
     def change_round(p, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane
         waiting = active & (sv.done | st.done)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.planner import bspline
+from jaxfly.planner import bspline, masks
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.replan import FsmOutput, Report
 
@@ -95,7 +95,7 @@ def nearest_time(cfg: BridgeConfig, traj: Spline, position: jax.Array) -> jax.Ar
     end = jnp.minimum(traj.duration, cfg.resume_window)
     times = jnp.linspace(0.0, 1.0, cfg.resume_samples, dtype=traj.dt.dtype) * end
     dist = jnp.linalg.norm(bspline.sample(traj, times) - position, axis=-1)
-    return times[jnp.argmin(dist)]
+    return times[masks.argmin(dist)]
 
 
 def load(cfg: BridgeConfig, st: BridgeState, traj: Spline, position: jax.Array) -> BridgeState:

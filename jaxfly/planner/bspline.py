@@ -17,7 +17,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
-from jaxfly.planner import givens
+from jaxfly.planner import givens, masks
 
 ORDER = 3  # cubic; the first and last ORDER control points pin the boundary states
 
@@ -276,7 +276,7 @@ def evaluate_knots(ctrl: jax.Array, knots: jax.Array, n: jax.Array, t: jax.Array
     # k: first index >= p with knots[k + 1] >= ub (the C++ linear search), kept <= n - 1.
     idx = jnp.arange(knots.shape[0] - 1)
     ok = (idx >= p) & (knots[1:] >= ub)
-    k = jnp.minimum(jnp.argmax(ok), n - 1)
+    k = jnp.minimum(masks.first_index(ok), n - 1)
     d = [ctrl[k - p + j] for j in range(p + 1)]
     for r in range(1, p + 1):
         for j in range(p, r - 1, -1):

@@ -118,12 +118,12 @@ def make_request(
 def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]:
     """The fitted initial B-spline and its boundary derivatives (4, 3).
 
-    Only the requested initialisation runs (``lax.switch``; under ``vmap`` every branch runs
-    and the lanes select): building all three paths costs a single CPU plan ~0.15 ms.
+    The polynomial is always built (it is also PREVIOUS's fallback, and cheap); the other two
+    only when requested (``lax.cond``; under ``vmap`` every branch runs and the lanes select).
+    Two conditionals after an unconditional polynomial cost a single CPU plan ~20 us less than
+    one three-way ``lax.switch``.
     """
-
-    def polynomial() -> init.InitialPath:
-        return init.polynomial(cfg, req.start, req.target)
+    path = init.polynomial(cfg, req.start, req.target)
 
     def random_polynomial() -> init.InitialPath:
         return init.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
@@ -132,12 +132,11 @@ def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]
         prev = init.from_previous(
             cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
         )
-        return lax.cond(prev.ok, lambda: prev, polynomial)  # EGO's fallback: too long
+        # EGO's fallback when the previous path is too long: the polynomial.
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(prev.ok, a, b), prev, path)
 
-    branch = jnp.where(
-        req.mode == InitMode.PREVIOUS, 2, jnp.where(req.mode == InitMode.RANDOM_POLYNOMIAL, 1, 0)
-    )
-    path = lax.switch(branch, [polynomial, random_polynomial, previous])
+    path = lax.cond(req.mode == InitMode.RANDOM_POLYNOMIAL, random_polynomial, lambda: path)
+    path = lax.cond(req.mode == InitMode.PREVIOUS, previous, lambda: path)
     ctrl = bspline.fit_waypoints(path.points, path.count, path.ts, *path.derivatives)
     return Spline(ctrl=ctrl, n=path.count + 2, dt=path.ts), path.derivatives
 

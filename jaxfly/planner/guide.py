@@ -62,7 +62,7 @@ def _anchor(
     pts = frac[:, None] * cut + (1.0 - frac)[:, None] * point
     occ = is_occupied(grid, pts)
     stop = (occ | (a < res)) & (a >= 0.0)
-    first = jnp.argmax(stop)
+    first = masks.first_index(stop)
     a_stop = jnp.where(occ[first], a[first] + res, a[first])
     frac_stop = a_stop / jnp.maximum(length, 1e-9)
     p = frac_stop * cut + (1.0 - frac_stop) * point
@@ -215,6 +215,6 @@ def pairs_for_segments(
         return lax.cond(active, run, skip, None)
 
     p, v, has = lax.map(one, (segments, spans, valid))
-    pick = jnp.argmax(has, axis=0)
+    pick = masks.first_index(has, axis=0)
     cols = jnp.arange(cap)
     return p[pick, cols], v[pick, cols], jnp.any(has, axis=0)

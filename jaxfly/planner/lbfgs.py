@@ -302,8 +302,14 @@ def trial_step(
     shape: tuple[int, ...],
     stop_fn: StopFn | None = None,
     x_scale: float | None = None,
+    active: jax.Array | None = None,
 ) -> SolverState:
-    """Evaluates one trial point: a line-search step, or an iteration when it is accepted."""
+    """Evaluates one trial point: a line-search step, or an iteration when it is accepted.
+
+    ``active`` False (a lane of a batch that is not stepping) leaves the memory untouched; the
+    caller keeps the lane's other fields. The memory is the bulk of the state (2m vectors), and
+    gating its two written rows here spares a batch a select over all of it at every step.
+    """
     dtype = st.x.dtype
     zero = jnp.zeros((), dtype)
     x_t = st.x + st.alpha * st.d
@@ -324,6 +330,8 @@ def trial_step(
     ls_failed = ~accept & (trials >= cfg.max_linesearch)
     # Accepted trial: store the pair, take the quasi-Newton direction from the new point.
     keep = accept & ~st.fresh & (s_dot_y > 1e-10 * jnp.maximum(y_dot_y, 1e-30))
+    live = jnp.asarray(True) if active is None else active
+    keep = keep & live
     mem = push(st.mem, s, y, keep)
     hg = inverse_hessian_product(g_t, mem)
     x_sq_rows = [] if x_scale is not None else [jnp.where(st.var, x_t, 0.0) ** 2]
@@ -331,7 +339,7 @@ def trial_step(
     descent = hg_dot_g > 0.0
     d_new = jnp.where(descent, -hg, -g_t)
     # A memory that lost positive definiteness is dropped (steepest descent this time).
-    mem = mem._replace(count=jnp.where(accept & ~descent, 0, mem.count))
+    mem = mem._replace(count=jnp.where(accept & ~descent & live, 0, mem.count))
     gd_new = jnp.where(descent, -hg_dot_g, -g_dot_g)
     # LBFGS-Lite: the first step (and one after a reset) has unit length; a warm start's
     # first step is the quasi-Newton one.

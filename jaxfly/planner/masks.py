@@ -7,6 +7,10 @@ of about eight reduce-window kernels (~20 us per call for a single plan, which p
 per-kernel cost for each); a planner round asked ~10 of them. The forms here are one fused
 kernel each: a triangular masked reduction (O(n^2), for the 32-entry masks), a few shifted
 copies (fixed-width windows), or k sequential min-reductions (k = 4 segments).
+
+:func:`first_index` and :func:`argmin` stand in for ``jnp.argmax``/``jnp.argmin``: those are a
+variadic (value, index) reduction, which XLA:CPU compiles to a scalar loop (~4.4 us for 32
+entries inside one compiled plan, against ~1 us for a plain min-reduction).
 """
 
 from __future__ import annotations
@@ -59,3 +63,18 @@ def all_so_far(flags: jax.Array) -> jax.Array:
         acc = acc & flags[k]
         out.append(acc)
     return jnp.stack(out)
+
+
+def first_index(flags: jax.Array, axis: int = 0) -> jax.Array:
+    """Index of the first True along ``axis``, 0 where there is none (as ``jnp.argmax``)."""
+    n = flags.shape[axis]
+    shape = [1] * flags.ndim
+    shape[axis] = n
+    idx = jnp.arange(n, dtype=jnp.int32).reshape(shape)
+    first = jnp.min(jnp.where(flags, idx, n), axis=axis)
+    return jnp.where(first == n, 0, first)
+
+
+def argmin(values: jax.Array) -> jax.Array:
+    """Index of the first smallest entry of a 1-D array without NaN (as ``jnp.argmin``)."""
+    return first_index(values == jnp.min(values))

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
-from jaxfly.planner import bspline
+from jaxfly.planner import bspline, masks
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.ego import PlanRequest, plan
@@ -220,7 +220,7 @@ def first_collision(
     times = t_cur + jnp.arange(cfg.safety_samples, dtype=dur.dtype) * step
     live = times <= end
     occ = is_occupied(grid, bspline.sample(traj, times)) & live
-    return jnp.any(occ), times[jnp.argmax(occ)]
+    return jnp.any(occ), times[masks.first_index(occ)]
 
 
 def _request(

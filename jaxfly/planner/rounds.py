@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import bspline, costs, guide, lbfgs, segments, wavefront
+from jaxfly.planner import bspline, costs, guide, lbfgs, masks, segments, wavefront
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -55,7 +55,7 @@ def first_hit(cfg: EgoConfig, grid: OccupancyGrid, spline: Spline) -> tuple[jax.
     m = cfg.check_samples
     times = jnp.arange(m, dtype=spline.dt.dtype) / m * (cfg.check_fraction * spline.duration)
     occ = is_occupied(grid, bspline.sample(spline, times))
-    return jnp.any(occ), times[jnp.argmax(occ)]
+    return jnp.any(occ), times[masks.first_index(occ)]
 
 
 class Rounds(NamedTuple):
@@ -209,16 +209,20 @@ def begin_round(
 
 
 def solver_step(
-    cfg: EgoConfig, round_objective: tuple, solver: lbfgs.SolverState
+    cfg: EgoConfig,
+    round_objective: tuple,
+    solver: lbfgs.SolverState,
+    active: jax.Array | None = None,
 ) -> lbfgs.SolverState:
     """One objective evaluation of the round's solver (``round_objective`` from :func:`objective`).
 
     The objective is built once per round, outside the solver's loop, so that its set-up (the
     pairs in the axis-major layout) is not repeated at every evaluation (~4 % of one).
+    ``active`` as :func:`jaxfly.planner.lbfgs.trial_step`.
     """
     vg, stop = round_objective
     shape = (3, solver.x.shape[0] // 3)
-    return lbfgs.trial_step(vg, solver, cfg.rebound, shape, stop, cfg.gradient_scale)
+    return lbfgs.trial_step(vg, solver, cfg.rebound, shape, stop, cfg.gradient_scale, active)
 
 
 def solver_result(solver: lbfgs.SolverState) -> lbfgs.LbfgsResult:

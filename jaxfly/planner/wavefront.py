@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from jaxfly.planner import masks
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid
 
@@ -201,7 +202,7 @@ def _descend(
         words = plane[nb_c[:, 0], nb_c[:, 1]]
         on = inb & (((words >> nb_c[:, 2].astype(planes.dtype)) & one) == one)
         score = jnp.sum((nb_c.astype(jnp.float32) - goal_f) ** 2, axis=1)
-        best = jnp.argmin(jnp.where(on, score, jnp.inf))
+        best = masks.argmin(jnp.where(on, score, jnp.inf))
         nxt = jnp.where(jnp.any(on), nb_c[best], cur)
         return k + 1, nxt, nodes.at[k + 1].set(nxt)
 
