@@ -166,8 +166,13 @@ def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
 
 
 def _row_sums(*rows: jax.Array) -> tuple[jax.Array, ...]:
-    """Sums of equal-shape arrays, as one (k, n) reduction (one kernel instead of k)."""
-    sums = jnp.sum(jnp.stack([r.reshape(-1) for r in rows]), axis=1)
+    """Sums of equal-shape arrays, as one (k, n) matrix-vector product.
+
+    One kernel instead of k; and XLA:CPU emits a small matrix-vector product as vectorised code,
+    where its row reductions to scalars run element by element.
+    """
+    stacked = jnp.stack([r.reshape(-1) for r in rows])
+    sums = stacked @ jnp.ones(stacked.shape[1], stacked.dtype)
     return tuple(sums[i] for i in range(len(rows)))
 
 
