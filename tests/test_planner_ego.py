@@ -266,6 +266,10 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     flat_report = json.loads(flat.read_text())
     assert flat_report["batched"] == "flat" and report["batched"] == "vmap"
     assert flat_report["lanes"] == 2
+    steps = flat_report["rows"][0]["steps"]  # flat rows only
+    assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0
+    assert 0.0 < steps["lane_utilisation"] <= 1.0
+    assert "steps" not in report["rows"][1]
     assert abs(flat_report["rows"][0]["success_rate"] - report["rows"][1]["success_rate"]) <= 0.25
 
 

@@ -137,7 +137,8 @@ def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
 def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
     """Wall time per call of ``fn`` on each chunk, after one untimed (compiling) call.
 
-    Also returns each call's (cost evaluations, optimiser rounds), summed over its problems.
+    Also returns each call's (cost evaluations, optimiser rounds), summed over its problems, and
+    its batch steps when ``fn`` returns ``(result, steps)`` (``plan_batch_with_steps``).
     """
     import jax
     import numpy as np
@@ -145,15 +146,34 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
     t0 = time.perf_counter()
     jax.block_until_ready(fn(_take(grids, chunks[0]), _take(requests, chunks[0])))
     compile_s = time.perf_counter() - t0
-    times, work = [], []
+    times, work, steps = [], [], []
     for _ in range(repeats):
         for c in chunks:
             g, r = jax.block_until_ready((_take(grids, c), _take(requests, c)))
             t0 = time.perf_counter()
             out = jax.block_until_ready(fn(g, r))
             times.append(time.perf_counter() - t0)
+            if isinstance(out, tuple):
+                out, n_steps = out
+                steps.append(int(n_steps))
             work.append((int(np.sum(out.evaluations)), int(np.sum(out.rounds))))
-    return np.asarray(times), compile_s, np.asarray(work, float)
+    return np.asarray(times), compile_s, np.asarray(work, float), np.asarray(steps, float)
+
+
+def step_figures(times_s, work, steps, lanes: int) -> dict:  # noqa: ANN001
+    """What a ``plan_batch`` call's steps cost and how busy its lanes were (medians over calls).
+
+    ``lane_utilisation`` is the evaluations done over ``lanes x steps``: 1 when no lane ever
+    waits, low when a long tail of busy lanes keeps the batch stepping.
+    """
+    import numpy as np
+
+    return {
+        "steps_median": float(np.median(steps)),
+        "step_ms_median": float(np.median(times_s / steps) * 1e3),
+        "lanes": lanes,
+        "lane_utilisation": float(np.median(work[:, 0] / (lanes * steps))),
+    }
 
 
 def time_breakdown(times_s, work) -> dict:  # noqa: ANN001
@@ -193,13 +213,21 @@ def run(args: argparse.Namespace) -> int:
     if args.batched == "flat":
         from jaxfly.planner import batch as flat
 
+        def flat_lanes(g) -> int:  # noqa: ANN001
+            problems = g.occupied.shape[0]
+            return min(args.lanes, problems) if args.lanes > 0 else problems
+
         def batched_flat(g, r):  # noqa: ANN001, ANN202
-            lanes = min(args.lanes, g.occupied.shape[0]) if args.lanes > 0 else None
-            return flat.plan_batch(cfg, g, r, lanes=lanes)
+            return flat.plan_batch(cfg, g, r, lanes=flat_lanes(g))
 
         batched = jax.jit(batched_flat)
+        # The timed calls also return their steps (the same program otherwise).
+        timed_batched = jax.jit(
+            lambda g, r: flat.plan_batch_with_steps(cfg, g, r, lanes=flat_lanes(g))
+        )
     else:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
+        timed_batched = batched
     rows = []
     for d_i, density in enumerate(densities):
         key = jax.random.PRNGKey(args.seed * 1000 + d_i)
@@ -211,9 +239,9 @@ def run(args: argparse.Namespace) -> int:
         quality = _quality(problems, _solve_all(batched, grids, requests, args.problems))
         for batch in batches:
             chunks = _chunks(args.problems, batch)
-            fn = single if batch == 1 else batched
+            fn = single if batch == 1 else timed_batched
             repeats = 1 if batch == 1 else max(args.repeats, 1)
-            times, compile_s, work = _timings(fn, grids, requests, chunks, repeats)
+            times, compile_s, work, steps = _timings(fn, grids, requests, chunks, repeats)
             row = {
                 "batch": batch,
                 "density": density,
@@ -226,8 +254,18 @@ def run(args: argparse.Namespace) -> int:
             }
             if batch == 1 and len(times) >= 3:
                 row["time_breakdown"] = time_breakdown(times, work)
+            if len(steps):
+                lanes = min(args.lanes, batch) if args.lanes > 0 else batch
+                row["steps"] = step_figures(times, work, steps, lanes)
             rows.append(row)
             print(_format_row(row), flush=True)
+            if "steps" in row:
+                sf = row["steps"]
+                print(
+                    f"  plan_batch: {sf['steps_median']:.0f} steps x {sf['step_ms_median']:.3f} ms"
+                    f" on {sf['lanes']} lanes, lane utilisation {sf['lane_utilisation']:.2f}",
+                    flush=True,
+                )
             if "time_breakdown" in row:
                 tb = row["time_breakdown"]
                 print(
