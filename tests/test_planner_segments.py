@@ -188,6 +188,9 @@ def test_first_index_and_argmin_match_jnp() -> None:
             np.testing.assert_array_equal(
                 first(jnp.asarray(flags), axis), np.argmax(flags, axis=axis)
             )
+    none = jnp.zeros(9, bool)
+    assert int(masks.first_index(none, missing=8)) == 8
+    assert int(masks.first_index(none.at[3].set(True), missing=8)) == 3
     values = rng.integers(0, 5, 64).astype(np.float32)  # many ties
     values[rng.random(64) < 0.3] = np.inf
     np.testing.assert_array_equal(jax.jit(masks.argmin)(jnp.asarray(values)), np.argmin(values))

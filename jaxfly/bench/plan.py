@@ -103,6 +103,11 @@ def _quality(problems, result) -> dict:  # noqa: ANN001
     }
 
 
+def _lanes(args: argparse.Namespace, problems: int) -> int:
+    """``plan_batch``'s lanes for a call of ``problems``: ``--lanes``, 0 meaning one each."""
+    return min(args.lanes, problems) if args.lanes > 0 else problems
+
+
 def _chunks(count: int, batch: int) -> list:
     """Index chunks of ``batch`` problems covering the set (tiled when batch > count)."""
     import numpy as np
@@ -213,17 +218,15 @@ def run(args: argparse.Namespace) -> int:
     if args.batched == "flat":
         from jaxfly.planner import batch as flat
 
-        def flat_lanes(g) -> int:  # noqa: ANN001
-            problems = g.occupied.shape[0]
-            return min(args.lanes, problems) if args.lanes > 0 else problems
-
         def batched_flat(g, r):  # noqa: ANN001, ANN202
-            return flat.plan_batch(cfg, g, r, lanes=flat_lanes(g))
+            return flat.plan_batch(cfg, g, r, lanes=_lanes(args, g.occupied.shape[0]))
 
         batched = jax.jit(batched_flat)
         # The timed calls also return their steps (the same program otherwise).
         timed_batched = jax.jit(
-            lambda g, r: flat.plan_batch_with_steps(cfg, g, r, lanes=flat_lanes(g))
+            lambda g, r: flat.plan_batch_with_steps(
+                cfg, g, r, lanes=_lanes(args, g.occupied.shape[0])
+            )
         )
     else:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
@@ -255,8 +258,7 @@ def run(args: argparse.Namespace) -> int:
             if batch == 1 and len(times) >= 3:
                 row["time_breakdown"] = time_breakdown(times, work)
             if len(steps):
-                lanes = min(args.lanes, batch) if args.lanes > 0 else batch
-                row["steps"] = step_figures(times, work, steps, lanes)
+                row["steps"] = step_figures(times, work, steps, _lanes(args, batch))
             rows.append(row)
             print(_format_row(row), flush=True)
             if "steps" in row:

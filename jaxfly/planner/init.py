@@ -112,7 +112,7 @@ def _sample_uniform(
     pts, steps = jax.vmap(candidate)(k_try)
     good = steps <= 1.5 * cfg.ctrl_pt_dist
     # First try that passes; if none fits the capacity, the densest one (coarser spacing).
-    pick = jnp.where(jnp.any(good), masks.first_index(good), cfg.max_dt_halvings)
+    pick = masks.first_index(good, missing=cfg.max_dt_halvings)
     k = k_try[pick]
     return pts[pick], k, duration / (k - 1)
 
@@ -253,8 +253,7 @@ def from_previous(
     idx = jnp.arange(kmax)
     spacings = cfg.ctrl_pt_dist / 1.5 ** jnp.arange(cfg.max_dt_halvings + 1)
     counts = jnp.floor(total / spacings + 1e-9).astype(jnp.int32) + 2  # samples + the target
-    pick = masks.first_index(counts >= cfg.min_waypoints)
-    pick = jnp.where(jnp.any(counts >= cfg.min_waypoints), pick, cfg.max_dt_halvings)
+    pick = masks.first_index(counts >= cfg.min_waypoints, missing=cfg.max_dt_halvings)
     spacing, count = spacings[pick], counts[pick]
     s = jnp.minimum(idx, count - 2) * spacing
     seg_id = jnp.clip(jnp.searchsorted(cum, s, side="right") - 1, 0, pts.shape[0] - 2)

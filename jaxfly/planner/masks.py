@@ -65,14 +65,14 @@ def all_so_far(flags: jax.Array) -> jax.Array:
     return jnp.stack(out)
 
 
-def first_index(flags: jax.Array, axis: int = 0) -> jax.Array:
-    """Index of the first True along ``axis``, 0 where there is none (as ``jnp.argmax``)."""
+def first_index(flags: jax.Array, axis: int = 0, missing: int = 0) -> jax.Array:
+    """Index of the first True along ``axis``; ``missing`` where there is none (0: ``argmax``)."""
     n = flags.shape[axis]
     shape = [1] * flags.ndim
     shape[axis] = n
     idx = jnp.arange(n, dtype=jnp.int32).reshape(shape)
     first = jnp.min(jnp.where(flags, idx, n), axis=axis)
-    return jnp.where(first == n, 0, first)
+    return jnp.where(first == n, missing, first)
 
 
 def argmin(values: jax.Array) -> jax.Array:
