@@ -176,11 +176,10 @@ def plan_batch_with_steps(
         enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(lane.active), 1)
         sync = jnp.any(waiting) & (enough | (waited >= batch_cfg.max_wait))
 
-        def change(lane: _Lanes, out: tuple) -> tuple:
+        def change(lane: _Lanes, out: tuple, waiting: jax.Array) -> tuple:
             # Only the waiting lanes (up to `changing` of them) go through the round change:
             # under vmap every branch of it runs for every lane it is given, and it costs
             # about as much as a whole round of one plan (guide searches, pairs, refits).
-            waiting = lane.active & (lane.solver.done | lane.state.done)
             idx = jnp.nonzero(waiting, size=changing, fill_value=lanes)[0]
             picked = jnp.minimum(idx, lanes - 1)
             sub = take(lane, picked)
@@ -197,7 +196,7 @@ def plan_batch_with_steps(
             )
             return lane, out
 
-        lane, out = lax.cond(sync, change, lambda lane, out: (lane, out), lane, out)
+        lane, out = lax.cond(sync, change, lambda lane, out, _: (lane, out), lane, out, waiting)
         return k + 1, lane, jnp.where(sync, 0, waited), out
 
     first = take(prep_all, jnp.arange(lanes)) if refills else prep_all
