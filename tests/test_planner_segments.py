@@ -228,3 +228,32 @@ def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
     keep = np.asarray(own)
     np.testing.assert_allclose(np.asarray(got[0])[keep], np.asarray(p)[keep], atol=1e-6)
     np.testing.assert_allclose(np.asarray(got[1])[keep], np.asarray(v)[keep], atol=1e-6)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_coarse_map_matches_a_block_any_in_numpy(stride: int) -> None:
+    # wavefront.coarse_map reads a z-run of 2 or 4 voxels as one integer word; the reference is
+    # a plain any() over every cell's block, with the virtual ground and ceiling applied.
+    from jaxfly.planner import wavefront
+
+    rng = np.random.default_rng(stride)
+    shape = (26, 21, 18)  # not multiples of 4: the partial cells at the far ends are dropped
+    occupied = rng.random(shape) < 0.02
+    grid = occupancy.OccupancyGrid(
+        occupied=jnp.asarray(occupied),
+        origin=jnp.asarray([-1.0, 2.0, -0.3]),
+        ground=jnp.asarray(0.0),
+        ceiling=jnp.asarray(1.0),
+    )
+    cfg = EgoConfig(search_stride=stride)
+    got = np.asarray(jax.jit(wavefront.coarse_map, static_argnums=0)(cfg, grid).free)
+    cells = tuple(s // stride for s in shape)
+    blocks = occupied[: cells[0] * stride, : cells[1] * stride, : cells[2] * stride]
+    blocks = blocks.reshape(cells[0], stride, cells[1], stride, cells[2], stride)
+    any_occupied = blocks.any(axis=(1, 3, 5))
+    z_lo = -0.3 + (np.arange(cells[2]) * stride + 0.5) * 0.1
+    outside = (z_lo < 0.0) | (z_lo + (stride - 1) * 0.1 >= 1.0)
+    want = ~(any_occupied | outside[None, None, :])
+    assert got.shape == want.shape
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < want.size  # both kinds of cell occur

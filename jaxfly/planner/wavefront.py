@@ -45,17 +45,39 @@ class CoarseMap:
     cell: float = struct.field(pytree_node=False, default=0.2)  # cell size [m] (static)
 
 
+_WORDS = {2: jnp.uint16, 4: jnp.uint32}  # search strides whose z-run of voxels is one word
+
+
+def _occupied_cells(fine: jax.Array, st: int) -> jax.Array:
+    """Cells of ``st``^3 voxels holding any occupied voxel (``fine``'s shape divides by ``st``).
+
+    The ``st`` voxels of a cell's z-run are adjacent bytes, so for strides 2 and 4 they are
+    read as one integer word (a bitcast, no work) and the x and y runs are ORed word-wise: half
+    the time of ORing ``st``^3 strided bool slices (one plan's 240k-voxel map: ~40 vs ~70 us on
+    the CPU), and XLA:CPU's bool reductions (``any``) are slower still.
+    """
+    x, y, z = fine.shape
+    if st in _WORDS:
+        runs = fine.astype(jnp.uint8).reshape(x, y, z // st, st)
+        cells = lax.bitcast_convert_type(runs, _WORDS[st])
+    else:
+        cells = fine[:, :, 0::st]
+        for c in range(1, st):
+            cells = cells | fine[:, :, c::st]
+    combined = None
+    for a in range(st):
+        for b in range(st):
+            part = cells[a::st, b::st]
+            combined = part if combined is None else combined | part
+    return combined != 0 if st in _WORDS else combined
+
+
 def coarse_map(cfg: EgoConfig, grid: OccupancyGrid) -> CoarseMap:
     """Free search cells: a cell is occupied if any of its voxels is (conservative)."""
     st = cfg.search_stride
     cells = tuple(s // st for s in grid.shape)
     fine = grid.occupied[: cells[0] * st, : cells[1] * st, : cells[2] * st]
-    occupied = None
-    for a in range(st):  # strided ORs: one fused loop (a reshape + any is ~2x slower here)
-        for b in range(st):
-            for c in range(st):
-                part = fine[a::st, b::st, c::st]
-                occupied = part if occupied is None else occupied | part
+    occupied = _occupied_cells(fine, st)
     # Virtual ground/ceiling: a cell is out if any of its voxel centres is.
     res = grid.resolution
     z_lo = grid.origin[2] + (jnp.arange(cells[2]) * st + 0.5) * res
