@@ -249,6 +249,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     assert main([*argv, "--repeats", "2", "--optax-problems", "0", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert isinstance(report["device"], str) and isinstance(report["xla_small_loops"], bool)
+    assert isinstance(report["synchronous_dispatch"], bool)
     keys = {"batch", "density", "problems", "success_rate", "clearance_min_m", "path_ratio"}
     keys |= {"latency_ms_median", "latency_ms_p90", "plans_per_s"}
     assert [row["batch"] for row in report["rows"]] == [1, 4]

@@ -33,6 +33,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="XLA:CPU small while-loop hoisting (jaxfly.xla_cpu; on: as jaxfly onboard runs)",
     )
     parser.add_argument(
+        "--dispatch",
+        choices=("sync", "async"),
+        default="sync",
+        help="CPU dispatch: sync runs each call in the calling thread, as jaxfly onboard does"
+        " (async hands it to JAX's worker threads: ~0.2 ms more per single plan on a 2-vCPU"
+        " machine); no effect on GPU work",
+    )
+    parser.add_argument(
         "--batched",
         choices=("vmap", "flat"),
         default="vmap",
@@ -206,6 +214,8 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly import xla_cpu
 
     small_loops = args.small_loops == "on" and xla_cpu.hoist_small_loops()
+    # Before the first computation, like the small-loop setting (no effect once JAX has started).
+    synchronous = args.dispatch == "sync" and xla_cpu.synchronous_dispatch()
     import jax
     import numpy as np
 
@@ -281,6 +291,7 @@ def run(args: argparse.Namespace) -> int:
         "rows": rows,
         "config": dataclasses.asdict(cfg),
         "xla_small_loops": small_loops,
+        "synchronous_dispatch": synchronous,
         "batched": args.batched,
         "lanes": args.lanes,
     }
