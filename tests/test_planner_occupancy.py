@@ -167,3 +167,44 @@ def test_depth_fusion_clears_free_space_and_leaves_the_unseen(fused: dict) -> No
     grid = occupancy.inflate(dataclasses.replace(cfg, inflation=0.1), fused["maps"][6])
     assert bool(occupancy.is_occupied(grid, jnp.array([WALL_X - 0.1, 0.0, 1.0])))
     assert not bool(occupancy.is_occupied(grid, jnp.array([2.0, 0.0, 1.0])))
+
+
+def test_a_layer_of_a_shared_stack_reads_like_its_own_map() -> None:
+    # plan_batch's lanes read one stack of maps by layer; every lookup and search window must
+    # be the one of that map alone, also under vmap (lanes of different layers).
+    from jaxfly.planner import wavefront
+    from jaxfly.planner.config import EgoConfig
+
+    rng = np.random.default_rng(5)
+    stack = jnp.asarray(rng.random((3, 40, 36, 20)) < 0.1)
+    origin = jnp.asarray([-2.0, -1.8, 0.0])
+
+    def grid(occupied: jax.Array, layer: jax.Array | None = None) -> occupancy.OccupancyGrid:
+        return occupancy.OccupancyGrid(
+            occupied=occupied,
+            origin=origin,
+            ground=jnp.asarray(0.1),
+            ceiling=jnp.asarray(1.8),
+            layer=layer,
+        )
+
+    points = jnp.asarray(rng.uniform([-2.5, -2.3, -0.2], [2.5, 2.3, 2.2], (3, 200, 3)))
+    layers = jnp.arange(3)
+    lookup = jax.vmap(lambda pts, k: occupancy.is_occupied(grid(stack, k), pts))
+    got = jax.jit(lookup)(points, layers)
+    for k in range(3):
+        np.testing.assert_array_equal(got[k], occupancy.is_occupied(grid(stack[k]), points[k]))
+    cfg = EgoConfig(search_window=(8, 8, 4))
+    coarse = jax.vmap(lambda occ: wavefront.coarse_map(cfg, grid(occ)))(stack)
+    centers = points[:, 0]
+
+    def window(center: jax.Array, k: jax.Array) -> tuple:
+        shared = wavefront.CoarseMap(coarse.free, origin, cell=coarse.cell, layer=k)
+        return wavefront.free_window(cfg, shared, center)[:2]
+
+    free, corner = jax.jit(jax.vmap(window))(centers, layers)
+    for k in range(3):
+        own = wavefront.CoarseMap(coarse.free[k], origin, cell=coarse.cell)
+        want_free, want_corner = wavefront.free_window(cfg, own, centers[k])[:2]
+        np.testing.assert_array_equal(free[k], want_free)
+        np.testing.assert_allclose(corner[k], want_corner, atol=1e-6)  # float32 rounding

@@ -59,12 +59,34 @@ class BatchConfig:
 class _Lanes(NamedTuple):
     """What each lane holds (leading lane axis)."""
 
-    problem: rounds.Problem | None  # None: one lane per problem, the problems stay outside
+    problem: rounds.Problem  # without its maps (see _shared_maps): a few dozen numbers
     state: rounds.Rounds
     solver: lbfgs.SolverState
-    pid: jax.Array  # index of the problem being planned
+    pid: jax.Array  # index of the problem being planned (also its layer of the shared maps)
     optimised: jax.Array  # that problem passed ego.prepare (its outcome is written when done)
     active: jax.Array  # False once the lane has no problem left
+
+
+def _shared_maps(problem: rounds.Problem) -> tuple[rounds.Problem, tuple]:
+    """A batch of problems without their maps, and the maps as stacks every lane reads.
+
+    A problem's maps (the grid and its search cells, ~0.3 MB) are most of its bytes; a lane
+    holds the rest and the index of its maps, so refilling a lane or gathering the lanes of a
+    round change copies a few dozen numbers, not the maps.
+    """
+    small = problem._replace(
+        grid=problem.grid.replace(occupied=None), coarse=problem.coarse.replace(free=None)
+    )
+    return small, (problem.grid.occupied, problem.coarse.free)
+
+
+def _with_maps(small: rounds.Problem, pid: jax.Array, maps: tuple) -> rounds.Problem:
+    """One lane's problem: its own fields and layer ``pid`` of the shared maps."""
+    occupied, free = maps
+    return small._replace(
+        grid=small.grid.replace(occupied=occupied, layer=pid),
+        coarse=small.coarse.replace(free=free, layer=pid),
+    )
 
 
 def _where(mask: jax.Array, a, b):  # noqa: ANN001, ANN202 - pytrees of lane-major arrays
@@ -116,6 +138,9 @@ def plan_batch_with_steps(
     """:func:`plan_batch` and the number of batch steps (evaluations per lane) it took."""
     cfg.validate()
     batch_cfg.validate()
+    # Every lane is vmapped, so the rounds' conditionals run both branches anyway; as selects
+    # they leave the shared maps unbroadcast (jaxfly.planner.branches).
+    cfg = dataclasses.replace(cfg, select_branches=True)
     prep_all = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
     total = int(prep_all.pre.shape[0])
     lanes = total if lanes is None else lanes
@@ -124,53 +149,54 @@ def plan_batch_with_steps(
     refills = lanes < total
     # A change handles this many waiting lanes (a sync needs about that many to be waiting).
     changing = min(lanes, max(1, math.ceil(batch_cfg.change_fraction * lanes)))
+    small_all, maps = _shared_maps(prep_all.problem)
+    prep_small = prep_all._replace(problem=small_all)
 
-    def load(prep: ego.Prepared) -> tuple:
-        st = rounds.initial_rounds(cfg, prep.problem, prep.spline)
+    def load(prep: ego.Prepared, pid: jax.Array) -> tuple:
+        st = rounds.initial_rounds(cfg, _with_maps(prep.problem, pid, maps), prep.spline)
         return prep.problem, st._replace(done=prep.pre != Status.OK)
 
-    def problems(lane: _Lanes) -> rounds.Problem:
-        # Without refills every lane keeps its problem, so the problems (each with its grid,
-        # ~0.3 MB) are loop constants, not loop state: the loop needs no buffers of its own
-        # for them (speed unchanged within 2 %: CPU, 64 lanes; H100, 16384 lanes).
-        return lane.problem if refills else prep_all.problem
-
-    def advance(p: rounds.Problem, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:
+    def advance(small: rounds.Problem, pid, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:  # noqa: ANN001
         # A lane's round changes between steps, so its objective is rebuilt at every step.
         # Waiting lanes keep their state; their memory is left untouched inside the step, so
         # the select below skips it (it is most of the state).
         frozen = sv.done | st.done
-        stepped = rounds.solver_step(cfg, rounds.objective(cfg, p, st), sv, ~frozen)
+        objective = rounds.objective(cfg, _with_maps(small, pid, maps), st)
+        stepped = rounds.solver_step(cfg, objective, sv, ~frozen)
         return _where(frozen, sv, stepped._replace(mem=sv.mem))._replace(mem=stepped.mem)
 
-    def change_round(p, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane
+    def change_round(small, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane
         waiting = active & (sv.done | st.done)
+        p = _with_maps(small, pid, maps)
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, rounds.solver_result(sv)))
         finished = waiting & ended.done
         nxt = pid + lanes
+        refill = finished & (nxt < total)
         if refills:
-            refill = finished & (nxt < total)
-            next_prep = take(prep_all, jnp.minimum(nxt, total - 1))
-            next_problem, next_st = load(next_prep)
-            p_new = _where(refill, next_problem, p)
+            next_pid = jnp.minimum(nxt, total - 1)
+            next_prep = take(prep_small, next_pid)
+            next_small, next_st = load(next_prep, next_pid)
+            small_new = _where(refill, next_small, small)
+            pid_new = jnp.where(refill, nxt, pid)
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
-        else:  # one lane per problem: no gather of a next problem (its grid) at every change
-            refill, p_new, next_st, next_ok = jnp.zeros_like(finished), p, ended, optimised
+        else:  # one lane per problem: nothing to load
+            small_new, pid_new, next_st, next_ok = small, pid, ended, optimised
         # A refilled lane starts from initial_rounds (no rebound), so its memory is dropped.
-        begun, fresh = rounds.begin_round(cfg, p_new, _where(refill, next_st, ended), sv.mem)
+        begun, fresh = rounds.begin_round(
+            cfg, _with_maps(small_new, pid_new, maps), _where(refill, next_st, ended), sv.mem
+        )
         begin = waiting & (refill | ~ended.done)
         st_new = _where(begin, begun, _where(waiting, ended, st))
         sv_new = _where(begin, fresh, sv)
         write = finished & optimised
         still = active & ~(finished & ~refill)
-        lane = _Lanes(
-            p_new if refills else None, st_new, sv_new, jnp.where(refill, nxt, pid), next_ok, still
-        )
-        return lane, (write, pid, rounds.outcome(p, ended))
+        lane = _Lanes(small_new, st_new, sv_new, pid_new, next_ok, still)
+        return lane, (write, pid, rounds.outcome(small, ended))
 
     def body(c: tuple) -> tuple:
         k, lane, waited, out = c
-        lane = lane._replace(solver=jax.vmap(advance)(problems(lane), lane.state, lane.solver))
+        solver = jax.vmap(advance)(lane.problem, lane.pid, lane.state, lane.solver)
+        lane = lane._replace(solver=solver)
         waiting = lane.active & (lane.solver.done | lane.state.done)
         waited = jnp.where(jnp.any(waiting), waited + 1, 0)
         enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(lane.active), 1)
@@ -181,11 +207,9 @@ def plan_batch_with_steps(
             # under vmap every branch of it runs for every lane it is given, and it costs
             # about as much as a whole round of one plan (guide searches, pairs, refits).
             idx = jnp.nonzero(waiting, size=changing, fill_value=lanes)[0]
-            picked = jnp.minimum(idx, lanes - 1)
-            sub = take(lane, picked)
+            sub = take(lane, jnp.minimum(idx, lanes - 1))
             sub = sub._replace(active=sub.active & (idx < lanes))  # fillers change nothing
-            p_sub = sub.problem if refills else take(prep_all.problem, sub.pid)
-            new, (write, at, done_outcome) = jax.vmap(change_round)(p_sub, *sub[1:])
+            new, (write, at, done_outcome) = jax.vmap(change_round)(*sub)
             back = jnp.where(idx < lanes, idx, lanes)  # fillers: out of range, dropped
             lane = jax.tree_util.tree_map(
                 lambda buf, x: buf.at[back].set(x, mode="drop"), lane, new
@@ -199,17 +223,13 @@ def plan_batch_with_steps(
         lane, out = lax.cond(sync, change, lambda lane, out, _: (lane, out), lane, out, waiting)
         return k + 1, lane, jnp.where(sync, 0, waited), out
 
-    first = take(prep_all, jnp.arange(lanes)) if refills else prep_all
-    p0, st0 = jax.vmap(load)(first)
-    st0, sv0 = jax.vmap(lambda p, s: rounds.begin_round(cfg, p, s))(p0, st0)
-    lane0 = _Lanes(
-        p0 if refills else None,
-        st0,
-        sv0,
-        jnp.arange(lanes),
-        first.pre == Status.OK,
-        jnp.ones(lanes, bool),
+    first_pid = jnp.arange(lanes)
+    first = take(prep_small, first_pid)
+    p0, st0 = jax.vmap(load)(first, first_pid)
+    st0, sv0 = jax.vmap(lambda p, pid, s: rounds.begin_round(cfg, _with_maps(p, pid, maps), s))(
+        p0, first_pid, st0
     )
+    lane0 = _Lanes(p0, st0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
     out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
     zero = jnp.asarray(0, jnp.int32)
     steps, _, _, out = lax.while_loop(

@@ -82,6 +82,10 @@ class EgoConfig:
             objective has only gained terms for the new obstacle's points, so the old pairs
             still describe it (200 mid forests: mean evaluations per plan 343 -> 323, statuses
             within noise, 179 vs 176 OK; False is EGO's rule).
+        select_branches: The rounds' conditionals compute both branches and select
+            (:mod:`jaxfly.planner.branches`): what ``vmap`` makes of a ``lax.cond`` anyway,
+            without broadcasting the maps that the lanes of ``plan_batch`` share. ``plan_batch``
+            turns it on; a single plan leaves it off and runs only the branch taken.
     """
 
     capacity: int = 32
@@ -117,6 +121,7 @@ class EgoConfig:
     min_waypoints: int = 7
     max_dt_halvings: int = 8
     rebound_keeps_memory: bool = True
+    select_branches: bool = False
 
     @property
     def knot_interval(self) -> float:

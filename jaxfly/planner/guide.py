@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import masks, wavefront
+from jaxfly.planner import branches, masks, wavefront
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 
@@ -212,7 +212,7 @@ def pairs_for_segments(
         def skip(_: None) -> tuple:
             return jnp.zeros_like(q), jnp.zeros_like(q), jnp.zeros((cap,), bool)
 
-        return lax.cond(active, run, skip, None)
+        return branches.cond(cfg.select_branches, active, run, skip, None)
 
     p, v, has = lax.map(one, (segments, spans, valid))
     pick = masks.first_index(has, axis=0)

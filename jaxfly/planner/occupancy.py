@@ -94,11 +94,15 @@ class OccupancyGrid:
     """Inflated occupancy, as the planner reads it.
 
     Attributes:
-        occupied: Inflated occupancy, bool, shape (nx, ny, nz).
+        occupied: Inflated occupancy, bool, shape (nx, ny, nz); or a stack of maps (P, nx, ny,
+            nz) that many problems share, this one being map ``layer``.
         origin: World position of the min corner of voxel (0, 0, 0), shape (3,).
         ground: Virtual ground height [m] (scalar array).
         ceiling: Virtual ceiling height [m] (scalar array).
         resolution: Voxel edge [m] (static).
+        layer: Which map of a stacked ``occupied`` this is (int32 scalar); None for one map.
+            A batch of lanes then reads one shared stack instead of each carrying its own copy
+            (:mod:`jaxfly.planner.batch`).
     """
 
     occupied: jax.Array
@@ -106,6 +110,7 @@ class OccupancyGrid:
     ground: jax.Array
     ceiling: jax.Array
     resolution: float = struct.field(pytree_node=False, default=0.1)
+    layer: jax.Array | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -160,7 +165,10 @@ def _flat_index(shape: tuple[int, int, int], idx: jax.Array) -> tuple[jax.Array,
 def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
     """Inflated occupancy of points (..., 3); outside the map, the ground or the ceiling counts."""
     flat, inside = _flat_index(grid.shape, voxel_index(grid.origin, grid.resolution, points))
-    occ = grid.occupied.reshape(-1)[flat]
+    if grid.layer is None:
+        occ = grid.occupied.reshape(-1)[flat]
+    else:  # two indices: a stack of thousands of maps has more voxels than int32 counts
+        occ = grid.occupied.reshape(grid.occupied.shape[0], -1)[grid.layer, flat]
     z = points[..., 2]
     return occ | ~inside | (z < grid.ground) | (z >= grid.ceiling)
 

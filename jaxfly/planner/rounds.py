@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import bspline, costs, guide, lbfgs, masks, segments, wavefront
+from jaxfly.planner import branches, bspline, costs, guide, lbfgs, masks, segments, wavefront
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -172,8 +172,11 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
         ready = rebound & (evals > cfg.rebound_min_evaluations)
         ready = ready & (per_point < cfg.rebound_smoothness)
         # The map lookups only when the test can pass (one problem skips them; a batch selects).
-        return lax.cond(
-            ready, lambda: segments.has_new_obstacle(cfg, x.T, n, grid, pv), lambda: ready
+        return branches.cond(
+            cfg.select_branches,
+            ready,
+            lambda: segments.has_new_obstacle(cfg, x.T, n, grid, pv),
+            lambda: ready,
         )
 
     return vg, stop
@@ -196,7 +199,8 @@ def begin_round(
         )
         return guide.append_pairs(pairs, p, v, has)
 
-    pairs = lax.cond(rebound & jnp.any(st.pending_ok), add, lambda pr: pr, st.pairs)
+    adding = rebound & jnp.any(st.pending_ok)
+    pairs = branches.cond(cfg.select_branches, adding, add, lambda pr: pr, st.pairs)
     st = st._replace(pairs=pairs)
     vg, _ = objective(cfg, problem, st)
     g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
@@ -252,8 +256,8 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
         return seg, ok, jnp.asarray(False), hit, t_hit
 
     # Only one detector's result is used, so one problem runs only that one (a batch: both).
-    pending, pending_ok, terminal, hit, t_hit = lax.cond(
-        res.stopped, after_rebound, after_convergence, None
+    pending, pending_ok, terminal, hit, t_hit = branches.cond(
+        cfg.select_branches, res.stopped, after_rebound, after_convergence, None
     )
     rebounds = st.rebounds + res.stopped.astype(i32)
     restart = rebound & ~res.stopped & hit

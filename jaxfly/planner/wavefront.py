@@ -43,6 +43,7 @@ class CoarseMap:
     free: jax.Array  # (X // s, Y // s, Z // s) bool: no occupied voxel, inside ground/ceiling
     origin: jax.Array  # world position of cell (0, 0, 0)'s min corner
     cell: float = struct.field(pytree_node=False, default=0.2)  # cell size [m] (static)
+    layer: jax.Array | None = None  # as OccupancyGrid.layer: ``free`` is a shared stack (P, ...)
 
 
 _WORDS = {2: jnp.uint16, 4: jnp.uint32}  # search strides whose z-run of voxels is one word
@@ -90,11 +91,15 @@ def free_window(
     cfg: EgoConfig, coarse: CoarseMap, center: jax.Array
 ) -> tuple[jax.Array, jax.Array, float]:
     """Free cells of the search window centred on ``center``: (cells, world min corner, size)."""
-    dims = tuple(min(w, s) for w, s in zip(cfg.search_window, coarse.free.shape, strict=True))
+    shape = coarse.free.shape[-3:]
+    dims = tuple(min(w, s) for w, s in zip(cfg.search_window, shape, strict=True))
     start = jnp.floor((center - coarse.origin) / coarse.cell).astype(jnp.int32)
     start = start - jnp.asarray(dims) // 2
-    start = jnp.clip(start, 0, jnp.asarray(coarse.free.shape) - jnp.asarray(dims))
-    free = lax.dynamic_slice(coarse.free, tuple(start), dims)
+    start = jnp.clip(start, 0, jnp.asarray(shape) - jnp.asarray(dims))
+    if coarse.layer is None:
+        free = lax.dynamic_slice(coarse.free, tuple(start), dims)
+    else:
+        free = lax.dynamic_slice(coarse.free, (coarse.layer, *start), (1, *dims))[0]
     return free, coarse.origin + start.astype(center.dtype) * coarse.cell, coarse.cell
 
 
