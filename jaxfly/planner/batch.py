@@ -12,7 +12,9 @@ slowest *problem*. The lanes run the same functions as :func:`jaxfly.planner.ego
 ``vmap``).
 
 The batch-level loop and its round-change test are written over the whole batch (not vmapped),
-so the test is one scalar and the round change a real branch.
+so the test is one scalar and the round change a real branch. Every problem's maps stay in one
+stack that the lanes read by index (``OccupancyGrid.layer``); a lane holds only the small rest
+of its problem, so changing or refilling lanes copies no map.
 """
 
 from __future__ import annotations
@@ -156,7 +158,9 @@ def plan_batch_with_steps(
         st = rounds.initial_rounds(cfg, _with_maps(prep.problem, pid, maps), prep.spline)
         return prep.problem, st._replace(done=prep.pre != Status.OK)
 
-    def advance(small: rounds.Problem, pid, st: rounds.Rounds, sv: lbfgs.SolverState) -> tuple:  # noqa: ANN001
+    def advance(
+        small: rounds.Problem, pid: jax.Array, st: rounds.Rounds, sv: lbfgs.SolverState
+    ) -> lbfgs.SolverState:
         # A lane's round changes between steps, so its objective is rebuilt at every step.
         # Waiting lanes keep their state; their memory is left untouched inside the step, so
         # the select below skips it (it is most of the state).
@@ -171,7 +175,7 @@ def plan_batch_with_steps(
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, rounds.solver_result(sv)))
         finished = waiting & ended.done
         nxt = pid + lanes
-        refill = finished & (nxt < total)
+        refill = finished & (nxt < total) if refills else jnp.zeros_like(finished)
         if refills:
             next_pid = jnp.minimum(nxt, total - 1)
             next_prep = take(prep_small, next_pid)
