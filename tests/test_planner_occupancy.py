@@ -208,3 +208,8 @@ def test_a_layer_of_a_shared_stack_reads_like_its_own_map() -> None:
         want_free, want_corner = wavefront.free_window(cfg, own, centers[k])[:2]
         np.testing.assert_array_equal(free[k], want_free)
         np.testing.assert_allclose(corner[k], want_corner, atol=1e-6)  # float32 rounding
+    with pytest.raises(ValueError, match="stack of maps"):
+        occupancy.is_occupied(grid(stack[0], jnp.asarray(0)), points[0])
+    with pytest.raises(ValueError, match="read a stack"):
+        own = wavefront.CoarseMap(coarse.free[0], origin, cell=coarse.cell, layer=jnp.asarray(0))
+        wavefront.free_window(cfg, own, centers[0])

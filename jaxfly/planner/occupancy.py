@@ -168,6 +168,11 @@ def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
     if grid.layer is None:
         occ = grid.occupied.reshape(-1)[flat]
     else:  # two indices: a stack of thousands of maps has more voxels than int32 counts
+        if grid.occupied.ndim != 4:
+            raise ValueError(
+                "a grid with a layer reads a stack of maps: occupied must be (P, nx, ny, nz),"
+                f" got shape {grid.occupied.shape}"
+            )
         occ = grid.occupied.reshape(grid.occupied.shape[0], -1)[grid.layer, flat]
     z = points[..., 2]
     return occ | ~inside | (z < grid.ground) | (z >= grid.ceiling)

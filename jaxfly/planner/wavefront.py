@@ -99,6 +99,11 @@ def free_window(
     if coarse.layer is None:
         free = lax.dynamic_slice(coarse.free, tuple(start), dims)
     else:
+        if coarse.free.ndim != 4:
+            raise ValueError(
+                "search cells with a layer read a stack: free must be (P, X, Y, Z),"
+                f" got shape {coarse.free.shape}"
+            )
         free = lax.dynamic_slice(coarse.free, (coarse.layer, *start), (1, *dims))[0]
     return free, coarse.origin + start.astype(center.dtype) * coarse.cell, coarse.cell
 
