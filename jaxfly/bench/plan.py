@@ -143,6 +143,7 @@ def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
         idx = np.arange(start, min(start + size, count))
         idx = np.resize(idx, size)  # pad the last chunk to keep one compiled shape
         out = batched(_take(grids, idx), _take(requests, idx))
+        out = out[0] if isinstance(out, tuple) else out  # plan_batch_with_steps: (result, steps)
         outs.append(_take(out, np.arange(min(size, count - start))))
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *outs)
 
@@ -228,19 +229,14 @@ def run(args: argparse.Namespace) -> int:
     if args.batched == "flat":
         from jaxfly.planner import batch as flat
 
-        def batched_flat(g, r):  # noqa: ANN001, ANN202
-            return flat.plan_batch(cfg, g, r, lanes=_lanes(args, g.occupied.shape[0]))
-
-        batched = jax.jit(batched_flat)
-        # The timed calls also return their steps (the same program otherwise).
-        timed_batched = jax.jit(
+        # Also returns the batch steps (the timed rows report them; _solve_all drops them).
+        batched = jax.jit(
             lambda g, r: flat.plan_batch_with_steps(
                 cfg, g, r, lanes=_lanes(args, g.occupied.shape[0])
             )
         )
     else:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(cfg, g, r)))
-        timed_batched = batched
     rows = []
     for d_i, density in enumerate(densities):
         key = jax.random.PRNGKey(args.seed * 1000 + d_i)
@@ -252,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
         quality = _quality(problems, _solve_all(batched, grids, requests, args.problems))
         for batch in batches:
             chunks = _chunks(args.problems, batch)
-            fn = single if batch == 1 else timed_batched
+            fn = single if batch == 1 else batched
             repeats = 1 if batch == 1 else max(args.repeats, 1)
             times, compile_s, work, steps = _timings(fn, grids, requests, chunks, repeats)
             row = {
