@@ -219,13 +219,14 @@ def test_lbfgs_stop_fn_and_fixed_variables() -> None:
         return f, f
 
     def vg(x):
-        (f, aux), g = jax.value_and_grad(quad, has_aux=True)(x)
-        return (f, aux), jnp.where(mask, g, 0.0)
+        # The full gradient: the solver itself must keep the fixed variables where they are.
+        return jax.value_and_grad(quad, has_aux=True)(x)
 
     x0 = jnp.zeros((2, 3))
     cfg = lbfgs.LbfgsConfig(g_epsilon=1e-6)
     res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg, variables=mask))(x0)
     np.testing.assert_allclose(res.x, jnp.where(mask, target, 0.0), atol=1e-4)
+    assert np.all(np.asarray(res.x)[~np.asarray(mask)] == 0.0)  # fixed: not moved at all
     stop = lambda x, a, e: e >= 2  # noqa: E731 - stop after the first accepted step
     stopped = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg, stop_fn=stop))(x0)
     assert bool(stopped.stopped) and int(stopped.iterations) == 1

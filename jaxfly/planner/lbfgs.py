@@ -213,14 +213,15 @@ def minimize(
     """Minimises with L-BFGS from x0.
 
     Args:
-        vg: ``x -> ((f, aux), grad)``; fixed variables must already have zero gradient.
+        vg: ``x -> ((f, aux), grad)``; the gradient of fixed variables is ignored (zeroed).
         x0: Start point (any shape; flattened internally).
         cfg: Solver settings.
         stop_fn: ``(x, aux, evaluations) -> bool`` checked after each iteration; True ends the run
             with ``stopped`` set.
         active: When False the run ends without evaluating (masking inside a vmapped batch).
-        variables: Bool mask (broadcastable to x0) of the free variables; the convergence test's
-            |x| counts only these, as LBFGS-Lite sees only the free variables.
+        variables: Bool mask (broadcastable to x0) of the free variables, as LBFGS-Lite sees
+            only these: the gradient is zeroed elsewhere and the convergence test's |x| counts
+            only them.
         g_epsilon: Overrides ``cfg.g_epsilon`` (may be traced, so one compiled solver can serve
             stages with different tolerances).
         x_scale: If given, the convergence test uses this constant instead of ``|x|``
@@ -319,7 +320,10 @@ def trial_step(
     zero = jnp.zeros((), dtype)
     x_t = st.x + st.alpha * st.d
     (f_t, aux_t), g_t = vg(x_t.reshape(shape))
-    g_t = g_t.reshape(-1)
+    # Masked here with the flat mask, not by the objective: XLA fuses this select into every
+    # consumer of the gradient, and a mask broadcast from control points to the flat vector
+    # (i % N indexing) keeps XLA:CPU from vectorising those loops (one plan: 0.8x the time).
+    g_t = jnp.where(st.var, g_t.reshape(-1), 0.0)
     s, y = x_t - st.x, g_t - st.g
     # Inner products as rows of one reduction (two per iteration instead of seven): XLA:CPU
     # gives every reduction to a scalar its own kernel.

@@ -152,7 +152,6 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
 def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
     """This round's ``(value_and_grad, stop_fn)`` for the solver (pairs already added)."""
     n, grid = problem.n, problem.grid
-    free = costs.free_mask(n, cfg.capacity)
     rebound = st.stage == REBOUND
     pv = st.pairs[:3]
     pv_t, ref_t = costs.axis_major(pv, st.ref)
@@ -160,12 +159,12 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
     limits = (cfg.max_vel, cfg.max_acc)
 
     def vg(x: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
-        # The stage picks the term: collision (weight lam) or fitness, never both.
+        # The stage picks the term: collision (weight lam) or fitness, never both. The fixed
+        # points' gradient is left to the solver, which zeroes it with its flat variable mask.
         lams = (st.lam, cfg.lambda_fitness)
-        value, grad = costs.combined_value_and_grad(
+        return costs.combined_value_and_grad(
             x, n, st.dt, pv_t, ref_t, *lams, weights, cfg.clearance, limits, rebound, True
         )
-        return value, jnp.where(free, grad, 0.0)
 
     def stop(x: jax.Array, smooth: jax.Array, evals: jax.Array) -> jax.Array:
         per_point = smooth / jnp.maximum(n - 6, 1).astype(smooth.dtype)
