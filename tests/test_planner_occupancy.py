@@ -70,6 +70,9 @@ def test_free_voxels_keep_the_inflation_distance(primitives: scene.Scene) -> Non
     sdf = np.asarray(jax.jit(scene.distances)(primitives, jnp.asarray(pts[free])))
     assert free.sum() > 10000
     assert sdf.min() >= 0.2 - 1e-5, "a point in a free voxel is at least the inflation away"
+    # The same lookups with the points given axis-major (the optimiser's layout).
+    rows = jax.jit(occupancy.is_occupied_axis_major)(grid, jnp.asarray(pts.T))
+    np.testing.assert_array_equal(~np.asarray(rows), free)
 
 
 def test_lookup_rules() -> None:
@@ -81,6 +84,9 @@ def test_lookup_rules() -> None:
         [[1.0, 0.0, 1.0], [1.0, 0.0, -0.05], [1.0, 0.0, 2.0], [-0.6, 0.0, 1.0], [1.0, 2.05, 1.0]]
     )
     np.testing.assert_array_equal(occupancy.is_occupied(grid, pts), [False, True, True, True, True])
+    np.testing.assert_array_equal(
+        occupancy.is_occupied_axis_major(grid, pts.T), [False, True, True, True, True]
+    )
 
 
 def test_recenter_moves_contents() -> None:

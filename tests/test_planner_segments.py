@@ -115,6 +115,12 @@ def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
     """Same segments and terminal flag as EGO's rebound scan (which skips past each segment)."""
     cfg = EgoConfig()
     detect = jax.jit(lambda g, q, n, pr: segments.new_obstacle_segments(cfg, q, n, g, pr))
+    # The optimiser's stop test, on axis-major points and pairs.
+    stop_test = jax.jit(
+        lambda g, q, n, pr: segments.has_new_obstacle_axis_major(
+            cfg, q.T, n, g, (pr[0].transpose(2, 1, 0), pr[1].transpose(2, 1, 0), pr[2].T)
+        )
+    )
     total = terminals = 0
     cases = list(_polygons())
     for grid, q, n in cases[:6]:
@@ -135,8 +141,9 @@ def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
         handled = np.any(np.asarray(valid) & (d < float(grid.resolution)), axis=1)
         i_end = count - ORDER - (count - 2 * ORDER) // 3
         ref, ref_terminal = ego_rebound_segments(occ, handled, count, i_end)
-        seg, ok, _, terminal = detect(grid, q, n, (p, v, valid))
+        seg, ok, found, terminal = detect(grid, q, n, (p, v, valid))
         assert bool(terminal) == ref_terminal
+        assert bool(found) == bool(stop_test(grid, q, n, (p, v, valid))) == (len(ref) > 0)
         if not ref_terminal:
             got = [tuple(int(x) for x in row) for row in np.asarray(seg)[np.asarray(ok)]]
             assert got == ref[: cfg.max_segments]

@@ -11,6 +11,7 @@ one map.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -164,7 +165,27 @@ def _flat_index(shape: tuple[int, int, int], idx: jax.Array) -> tuple[jax.Array,
 
 def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
     """Inflated occupancy of points (..., 3); outside the map, the ground or the ceiling counts."""
-    flat, inside = _flat_index(grid.shape, voxel_index(grid.origin, grid.resolution, points))
+    return _occupied(grid, tuple(points[..., k] for k in range(3)))
+
+
+def is_occupied_axis_major(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
+    """:func:`is_occupied` of points given axis-major, (3, ...): x, y and z as rows.
+
+    The same lookups for the planner's axis-major control points: read as rows of three, each
+    coordinate is a strided load, which XLA:CPU does not vectorise.
+    """
+    return _occupied(grid, (points[0], points[1], points[2]))
+
+
+def _occupied(grid: OccupancyGrid, coords: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
+    """:func:`is_occupied` from the three coordinate arrays (any equal shape)."""
+    res, shape = grid.resolution, grid.shape
+    idx = [jnp.floor((c - grid.origin[k]) / res).astype(jnp.int32) for k, c in enumerate(coords)]
+    inside = functools.reduce(
+        jnp.logical_and, [(i >= 0) & (i < dim) for i, dim in zip(idx, shape, strict=True)]
+    )
+    safe = [jnp.clip(i, 0, dim - 1) for i, dim in zip(idx, shape, strict=True)]
+    flat = (safe[0] * shape[1] + safe[1]) * shape[2] + safe[2]
     if grid.layer is None:
         occ = grid.occupied.reshape(-1)[flat]
     else:  # two indices: a stack of thousands of maps has more voxels than int32 counts
@@ -174,7 +195,7 @@ def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
                 f" got shape {grid.occupied.shape}"
             )
         occ = grid.occupied.reshape(grid.occupied.shape[0], -1)[grid.layer, flat]
-    z = points[..., 2]
+    z = coords[2]
     return occ | ~inside | (z < grid.ground) | (z >= grid.ceiling)
 
 

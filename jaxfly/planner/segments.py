@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxfly.planner import masks
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
-from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied, is_occupied_axis_major
 
 
 def check_end(n: jax.Array, fraction: float) -> jax.Array:
@@ -104,6 +104,28 @@ def has_new_obstacle(
 ) -> jax.Array:
     """Whether a control point entered an obstacle no pair handles (the rebound trigger)."""
     return jnp.any(_new_obstacles(cfg, q, n, grid, pairs)[1])
+
+
+def has_new_obstacle_axis_major(
+    cfg: EgoConfig,
+    x: jax.Array,
+    n: jax.Array,
+    grid: OccupancyGrid,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+) -> jax.Array:
+    """:func:`has_new_obstacle` of axis-major control points (3, N) and pairs (3, K, N).
+
+    The optimiser's stop test runs it at every evaluation, on its axis-major variables
+    (:func:`jaxfly.planner.costs.axis_major`): with the points as the minor dimension the
+    lookups and pair distances vectorise, where rows of three do not.
+    """
+    pair_p, pair_v, pair_valid = pairs
+    idx = jnp.arange(x.shape[1])
+    occ = is_occupied_axis_major(grid, x) & (idx < n)
+    d = sum((x[k][None, :] - pair_p[k]) * pair_v[k] for k in range(3))  # (K, N)
+    handled = jnp.any(pair_valid & (d < grid.resolution), axis=0)
+    in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.check_fraction))
+    return jnp.any(occ & ~handled & in_range)
 
 
 def new_obstacle_segments(
