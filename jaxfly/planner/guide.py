@@ -15,7 +15,7 @@ from jax import lax
 
 from jaxfly.planner import branches, masks, wavefront
 from jaxfly.planner.config import EgoConfig
-from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
 
 
 def _cut(
@@ -59,8 +59,9 @@ def _anchor(
     length = jnp.linalg.norm(diff)
     a = length - jnp.arange(cfg.march_steps, dtype=point.dtype) * res
     frac = a / jnp.maximum(length, 1e-9)
-    pts = frac[:, None] * cut + (1.0 - frac)[:, None] * point
-    occ = is_occupied(grid, pts)
+    # Axis-major (3, steps): each coordinate a contiguous row, so the lookups vectorise.
+    pts = frac[None, :] * cut[:, None] + (1.0 - frac)[None, :] * point[:, None]
+    occ = is_occupied_axis_major(grid, pts)
     stop = (occ | (a < res)) & (a >= 0.0)
     first = masks.first_index(stop)
     a_stop = jnp.where(occ[first], a[first] + res, a[first])

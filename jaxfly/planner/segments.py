@@ -42,11 +42,13 @@ def polyline_segments(
     cap = q.shape[0]
     m = cfg.samples_per_interval
     a = 1.0 - jnp.arange(m, dtype=q.dtype) / m  # EGO walks a = 1 -> 0 (excluded)
-    pts = a[None, :, None] * q[:-1, None, :] + (1.0 - a)[None, :, None] * q[1:, None, :]
+    # Axis-major samples (3, intervals, m): each coordinate contiguous, so the lookups vectorise.
+    qt = q.T
+    pts = a[None, None, :] * qt[:, :-1, None] + (1.0 - a)[None, None, :] * qt[:, 1:, None]
     interval = jnp.arange(1, cap)  # block b holds interval i = b + 1: [Q_{i-1}, Q_i]
     i_end = check_end(n, cfg.check_fraction)
     in_range = jnp.repeat((interval >= ORDER) & (interval <= i_end), m)
-    occ = is_occupied(grid, pts).reshape(-1) & in_range
+    occ = is_occupied_axis_major(grid, pts).reshape(-1) & in_range
     length = occ.shape[0]
     idx = jnp.arange(length)
     gap = cfg.enough_interval + 1
