@@ -184,17 +184,18 @@ def _occupied(grid: OccupancyGrid, coords: tuple[jax.Array, jax.Array, jax.Array
     inside = functools.reduce(
         jnp.logical_and, [(i >= 0) & (i < dim) for i, dim in zip(idx, shape, strict=True)]
     )
-    safe = [jnp.clip(i, 0, dim - 1) for i, dim in zip(idx, shape, strict=True)]
-    flat = (safe[0] * shape[1] + safe[1]) * shape[2] + safe[2]
+    # Indexed per axis, not by a flat index: XLA turns a gather from the flattened grid back
+    # into per-axis indices with integer divisions.
+    safe = tuple(jnp.clip(i, 0, dim - 1) for i, dim in zip(idx, shape, strict=True))
     if grid.layer is None:
-        occ = grid.occupied.reshape(-1)[flat]
-    else:  # two indices: a stack of thousands of maps has more voxels than int32 counts
+        occ = grid.occupied[safe]
+    else:
         if grid.occupied.ndim != 4:
             raise ValueError(
                 "a grid with a layer reads a stack of maps: occupied must be (P, nx, ny, nz),"
                 f" got shape {grid.occupied.shape}"
             )
-        occ = grid.occupied.reshape(grid.occupied.shape[0], -1)[grid.layer, flat]
+        occ = grid.occupied[(grid.layer, *safe)]
     z = coords[2]
     return occ | ~inside | (z < grid.ground) | (z >= grid.ceiling)
 
