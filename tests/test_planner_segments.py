@@ -117,7 +117,7 @@ def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
     detect = jax.jit(lambda g, q, n, pr: segments.new_obstacle_segments(cfg, q, n, g, pr))
     # The optimiser's stop test, on axis-major points and pairs.
     stop_test = jax.jit(
-        lambda g, q, n, pr: segments.has_new_obstacle_axis_major(
+        lambda g, q, n, pr: segments.has_new_obstacle(
             cfg, q.T, n, g, (pr[0].transpose(2, 1, 0), pr[1].transpose(2, 1, 0), pr[2].T)
         )
     )

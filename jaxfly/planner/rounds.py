@@ -174,7 +174,7 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
         return branches.cond(
             cfg.select_branches,
             ready,
-            lambda: segments.has_new_obstacle_axis_major(cfg, x, n, grid, pv_t),
+            lambda: segments.has_new_obstacle(cfg, x, n, grid, pv_t),
             lambda: ready,
         )
 

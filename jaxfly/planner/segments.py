@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxfly.planner import masks
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
-from jaxfly.planner.occupancy import OccupancyGrid, is_occupied, is_occupied_axis_major
+from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
 
 
 def check_end(n: jax.Array, fraction: float) -> jax.Array:
@@ -82,44 +82,16 @@ def polyline_segments(
 
 def _new_obstacles(
     cfg: EgoConfig,
-    q: jax.Array,
-    n: jax.Array,
-    grid: OccupancyGrid,
-    pairs: tuple[jax.Array, jax.Array, jax.Array],
-) -> tuple[jax.Array, jax.Array]:
-    """(occupied, new): control points in the map, and those no pair handles (checked span)."""
-    pair_p, pair_v, pair_valid = pairs
-    idx = jnp.arange(q.shape[0])
-    occ = is_occupied(grid, q) & (idx < n)
-    d = jnp.sum((q[:, None, :] - pair_p) * pair_v, axis=-1)
-    handled = jnp.any(pair_valid & (d < grid.resolution), axis=1)
-    in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.check_fraction))
-    return occ, occ & ~handled & in_range
-
-
-def has_new_obstacle(
-    cfg: EgoConfig,
-    q: jax.Array,
-    n: jax.Array,
-    grid: OccupancyGrid,
-    pairs: tuple[jax.Array, jax.Array, jax.Array],
-) -> jax.Array:
-    """Whether a control point entered an obstacle no pair handles (the rebound trigger)."""
-    return jnp.any(_new_obstacles(cfg, q, n, grid, pairs)[1])
-
-
-def has_new_obstacle_axis_major(
-    cfg: EgoConfig,
     x: jax.Array,
     n: jax.Array,
     grid: OccupancyGrid,
     pairs: tuple[jax.Array, jax.Array, jax.Array],
-) -> jax.Array:
-    """:func:`has_new_obstacle` of axis-major control points (3, N) and pairs (3, K, N).
+) -> tuple[jax.Array, jax.Array]:
+    """(occupied, new) of axis-major points (3, N) and pairs (3, K, N), (3, K, N), (K, N).
 
-    The optimiser's stop test runs it at every evaluation, on its axis-major variables
-    (:func:`jaxfly.planner.costs.axis_major`): with the points as the minor dimension the
-    lookups and pair distances vectorise, where rows of three do not.
+    Control points in the map, and those no pair handles (all their pairs have ``d >=
+    resolution``) within the checked span. Axis-major, the optimiser's layout: with the points
+    as the minor dimension the lookups and pair distances vectorise, where rows of three do not.
     """
     pair_p, pair_v, pair_valid = pairs
     idx = jnp.arange(x.shape[1])
@@ -127,7 +99,22 @@ def has_new_obstacle_axis_major(
     d = sum((x[k][None, :] - pair_p[k]) * pair_v[k] for k in range(3))  # (K, N)
     handled = jnp.any(pair_valid & (d < grid.resolution), axis=0)
     in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.check_fraction))
-    return jnp.any(occ & ~handled & in_range)
+    return occ, occ & ~handled & in_range
+
+
+def has_new_obstacle(
+    cfg: EgoConfig,
+    x: jax.Array,
+    n: jax.Array,
+    grid: OccupancyGrid,
+    pairs: tuple[jax.Array, jax.Array, jax.Array],
+) -> jax.Array:
+    """Whether a control point entered an obstacle no pair handles (the rebound trigger).
+
+    Axis-major points (3, N) and pairs (see :func:`jaxfly.planner.costs.axis_major`): the
+    optimiser's stop test runs this at every evaluation on its own variables.
+    """
+    return jnp.any(_new_obstacles(cfg, x, n, grid, pairs)[1])
 
 
 def new_obstacle_segments(
@@ -152,7 +139,9 @@ def new_obstacle_segments(
     """
     cap = q.shape[0]
     idx = jnp.arange(cap)
-    occ, new = _new_obstacles(cfg, q, n, grid, pairs)
+    pair_p, pair_v, pair_valid = pairs
+    pairs_t = (pair_p.transpose(2, 1, 0), pair_v.transpose(2, 1, 0), pair_valid.T)
+    occ, new = _new_obstacles(cfg, q.T, n, grid, pairs_t)
     free = (idx < n) & ~occ
     prev_free = masks.nearest_before(free)  # strictly before
     next_free = masks.nearest_after(free)  # strictly after
