@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from planner_fixtures import forest_set, index
 
-from jaxfly.planner import ego, masks, occupancy, segments
+from jaxfly.planner import costs, ego, masks, occupancy, segments
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
 
@@ -117,9 +117,7 @@ def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
     detect = jax.jit(lambda g, q, n, pr: segments.new_obstacle_segments(cfg, q, n, g, pr))
     # The optimiser's stop test, on axis-major points and pairs.
     stop_test = jax.jit(
-        lambda g, q, n, pr: segments.has_new_obstacle(
-            cfg, q.T, n, g, (pr[0].transpose(2, 1, 0), pr[1].transpose(2, 1, 0), pr[2].T)
-        )
+        lambda g, q, n, pr: segments.has_new_obstacle(cfg, q.T, n, g, costs.pairs_axis_major(pr))
     )
     total = terminals = 0
     cases = list(_polygons())

@@ -238,10 +238,15 @@ def _fitness_vg(q: jax.Array, n: jax.Array, ref: jax.Array) -> tuple[jax.Array, 
     return j_f, _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
 
 
+def pairs_axis_major(pairs: tuple) -> tuple:
+    """{p, v} pairs (N, K, 3), (N, K, 3), (N, K) as (3, K, N), (3, K, N), (K, N)."""
+    pair_p, pair_v, pair_valid = pairs
+    return pair_p.transpose(2, 1, 0), pair_v.transpose(2, 1, 0), pair_valid.T
+
+
 def axis_major(pairs: tuple, ref: jax.Array) -> tuple[tuple, jax.Array]:
     """Pairs (N, K, 3) and reference points (N - 2, 3) in the closed form's layout."""
-    pair_p, pair_v, pair_valid = pairs
-    return (pair_p.transpose(2, 1, 0), pair_v.transpose(2, 1, 0), pair_valid.T), ref.T
+    return pairs_axis_major(pairs), ref.T
 
 
 def combined_value_and_grad(

@@ -150,7 +150,7 @@ def recenter(cfg: MapConfig, m: LogOddsMap, center: jax.Array) -> LogOddsMap:
 
 
 def voxel_index(origin: jax.Array, resolution: float, points: jax.Array) -> jax.Array:
-    """Integer voxel indices of points (..., 3)."""
+    """Integer voxel indices of points (..., 3) (or of one coordinate, given that axis's origin)."""
     return jnp.floor((points - origin) / resolution).astype(jnp.int32)
 
 
@@ -180,7 +180,7 @@ def is_occupied_axis_major(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
 def _occupied(grid: OccupancyGrid, coords: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
     """:func:`is_occupied` from the three coordinate arrays (any equal shape)."""
     res, shape = grid.resolution, grid.shape
-    idx = [jnp.floor((c - grid.origin[k]) / res).astype(jnp.int32) for k, c in enumerate(coords)]
+    idx = [voxel_index(grid.origin[k], res, c) for k, c in enumerate(coords)]
     inside = functools.reduce(
         jnp.logical_and, [(i >= 0) & (i < dim) for i, dim in zip(idx, shape, strict=True)]
     )

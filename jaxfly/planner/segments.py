@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxfly.planner import masks
+from jaxfly.planner import costs, masks
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
@@ -139,9 +139,7 @@ def new_obstacle_segments(
     """
     cap = q.shape[0]
     idx = jnp.arange(cap)
-    pair_p, pair_v, pair_valid = pairs
-    pairs_t = (pair_p.transpose(2, 1, 0), pair_v.transpose(2, 1, 0), pair_valid.T)
-    occ, new = _new_obstacles(cfg, q.T, n, grid, pairs_t)
+    occ, new = _new_obstacles(cfg, q.T, n, grid, costs.pairs_axis_major(pairs))
     free = (idx < n) & ~occ
     prev_free = masks.nearest_before(free)  # strictly before
     next_free = masks.nearest_after(free)  # strictly after
