@@ -36,6 +36,10 @@ def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | Non
     # Same functions as ego.plan, different program: statuses equal, trajectories within the
     # float-reassociation tolerance of test_vmap_equals_loop_plans.
     grids, requests = _with_rejected_lane()
+    if lanes is not None:
+        # The slower of the two one-pillar problems first: lane 0 plans it, lane 1 the faster.
+        order = np.array([1, 0, 2, 3])
+        grids, requests = index(grids, order), index(requests, order)
     run = jax.jit(lambda g, r: batch.plan_batch_with_steps(EGO, g, r, cfg, lanes))
     got, steps = run(grids, requests)
     single = plan_one()
@@ -51,8 +55,10 @@ def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | Non
         # About as many steps as the busiest problem had evaluations, not their sum.
         assert evals.max() <= int(steps) < evals.sum()
     else:
-        # Two lanes: each plans two of the four problems one after the other.
-        assert max(evals[0] + evals[2], evals[1] + evals[3]) <= int(steps) < evals.sum() + 200
+        # Two lanes and a work queue: lane 1 finishes first and takes the third problem, so
+        # the batch does not pay lanes' fixed shares (lane 0: problems 0 and 2) of the work.
+        assert evals[1] < evals[0], evals
+        assert evals[1] + evals[2] <= int(steps) < evals[0] + evals[2], (evals, int(steps))
 
 
 def test_flat_batch_on_forests_equals_vmap() -> None:

@@ -112,9 +112,10 @@ def plan_batch(
         grids: One inflated occupancy grid per problem (leading axis P).
         requests: One request per problem (leading axis P).
         batch_cfg: When waiting lanes change round.
-        lanes: Problems in flight at once (default: all P). With fewer lanes than problems, a
-            lane that finishes its plan takes the next problem (lane i plans problems i, i +
-            lanes, ...), so the batch pays about the mean problem rather than the worst.
+        lanes: Problems in flight at once (default: all P). With fewer lanes than problems,
+            lanes take problems from a queue: lane i starts with problem i, and a lane that
+            finishes its plan takes the next problem not yet started, so the batch pays about
+            the mean problem rather than the worst.
 
     Returns:
         The :class:`~jaxfly.planner.ego.PlanResult` of every problem (leading axis P).
@@ -169,19 +170,19 @@ def plan_batch_with_steps(
         stepped = rounds.solver_step(cfg, objective, sv, ~frozen)
         return _where(frozen, sv, stepped._replace(mem=sv.mem))._replace(mem=stepped.mem)
 
-    def change_round(small, st, sv, pid, optimised, active):  # noqa: ANN001, ANN202 - one lane
+    def end_phase(small, st, sv, pid, active):  # noqa: ANN001, ANN202 - one lane
         waiting = active & (sv.done | st.done)
         p = _with_maps(small, pid, maps)
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, rounds.solver_result(sv)))
-        finished = waiting & ended.done
-        nxt = pid + lanes
-        refill = finished & (nxt < total) if refills else jnp.zeros_like(finished)
+        return waiting, ended, waiting & ended.done
+
+    def begin_phase(lane, waiting, ended, finished, refill, next_pid):  # noqa: ANN001, ANN202
+        small, st, sv, pid, optimised, active = lane  # one lane
         if refills:
-            next_pid = jnp.minimum(nxt, total - 1)
             next_prep = take(prep_small, next_pid)
             next_small, next_st = load(next_prep, next_pid)
             small_new = _where(refill, next_small, small)
-            pid_new = jnp.where(refill, nxt, pid)
+            pid_new = jnp.where(refill, next_pid, pid)
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
         else:  # one lane per problem: nothing to load
             small_new, pid_new, next_st, next_ok = small, pid, ended, optimised
@@ -197,8 +198,23 @@ def plan_batch_with_steps(
         lane = _Lanes(small_new, st_new, sv_new, pid_new, next_ok, still)
         return lane, (write, pid, rounds.outcome(small, ended))
 
+    def change_lanes(sub: _Lanes, queued: jax.Array) -> tuple:
+        """The round change of a gathered set of lanes; ``queued``: the next unplanned problem.
+
+        Lanes whose problem is finished take the next problems in the order they come (a work
+        queue), so no lane is left with a fixed share of slow problems while others idle.
+        """
+        waiting, ended, finished = jax.vmap(end_phase)(
+            sub.problem, sub.state, sub.solver, sub.pid, sub.active
+        )
+        next_pid = queued + jnp.cumsum(finished) - 1
+        refill = finished & (next_pid < total)
+        next_pid = jnp.clip(next_pid, 0, total - 1)
+        new, out = jax.vmap(begin_phase)(sub, waiting, ended, finished, refill, next_pid)
+        return new, out, queued + jnp.sum(refill, dtype=queued.dtype)
+
     def body(c: tuple) -> tuple:
-        k, lane, waited, out = c
+        k, lane, waited, out, queued = c
         solver = jax.vmap(advance)(lane.problem, lane.pid, lane.state, lane.solver)
         lane = lane._replace(solver=solver)
         waiting = lane.active & (lane.solver.done | lane.state.done)
@@ -206,14 +222,14 @@ def plan_batch_with_steps(
         enough = jnp.sum(waiting) >= batch_cfg.sync_fraction * jnp.maximum(jnp.sum(lane.active), 1)
         sync = jnp.any(waiting) & (enough | (waited >= batch_cfg.max_wait))
 
-        def change(lane: _Lanes, out: tuple, waiting: jax.Array) -> tuple:
+        def change(lane: _Lanes, out: tuple, queued: jax.Array, waiting: jax.Array) -> tuple:
             # Only the waiting lanes (up to `changing` of them) go through the round change:
             # under vmap every branch of it runs for every lane it is given, and it costs
             # about as much as a whole round of one plan (guide searches, pairs, refits).
             idx = jnp.nonzero(waiting, size=changing, fill_value=lanes)[0]
             sub = take(lane, jnp.minimum(idx, lanes - 1))
             sub = sub._replace(active=sub.active & (idx < lanes))  # fillers change nothing
-            new, (write, at, done_outcome) = jax.vmap(change_round)(*sub)
+            new, (write, at, done_outcome), queued = change_lanes(sub, queued)
             back = jnp.where(idx < lanes, idx, lanes)  # fillers: out of range, dropped
             lane = jax.tree_util.tree_map(
                 lambda buf, x: buf.at[back].set(x, mode="drop"), lane, new
@@ -222,10 +238,13 @@ def plan_batch_with_steps(
             out = jax.tree_util.tree_map(
                 lambda buf, x: buf.at[at].set(x, mode="drop"), out, done_outcome
             )
-            return lane, out
+            return lane, out, queued
 
-        lane, out = lax.cond(sync, change, lambda lane, out, _: (lane, out), lane, out, waiting)
-        return k + 1, lane, jnp.where(sync, 0, waited), out
+        def keep(lane: _Lanes, out: tuple, queued: jax.Array, _: jax.Array) -> tuple:
+            return lane, out, queued
+
+        lane, out, queued = lax.cond(sync, change, keep, lane, out, queued, waiting)
+        return k + 1, lane, jnp.where(sync, 0, waited), out, queued
 
     first_pid = jnp.arange(lanes)
     first = take(prep_small, first_pid)
@@ -236,7 +255,7 @@ def plan_batch_with_steps(
     lane0 = _Lanes(p0, st0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
     out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
     zero = jnp.asarray(0, jnp.int32)
-    steps, _, _, out = lax.while_loop(
-        lambda c: jnp.any(c[1].active), body, (zero, lane0, zero, out0)
+    steps, _, _, out, _ = lax.while_loop(
+        lambda c: jnp.any(c[1].active), body, (zero, lane0, zero, out0, zero + lanes)
     )
     return ego.to_result(out), steps
