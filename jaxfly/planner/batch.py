@@ -115,7 +115,8 @@ def plan_batch(
         lanes: Problems in flight at once (default: all P). With fewer lanes than problems,
             lanes take problems from a queue: lane i starts with problem i, and a lane that
             finishes its plan takes the next problem not yet started, so the batch pays about
-            the mean problem rather than the worst.
+            the mean problem rather than the worst (on an H100 a quarter to an eighth of P
+            did best: ``docs/planner.md``).
 
     Returns:
         The :class:`~jaxfly.planner.ego.PlanResult` of every problem (leading axis P).
