@@ -262,7 +262,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     # The flat batch driver plans the same problems with the same outcomes.
     flat = tmp_path / "flat.json"
     argv = ["bench", "plan", "--batch", "4", "--density", "low", "--problems", "8", "--batched"]
-    argv += ["flat", "--lanes", "2", "--repeats", "2", "--optax-problems", "0"]
+    argv += ["flat", "--lanes", "2", "--repeats", "2", "--optax-problems", "0", "--profile"]
     assert main([*argv, "--json", str(flat)]) == 0
     flat_report = json.loads(flat.read_text())
     assert flat_report["batched"] == "flat" and report["batched"] == "vmap"
@@ -271,6 +271,9 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0
     assert 0.0 < steps["lane_utilisation"] <= 1.0
     assert "steps" not in report["rows"][1]
+    profile = flat_report["rows"][0]["profile"]  # --profile: one traced call per row
+    assert profile["events"] > 0 and profile["busy_ms"] > 0.0 and profile["top_ops"]
+    assert "profile" not in report["rows"][0]
     assert abs(flat_report["rows"][0]["success_rate"] - report["rows"][1]["success_rate"]) <= 0.25
 
 

@@ -53,6 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="--batched flat: problems in flight per call (0: the whole batch; fewer refill)",
     )
     parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also run one call per row under jax.profiler and report its device time per op"
+        " (jaxfly.bench.profile; on a GPU, XLA_FLAGS=--xla_gpu_enable_command_buffer= names"
+        " every kernel by its op)",
+    )
+    parser.add_argument(
         "--optax-problems",
         type=int,
         default=32,
@@ -265,6 +272,11 @@ def run(args: argparse.Namespace) -> int:
                 row["time_breakdown"] = time_breakdown(times, work)
             if len(steps):
                 row["steps"] = step_figures(times, work, steps, _lanes(args, batch))
+            if args.profile:
+                from jaxfly.bench.profile import kernel_profile
+
+                c = chunks[0]
+                row["profile"] = kernel_profile(fn, _take(grids, c), _take(requests, c))
             rows.append(row)
             print(_format_row(row), flush=True)
             if "steps" in row:
@@ -274,6 +286,10 @@ def run(args: argparse.Namespace) -> int:
                     f" on {sf['lanes']} lanes, lane utilisation {sf['lane_utilisation']:.2f}",
                     flush=True,
                 )
+            if "profile" in row:
+                pf = row["profile"]
+                ops = ", ".join(f"{o['op']} {100 * o['share']:.0f} %" for o in pf["top_ops"][:3])
+                print(f"  profile: {pf['events']} events, {pf['busy_ms']:.1f} ms busy; {ops}")
             if "time_breakdown" in row:
                 tb = row["time_breakdown"]
                 print(
