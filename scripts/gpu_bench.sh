@@ -3,7 +3,8 @@
 # Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat]   (writes JSON under $OUT)
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
-# problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes are refilled).
+# problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
+# queue); its defaults are the recorded H100 row (65536 mid problems on 8192 lanes). PLAN_PROFILE=1 adds --profile.
 # Carry .whl/ (mujoco + mujoco-mjx wheels for Python 3.12, and raptor_checkpoint.h5).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -51,9 +52,10 @@ for job in "${@:-sim}"; do
         --problems 1024 --optax-problems 0 --json "$out/plan.json"
       ;;
     plan-flat)
-      timeout "$limit" python3 -m jaxfly bench plan --batched flat --lanes "${PLAN_LANES:-0}" \
-        --batch "${PLAN_BATCH:-4096,16384}" --density "${PLAN_DENSITY:-mid}" --problems 1024 --repeats 2 \
-        --optax-problems 0 --json "$out/plan_flat_lanes${PLAN_LANES:-0}.json"
+      profile=(); [ "${PLAN_PROFILE:-0}" = 1 ] && profile=(--profile)
+      timeout "$limit" python3 -m jaxfly bench plan --batched flat --lanes "${PLAN_LANES:-8192}" \
+        --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems 1024 --repeats 2 \
+        --optax-problems 0 ${profile[@]+"${profile[@]}"} --json "$out/plan_flat_lanes${PLAN_LANES:-8192}.json"
       ;;
     *) echo "unknown job $job"; exit 2 ;;
   esac
