@@ -44,10 +44,9 @@ def _events(data: Any) -> list[tuple[str, float]]:  # noqa: ANN401 - jax.profile
                     device.append((str(op if op is not None else event.name), event.duration_ns))
                 continue
             # On the host, only XLA's thunks carry an op (markers and Python frames do not).
-            thunks = [(e, dict(e.stats).get("hlo_op")) for e in line.events]
-            ops = {id(e): op for e, op in thunks if op is not None}
-            for event in _leaves([e for e, op in thunks if op is not None]):
-                host.append((str(ops[id(event)]), event.duration_ns))
+            thunks = [e for e in line.events if "hlo_op" in dict(e.stats)]
+            for event in _leaves(thunks):
+                host.append((str(dict(event.stats)["hlo_op"]), event.duration_ns))
     return device or host
 
 
