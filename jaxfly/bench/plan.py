@@ -50,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lanes",
         type=int,
         default=0,
-        help="--batched flat: problems in flight per call (0: the whole batch; fewer refill)",
+        help="--batched flat: problems in flight per call (0: the whole batch; fewer: lanes take"
+        " problems from a work queue)",
     )
     parser.add_argument(
         "--profile",

@@ -2,8 +2,8 @@
 
 ``jaxfly bench plan --profile`` uses it to take a ``plan_batch`` step apart on a GPU without
 TensorBoard: the trace is read back with ``jax.profiler.ProfileData`` and every kernel (GPU) or
-XLA thunk (CPU) is summed under the HLO op that launched it. XLA:GPU runs runs of kernels as
-command buffers (CUDA graphs), whose kernels the trace names after the buffer; set
+XLA thunk (CPU) is summed under the HLO op that launched it. XLA:GPU launches sequences of
+kernels as command buffers (CUDA graphs), whose kernels the trace names after the buffer; set
 ``XLA_FLAGS=--xla_gpu_enable_command_buffer=`` before JAX starts to see every kernel by its op.
 """
 
@@ -36,17 +36,16 @@ def _events(data: Any) -> list[tuple[str, float]]:  # noqa: ANN401 - jax.profile
     for plane in data.planes:
         on_device = plane.name.startswith("/device:")
         for line in plane.lines:
-            if on_device and "Stream" not in line.name:
-                continue  # a device's other lines repeat its stream events (per op, per module)
             if on_device:
+                if "Stream" not in line.name:
+                    continue  # a device's other lines repeat its stream events (per op, module)
                 for event in line.events:
                     op = dict(event.stats).get("hlo_op")
                     device.append((str(op if op is not None else event.name), event.duration_ns))
-                continue
-            # On the host, only XLA's thunks carry an op (markers and Python frames do not).
-            thunks = [e for e in line.events if "hlo_op" in dict(e.stats)]
-            for event in _leaves(thunks):
-                host.append((str(dict(event.stats)["hlo_op"]), event.duration_ns))
+            else:  # only XLA's thunks carry an op (markers and Python frames do not)
+                thunks = [e for e in line.events if "hlo_op" in dict(e.stats)]
+                for event in _leaves(thunks):
+                    host.append((str(dict(event.stats)["hlo_op"]), event.duration_ns))
     return device or host
 
 
