@@ -107,6 +107,10 @@ def test_the_tail_moves_to_a_smaller_batch() -> None:
     (stay, stay_steps), (moved, moved_steps) = run(1.0), run(0.25)
     assert int(stay_steps.lane_steps) == 8 * int(stay_steps.steps)
     assert int(moved_steps.lane_steps) < 0.95 * 8 * int(moved_steps.steps)
+    # Every round a problem ends takes its lane through a change of at most 2 of the 8 lanes.
+    for result, steps in ((stay, stay_steps), (moved, moved_steps)):
+        assert 2 * int(steps.changes) >= int(np.sum(result.rounds)) > 0
+        assert int(steps.changes) < int(steps.steps)
     np.testing.assert_array_equal(moved.status, stay.status)
     np.testing.assert_allclose(moved.spline.ctrl, stay.spline.ctrl, atol=0.15)
     evals = np.asarray(moved.evaluations)

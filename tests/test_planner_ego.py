@@ -305,7 +305,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     assert flat_report["lanes"] == 2 and flat_report["search_unroll"] == 3
     steps = flat_report["rows"][0]["steps"]  # flat rows only
     assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0
-    assert 0.0 < steps["lane_utilisation"] <= 1.0
+    assert 0.0 < steps["lane_utilisation"] <= 1.0 and 1 <= steps["changes_median"] < 1e4
     assert "steps" not in report["rows"][1]
     profile = flat_report["rows"][0]["profile"]  # --profile: one traced call per row
     assert profile["events"] > 0 and profile["busy_ms"] > 0.0 and profile["top_ops"]

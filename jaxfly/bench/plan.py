@@ -177,7 +177,7 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
     t0 = time.perf_counter()
     jax.block_until_ready(fn(_take(grids, chunks[0]), _take(requests, chunks[0])))
     compile_s = time.perf_counter() - t0
-    times, work, steps = [], [], []  # steps: (batch steps, lane steps) per call
+    times, work, steps = [], [], []  # steps: (batch steps, lane steps, round changes) per call
     for _ in range(repeats):
         for c in chunks:
             g, r = jax.block_until_ready((_take(grids, c), _take(requests, c)))
@@ -186,7 +186,7 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
             times.append(time.perf_counter() - t0)
             if isinstance(out, tuple):
                 out, n_steps = out
-                steps.append((int(n_steps.steps), int(n_steps.lane_steps)))
+                steps.append(tuple(int(x) for x in n_steps))
             work.append((int(np.sum(out.evaluations)), int(np.sum(out.rounds))))
     return np.asarray(times), compile_s, np.asarray(work, float), np.asarray(steps, float)
 
@@ -194,16 +194,18 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
 def step_figures(times_s, work, steps, lanes: int) -> dict:  # noqa: ANN001
     """What a ``plan_batch`` call's steps cost and how busy its lanes were (medians over calls).
 
-    ``steps`` holds each call's (batch steps, lane steps) (:class:`jaxfly.planner.batch.Steps`).
+    ``steps`` holds each call's (batch steps, lane steps, round changes)
+    (:class:`jaxfly.planner.batch.Steps`).
     ``lane_utilisation`` is the evaluations done over the lane steps: 1 when no lane ever
     waits, low when a long tail of busy lanes keeps the batch stepping (the tail's own smaller
     batch, ``BatchConfig.tail_fraction``, counts its lanes only).
     """
     import numpy as np
 
-    steps = np.asarray(steps, float).reshape(-1, 2)
+    steps = np.asarray(steps, float).reshape(-1, 3)
     return {
         "steps_median": float(np.median(steps[:, 0])),
+        "changes_median": float(np.median(steps[:, 2])),
         "step_ms_median": float(np.median(times_s / steps[:, 0]) * 1e3),
         "lanes": lanes,
         "lane_utilisation": float(np.median(work[:, 0] / steps[:, 1])),
@@ -297,7 +299,8 @@ def run(args: argparse.Namespace) -> int:
                 sf = row["steps"]
                 print(
                     f"  plan_batch: {sf['steps_median']:.0f} steps x {sf['step_ms_median']:.3f} ms"
-                    f" on {sf['lanes']} lanes, lane utilisation {sf['lane_utilisation']:.2f}",
+                    f" on {sf['lanes']} lanes, lane utilisation {sf['lane_utilisation']:.2f},"
+                    f" {sf['changes_median']:.0f} round changes",
                     flush=True,
                 )
             if "profile" in row:

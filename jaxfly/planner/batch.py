@@ -71,6 +71,7 @@ class _Lanes(NamedTuple):
 
     problem: rounds.Problem  # without its maps (see _shared_maps): a few dozen numbers
     state: rounds.Rounds
+    layout: tuple  # the state's pairs in the cost's layout (rounds.objective_layout)
     solver: lbfgs.SolverState
     pid: jax.Array  # index of the problem being planned (also its layer of the shared maps)
     optimised: jax.Array  # that problem passed ego.prepare (its outcome is written when done)
@@ -153,10 +154,12 @@ class Steps(NamedTuple):
         steps: Batch steps (one cost evaluation per planning lane each), over all stages.
         lane_steps: Lanes times steps summed over the stages (the work a step's cost scales
             with); the evaluations done over it is the lane utilisation.
+        changes: Round changes (each over at most ``change_fraction`` of the stage's lanes).
     """
 
     steps: jax.Array
     lane_steps: jax.Array
+    changes: jax.Array
 
 
 def plan_batch_with_steps(
@@ -186,22 +189,23 @@ def plan_batch_with_steps(
     st0, sv0 = jax.vmap(lambda p, pid, s: rounds.begin_round(cfg, _with_maps(p, pid, maps), s))(
         p0, first_pid, st0
     )
-    lane0 = _Lanes(p0, st0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
+    layout0 = jax.vmap(rounds.objective_layout)(st0)
+    lane0 = _Lanes(p0, st0, layout0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
     out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
     zero = jnp.asarray(0, jnp.int32)
     body = _stepper(cfg, batch_cfg, maps, prep_small, total, lanes, loads=lanes < total)
     tail = max(1, math.ceil(batch_cfg.tail_fraction * lanes))
 
     def running(c: tuple) -> jax.Array:
-        _, lane, _, _, queued = c
+        _, lane, _, _, queued, _ = c
         left = jnp.sum(lane.active)
         if tail >= lanes:
             return left > 0
         # The tail: nothing left to start and few lanes planning (they move to a smaller batch).
         return (left > 0) & ((queued < total) | (left > tail))
 
-    steps, lane, waited, out, queued = lax.while_loop(
-        running, body, (zero, lane0, zero, out0, zero + lanes)
+    steps, lane, waited, out, queued, changes = lax.while_loop(
+        running, body, (zero, lane0, zero, out0, zero + lanes, zero)
     )
     lane_steps = steps * lanes
     if tail < lanes:
@@ -209,11 +213,14 @@ def plan_batch_with_steps(
         idx = jnp.nonzero(lane.active, size=tail, fill_value=-1)[0]
         idx = jnp.where(idx >= 0, idx, jnp.argmin(lane.active))
         tail_body = _stepper(cfg, batch_cfg, maps, prep_small, total, tail, loads=False)
-        tail_steps, _, _, out, _ = lax.while_loop(
-            lambda c: jnp.any(c[1].active), tail_body, (zero, take(lane, idx), waited, out, queued)
+        tail_steps, _, _, out, _, tail_changes = lax.while_loop(
+            lambda c: jnp.any(c[1].active),
+            tail_body,
+            (zero, take(lane, idx), waited, out, queued, zero),
         )
         steps, lane_steps = steps + tail_steps, lane_steps + tail_steps * tail
-    return ego.to_result(out), Steps(steps, lane_steps)
+        changes = changes + tail_changes
+    return ego.to_result(out), Steps(steps, lane_steps, changes)
 
 
 def _stepper(
@@ -234,13 +241,17 @@ def _stepper(
     changing = min(lanes, max(1, math.ceil(batch_cfg.change_fraction * lanes)))
 
     def advance(
-        small: rounds.Problem, pid: jax.Array, st: rounds.Rounds, sv: lbfgs.SolverState
+        small: rounds.Problem,
+        pid: jax.Array,
+        st: rounds.Rounds,
+        layout: tuple,
+        sv: lbfgs.SolverState,
     ) -> lbfgs.SolverState:
         # A lane's round changes between steps, so its objective is rebuilt at every step.
         # Waiting lanes keep their state; their memory is left untouched inside the step, so
         # the select below skips it (it is most of the state).
         frozen = sv.done | st.done
-        objective = rounds.objective(cfg, _with_maps(small, pid, maps), st)
+        objective = rounds.objective(cfg, _with_maps(small, pid, maps), st, layout)
         stepped = rounds.solver_step(cfg, objective, sv, ~frozen)
         return _where(frozen, sv, stepped._replace(mem=sv.mem))._replace(mem=stepped.mem)
 
@@ -251,7 +262,7 @@ def _stepper(
         return waiting, ended, waiting & ended.done
 
     def begin_phase(lane, waiting, ended, finished, refill, next_pid):  # noqa: ANN001, ANN202
-        small, st, sv, pid, optimised, active = lane  # one lane
+        small, st, _, sv, pid, optimised, active = lane  # one lane
         if loads:
             next_prep = take(prep_small, next_pid)
             next_small, next_st = _load(cfg, maps, next_prep, next_pid)
@@ -269,7 +280,8 @@ def _stepper(
         sv_new = _where(begin, fresh, sv)
         write = finished & optimised
         still = active & ~(finished & ~refill)
-        lane = _Lanes(small_new, st_new, sv_new, pid_new, next_ok, still)
+        layout = rounds.objective_layout(st_new)
+        lane = _Lanes(small_new, st_new, layout, sv_new, pid_new, next_ok, still)
         return lane, (write, pid, rounds.outcome(small, ended))
 
     def change_lanes(sub: _Lanes, queued: jax.Array) -> tuple:
@@ -288,8 +300,8 @@ def _stepper(
         return new, out, queued + jnp.sum(refill, dtype=queued.dtype)
 
     def body(c: tuple) -> tuple:
-        k, lane, waited, out, queued = c
-        solver = jax.vmap(advance)(lane.problem, lane.pid, lane.state, lane.solver)
+        k, lane, waited, out, queued, changes = c
+        solver = jax.vmap(advance)(lane.problem, lane.pid, lane.state, lane.layout, lane.solver)
         lane = lane._replace(solver=solver)
         waiting = lane.active & (lane.solver.done | lane.state.done)
         waited = jnp.where(jnp.any(waiting), waited + 1, 0)
@@ -318,6 +330,7 @@ def _stepper(
             return lane, out, queued
 
         lane, out, queued = lax.cond(sync, change, keep, lane, out, queued, waiting)
-        return k + 1, lane, jnp.where(sync, 0, waited), out, queued
+        changes = changes + sync.astype(changes.dtype)
+        return k + 1, lane, jnp.where(sync, 0, waited), out, queued, changes
 
     return body

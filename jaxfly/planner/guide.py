@@ -29,7 +29,11 @@ def _cut(
     val = (nodes - point) @ normal
     k = jnp.arange(1, length)
     valid = k < count
-    cross = valid & (val[k - 1] * val[k] <= 0.0) & ((val[k - 1] != 0.0) | (val[k] != 0.0))
+    # Neighbouring nodes as two static slices: indexed as val[k - 1] and val[k], XLA kept two
+    # gathers and fused them into every consumer (CPU, 2048 problems on 512 lanes: two such
+    # selects were 3.6 % of the batch's time).
+    before, after = val[:-1], val[1:]
+    cross = valid & (before * after <= 0.0) & ((before != 0.0) | (after != 0.0))
     mid = count // 2
     down = val[jnp.clip(mid, 0, length - 1)] >= 0.0
     # Walking down from mid meets crossings (k-1, k) with k <= mid first at the largest such k;

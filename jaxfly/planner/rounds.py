@@ -149,12 +149,21 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
     )
 
 
-def objective(cfg: EgoConfig, problem: Problem, st: Rounds) -> tuple:
-    """This round's ``(value_and_grad, stop_fn)`` for the solver (pairs already added)."""
+def objective_layout(st: Rounds) -> tuple:
+    """The round's pairs and reference points in the cost's axis-major layout."""
+    return costs.axis_major(st.pairs[:3], st.ref)
+
+
+def objective(cfg: EgoConfig, problem: Problem, st: Rounds, layout: tuple | None = None) -> tuple:
+    """This round's ``(value_and_grad, stop_fn)`` for the solver (pairs already added).
+
+    ``layout``: :func:`objective_layout` of ``st`` if the caller keeps it. A batch rebuilds
+    each lane's objective at every step (lanes change rounds between steps); without it every
+    step would transpose every lane's pairs again.
+    """
     n, grid = problem.n, problem.grid
     rebound = st.stage == REBOUND
-    pv = st.pairs[:3]
-    pv_t, ref_t = costs.axis_major(pv, st.ref)
+    pv_t, ref_t = objective_layout(st) if layout is None else layout
     weights = (cfg.lambda_smooth, cfg.lambda_feasibility)
     limits = (cfg.max_vel, cfg.max_acc)
 
