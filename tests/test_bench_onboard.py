@@ -3,9 +3,6 @@
 import json
 from pathlib import Path
 
-import pytest
-
-
 from jaxfly.cli import main
 
 

@@ -70,8 +70,11 @@ def test_yaw_torque_sign():
 
 
 def test_roll_pitch_signs():
-    """FLU axes: more thrust on the right rotors (FR, BR) lifts the right side, a negative rate
-    about x; more thrust on the front rotors lifts the nose, a negative rate about y."""
+    """FLU axes: thrust on the right rotors rolls negative, on the front rotors pitches negative.
+
+    More thrust on the right rotors (FR, BR) lifts the right side, a negative rate about x; more
+    thrust on the front rotors lifts the nose, a negative rate about y.
+    """
     airframe = crazyflie()
     hover = airframe.hover_action()
     right = jit_step(airframe, hover_state(airframe), hover + jnp.array([0.1, 0.1, -0.1, -0.1]))
@@ -114,7 +117,9 @@ def test_jit_equals_eager():
     for a in actions:
         eager = step(airframe, eager, a)
         jitted = jit_step(airframe, jitted, a)
-    for x, y in zip(jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(jitted)):
+    for x, y in zip(
+        jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(jitted), strict=True
+    ):
         np.testing.assert_allclose(x, y, atol=_EQUIV_TOL)
 
 
@@ -125,9 +130,13 @@ def test_vmap_equals_loop():
     batched = jax.jit(jax.vmap(step))(airframes, states, actions)
     for i in range(8):
         single = jit_step(
-            index_airframe(airframes, i), jax.tree_util.tree_map(lambda x: x[i], states), actions[i]
+            index_airframe(airframes, i),
+            jax.tree_util.tree_map(lambda x, i=i: x[i], states),
+            actions[i],
         )
-        for x, y in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
+        for x, y in zip(
+            jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched), strict=True
+        ):
             np.testing.assert_allclose(x, y[i], atol=_EQUIV_TOL)
 
 
@@ -142,7 +151,9 @@ def test_scan_equals_loop():
 
     looped = _rollout_loop(airframe, state, actions)
     for x, y in zip(
-        jax.tree_util.tree_leaves(looped), jax.tree_util.tree_leaves(scanned(state, actions))
+        jax.tree_util.tree_leaves(looped),
+        jax.tree_util.tree_leaves(scanned(state, actions)),
+        strict=True,
     ):
         np.testing.assert_allclose(x, y, atol=_EQUIV_TOL)
 

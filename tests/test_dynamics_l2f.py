@@ -152,7 +152,7 @@ _L2F_WRITER_ATOL = 1e-6
 
 
 def _assert_airframes_close(a, b, atol):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(x, y, atol=atol, rtol=0)
 
 
@@ -167,7 +167,7 @@ def test_json_round_trip_through_l2f():
         )
         back = airframe_from_l2f(text)
         # The disturbance std is a scaled force; compare it relatively.
-        original = jax.tree_util.tree_map(lambda x: x[i], ours)
+        original = jax.tree_util.tree_map(lambda x, i=i: x[i], ours)
         _assert_airframes_close(
             original.replace(disturbance_force_std=0.0),
             back.replace(disturbance_force_std=0.0),

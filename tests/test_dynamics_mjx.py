@@ -8,8 +8,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxfly.dynamics import crazyflie, hover_state, index_airframe, sample_airframes, step
-from jaxfly.dynamics import mjx_backend
+from jaxfly.dynamics import (
+    crazyflie,
+    hover_state,
+    index_airframe,
+    mjx_backend,
+    sample_airframes,
+    step,
+)
 from jaxfly.dynamics.backends import build, get_backend, vmap_init, vmap_step
 from jaxfly.dynamics.scene import Box, Capsule, Scene
 
@@ -65,7 +71,7 @@ def test_vmap_equals_loop(batch):
     for i in (0, N_WORLDS - 1):
         single_params = mjx_backend.make_params(index_airframe(airframes, i))
         single_state = jax.jit(backend.init)(
-            single_params, jax.tree_util.tree_map(lambda x: x[i], states0)
+            single_params, jax.tree_util.tree_map(lambda x, i=i: x[i], states0)
         )
         single = single_step(single_params, single_state, actions[0, i])
         np.testing.assert_allclose(single.data.qpos, batched.data.qpos[i], atol=1e-6)

@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-
 from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera
 from jaxfly.hw.onboard.runlog import RunLog, read_log
 from jaxfly.hw.onboard.stages import standoff

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-
 from jaxfly.hw.onboard.camera import default_scene
 from jaxfly.hw.onboard.runlog import read_log
 

@@ -10,8 +10,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
-
 
 from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.telemetry import make_setpoint

@@ -30,6 +30,8 @@ def _with_rejected_lane() -> tuple:
         # One lane per round change: the other waiting lanes change at later steps.
         (batch.BatchConfig(change_fraction=0.01), None),
         (batch.BatchConfig(), 2),  # lanes take the next problem when done
+        # A guide search per pass: a change with several segments makes several passes.
+        (batch.BatchConfig(search_fraction=0.01), None),
     ],
 )
 def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | None) -> None:
@@ -126,6 +128,8 @@ def test_batch_config_is_validated() -> None:
         batch.BatchConfig(change_fraction=1.5).validate()
     with pytest.raises(ValueError, match="tail_fraction"):
         batch.BatchConfig(tail_fraction=0.0).validate()
+    with pytest.raises(ValueError, match="search_fraction"):
+        batch.BatchConfig(search_fraction=1.5).validate()
     grids, requests = _with_rejected_lane()
     with pytest.raises(ValueError, match="lanes"):
         batch.plan_batch(EGO, grids, requests, lanes=5)

@@ -252,6 +252,26 @@ def test_bad_settings_raise_value_error() -> None:
         bench_plan._parse(bad)
     with pytest.raises(ValueError, match="--density"):
         bench_plan._parse(argparse.Namespace(batch="1", density="dense", problems=4))
+    for text, message in [
+        ("fraction=0.3", "--batch-config: expected name=value with a name among"),
+        ("search_fraction", "expected name=value"),
+        ("search_fraction=high", "search_fraction takes a number"),
+        ("max_wait=2.5", "max_wait takes an integer"),
+        ("search_fraction=2", "search_fraction must be in"),  # BatchConfig.validate
+    ]:
+        args = argparse.Namespace(batch="1", density="mid", problems=4, batch_config=text)
+        with pytest.raises(ValueError, match=message):
+            bench_plan._parse(args)
+
+
+def test_batch_config_overrides_set_typed_fields() -> None:
+    from jaxfly.bench.common import parse_overrides
+    from jaxfly.planner.batch import BatchConfig
+
+    got = parse_overrides(BatchConfig(), " max_wait=8, search_fraction=0.5,", "--batch-config")
+    assert got == BatchConfig(max_wait=8, search_fraction=0.5)
+    assert isinstance(got.max_wait, int) and isinstance(got.search_fraction, float)
+    assert parse_overrides(BatchConfig(), "", "--batch-config") == BatchConfig()
 
 
 @pytest.mark.parametrize(
@@ -299,9 +319,12 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     flat = tmp_path / "flat.json"
     argv = ["bench", "plan", "--batch", "4", "--density", "low", "--problems", "8", "--batched"]
     argv += ["flat", "--lanes", "2", "--repeats", "2", "--optax-problems", "0", "--profile"]
+    argv += ["--batch-config", "search_fraction=0.5"]
     assert main([*argv, "--search-unroll", "3", "--json", str(flat)]) == 0
     flat_report = json.loads(flat.read_text())
     assert flat_report["batched"] == "flat" and report["batched"] == "vmap"
+    assert flat_report["batch_config"]["search_fraction"] == 0.5
+    assert "batch_config" not in report
     assert flat_report["lanes"] == 2 and flat_report["search_unroll"] == 3
     steps = flat_report["rows"][0]["steps"]  # flat rows only
     assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0

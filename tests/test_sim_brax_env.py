@@ -1,4 +1,4 @@
-"""jaxfly's dynamics behind brax's Env API: brax's own wrappers drive it; it steps jaxfly's model."""
+"""jaxfly's dynamics behind brax's Env API: brax's own wrappers drive it; it steps our model."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Small while-loop hoisting: the XLA_FLAGS edit, and that XLA:CPU really compiles the loop whole."""
+"""Small while-loop hoisting: the XLA_FLAGS edit, and that XLA:CPU compiles the loop whole."""
 
 import os
 import subprocess

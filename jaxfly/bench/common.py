@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -18,6 +19,43 @@ def parse_list(text: str, cast: Callable[[str], Any] = str) -> list[Any]:
     if not items:
         raise ValueError(f"expected a comma-separated list, got {text!r}")
     return items
+
+
+def parse_overrides(default: Any, text: str, flag: str) -> Any:
+    """``"name=value,name=value"`` applied to a frozen dataclass instance (``""``: unchanged).
+
+    Each value is cast to the type of the field's current value (int, float, bool or str); the
+    result's ``validate()`` runs when it has one. Raises ValueError naming ``flag`` and the
+    fields on an unknown name or a value that does not parse.
+    """
+    fields = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)}
+    changes = {}
+    for item in (i.strip() for i in text.split(",")):
+        if not item:
+            continue
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in fields:
+            raise ValueError(
+                f"{flag}: expected name=value with a name among {sorted(fields)}, got {item!r}"
+            )
+        current = fields[name]
+        try:
+            if isinstance(current, bool):
+                if value.strip().lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                changes[name] = value.strip().lower() in ("true", "1")
+            else:
+                changes[name] = type(current)(value.strip())
+        except ValueError as err:
+            kind = {bool: "true or false", int: "an integer", float: "a number"}.get(
+                type(current), "a string"
+            )
+            raise ValueError(f"{flag}: {name} takes {kind}, got {value!r}") from err
+    out = dataclasses.replace(default, **changes)
+    if hasattr(out, "validate"):
+        out.validate()
+    return out
 
 
 def device_description() -> str:

@@ -61,6 +61,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " the same plans for any value; a GPU waits for the host once per iteration)",
     )
     parser.add_argument(
+        "--batch-config",
+        default="",
+        help="--batched flat: planner.batch.BatchConfig fields as name=value,... (e.g."
+        " search_fraction=1.0; unset fields keep their defaults)",
+    )
+    parser.add_argument(
         "--profile",
         action="store_true",
         help="also run one call per row under jax.profiler and report its device time per op"
@@ -92,7 +98,17 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
         raise ValueError(f"--lanes must be >= 0 (0: the whole batch), got {args.lanes}")
     if getattr(args, "search_unroll", 1) < 1:
         raise ValueError(f"--search-unroll must be >= 1, got {args.search_unroll}")
+    if getattr(args, "batch_config", ""):
+        batch_config(args)  # raises on a bad field or value
     return batches, densities
+
+
+def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
+    """``--batch-config`` applied to ``planner.batch.BatchConfig()``."""
+    from jaxfly.bench.common import parse_overrides
+    from jaxfly.planner.batch import BatchConfig
+
+    return parse_overrides(BatchConfig(), getattr(args, "batch_config", ""), "--batch-config")
 
 
 def _quality(problems, result) -> dict:  # noqa: ANN001
@@ -249,13 +265,14 @@ def run(args: argparse.Namespace) -> int:
     cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
     many = dataclasses.replace(cfg, search_unroll=args.search_unroll)  # same plans, any value
+    batch_cfg = batch_config(args) if args.batched == "flat" else None  # the one recorded, too
     if args.batched == "flat":
         from jaxfly.planner import batch as flat
 
         # Also returns the batch steps (the timed rows report them; _solve_all drops them).
         batched = jax.jit(
             lambda g, r: flat.plan_batch_with_steps(
-                many, g, r, lanes=_lanes(args, g.occupied.shape[0])
+                many, g, r, batch_cfg, lanes=_lanes(args, g.occupied.shape[0])
             )
         )
     else:
@@ -325,6 +342,8 @@ def run(args: argparse.Namespace) -> int:
         "lanes": args.lanes,
         "search_unroll": args.search_unroll,
     }
+    if batch_cfg is not None:
+        report["batch_config"] = dataclasses.asdict(batch_cfg)
     if args.optax_problems > 0:
         problems = forest.forest_problems(
             jax.random.PRNGKey(args.seed), forest.DENSITIES[densities[0]], args.optax_problems

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import ego, lbfgs, rounds
+from jaxfly.planner import ego, lbfgs, rounds, searches
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid
 
@@ -47,12 +47,16 @@ class BatchConfig:
             is still planning, those lanes move onto a batch of that many lanes, whose steps
             cost less (the last, slowest plans of a batch otherwise keep every lane stepping
             for a fifth to a third of the steps). 1 never moves them.
+        search_fraction: Guide-path searches per pass of a round change, as a fraction of its
+            lanes' segment slots; a change with more real segments makes more passes
+            (:mod:`jaxfly.planner.searches`). 1 searches every slot in one pass.
     """
 
     sync_fraction: float = 0.25
     max_wait: int = 32
     change_fraction: float = 0.25
     tail_fraction: float = 0.125
+    search_fraction: float = 0.3
 
     def validate(self) -> None:
         """Raises ValueError for settings that cannot work."""
@@ -64,6 +68,8 @@ class BatchConfig:
             raise ValueError(f"change_fraction must be in (0, 1], got {self.change_fraction}")
         if not 0.0 < self.tail_fraction <= 1.0:
             raise ValueError(f"tail_fraction must be in (0, 1], got {self.tail_fraction}")
+        if not 0.0 < self.search_fraction <= 1.0:
+            raise ValueError(f"search_fraction must be in (0, 1], got {self.search_fraction}")
 
 
 class _Lanes(NamedTuple):
@@ -186,9 +192,10 @@ def plan_batch_with_steps(
     first_pid = jnp.arange(lanes)
     first = take(prep_small, first_pid)
     p0, st0 = jax.vmap(lambda prep, pid: _load(cfg, maps, prep, pid))(first, first_pid)
-    st0, sv0 = jax.vmap(lambda p, pid, s: rounds.begin_round(cfg, _with_maps(p, pid, maps), s))(
-        p0, first_pid, st0
-    )
+    found = _searches(cfg, batch_cfg, maps, p0, first_pid, st0, jnp.ones(lanes, bool))
+    st0, sv0 = jax.vmap(
+        lambda p, pid, s, f: rounds.begin_round(cfg, _with_maps(p, pid, maps), s, None, f)
+    )(p0, first_pid, st0, found)
     layout0 = jax.vmap(rounds.objective_layout)(st0)
     lane0 = _Lanes(p0, st0, layout0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
     out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
@@ -221,6 +228,15 @@ def plan_batch_with_steps(
         steps, lane_steps = steps + tail_steps, lane_steps + tail_steps * tail
         changes = changes + tail_changes
     return ego.to_result(out), Steps(steps, lane_steps, changes)
+
+
+def _searches(cfg, batch_cfg, maps, small, pid, st, begin):  # noqa: ANN001, ANN202 - lanes
+    """The lanes' guide searches for ``begin_round`` (:func:`searches.lane_searches`)."""
+
+    def problem_of(lane: jax.Array) -> rounds.Problem:
+        return _with_maps(take(small, lane), pid[lane], maps)
+
+    return searches.lane_searches(cfg, problem_of, st, begin, batch_cfg.search_fraction)
 
 
 def _stepper(
@@ -261,8 +277,8 @@ def _stepper(
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, rounds.solver_result(sv)))
         return waiting, ended, waiting & ended.done
 
-    def begin_phase(lane, waiting, ended, finished, refill, next_pid):  # noqa: ANN001, ANN202
-        small, st, _, sv, pid, optimised, active = lane  # one lane
+    def load_phase(lane, waiting, ended, refill, next_pid):  # noqa: ANN001, ANN202 - one lane
+        small, st, _, _, pid, optimised, _ = lane
         if loads:
             next_prep = take(prep_small, next_pid)
             next_small, next_st = _load(cfg, maps, next_prep, next_pid)
@@ -271,11 +287,16 @@ def _stepper(
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
         else:  # no problem left to start: nothing to load
             small_new, pid_new, next_st, next_ok = small, pid, ended, optimised
+        begin = waiting & (refill | ~ended.done)
+        return small_new, pid_new, _where(refill, next_st, ended), next_ok, begin
+
+    def begin_phase(lane, waiting, ended, finished, refill, loaded, found):  # noqa: ANN001, ANN202
+        small, st, _, sv, pid, optimised, active = lane  # one lane
+        small_new, pid_new, st_pre, next_ok, begin = loaded
         # A refilled lane starts from initial_rounds (no rebound), so its memory is dropped.
         begun, fresh = rounds.begin_round(
-            cfg, _with_maps(small_new, pid_new, maps), _where(refill, next_st, ended), sv.mem
+            cfg, _with_maps(small_new, pid_new, maps), st_pre, sv.mem, found
         )
-        begin = waiting & (refill | ~ended.done)
         st_new = _where(begin, begun, _where(waiting, ended, st))
         sv_new = _where(begin, fresh, sv)
         write = finished & optimised
@@ -296,7 +317,10 @@ def _stepper(
         next_pid = queued + jnp.cumsum(finished) - 1
         refill = finished & (next_pid < total)
         next_pid = jnp.clip(next_pid, 0, total - 1)
-        new, out = jax.vmap(begin_phase)(sub, waiting, ended, finished, refill, next_pid)
+        loaded = jax.vmap(load_phase)(sub, waiting, ended, refill, next_pid)
+        small, pid, st, _, begin = loaded
+        found = _searches(cfg, batch_cfg, maps, small, pid, st, begin)
+        new, out = jax.vmap(begin_phase)(sub, waiting, ended, finished, refill, loaded, found)
         return new, out, queued + jnp.sum(refill, dtype=queued.dtype)
 
     def body(c: tuple) -> tuple:

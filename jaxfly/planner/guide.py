@@ -225,6 +225,17 @@ def pairs_for_segments(
             return lax.cond(args[2], run, skip, *args)
 
         p, v, has = lax.map(one, (segments, spans, valid))
+    return merge_segment_pairs(p, v, has)
+
+
+def merge_segment_pairs(
+    p: jax.Array, v: jax.Array, has: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per-segment pairs ``(S, N, 3), (S, N, 3), (S, N)`` merged per control point.
+
+    A point takes the pair of the first segment that has one (spans do not overlap, so at
+    most one does).
+    """
     pick = masks.first_index(has, axis=0)
-    cols = jnp.arange(cap)
+    cols = jnp.arange(p.shape[1])
     return p[pick, cols], v[pick, cols], jnp.any(has, axis=0)

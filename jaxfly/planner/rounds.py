@@ -190,24 +190,46 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds, layout: tuple | None
     return vg, stop
 
 
+def round_searches(st: Rounds) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The guide-path searches :func:`begin_round` runs: ``(segments, spans, real)``.
+
+    Per segment slot (S): the detected segment ``[in_id, out_id]``, its span after
+    :func:`jaxfly.planner.segments.separate`, and whether it is searched (a REBOUND round's
+    pending segments; no slot otherwise).
+    """
+    adding = (st.stage == REBOUND) & jnp.any(st.pending_ok)
+    spans = segments.separate(st.pending, st.pending_ok)
+    return st.pending, spans, st.pending_ok & adding
+
+
 def begin_round(
-    cfg: EgoConfig, problem: Problem, st: Rounds, memory: lbfgs.Memory | None = None
+    cfg: EgoConfig,
+    problem: Problem,
+    st: Rounds,
+    memory: lbfgs.Memory | None = None,
+    searched: tuple | None = None,
 ) -> tuple[Rounds, lbfgs.SolverState]:
     """Adds the pending segments' pairs (REBOUND) and starts the round's solver.
 
     ``memory`` is the previous run's L-BFGS memory: kept when that run ended in a rebound
     (``st.short`` False) and ``cfg.rebound_keeps_memory``, emptied otherwise; None starts empty.
+    ``searched``: the per-slot pairs ``(p, v, has)`` of :func:`round_searches`' segments
+    (:func:`jaxfly.planner.guide.segment_pairs`, nothing for slots not searched) when the
+    caller ran the searches; None runs them here.
     """
     rebound = st.stage == REBOUND
+    segs, spans, real = round_searches(st)
+    adding = jnp.any(real)
 
     def add(pairs: tuple) -> tuple:
-        spans = segments.separate(st.pending, st.pending_ok)
-        p, v, has = guide.pairs_for_segments(
-            cfg, problem.grid, st.q, st.pending, spans, st.pending_ok, st.short, problem.coarse
-        )
+        if searched is None:
+            p, v, has = guide.pairs_for_segments(
+                cfg, problem.grid, st.q, segs, spans, real, st.short, problem.coarse
+            )
+        else:
+            p, v, has = guide.merge_segment_pairs(*searched)
         return guide.append_pairs(pairs, p, v, has)
 
-    adding = rebound & jnp.any(st.pending_ok)
     pairs = branches.cond(cfg.select_branches, adding, add, lambda pr: pr, st.pairs)
     st = st._replace(pairs=pairs)
     vg, _ = objective(cfg, problem, st)
