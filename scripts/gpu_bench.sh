@@ -9,7 +9,9 @@
 # loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
 # every slot, as before session 13); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
-# Carry .whl/ (mujoco + mujoco-mjx wheels for Python 3.12, and raptor_checkpoint.h5).
+# Carry .whl/ (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and raptor_checkpoint.h5
+# for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl, pyyaml, etils,
+# absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones are installed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-out}"
