@@ -197,9 +197,13 @@ def round_searches(st: Rounds) -> tuple[jax.Array, jax.Array, jax.Array]:
     :func:`jaxfly.planner.segments.separate`, and whether it is searched (a REBOUND round's
     pending segments; no slot otherwise).
     """
-    adding = (st.stage == REBOUND) & jnp.any(st.pending_ok)
     spans = segments.separate(st.pending, st.pending_ok)
-    return st.pending, spans, st.pending_ok & adding
+    return st.pending, spans, st.pending_ok & _adds_pairs(st)
+
+
+def _adds_pairs(st: Rounds) -> jax.Array:
+    """Whether :func:`begin_round` adds pairs: a REBOUND round with pending segments."""
+    return (st.stage == REBOUND) & jnp.any(st.pending_ok)
 
 
 def begin_round(
@@ -218,11 +222,10 @@ def begin_round(
     caller ran the searches; None runs them here.
     """
     rebound = st.stage == REBOUND
-    segs, spans, real = round_searches(st)
-    adding = jnp.any(real)
 
     def add(pairs: tuple) -> tuple:
         if searched is None:
+            segs, spans, real = round_searches(st)
             p, v, has = guide.pairs_for_segments(
                 cfg, problem.grid, st.q, segs, spans, real, st.short, problem.coarse
             )
@@ -230,7 +233,7 @@ def begin_round(
             p, v, has = guide.merge_segment_pairs(*searched)
         return guide.append_pairs(pairs, p, v, has)
 
-    pairs = branches.cond(cfg.select_branches, adding, add, lambda pr: pr, st.pairs)
+    pairs = branches.cond(cfg.select_branches, _adds_pairs(st), add, lambda pr: pr, st.pairs)
     st = st._replace(pairs=pairs)
     vg, _ = objective(cfg, problem, st)
     g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
