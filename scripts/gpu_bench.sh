@@ -8,7 +8,8 @@
 # PLAN_UNROLL sets --search-unroll (default 4, best on an H200 in session 11); PLAN_GRAPHS=1 also puts XLA's while
 # loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
-# every slot, as before session 13); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
+# every slot, as before session 13) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
+# products=fused_reduce); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
 # Carry .whl/ (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and raptor_checkpoint.h5
 # for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl, pyyaml, etils,
 # absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones are installed.
@@ -64,7 +65,8 @@ for job in "${@:-sim}"; do
       XLA_FLAGS="${XLA_FLAGS:-} $graphs" timeout "$limit" python3 -m jaxfly bench plan --batched flat \
         --lanes "${PLAN_LANES:-8192}" --search-unroll "${PLAN_UNROLL:-4}" \
         --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems 1024 --repeats 2 \
-        --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG:-}" ${profile[@]+"${profile[@]}"} \
+        --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG:-}" \
+        --solver-config "${PLAN_SOLVER_CONFIG:-}" ${profile[@]+"${profile[@]}"} \
         --json "$out/plan_flat_lanes${PLAN_LANES:-8192}${PLAN_TAG:+_$PLAN_TAG}.json"
       ;;
     *) echo "unknown job $job"; exit 2 ;;

@@ -4,6 +4,8 @@ Costs against loop transcriptions of bspline_optimizer.cpp, gradients against fi
 and autodiff, the solver against the two-loop recursion and scipy.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,6 +167,13 @@ def _two_loop(g, s_list, y_list):
     return r
 
 
+def _rosen(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Rosenbrock's function of the flattened x, itself as aux."""
+    x = x.reshape(-1)
+    f = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+    return f, f
+
+
 def test_compact_product_equals_two_loop_recursion() -> None:
     rng = np.random.default_rng(2)
     dim, m = 12, 6
@@ -190,13 +199,8 @@ def test_compact_product_equals_two_loop_recursion() -> None:
 
 
 def test_lbfgs_matches_scipy_on_rosenbrock() -> None:
-    def rosen(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = x.reshape(-1)
-        f = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
-        return f, f
-
     x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
-    vg = jax.value_and_grad(rosen, has_aux=True)
+    vg = jax.value_and_grad(_rosen, has_aux=True)
     # float32: a gradient test at 1e-5 sits on the rounding floor near the optimum.
     cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-4)
     res = jax.jit(lambda x: lbfgs.minimize(vg, x, cfg))(x0)
@@ -238,13 +242,7 @@ def test_run_resumed_with_its_memory_continues_the_uninterrupted_run() -> None:
     The resumed run re-evaluates its start (one extra evaluation), then its first trial is the
     full quasi-Newton step the stopped run would have taken, so both reach the same point.
     """
-
-    def rosen(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = x.reshape(-1)
-        f = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
-        return f, f
-
-    vg = jax.value_and_grad(rosen, has_aux=True)
+    vg = jax.value_and_grad(_rosen, has_aux=True)
     cfg = lbfgs.LbfgsConfig(memory=8, max_iterations=500, g_epsilon=1e-4)
     x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
 
@@ -316,6 +314,48 @@ def test_inverse_factor_is_kept_exact_through_pushes_and_reset() -> None:
     np.testing.assert_allclose(
         lbfgs.inverse_hessian_product(g, mem._replace(count=mem.count * 0)), g, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("reduce", [False, True])
+def test_fused_memory_update_equals_push_then_product(reduce: bool) -> None:
+    """push_and_product (two passes over S, Y) = push + inverse_hessian_product, kept or not."""
+    rng = np.random.default_rng(5)
+    dim, m = 11, 4
+    a = rng.normal(size=(dim, dim))
+    hess = a @ a.T + dim * np.eye(dim)
+    fused = jax.jit(lambda *args: lbfgs.push_and_product(*args, reduce=reduce))
+    ref = lbfgs.empty_memory(m, dim, jnp.float32)
+    mem = ref
+    for step in range(9):  # fills the ring, wraps it, skips every third pair
+        s = jnp.asarray(rng.normal(size=dim), jnp.float32)
+        y = jnp.asarray(hess, jnp.float32) @ s
+        g = jnp.asarray(rng.normal(size=dim), jnp.float32)
+        keep = jnp.asarray(step % 3 != 2)
+        ref = lbfgs.push(ref, s, y, keep)
+        want = lbfgs.inverse_hessian_product(g, ref)
+        mem, got = fused(mem, s, y, keep, g, (jnp.dot(s, y), jnp.dot(y, y)))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"{step}")
+        for name, x, x_ref in zip(ref._fields, mem, ref, strict=True):
+            scale = 1e-5 * max(1.0, float(np.max(np.abs(x_ref))))
+            np.testing.assert_allclose(x, x_ref, rtol=1e-5, atol=scale, err_msg=f"{step} {name}")
+
+
+@pytest.mark.parametrize("products", ["fused", "fused_reduce"])
+def test_solver_products_give_the_same_minimum(products: str) -> None:
+    vg = jax.value_and_grad(_rosen, has_aux=True)
+    x0 = jnp.asarray(np.linspace(-1.2, 1.0, 6).reshape(2, 3), jnp.float32)
+    cfg = lbfgs.LbfgsConfig(max_iterations=500, g_epsilon=1e-4)
+    base = lbfgs.minimize(vg, x0, cfg)
+    other = lbfgs.minimize(vg, x0, dataclasses.replace(cfg, products=products))
+    assert bool(base.converged) and bool(other.converged)
+    np.testing.assert_allclose(other.x, base.x, atol=1e-3)
+    # Rounding may move an iteration or two, not the run.
+    assert abs(int(other.iterations) - int(base.iterations)) <= 0.1 * int(base.iterations) + 2
+
+
+def test_solver_config_rejects_unknown_products() -> None:
+    with pytest.raises(ValueError, match="products must be one of"):
+        lbfgs.LbfgsConfig(products="blas").validate()
 
 
 @pytest.mark.parametrize("rebound", [True, False])

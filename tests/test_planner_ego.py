@@ -1,5 +1,7 @@
 """The EGO optimiser end to end on random forests of cylinders and walls."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -233,6 +235,25 @@ def test_unrolled_wavefront_equals_the_plain_loop(unroll: int) -> None:
     assert len(set(count[ok] % unroll)) > 1, "the depths should not all divide by the unroll"
 
 
+@pytest.mark.parametrize("products", ["fused", "fused_reduce"])
+def test_fused_solver_products_plan_the_same(pillar_grid, products: str) -> None:
+    """The solver's fused memory passes (a GPU path) give the default solver's plan."""
+    other = dataclasses.replace(
+        EGO,
+        rebound=dataclasses.replace(EGO.rebound, products=products),
+        refine=dataclasses.replace(EGO.refine, products=products),
+    )
+    request = ego.make_request(EGO, [0.0, 0.05, 1.0], [6.0, 0.0, 1.0])
+    base = plan_one()(EGO, pillar_grid, request)
+    got = plan_one()(other, pillar_grid, request)
+    assert int(got.status) == int(base.status) == Status.OK
+    assert int(got.spline.n) == int(base.spline.n)
+    # Rounding moves a run that stops at a gradient tolerance by centimetres (6 cm here); the
+    # batch tests allow the same 0.15 m between programs that only reassociate sums.
+    np.testing.assert_allclose(got.spline.ctrl, base.spline.ctrl, atol=0.15)
+    np.testing.assert_allclose(got.spline.dt, base.spline.dt, rtol=2e-2)
+
+
 def test_bad_settings_raise_value_error() -> None:
     import argparse
 
@@ -262,6 +283,18 @@ def test_bad_settings_raise_value_error() -> None:
         args = argparse.Namespace(batch="1", density="mid", problems=4, batch_config=text)
         with pytest.raises(ValueError, match=message):
             bench_plan._parse(args)
+    for text, message in [
+        ("products=blas", "products must be one of"),  # LbfgsConfig.validate
+        ("memory=0", "memory, max_iterations and max_linesearch must be >= 1"),
+        ("product=fused", "--solver-config: expected name=value"),
+    ]:
+        args = argparse.Namespace(batch="1", density="mid", problems=4, solver_config=text)
+        with pytest.raises(ValueError, match=message):
+            bench_plan._parse(args)
+    fused = argparse.Namespace(solver_config="products=fused_reduce")
+    cfg = bench_plan.planner_config(fused)
+    assert cfg.rebound.products == cfg.refine.products == "fused_reduce"
+    assert cfg.refine.g_epsilon == EgoConfig().refine.g_epsilon  # each stage keeps the rest
 
 
 def test_batch_config_overrides_set_typed_fields() -> None:

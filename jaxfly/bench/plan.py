@@ -67,6 +67,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " search_fraction=1.0; unset fields keep their defaults)",
     )
     parser.add_argument(
+        "--solver-config",
+        default="",
+        help="planner.lbfgs.LbfgsConfig fields as name=value,..., applied to both stages'"
+        " solvers (e.g. products=fused_reduce; recorded in the JSON's config)",
+    )
+    parser.add_argument(
         "--profile",
         action="store_true",
         help="also run one call per row under jax.profiler and report its device time per op"
@@ -100,6 +106,8 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
         raise ValueError(f"--search-unroll must be >= 1, got {args.search_unroll}")
     if getattr(args, "batch_config", ""):
         batch_config(args)  # raises on a bad field or value
+    if getattr(args, "solver_config", ""):
+        planner_config(args)
     return batches, densities
 
 
@@ -109,6 +117,20 @@ def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner 
     from jaxfly.planner.batch import BatchConfig
 
     return parse_overrides(BatchConfig(), getattr(args, "batch_config", ""), "--batch-config")
+
+
+def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
+    """The bench's ``EgoConfig``, ``--solver-config`` applied to both stages' solvers."""
+    from jaxfly.bench.common import parse_overrides
+    from jaxfly.planner.config import EgoConfig
+
+    cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
+    text = getattr(args, "solver_config", "")
+    stages = {
+        name: parse_overrides(getattr(cfg, name), text, "--solver-config")
+        for name in ("rebound", "refine")
+    }
+    return dataclasses.replace(cfg, **stages).validate()
 
 
 def _quality(problems, result) -> dict:  # noqa: ANN001
@@ -260,9 +282,8 @@ def run(args: argparse.Namespace) -> int:
 
     from jaxfly.bench.common import device_description
     from jaxfly.planner import ego, forest
-    from jaxfly.planner.config import EgoConfig
 
-    cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
+    cfg = planner_config(args)
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
     many = dataclasses.replace(cfg, search_unroll=args.search_unroll)  # same plans, any value
     batch_cfg = batch_config(args) if args.batched == "flat" else None  # the one recorded, too

@@ -153,4 +153,6 @@ class EgoConfig:
             raise ValueError("search_stride must be >= 1 and the search window >= 3 cells")
         if self.search_window[2] > 32:
             raise ValueError(f"search_window z must be <= 32 cells, got {self.search_window[2]}")
+        self.rebound.validate()
+        self.refine.validate()
         return self

@@ -9,8 +9,9 @@ tolerance, and the rebound exit test runs inside the same loop. Its inverse-Hess
 the compact representation (Byrd, Nocedal & Schnabel 1994) with incrementally updated Gram
 matrices, a fixed handful of operations, where optax applies the memory with two sequential
 16-step ``scan``s: on a GPU every sequential step is a kernel launch inside a loop that runs
-thousands of times per plan. The line search is the weak-Wolfe bisection of Lewis & Overton (the
-one LBFGS-Lite ships), which nearly always accepts the first trial.
+thousands of times per plan (the memory, and the ways to update and apply it, are in
+:mod:`jaxfly.planner.lbfgs_memory`). The line search is the weak-Wolfe bisection of Lewis &
+Overton (the one LBFGS-Lite ships), which nearly always accepts the first trial.
 
 Stopping follows LBFGS-Lite: ``|g| / max(1, |x|) < g_epsilon`` (|x| over the free variables), an
 iteration cap, a failed line search, or a user ``stop_fn`` (EGO's early exit when a new obstacle
@@ -27,6 +28,32 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxfly.planner.lbfgs_memory import (
+    PRODUCTS,
+    Memory,
+    empty_memory,
+    inverse_hessian_product,
+    push,
+    push_and_product,
+    used_rows,
+)
+
+__all__ = [
+    "LbfgsConfig",
+    "LbfgsResult",
+    "Memory",
+    "SolverState",
+    "empty_memory",
+    "inverse_hessian_product",
+    "minimize",
+    "push",
+    "push_and_product",
+    "result",
+    "start",
+    "trial_step",
+    "used_rows",
+]
+
 ValueAndGrad = Callable[[jax.Array], tuple[tuple[jax.Array, jax.Array], jax.Array]]
 StopFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -42,6 +69,10 @@ class LbfgsConfig:
         max_linesearch: Trial steps per line search.
         armijo: Sufficient-decrease coefficient c1.
         wolfe: Curvature coefficient c2 (weak Wolfe).
+        products: How a trial updates the memory and takes ``H g`` (one of
+            :data:`jaxfly.planner.lbfgs_memory.PRODUCTS`): ``"separate"`` products (the
+            fastest on a CPU) or ``"fused"`` / ``"fused_reduce"`` passes over the stored pairs
+            (fewer reads of them; meant for batches on a GPU). Same results up to rounding.
     """
 
     memory: int = 16
@@ -50,6 +81,18 @@ class LbfgsConfig:
     max_linesearch: int = 40
     armijo: float = 1e-4
     wolfe: float = 0.9
+    products: str = "separate"
+
+    def validate(self) -> LbfgsConfig:
+        """Raises ValueError on settings the solver cannot run."""
+        if self.memory < 1 or self.max_iterations < 1 or self.max_linesearch < 1:
+            raise ValueError(
+                "memory, max_iterations and max_linesearch must be >= 1, got"
+                f" {self.memory}, {self.max_iterations}, {self.max_linesearch}"
+            )
+        if self.products not in PRODUCTS:
+            raise ValueError(f"products must be one of {PRODUCTS}, got {self.products!r}")
+        return self
 
 
 class LbfgsResult(NamedTuple):
@@ -72,97 +115,6 @@ class LbfgsResult(NamedTuple):
     evaluations: jax.Array
     stopped: jax.Array
     converged: jax.Array
-
-
-class Memory(NamedTuple):
-    """Correction pairs in a ring buffer, with their Gram matrices and ``R^-1``.
-
-    Slot ``head`` receives the next pair (overwriting the oldest once full); the ``count`` slots
-    before it, cyclically, hold valid pairs. ``sy[i, j] = s_i . y_j`` and ``yy[i, j] = y_i . y_j``
-    in slot order. ``r_inv`` is the inverse of ``R``, the upper triangle of ``S'Y`` in
-    *chronological* order (a permuted triangle in slot order), over the valid slots; its entries
-    in other slots are stale and always masked. A pair is written in place (one row of each
-    array), which keeps the solver loop free of whole-memory copies.
-    """
-
-    s: jax.Array
-    y: jax.Array
-    sy: jax.Array
-    yy: jax.Array
-    r_inv: jax.Array
-    head: jax.Array
-    count: jax.Array
-
-
-def empty_memory(m: int, dim: int, dtype: jnp.dtype) -> Memory:
-    """No correction pairs."""
-    zm, zg = jnp.zeros((m, dim), dtype), jnp.zeros((m, m), dtype)
-    zero = jnp.zeros((), jnp.int32)
-    return Memory(zm, zm, zg, zg, jnp.eye(m, dtype=dtype), zero, zero)
-
-
-def used_rows(mem: Memory) -> jax.Array:
-    """Bool (m,): which slots hold valid pairs (the ``count`` before ``head``, cyclically)."""
-    m = mem.s.shape[0]
-    age = (mem.head - 1 - jnp.arange(m)) % m  # 0 for the newest slot
-    return age < mem.count
-
-
-def push(mem: Memory, s: jax.Array, y: jax.Array, keep: jax.Array | bool = True) -> Memory:
-    """Writes a pair into slot ``head``; updates the Gram matrices and ``R^-1`` with mat-vecs.
-
-    ``R^-1`` needs no refactorisation: dropping the oldest pair removes its row and column from
-    the (permuted) triangle ``R``, and the inverse of the remaining block is the matching block
-    of ``R^-1``; the new pair, chronologically last, adds the column ``(-R^-1 c / d, 1 / d)``
-    with ``c = S y`` over the kept pairs and ``d = s . y``.
-
-    With ``keep`` False the memory is unchanged. Only slot ``head``'s rows and columns are
-    written either way (the old ones back when not kept), so under ``vmap`` a skipped pair costs
-    a row, not a select over the whole memory.
-    """
-    m = mem.s.shape[0]
-    h = mem.head
-    keep = jnp.asarray(keep)
-    s_all = mem.s.at[h].set(jnp.where(keep, s, mem.s[h]))
-    y_all = mem.y.at[h].set(jnp.where(keep, y, mem.y[h]))
-    s_dot_y = s_all @ y_all[h]  # new column of S'Y: s_i . y
-    y_dot_s = y_all @ s_all[h]  # new row: s . y_j
-    y_dot_y = y_all @ y_all[h]
-    sy = mem.sy.at[:, h].set(s_dot_y).at[h, :].set(y_dot_s)
-    yy = mem.yy.at[:, h].set(y_dot_y).at[h, :].set(y_dot_y)
-    slot = jnp.arange(m)
-    kept = used_rows(mem) & (slot != h)  # the oldest pair is the one in slot h when full
-    c = jnp.where(kept, s_dot_y, 0.0)
-    d = s_dot_y[h]
-    column = jnp.where(slot == h, 1.0 / d, -(mem.r_inv @ c) / d)
-    row = jnp.where(slot == h, 1.0 / d, 0.0)
-    r_inv = mem.r_inv.at[h, :].set(jnp.where(keep, row, mem.r_inv[h, :]))
-    r_inv = r_inv.at[:, h].set(jnp.where(keep, column, mem.r_inv[:, h]))
-    head = jnp.where(keep, (h + 1) % m, h)
-    count = jnp.where(keep, jnp.minimum(mem.count + 1, m), mem.count)
-    return Memory(s_all, y_all, sy, yy, r_inv, head, count)
-
-
-def inverse_hessian_product(g: jax.Array, mem: Memory) -> jax.Array:
-    """``H g`` for the L-BFGS inverse Hessian in compact form.
-
-    ``H = cI + [S cY] [[R^-T (D + c Y'Y) R^-1, -R^-T], [-R^-1, 0]] [S'; cY']`` with ``R`` the
-    upper triangle of ``S'Y``, ``D`` its diagonal and ``c = s'y / y'y`` of the newest pair.
-    Every intermediate is masked to the valid slots, so stale storage (after the solver empties
-    the memory by setting ``count`` to 0) contributes nothing.
-    """
-    m = mem.s.shape[0]
-    used = used_rows(mem)
-    newest = (mem.head - 1) % m
-    diag = jnp.where(used, jnp.diagonal(mem.sy), 0.0)
-    gamma_new = mem.sy[newest, newest] / jnp.maximum(mem.yy[newest, newest], 1e-30)
-    gamma = jnp.where(mem.count > 0, gamma_new, 1.0)
-    p = jnp.where(used, mem.s @ g, 0.0)
-    q = jnp.where(used, mem.y @ g, 0.0)
-    a = jnp.where(used, mem.r_inv @ p, 0.0)
-    rhs = jnp.where(used, diag * a + gamma * (mem.yy @ a) - gamma * q, 0.0)
-    b = jnp.where(used, rhs @ mem.r_inv, 0.0)  # R^-T rhs
-    return gamma * g + b @ mem.s - gamma * (a @ mem.y)
 
 
 def _row_sums(*rows: jax.Array) -> tuple[jax.Array, ...]:
@@ -341,8 +293,12 @@ def trial_step(
     keep = accept & ~st.fresh & (s_dot_y > 1e-10 * jnp.maximum(y_dot_y, 1e-30))
     live = jnp.asarray(True) if active is None else active
     keep = keep & live
-    mem = push(st.mem, s, y, keep)
-    hg = inverse_hessian_product(g_t, mem)
+    if cfg.products == "separate":
+        mem = push(st.mem, s, y, keep)
+        hg = inverse_hessian_product(g_t, mem)
+    else:
+        reduce = cfg.products == "fused_reduce"
+        mem, hg = push_and_product(st.mem, s, y, keep, g_t, (s_dot_y, y_dot_y), reduce)
     x_sq_rows = [] if x_scale is not None else [jnp.where(st.var, x_t, 0.0) ** 2]
     hg_dot_g, hg_dot_hg, g_dot_g, *x_sq = _row_sums(hg * g_t, hg * hg, g_t * g_t, *x_sq_rows)
     descent = hg_dot_g > 0.0
