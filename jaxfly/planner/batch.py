@@ -181,11 +181,12 @@ def plan_batch_with_steps(
     # Every lane is vmapped, so the rounds' conditionals run both branches anyway; as selects
     # they leave the shared maps unbroadcast (jaxfly.planner.branches).
     cfg = dataclasses.replace(cfg, select_branches=True)
-    prep_all = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
-    total = int(prep_all.pre.shape[0])
+    # Checked before anything runs: outside jit the preparation below runs op by op.
+    total = int(requests.start.shape[0])
     lanes = total if lanes is None else lanes
     if not 1 <= lanes <= total:
         raise ValueError(f"lanes must be in [1, {total}] (the number of problems), got {lanes}")
+    prep_all = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
     small_all, maps = _shared_maps(prep_all.problem)
     prep_small = prep_all._replace(problem=small_all)
 
