@@ -72,7 +72,6 @@ def push(mem: Memory, s: jax.Array, y: jax.Array, keep: jax.Array | bool = True)
     written either way (the old ones back when not kept), so under ``vmap`` a skipped pair costs
     a row, not a select over the whole memory.
     """
-    m = mem.s.shape[0]
     h = mem.head
     keep = jnp.asarray(keep)
     s_all = mem.s.at[h].set(jnp.where(keep, s, mem.s[h]))
@@ -82,6 +81,25 @@ def push(mem: Memory, s: jax.Array, y: jax.Array, keep: jax.Array | bool = True)
     y_dot_y = y_all @ y_all[h]
     sy = mem.sy.at[:, h].set(s_dot_y).at[h, :].set(y_dot_s)
     yy = mem.yy.at[:, h].set(y_dot_y).at[h, :].set(y_dot_y)
+    return _stored(mem, keep, s_all, y_all, sy, yy, s_dot_y)
+
+
+def _stored(
+    mem: Memory,
+    keep: jax.Array,
+    s_all: jax.Array,
+    y_all: jax.Array,
+    sy: jax.Array,
+    yy: jax.Array,
+    s_dot_y: jax.Array,
+) -> Memory:
+    """The memory with slot ``head``'s new rows and Gram entries, ``R^-1`` extended (see push).
+
+    ``s_dot_y``: the new column of ``S'Y`` (``s_i . y`` over the slots, the new pair's own at
+    ``head``).
+    """
+    m = mem.s.shape[0]
+    h = mem.head
     slot = jnp.arange(m)
     kept = used_rows(mem) & (slot != h)  # the oldest pair is the one in slot h when full
     c = jnp.where(kept, s_dot_y, 0.0)
@@ -179,21 +197,9 @@ def push_and_product(
     sy = sy.at[h, :].set(jnp.where(keep, row, sy[h, :]))
     yy = mem.yy.at[:, h].set(jnp.where(keep, yy_new, mem.yy[:, h]))
     yy = yy.at[h, :].set(jnp.where(keep, yy_new, yy[h, :]))
-    kept = used_rows(mem) & ~at_h
-    c = jnp.where(kept, column, 0.0)
-    r_col = jnp.where(at_h, 1.0 / s_dot_y, -(mem.r_inv @ c) / s_dot_y)
-    r_row = jnp.where(at_h, 1.0 / s_dot_y, 0.0)
-    r_inv = mem.r_inv.at[h, :].set(jnp.where(keep, r_row, mem.r_inv[h, :]))
-    r_inv = r_inv.at[:, h].set(jnp.where(keep, r_col, mem.r_inv[:, h]))
-    new = Memory(
-        mem.s.at[h].set(jnp.where(keep, s, mem.s[h])),
-        mem.y.at[h].set(jnp.where(keep, y, mem.y[h])),
-        sy,
-        yy,
-        r_inv,
-        jnp.where(keep, (h + 1) % m, h),
-        jnp.where(keep, jnp.minimum(mem.count + 1, m), mem.count),
-    )
+    s_all = mem.s.at[h].set(jnp.where(keep, s, mem.s[h]))
+    y_all = mem.y.at[h].set(jnp.where(keep, y, mem.y[h]))
+    new = _stored(mem, keep, s_all, y_all, sy, yy, column)
     fresh = keep & at_h
     p = jnp.where(fresh, s_dot_g, with_s[:, 2])
     q = jnp.where(fresh, y_dot_g, with_y[:, 2])
