@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfly.planner import bspline, ego, forest, scene
+from jaxfly.planner import batch, bspline, ego, forest, scene
 from jaxfly.planner.config import EgoConfig
 
 # Single-shot problems have no later replan, so check the whole trajectory (EGO checks 2/3).
@@ -26,6 +26,16 @@ def plan_one():  # noqa: ANN201 - a jitted callable
 def plan_many():  # noqa: ANN201
     """``plan`` vmapped over grids and requests, jitted."""
     return jax.jit(jax.vmap(ego.plan, in_axes=(None, 0, 0)), static_argnums=0)
+
+
+@functools.cache
+def plan_flat():  # noqa: ANN201
+    """``batch.plan_batch_with_steps`` jitted, config and lanes static.
+
+    One jitted function for every flat-batch test, so tests that plan the same shapes with the
+    same settings share one compilation (a flat batch takes ~40 s to compile on a CPU).
+    """
+    return jax.jit(batch.plan_batch_with_steps, static_argnums=(0, 3, 4))
 
 
 @functools.cache

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from planner_fixtures import EGO, MAP, forest_set, index, plan_many, plan_one
+from planner_fixtures import EGO, MAP, forest_set, index, plan_flat, plan_many, plan_one
 from test_planner_ego import _quality, _simple_set
 
 from jaxfly.planner import batch, ego
@@ -16,9 +16,7 @@ def _with_rejected_lane() -> tuple:
     _, grids, requests = _simple_set()
     bad = ego.make_request(EGO, jnp.array([0.0, 0.4, 1.0]), jnp.array([3.0, 0.0, 1.0]))
     grids = jax.tree_util.tree_map(lambda g: jnp.concatenate([g, g[1:2]]), grids)
-    requests = jax.tree_util.tree_map(
-        lambda r, b: jnp.concatenate([r, b[None]]), requests, bad
-    )
+    requests = jax.tree_util.tree_map(lambda r, b: jnp.concatenate([r, b[None]]), requests, bad)
     return grids, requests
 
 
@@ -26,13 +24,19 @@ def _with_rejected_lane() -> tuple:
     "cfg, lanes",
     [
         (batch.BatchConfig(), None),
-        (batch.BatchConfig(sync_fraction=1.0, max_wait=3), None),
-        # One lane per round change: the other waiting lanes change at later steps.
-        (batch.BatchConfig(change_fraction=0.01), None),
         (batch.BatchConfig(), 2),  # lanes take the next problem when done
-        # A guide search per pass: a change with several segments makes several passes.
-        (batch.BatchConfig(search_fraction=0.01), None),
+        # Every limit at its tightest, in one program (a flat batch compiles for ~40 s on a
+        # CPU): changes wait for every lane or 3 steps; one lane per round change, so the
+        # other waiting lanes change at later steps; a guide search per pass, so a change with
+        # several segments makes several passes.
+        (
+            batch.BatchConfig(
+                sync_fraction=1.0, max_wait=3, change_fraction=0.01, search_fraction=0.01
+            ),
+            None,
+        ),
     ],
+    ids=["default", "two-lanes", "tightest"],
 )
 def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | None) -> None:
     # Same functions as ego.plan, different program: statuses equal, trajectories within the
@@ -42,8 +46,7 @@ def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | Non
         # The slower of the two one-pillar problems first: lane 0 plans it, lane 1 the faster.
         order = np.array([1, 0, 2, 3])
         grids, requests = index(grids, order), index(requests, order)
-    run = jax.jit(lambda g, r: batch.plan_batch_with_steps(EGO, g, r, cfg, lanes))
-    got, counted = run(grids, requests)
+    got, counted = plan_flat()(EGO, grids, requests, cfg, lanes)
     steps = counted.steps
     single = plan_one()
     for i in range(int(got.status.shape[0])):
@@ -69,7 +72,7 @@ def test_flat_batch_on_forests_equals_vmap() -> None:
     # end FAILED where both batched ones end OK (last-bit differences on marginal problems),
     # so the batched programs are compared with each other.
     _, grids, requests = forest_set("mid", 16, 7)
-    got = jax.jit(lambda g, r: batch.plan_batch(EGO, g, r))(grids, requests)
+    got, _ = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
     want = plan_many()(EGO, grids, requests)
     np.testing.assert_array_equal(got.status, want.status)
     ok = np.asarray(want.status) == Status.OK
@@ -79,11 +82,12 @@ def test_flat_batch_on_forests_equals_vmap() -> None:
 
 
 def test_flat_batch_with_fewer_lanes_plans_every_problem() -> None:
-    # Four lanes for sixteen forests. Marginal problems flip between any two programs (single
+    # Eight lanes for sixteen forests (with test_the_tail_moves_to_a_smaller_batch's settings:
+    # one compilation for both). Marginal problems flip between any two programs (single
     # against vmap: 2 of these 16), so the outcome is compared in bulk, and every plan called
     # OK is checked against the exact obstacles.
     problems, grids, requests = forest_set("mid", 16, 7)
-    got = jax.jit(lambda g, r: batch.plan_batch(EGO, g, r, lanes=4))(grids, requests)
+    got, _ = plan_flat()(EGO, grids, requests, batch.BatchConfig(tail_fraction=0.25), 8)
     want = plan_many()(EGO, grids, requests)
     status, expected = np.asarray(got.status), np.asarray(want.status)
     assert np.mean(status == expected) >= 0.75, (status, expected)
@@ -101,10 +105,7 @@ def test_the_tail_moves_to_a_smaller_batch() -> None:
     _, grids, requests = forest_set("mid", 16, 7)
 
     def run(tail_fraction: float) -> tuple:
-        cfg = batch.BatchConfig(tail_fraction=tail_fraction)
-        return jax.jit(lambda g, r: batch.plan_batch_with_steps(EGO, g, r, cfg, 8))(
-            grids, requests
-        )
+        return plan_flat()(EGO, grids, requests, batch.BatchConfig(tail_fraction=tail_fraction), 8)
 
     (stay, stay_steps), (moved, moved_steps) = run(1.0), run(0.25)
     assert int(stay_steps.lane_steps) == 8 * int(stay_steps.steps)

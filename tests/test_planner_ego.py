@@ -334,14 +334,16 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     from jaxfly.cli import main
 
     out = tmp_path / "plan.json"
-    argv = ["bench", "plan", "--batch", "1,4", "--density", "low", "--problems", "8"]
+    # Batches of all 8 problems: the quality pass plans them in one call of the same shape, so
+    # each batched program compiles once (the flat one takes ~40 s on a CPU).
+    argv = ["bench", "plan", "--batch", "1,8", "--density", "low", "--problems", "8"]
     assert main([*argv, "--repeats", "2", "--optax-problems", "0", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert isinstance(report["device"], str) and isinstance(report["xla_small_loops"], bool)
     assert isinstance(report["synchronous_dispatch"], bool)
     keys = {"batch", "density", "problems", "success_rate", "clearance_min_m", "path_ratio"}
     keys |= {"latency_ms_median", "latency_ms_p90", "plans_per_s"}
-    assert [row["batch"] for row in report["rows"]] == [1, 4]
+    assert [row["batch"] for row in report["rows"]] == [1, 8]
     for row in report["rows"]:
         assert keys <= set(row)
         assert 0.0 <= row["success_rate"] <= 1.0 and row["plans_per_s"] > 0.0
@@ -350,7 +352,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     assert "time_breakdown" not in report["rows"][1]
     # The flat batch driver plans the same problems with the same outcomes.
     flat = tmp_path / "flat.json"
-    argv = ["bench", "plan", "--batch", "4", "--density", "low", "--problems", "8", "--batched"]
+    argv = ["bench", "plan", "--batch", "8", "--density", "low", "--problems", "8", "--batched"]
     argv += ["flat", "--lanes", "2", "--repeats", "2", "--optax-problems", "0", "--profile"]
     argv += ["--batch-config", "search_fraction=0.5"]
     assert main([*argv, "--search-unroll", "3", "--json", str(flat)]) == 0
