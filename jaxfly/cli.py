@@ -13,6 +13,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from jaxfly import compile_cache
+
 # One plain registry: subcommand name -> module that registers it.
 COMMANDS: dict[str, str] = {
     "bench": "jaxfly.bench.cli",
@@ -33,6 +35,20 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxfly",
         description="JAX-vectorized quadrotor simulation, policy sweeps and the onboard VLN stack.",
     )
+    parser.add_argument(
+        "--compile-cache",
+        default=None,
+        metavar="DIR|off",
+        help="keep compiled XLA programs here for later runs (default: $JAXFLY_COMPILE_CACHE, "
+        "else ~/.cache/jaxfly/xla; off: none)",
+    )
+    parser.add_argument(
+        "--compile-cache-min-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="cache only programs that take at least this long to compile (default 1 s)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for module_name in COMMANDS.values():
@@ -45,6 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        compile_cache.configure(args.compile_cache, args.compile_cache_min_s)
         return int(args.func(args) or 0)
     except (UserError, ValueError, FileNotFoundError) as err:
         print(f"jaxfly {args.command}: error: {err}", file=sys.stderr)

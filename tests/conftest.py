@@ -12,6 +12,9 @@ from pathlib import Path
 # Tests run on the CPU even where a GPU is visible, so results do not depend on the machine.
 # Set before JAX is imported: JAX reads it once.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Tests that call the CLI in-process would otherwise turn on its persistent compilation cache
+# (jaxfly.compile_cache) for the rest of the worker and write to the user's home directory.
+os.environ.setdefault("JAXFLY_COMPILE_CACHE", "off")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
