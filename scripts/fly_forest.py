@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfly import compile_cache
 from jaxfly.dynamics import get_preset, hover_state
 from jaxfly.planner import Report, bspline, forest, occupancy, scene
 from jaxfly.policy import get_policy
@@ -33,6 +34,9 @@ def parse() -> argparse.Namespace:
     p.add_argument("--policy", default="raptor", help="raptor or cascade")
     p.add_argument("--airframe", default="crazyflie", help="a jaxfly.dynamics preset")
     p.add_argument("--out", default="out/fly_forest.png")
+    p.add_argument(
+        "--compile-cache", default=None, help="compiled programs kept here (jaxfly's; off: none)"
+    )
     return p.parse_args()
 
 
@@ -120,6 +124,7 @@ def plot(result: dict, path: str) -> None:
 def main() -> None:
     """Flies, plots, prints the summary as JSON."""
     args = parse()
+    compile_cache.configure(args.compile_cache)  # a second run loads the planner and the loop
     result = fly(args)
     summary = summarize(result)
     plot(result, args.out)
