@@ -101,3 +101,13 @@ def enable(directory: Path | None, min_compile_s: float = 1.0) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
     return directory
+
+
+def in_use() -> str | None:
+    """The directory JAX's persistent cache uses in this process, or None.
+
+    Benchmark reports record it: with a warm cache a first call's time is mostly loading.
+    """
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or None

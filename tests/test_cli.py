@@ -57,6 +57,7 @@ def test_bench_sim_writes_the_report(tmp_path):
     assert code == 0
     report = json.loads(out.read_text())
     assert report["device"].startswith("cpu")
+    assert report["compile_cache"] is None  # tests run with JAXFLY_COMPILE_CACHE=off (conftest)
     (row,) = report["rows"]
     assert row["backend"] == "analytic" and row["batch"] == 2
     assert row["env_steps_per_s"] > 0 and row["compile_s"] > 0 and row["step_latency_us"] > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -60,6 +61,7 @@ def test_a_second_cli_run_loads_its_programs_from_the_cache(tmp_path: Path) -> N
     cache = tmp_path / "xla"
     argv = ["--compile-cache", str(cache), "--compile-cache-min-s", "0", "bench", "sim"]
     argv += ["--backend", "analytic", "--batch", "2", "--steps", "2", "--min-seconds", "0.01"]
+    argv += ["--json", str(tmp_path / "sim.json")]
 
     def run() -> tuple[int, int]:
         done = subprocess.run(
@@ -77,6 +79,8 @@ def test_a_second_cli_run_loads_its_programs_from_the_cache(tmp_path: Path) -> N
     assert hits == 0 and misses > 0
     written = sorted(p.name for p in cache.iterdir())
     assert len(written) == misses  # with no minimum compile time, every program is kept
+    # The report says its first call's time may be a load (warm cache), not a compile.
+    assert json.loads((tmp_path / "sim.json").read_text())["compile_cache"] == str(cache)
     # The same command in a new process compiles nothing: each program is read back.
     assert run() == (misses, 0)
     assert sorted(p.name for p in cache.iterdir()) == written

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, print_table, write_report
 
 COLUMNS = (
@@ -273,6 +274,7 @@ def _run(args: argparse.Namespace, start_loads: Any) -> int:
     idle_p99, loaded_p99 = (phases[p]["policy_us"]["p99"] for p in ("idle", "loaded"))
     report = {
         "device": device_description(),
+        "compile_cache": compile_cache.in_use(),
         "policy_device": str(loop.device),
         "policy": args.policy,
         "rate_hz": args.rate,

@@ -17,6 +17,8 @@ import dataclasses
 import json
 import time
 
+from jaxfly import compile_cache
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds the benchmark's options."""
@@ -355,6 +357,7 @@ def run(args: argparse.Namespace) -> int:
                 )
     report = {
         "device": device_description(),
+        "compile_cache": compile_cache.in_use(),
         "rows": rows,
         "config": dataclasses.asdict(cfg),
         "xla_small_loops": small_loops,

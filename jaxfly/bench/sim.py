@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from jaxfly import compile_cache
 from jaxfly.bench.common import (
     device_description,
     latency_samples_us,
@@ -161,7 +162,8 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         ref = reference.get(row["batch"])
         row["vs_l2f"] = row["env_steps_per_s"] / ref if ref else None
-    report = {"device": device_description(), "steps": args.steps, "rows": rows}
+    report = {"device": device_description(), "compile_cache": compile_cache.in_use(),
+              "steps": args.steps, "rows": rows}
     print(f"\ndevice: {report['device']}")
     print_table(rows, COLUMNS)
     write_report(args.json, report)

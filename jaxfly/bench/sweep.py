@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 
+from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, parse_list, print_table, write_report
 
 
@@ -53,7 +54,8 @@ def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -
 
 def run(args: argparse.Namespace) -> int:
     """Runs both parts, prints tables, writes the JSON report."""
-    report: dict = {"benchmark": "sweep", "device": device_description()}
+    report: dict = {"benchmark": "sweep", "device": device_description(),
+                    "compile_cache": compile_cache.in_use()}
     if not args.skip_reference:
         from jaxfly.bench.fidelity import compare
 
