@@ -26,7 +26,7 @@ from jaxfly.stack import flight
 CHUNK = 100  # ticks per jitted call (1 s)
 
 
-def parse() -> argparse.Namespace:
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line options."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=3)
@@ -37,7 +37,7 @@ def parse() -> argparse.Namespace:
     p.add_argument(
         "--compile-cache", default=None, help="compiled programs kept here (jaxfly's; off: none)"
     )
-    return p.parse_args()
+    return p.parse_args(argv)
 
 
 def fly(args: argparse.Namespace) -> dict:
@@ -121,14 +121,15 @@ def plot(result: dict, path: str) -> None:
     fig.savefig(path, dpi=130)
 
 
-def main() -> None:
-    """Flies, plots, prints the summary as JSON."""
-    args = parse()
+def main(argv: list[str] | None = None) -> dict:
+    """Flies, plots, prints the summary as JSON and returns it."""
+    args = parse(argv)
     compile_cache.configure(args.compile_cache)  # a second run loads the planner and the loop
     result = fly(args)
     summary = summarize(result)
     plot(result, args.out)
     print(json.dumps(summary, indent=2))
+    return summary
 
 
 if __name__ == "__main__":

@@ -37,3 +37,19 @@ def test_raptor_flies_planned_trajectory_around_a_pillar() -> None:
     # The plan keeps the 0.2 m inflation; the flown path may lag it by the tracking error.
     assert clearance.min() > 0.2 - 0.1
     np.testing.assert_allclose(trace.position[-1], goal, atol=0.2)
+
+
+def test_the_forest_demo_flies_to_the_goal_and_draws_it(tmp_path) -> None:
+    # scripts/fly_forest.py whole (issue 4's demo): 16 cylinders and a wall over 14 m, replanned.
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fly_forest", "scripts/fly_forest.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    png = tmp_path / "forest.png"
+    summary = script.main(["--out", str(png)])
+    assert summary["report"] == "DONE" and summary["final_error_m"] < 0.3
+    # The map inflates obstacles by 0.2 m: clearance kept to within one 0.1 m voxel of it.
+    assert summary["min_clearance_m"] >= forest.FOREST_MAP.inflation - forest.FOREST_MAP.resolution
+    assert summary["trajectories"] >= 2 and summary["tracking_error_mean_m"] < 0.25
+    assert png.stat().st_size > 20_000
