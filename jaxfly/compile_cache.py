@@ -32,10 +32,10 @@ def resolve(setting: str | None, env: Mapping[str, str] = os.environ) -> Path | 
     Returns:
         The directory (``~`` expanded), or None where the cache is turned off.
     """
-    value = setting if setting is not None else env.get(ENV, "")
-    if not value.strip():
+    value = (setting if setting is not None else env.get(ENV, "")).strip()
+    if not value:
         return DEFAULT_DIR.expanduser()
-    if value.strip().lower() in _OFF:
+    if value.lower() in _OFF:
         return None
     return Path(value).expanduser()
 
