@@ -10,6 +10,8 @@
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
 # every slot, as before session 13) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
 # products=fused_reduce); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
+# PLAN_PROFILE_TOP sets --profile-top (0: every op), PLAN_PROBLEMS --problems (1024). PLAN_DUMP=1 also has XLA dump the optimised HLO and keeps
+# the largest module's (the batch) as $OUT/plan_hlo[_TAG].txt.gz, so a step's kernels can be read offline.
 # Carry .whl/ (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and raptor_checkpoint.h5
 # for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl, pyyaml, etils,
 # absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones are installed.
@@ -60,14 +62,21 @@ for job in "${@:-sim}"; do
       ;;
     plan-flat)
       profile=(); [ "${PLAN_PROFILE:-0}" = 1 ] && profile=(--profile)
+      dump=""; [ "${PLAN_DUMP:-0}" = 1 ] && dump="--xla_dump_to=/tmp/plan_hlo --xla_dump_hlo_as_text"
       graphs=""; [ "${PLAN_GRAPHS:-0}" = 1 ] && \
         graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
-      XLA_FLAGS="${XLA_FLAGS:-} $graphs" timeout "$limit" python3 -m jaxfly bench plan --batched flat \
+      XLA_FLAGS="${XLA_FLAGS:-} $graphs $dump" timeout "$limit" python3 -m jaxfly bench plan --batched flat \
         --lanes "${PLAN_LANES:-8192}" --search-unroll "${PLAN_UNROLL:-4}" \
-        --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems 1024 --repeats 2 \
+        --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems "${PLAN_PROBLEMS:-1024}" --repeats 2 \
         --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG:-}" \
-        --solver-config "${PLAN_SOLVER_CONFIG:-}" ${profile[@]+"${profile[@]}"} \
+        --solver-config "${PLAN_SOLVER_CONFIG:-}" --profile-top "${PLAN_PROFILE_TOP:-25}" \
+        ${profile[@]+"${profile[@]}"} \
         --json "$out/plan_flat_lanes${PLAN_LANES:-8192}${PLAN_TAG:+_$PLAN_TAG}.json"
+      if [ -n "$dump" ]; then
+        biggest=$(ls -S /tmp/plan_hlo/*after_optimizations.txt 2>/dev/null | head -1)
+        [ -n "$biggest" ] && gzip -c "$biggest" > "$out/plan_hlo${PLAN_TAG:+_$PLAN_TAG}.txt.gz"
+        rm -rf /tmp/plan_hlo
+      fi
       ;;
     *) echo "unknown job $job"; exit 2 ;;
   esac

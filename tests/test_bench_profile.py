@@ -30,7 +30,7 @@ from jaxfly.bench.profile import kernel_profile
 fn = jax.jit(lambda x: lax.fori_loop(0, 7, lambda _, x: jnp.sin(x) @ x * 1e-3, x))
 x = jnp.ones((64, 64))
 jax.block_until_ready(fn(x))  # compiled before the traced call
-print(json.dumps(kernel_profile(fn, x, top=50)))
+print(json.dumps(kernel_profile(fn, x, top=None)))
 """
 
 

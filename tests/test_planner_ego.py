@@ -268,6 +268,8 @@ def test_bad_settings_raise_value_error() -> None:
         EgoConfig(check_fraction=0.0).validate()
     with pytest.raises(ValueError, match="--search-unroll"):
         bench_plan._parse(argparse.Namespace(batch="1", density="mid", problems=4, search_unroll=0))
+    with pytest.raises(ValueError, match="--profile-top"):
+        bench_plan._parse(argparse.Namespace(batch="1", density="mid", problems=4, profile_top=-1))
     bad = argparse.Namespace(batch="1,x", density="mid", problems=4)
     with pytest.raises(ValueError, match="--batch"):
         bench_plan._parse(bad)

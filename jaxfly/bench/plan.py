@@ -82,6 +82,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " every kernel by its op)",
     )
     parser.add_argument(
+        "--profile-top",
+        type=int,
+        default=25,
+        help="ops --profile lists, by total time (0: every op, for taking a step apart offline)",
+    )
+    parser.add_argument(
         "--optax-problems",
         type=int,
         default=32,
@@ -106,6 +112,8 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
         raise ValueError(f"--lanes must be >= 0 (0: the whole batch), got {args.lanes}")
     if getattr(args, "search_unroll", 1) < 1:
         raise ValueError(f"--search-unroll must be >= 1, got {args.search_unroll}")
+    if getattr(args, "profile_top", 0) < 0:
+        raise ValueError(f"--profile-top must be >= 0 (0: every op), got {args.profile_top}")
     if getattr(args, "batch_config", ""):
         batch_config(args)  # raises on a bad field or value
     if getattr(args, "solver_config", ""):
@@ -332,7 +340,9 @@ def run(args: argparse.Namespace) -> int:
                 from jaxfly.bench.profile import kernel_profile
 
                 c = chunks[0]
-                row["profile"] = kernel_profile(fn, _take(grids, c), _take(requests, c))
+                row["profile"] = kernel_profile(
+                    fn, _take(grids, c), _take(requests, c), top=args.profile_top or None
+                )
             rows.append(row)
             print(_format_row(row), flush=True)
             if "steps" in row:

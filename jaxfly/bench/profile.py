@@ -49,13 +49,13 @@ def _events(data: Any) -> list[tuple[str, float]]:  # noqa: ANN401 - jax.profile
     return device or host
 
 
-def kernel_profile(fn: Callable[..., Any], *args: Any, top: int = 25) -> dict:
+def kernel_profile(fn: Callable[..., Any], *args: Any, top: int | None = 25) -> dict:
     """Runs ``fn(*args)`` once under the profiler (compile it first) and sums time per op.
 
     Args:
         fn: A jitted function, already compiled for ``args``.
         *args: Its arguments.
-        top: Ops to list, by total time.
+        top: Ops to list, by total time (None: all of them).
 
     Returns:
         ``{"events", "busy_ms", "top_ops": [{"op", "count", "total_ms", "mean_us", "share"}]}``
