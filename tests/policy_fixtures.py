@@ -22,8 +22,10 @@ def shared_raptor_dir() -> Path:
     for candidate in candidates:
         if (candidate / "raptor_checkpoint.h5").is_file():
             return candidate
-    pytest.skip(f"shared/raptor with the official RAPTOR test vectors not found (looked at "
-                f"{candidates[0]} and every ancestor of {here.parent})")
+    pytest.skip(
+        f"shared/raptor with the official RAPTOR test vectors not found (looked at "
+        f"{candidates[0]} and every ancestor of {here.parent})"
+    )
 
 
 @functools.cache

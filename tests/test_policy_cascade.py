@@ -48,8 +48,14 @@ def test_mixer_keeps_rotors_in_range_and_prioritises_roll_pitch() -> None:
 def test_quaternion_from_matrix_round_trips_including_half_turns() -> None:
     q = jax.random.normal(jax.random.key(0), (64, 4))
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    half_turns = jnp.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0],
-                            [0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0]])
+    half_turns = jnp.array(
+        [
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+            [0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0],
+        ]
+    )
     q = jnp.concatenate([q, half_turns])
     back = jax.vmap(quaternion_from_matrix)(jax.vmap(rotation_matrix)(q))
     same = jnp.minimum(jnp.linalg.norm(back - q, axis=-1), jnp.linalg.norm(back + q, axis=-1))
@@ -60,8 +66,9 @@ def _fly(airframe, offset: jax.Array, tilt: jax.Array, seconds: float = 5.0):
     gains = cascade.derive_gains(CONFIG, airframe)
     state = hover_state(airframe, offset)
     axis = jnp.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
-    state = state.replace(quaternion=jnp.concatenate([jnp.cos(tilt / 2)[None],
-                                                      jnp.sin(tilt / 2) * axis]))
+    state = state.replace(
+        quaternion=jnp.concatenate([jnp.cos(tilt / 2)[None], jnp.sin(tilt / 2) * axis])
+    )
     sp = hold(jnp.zeros(3))
 
     def body(c, _):
@@ -70,8 +77,12 @@ def _fly(airframe, offset: jax.Array, tilt: jax.Array, seconds: float = 5.0):
         s = step(airframe, s, a)
         return (s, k), jnp.linalg.norm(s.position)
 
-    (final, _), errors = jax.lax.scan(body, (state, cascade.init_carry(CONFIG, gains, state)),
-                                      None, length=int(seconds * CONFIG.control_rate_hz))
+    (final, _), errors = jax.lax.scan(
+        body,
+        (state, cascade.init_carry(CONFIG, gains, state)),
+        None,
+        length=int(seconds * CONFIG.control_rate_hz),
+    )
     return final, errors
 
 

@@ -49,10 +49,20 @@ SCRIPT = textwrap.dedent(
 
 def test_sharded_sweep_equals_single_device_sweep() -> None:
     checkpoint = shared_raptor_dir() / "raptor_checkpoint.h5"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(checkpoint)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=600)
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=8",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(REPO),
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(checkpoint)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "SAME" in proc.stdout
 
@@ -66,17 +76,48 @@ def _free_port() -> int:
 def test_two_process_distributed_sweep_matches_one_process(tmp_path) -> None:
     """``--distributed``: 2 processes x 2 CPU devices over loopback == one plain process."""
     checkpoint = str(shared_raptor_dir() / "raptor_checkpoint.h5")
-    common = ["sweep", "--airframes", "10", "--seed", "2", "--checkpoint", checkpoint,
-              "--no-progress"]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    common = [
+        "sweep",
+        "--airframes",
+        "10",
+        "--seed",
+        "2",
+        "--checkpoint",
+        checkpoint,
+        "--no-progress",
+    ]
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(REPO),
+    )
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "jaxfly", *common, "--out", str(tmp_path / "multi"),
-             "--devices", "all", "--distributed", "--coordinator", f"127.0.0.1:{port}",
-             "--num-processes", "2", "--process-id", str(i)],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            [
+                sys.executable,
+                "-m",
+                "jaxfly",
+                *common,
+                "--out",
+                str(tmp_path / "multi"),
+                "--devices",
+                "all",
+                "--distributed",
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         for i in range(2)
     ]
     outputs = [p.communicate(timeout=600) for p in procs]

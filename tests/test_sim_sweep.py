@@ -74,8 +74,20 @@ def test_cli_errors_are_actionable(capsys, tmp_path) -> None:
     assert "choose one of: raptor, cascade" in capsys.readouterr().err
     assert main(["sweep", "--scenario", "loop", "--out", str(tmp_path)]) == 2
     assert "recover, step, figure8" in capsys.readouterr().err
-    assert main(["sweep", "--checkpoint", str(tmp_path / "missing.h5"), "--airframes", "2",
-                 "--out", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "sweep",
+                "--checkpoint",
+                str(tmp_path / "missing.h5"),
+                "--airframes",
+                "2",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert "--checkpoint" in capsys.readouterr().err
 
 
@@ -86,9 +98,14 @@ def test_a_nan_state_is_a_crash_and_never_averaged(raptor_policy) -> None:
     poisoned = states.velocity.at[1, 0].set(jnp.nan)
     states = states.replace(velocity=poisoned)
     scenario = RECOVER
-    run = run_episodes(policy, shared, BACKEND, scenario,
-                       jax.tree_util.tree_map(np.asarray, airframes),
-                       jax.tree_util.tree_map(lambda x: np.asarray(x)[:, None], states))
+    run = run_episodes(
+        policy,
+        shared,
+        BACKEND,
+        scenario,
+        jax.tree_util.tree_map(np.asarray, airframes),
+        jax.tree_util.tree_map(lambda x: np.asarray(x)[:, None], states),
+    )
     e = {k: v[:, 0] for k, v in run.episodes.items()}
     assert e["crashed"].tolist() == [False, True, False]
     assert e["nonfinite"].tolist() == [False, True, False]
@@ -100,8 +117,11 @@ def test_a_nan_state_is_a_crash_and_never_averaged(raptor_policy) -> None:
 
 
 def test_summary_of_all_crashed_reports_no_error_numbers() -> None:
-    crashed = {"crashed": np.array([True, True]), "final_error_m": np.full(2, np.nan),
-               "track_error_m": np.full(2, np.nan)}
+    crashed = {
+        "crashed": np.array([True, True]),
+        "final_error_m": np.full(2, np.nan),
+        "track_error_m": np.full(2, np.nan),
+    }
     s = summarize(crashed, RECOVER)
     assert s["success_rate"] == 0.0 and s["crash_rate"] == 1.0
     assert s["pos_err_median_m"] is None and s["track_err_mean_m"] is None
@@ -135,20 +155,37 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
     # vmap == loop: every drone alone (replicated into the same batch shape, so no new
     # compilation) gives its row of the batched result.
     for i in range(3):
-        alone = jax.tree_util.tree_map(lambda x, i=i: jnp.stack([x[i]] * 3),
-                                       (airframes, states, world))
+        alone = jax.tree_util.tree_map(
+            lambda x, i=i: jnp.stack([x[i]] * 3), (airframes, states, world)
+        )
         single = advance_b(40, alone[0], alone[2], start_b(*alone))
-        for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(single),
-                        strict=True):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(single), strict=True
+        ):
             np.testing.assert_array_equal(a[i], b[0])
     assert advance_b._cache_size() == 2
 
 
 def test_sweep_cli_end_to_end(tmp_path) -> None:
     out = tmp_path / "sweep"
-    code = main(["sweep", "--airframes", "6", "--policy", "raptor", "--scenario", "recover",
-                 "--seed", "3", "--out", str(out), "--no-progress",
-                 "--checkpoint", str(shared_raptor_dir() / "raptor_checkpoint.h5")])
+    code = main(
+        [
+            "sweep",
+            "--airframes",
+            "6",
+            "--policy",
+            "raptor",
+            "--scenario",
+            "recover",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--checkpoint",
+            str(shared_raptor_dir() / "raptor_checkpoint.h5"),
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert tuple(summary) == SUMMARY_KEYS
@@ -157,7 +194,12 @@ def test_sweep_cli_end_to_end(tmp_path) -> None:
     with (out / "airframes.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 6 and {"mass_kg", "thrust_to_weight", "success_rate"} <= set(rows[0])
-    for name in ("error_vs_mass_kg", "error_vs_thrust_to_weight", "error_vs_motor_tau_rise_s",
-                 "error_vs_torque_to_inertia", "success_map"):
+    for name in (
+        "error_vs_mass_kg",
+        "error_vs_thrust_to_weight",
+        "error_vs_motor_tau_rise_s",
+        "error_vs_torque_to_inertia",
+        "success_map",
+    ):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert "success rate" in (out / "report.md").read_text()

@@ -30,8 +30,9 @@ def fidelity_airframes(n: int, seed: int) -> Airframe:
     return jax.tree_util.tree_map(np.asarray, airframes)
 
 
-def compare(n: int, seed: int = 0, checkpoint: str | None = None,
-            devices: str = "1") -> dict[str, Any]:
+def compare(
+    n: int, seed: int = 0, checkpoint: str | None = None, devices: str = "1"
+) -> dict[str, Any]:
     """Runs both loops on ``n`` airframes and compares their outcomes.
 
     Returns:
@@ -43,8 +44,9 @@ def compare(n: int, seed: int = 0, checkpoint: str | None = None,
     reference = run_reference(airframes, scenario, seed)
     policy, shared = get_policy("raptor", checkpoint=checkpoint, observation="l2f")
     states = jax.tree_util.tree_map(lambda x: x[:, None], reference.initial_states)
-    run = run_episodes(policy, shared, get_backend("analytic"), scenario, airframes, states,
-                       devices=devices)
+    run = run_episodes(
+        policy, shared, get_backend("analytic"), scenario, airframes, states, devices=devices
+    )
     ours = {k: v[:, 0] for k, v in run.episodes.items()}
     s_ours, s_ref = summarize(ours, scenario), summarize(reference.episodes, scenario)
     ok_ours, ok_ref = success_mask(ours, scenario), success_mask(reference.episodes, scenario)

@@ -47,7 +47,7 @@ def fly(documents: list[dict], seed: int, steps: int) -> dict[str, np.ndarray]:
     initial, recorded, wall, offset = [], [], 0.0, 0
     for size in chunks(len(documents)):
         batch = L2FBatch(size, seed=seed + offset)
-        batch.set_parameter_documents(documents[offset:offset + size])
+        batch.set_parameter_documents(documents[offset : offset + size])
         batch.sample_initial_states()
         initial.append(batch.get_states())
         trajectory = np.empty((steps, size, STATE_DIM), np.float32)
@@ -62,8 +62,10 @@ def fly(documents: list[dict], seed: int, steps: int) -> dict[str, np.ndarray]:
         recorded.append(trajectory)
         offset += size
     fields = ("position", "quaternion", "velocity", "angular_velocity", "rotor_state")
-    out = {name: np.concatenate([np.asarray(getattr(s, name), np.float32) for s in initial])
-           for name in fields}
+    out = {
+        name: np.concatenate([np.asarray(getattr(s, name), np.float32) for s in initial])
+        for name in fields
+    }
     out["observations"] = np.concatenate(recorded, axis=1)
     out["wall_s"] = np.asarray(wall)
     return out

@@ -98,20 +98,29 @@ def run_reference(airframes: Airframe, scenario: Scenario, seed: int = 0) -> Ref
     if np.any(np.asarray(ref0.position) != 0) or scenario.initial is None:
         raise ValueError("the l2f reference only flies 'recover'-type scenarios (hold the origin)")
     if np.any(np.asarray(airframes.disturbance_force_std) != 0):
-        raise ValueError("l2f's bindings cannot set the disturbance state: use "
-                         "disturbance_force_std = 0 (jaxfly.bench.fidelity.fidelity_airframes)")
+        raise ValueError(
+            "l2f's bindings cannot set the disturbance state: use "
+            "disturbance_force_std = 0 (jaxfly.bench.fidelity.fidelity_airframes)"
+        )
     template = l2f_template()
     n = int(np.shape(airframes.mass)[0])
     documents = [airframe_to_l2f(index_airframe(airframes, i), template) for i in range(n)]
     data = _fly(documents, seed, scenario.n_steps(L2F_RATE_HZ))
     zeros = np.zeros((n, 3), np.float32)
-    initial = QuadState(position=data["position"], quaternion=data["quaternion"],
-                        velocity=data["velocity"], angular_velocity=data["angular_velocity"],
-                        rotor_state=data["rotor_state"], disturbance_force=zeros,
-                        disturbance_torque=zeros)
-    return ReferenceRun(initial_states=initial,
-                        episodes=evaluate(data["observations"], scenario),
-                        wall_s=float(data["wall_s"]))
+    initial = QuadState(
+        position=data["position"],
+        quaternion=data["quaternion"],
+        velocity=data["velocity"],
+        angular_velocity=data["angular_velocity"],
+        rotor_state=data["rotor_state"],
+        disturbance_force=zeros,
+        disturbance_torque=zeros,
+    )
+    return ReferenceRun(
+        initial_states=initial,
+        episodes=evaluate(data["observations"], scenario),
+        wall_s=float(data["wall_s"]),
+    )
 
 
 def evaluate(observations: np.ndarray, scenario: Scenario) -> dict[str, np.ndarray]:
@@ -120,8 +129,9 @@ def evaluate(observations: np.ndarray, scenario: Scenario) -> dict[str, np.ndarr
     Mirrors :mod:`jaxfly.sim.rollout`: sticky crash flag from the scenario's predicates (a NaN
     state is a crash), errors accumulated only while not crashed, NaN errors for crashed episodes.
     """
-    judge = jax.jit(lambda obs: jax.vmap(lambda s: crashed(s, scenario.limits))(
-        _states_from_observation(obs)))
+    judge = jax.jit(
+        lambda obs: jax.vmap(lambda s: crashed(s, scenario.limits))(_states_from_observation(obs))
+    )
     steps, n, _ = observations.shape
     dt = 1.0 / L2F_RATE_HZ
     is_crashed, nonfinite = np.zeros(n, bool), np.zeros(n, bool)

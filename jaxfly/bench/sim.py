@@ -40,8 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--min-seconds", type=float, default=1.0, help="minimum timing window per row"
     )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--l2f-threads", type=int, default=0,
-                        help="OpenMP threads for l2f (0: its default, all cores)")
+    parser.add_argument(
+        "--l2f-threads",
+        type=int,
+        default=0,
+        help="OpenMP threads for l2f (0: its default, all cores)",
+    )
     parser.add_argument("--json", default=None, help="write the report here")
 
 
@@ -162,8 +166,12 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         ref = reference.get(row["batch"])
         row["vs_l2f"] = row["env_steps_per_s"] / ref if ref else None
-    report = {"device": device_description(), "compile_cache": compile_cache.in_use(),
-              "steps": args.steps, "rows": rows}
+    report = {
+        "device": device_description(),
+        "compile_cache": compile_cache.in_use(),
+        "steps": args.steps,
+        "rows": rows,
+    }
     print(f"\ndevice: {report['device']}")
     print_table(rows, COLUMNS)
     write_report(args.json, report)

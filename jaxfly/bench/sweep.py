@@ -23,61 +23,114 @@ from jaxfly.bench.common import device_description, parse_list, print_table, wri
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Benchmark options."""
-    parser.add_argument("--airframes", type=int, default=4096,
-                        help="airframes of the head-to-head against l2f (4096)")
-    parser.add_argument("--scale", default="1024,4096",
-                        help="comma-separated airframe counts for the steps/s scaling "
-                             "(GPU: e.g. 4096,65536,262144,1048576)")
+    parser.add_argument(
+        "--airframes",
+        type=int,
+        default=4096,
+        help="airframes of the head-to-head against l2f (4096)",
+    )
+    parser.add_argument(
+        "--scale",
+        default="1024,4096",
+        help="comma-separated airframe counts for the steps/s scaling "
+        "(GPU: e.g. 4096,65536,262144,1048576)",
+    )
     parser.add_argument("--devices", default="1", help="'all' or a count (sharded sweep)")
-    parser.add_argument("--skip-reference", action="store_true",
-                        help="skip the l2f head-to-head (scaling only)")
+    parser.add_argument(
+        "--skip-reference", action="store_true", help="skip the l2f head-to-head (scaling only)"
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--checkpoint", default=None,
-                        help="RAPTOR checkpoint.h5 (default: foundation-policy's)")
-    parser.add_argument("--scaling-devices", default=None,
-                        help="comma-separated device counts for weak scaling, e.g. 1,2,4,8")
-    parser.add_argument("--per-device", type=int, default=1048576,
-                        help="airframes per device in the weak-scaling runs (1048576)")
+    parser.add_argument(
+        "--checkpoint", default=None, help="RAPTOR checkpoint.h5 (default: foundation-policy's)"
+    )
+    parser.add_argument(
+        "--scaling-devices",
+        default=None,
+        help="comma-separated device counts for weak scaling, e.g. 1,2,4,8",
+    )
+    parser.add_argument(
+        "--per-device",
+        type=int,
+        default=1048576,
+        help="airframes per device in the weak-scaling runs (1048576)",
+    )
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
 def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -> dict:
     from jaxfly.sim.sweep import SweepConfig, run_sweep
 
-    result = run_sweep(SweepConfig(airframes=n, seed=args.seed, devices=devices or args.devices,
-                                   checkpoint=args.checkpoint))
+    result = run_sweep(
+        SweepConfig(
+            airframes=n, seed=args.seed, devices=devices or args.devices, checkpoint=args.checkpoint
+        )
+    )
     s = result.summary
-    return {"airframes": n, "steps": result.n_steps, "wall_s": s["wall_s"],
-            "compile_s": result.compile_s, "policy_steps_per_s": s["env_steps_per_s"],
-            "success_rate": s["success_rate"], "devices": result.n_devices}
+    return {
+        "airframes": n,
+        "steps": result.n_steps,
+        "wall_s": s["wall_s"],
+        "compile_s": result.compile_s,
+        "policy_steps_per_s": s["env_steps_per_s"],
+        "success_rate": s["success_rate"],
+        "devices": result.n_devices,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
     """Runs both parts, prints tables, writes the JSON report."""
-    report: dict = {"benchmark": "sweep", "device": device_description(),
-                    "compile_cache": compile_cache.in_use()}
+    report: dict = {
+        "benchmark": "sweep",
+        "device": device_description(),
+        "compile_cache": compile_cache.in_use(),
+    }
     if not args.skip_reference:
         from jaxfly.bench.fidelity import compare
 
-        head = compare(args.airframes, seed=args.seed, checkpoint=args.checkpoint,
-                       devices=args.devices)
+        head = compare(
+            args.airframes, seed=args.seed, checkpoint=args.checkpoint, devices=args.devices
+        )
         head["ratio_jaxfly_over_l2f"] = head["wall_s_jaxfly"] / head["wall_s_l2f"]
-        head["ratio_with_compile"] = ((head["wall_s_jaxfly"] + head["compile_s_jaxfly"])
-                                      / head["wall_s_l2f"])
+        head["ratio_with_compile"] = (head["wall_s_jaxfly"] + head["compile_s_jaxfly"]) / head[
+            "wall_s_l2f"
+        ]
         report["head_to_head"] = head
-        print_table([head], ["airframes", "wall_s_jaxfly", "compile_s_jaxfly", "wall_s_l2f",
-                             "ratio_jaxfly_over_l2f", "success_rate_jaxfly", "success_rate_l2f"])
+        print_table(
+            [head],
+            [
+                "airframes",
+                "wall_s_jaxfly",
+                "compile_s_jaxfly",
+                "wall_s_l2f",
+                "ratio_jaxfly_over_l2f",
+                "success_rate_jaxfly",
+                "success_rate_l2f",
+            ],
+        )
     rows = [_scaling_row(n, args) for n in parse_list(args.scale, int)]
     report["scaling"] = rows
-    print_table(rows, ["airframes", "steps", "wall_s", "compile_s", "policy_steps_per_s",
-                       "success_rate", "devices"])
+    print_table(
+        rows,
+        [
+            "airframes",
+            "steps",
+            "wall_s",
+            "compile_s",
+            "policy_steps_per_s",
+            "success_rate",
+            "devices",
+        ],
+    )
     if args.scaling_devices:
-        weak = [_scaling_row(d * args.per_device, args, str(d))
-                for d in parse_list(args.scaling_devices, int)]
+        weak = [
+            _scaling_row(d * args.per_device, args, str(d))
+            for d in parse_list(args.scaling_devices, int)
+        ]
         base = next((r["policy_steps_per_s"] for r in weak if r["devices"] == 1), None)
         for row in weak:
-            row["efficiency"] = (row["policy_steps_per_s"] / (row["devices"] * base)
-                                 if base else None)
+            row["efficiency"] = (
+                row["policy_steps_per_s"] / (row["devices"] * base) if base else None
+            )
         report["weak_scaling"] = weak
         print_table(weak, ["devices", "airframes", "wall_s", "policy_steps_per_s", "efficiency"])
     write_report(args.out, report)

@@ -30,15 +30,20 @@ def quaternion_from_matrix(rot: jax.Array) -> jax.Array:
     m = rot
     trace = m[0, 0] + m[1, 1] + m[2, 2]
     pivots = jnp.stack([trace, m[0, 0], m[1, 1], m[2, 2]])
-    candidates = jnp.stack([
-        jnp.stack([1.0 + trace, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
-        jnp.stack([m[2, 1] - m[1, 2], 1.0 + 2 * m[0, 0] - trace, m[0, 1] + m[1, 0],
-                   m[0, 2] + m[2, 0]]),
-        jnp.stack([m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1.0 + 2 * m[1, 1] - trace,
-                   m[1, 2] + m[2, 1]]),
-        jnp.stack([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1],
-                   1.0 + 2 * m[2, 2] - trace]),
-    ])
+    candidates = jnp.stack(
+        [
+            jnp.stack([1.0 + trace, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
+            jnp.stack(
+                [m[2, 1] - m[1, 2], 1.0 + 2 * m[0, 0] - trace, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]]
+            ),
+            jnp.stack(
+                [m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1.0 + 2 * m[1, 1] - trace, m[1, 2] + m[2, 1]]
+            ),
+            jnp.stack(
+                [m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1.0 + 2 * m[2, 2] - trace]
+            ),
+        ]
+    )
     q = candidates[jnp.argmax(pivots)]
     q = q / jnp.linalg.norm(q)
     return jnp.where(q[0] < 0, -q, q)
@@ -91,8 +96,14 @@ def attitude_rate_setpoint(
     q_mix = jnp.where(q_mix[0] < 0, -q_mix, q_mix)
     w = jnp.clip(q_mix[0], -1.0, 1.0)
     z = jnp.clip(q_mix[3], -1.0, 1.0)
-    yaw_part = jnp.stack([jnp.cos(yaw_weight * jnp.arccos(w)), jnp.zeros_like(w),
-                          jnp.zeros_like(w), jnp.sin(yaw_weight * jnp.arcsin(z))])
+    yaw_part = jnp.stack(
+        [
+            jnp.cos(yaw_weight * jnp.arccos(w)),
+            jnp.zeros_like(w),
+            jnp.zeros_like(w),
+            jnp.sin(yaw_weight * jnp.arcsin(z)),
+        ]
+    )
     target = quaternion_multiply(q_reduced, yaw_part)
     q_err = quaternion_multiply(conjugate(q), target)
     return 2.0 * jnp.sign(jnp.where(q_err[0] == 0, 1.0, q_err[0])) * q_err[1:] * gains

@@ -106,8 +106,10 @@ class CascadeCarry:
 def derive_gains(config: CascadeConfig, airframe: Airframe) -> CascadeGains:
     """Gains of one (unbatched) airframe from its nominal parameters; traceable."""
     tau_motor = 0.5 * jnp.mean(airframe.motor_tau_rise + airframe.motor_tau_fall)
-    k_rate = jnp.minimum(config.rate_bandwidth_per_sample * config.control_rate_hz,
-                         config.rate_bandwidth_per_lag / tau_motor)
+    k_rate = jnp.minimum(
+        config.rate_bandwidth_per_sample * config.control_rate_hz,
+        config.rate_bandwidth_per_lag / tau_motor,
+    )
     k_att = k_rate * config.attitude_ratio
     k_vel = k_att * config.velocity_ratio
     return CascadeGains(
@@ -126,12 +128,17 @@ def derive_gains(config: CascadeConfig, airframe: Airframe) -> CascadeGains:
 
 def init_carry(config: CascadeConfig, gains: CascadeGains, state: QuadState) -> CascadeCarry:
     """Zero integral; the D term starts from the current rates (no derivative kick)."""
-    return CascadeCarry(velocity_integral=jnp.zeros_like(state.velocity),
-                        previous_angular_velocity=state.angular_velocity)
+    return CascadeCarry(
+        velocity_integral=jnp.zeros_like(state.velocity),
+        previous_angular_velocity=state.angular_velocity,
+    )
 
 
 def _acceleration_setpoint(
-    config: CascadeConfig, gains: CascadeGains, carry: CascadeCarry, state: QuadState,
+    config: CascadeConfig,
+    gains: CascadeGains,
+    carry: CascadeCarry,
+    state: QuadState,
     setpoint: Setpoint,
 ) -> tuple[jax.Array, jax.Array]:
     """Position P and velocity PI: ``(world acceleration setpoint, next integral)``."""

@@ -229,8 +229,11 @@ def init_carry(
     else:
         previous = jnp.full((ACTION_DIM,), config.initial_previous_action, state.position.dtype)
     hidden = initial_hidden(params).astype(state.position.dtype)
-    return RaptorCarry(hidden=hidden, previous_action=previous.astype(state.position.dtype),
-                       calls=jnp.zeros((), jnp.int32))
+    return RaptorCarry(
+        hidden=hidden,
+        previous_action=previous.astype(state.position.dtype),
+        calls=jnp.zeros((), jnp.int32),
+    )
 
 
 def control_step(

@@ -181,5 +181,11 @@ def load_checkpoint(path: str | Path | None = None) -> RaptorCheckpoint:
         meta = json.loads(meta_raw)
     except json.JSONDecodeError:
         meta = {}
-    return RaptorCheckpoint(**weights, example_input=example_input, example_output=example_output,
-                            name=name, meta=meta, path=str(path))
+    return RaptorCheckpoint(
+        **weights,
+        example_input=example_input,
+        example_output=example_output,
+        name=name,
+        meta=meta,
+        path=str(path),
+    )

@@ -46,19 +46,22 @@ def _raptor_bind(config: raptor.RaptorConfig, shared: dict, airframe: Airframe) 
     return shared
 
 
-def _raptor_init(config: raptor.RaptorConfig, params: dict, airframe: Airframe,
-                 state: QuadState) -> raptor.RaptorCarry:
+def _raptor_init(
+    config: raptor.RaptorConfig, params: dict, airframe: Airframe, state: QuadState
+) -> raptor.RaptorCarry:
     return raptor.init_carry(config, params, airframe, state)
 
 
-def _cascade_bind(config: cascade.CascadeConfig, shared: dict,
-                  airframe: Airframe) -> cascade.CascadeGains:
+def _cascade_bind(
+    config: cascade.CascadeConfig, shared: dict, airframe: Airframe
+) -> cascade.CascadeGains:
     del shared
     return cascade.derive_gains(config, airframe)
 
 
-def _cascade_init(config: cascade.CascadeConfig, gains: cascade.CascadeGains,
-                  airframe: Airframe, state: QuadState) -> cascade.CascadeCarry:
+def _cascade_init(
+    config: cascade.CascadeConfig, gains: cascade.CascadeGains, airframe: Airframe, state: QuadState
+) -> cascade.CascadeCarry:
     del airframe
     return cascade.init_carry(config, gains, state)
 
@@ -83,8 +86,9 @@ def make_raptor(
     return policy, raptor.load_params(checkpoint)
 
 
-def make_cascade(checkpoint: str | Path | None = None,
-                 control_rate_hz: int = 100) -> tuple[Policy, dict]:
+def make_cascade(
+    checkpoint: str | Path | None = None, control_rate_hz: int = 100
+) -> tuple[Policy, dict]:
     """The PX4-style cascade with gains derived per airframe (no weights to load)."""
     if checkpoint is not None:
         raise ValueError("a checkpoint only applies to --policy raptor; the cascade has no weights")

@@ -32,5 +32,6 @@ def hold(position: jax.Array, yaw: float | jax.Array = 0.0) -> Setpoint:
     """A setpoint that holds ``position`` at rest with heading ``yaw``."""
     position = jnp.asarray(position)
     zeros = jnp.zeros_like(position)
-    return Setpoint(position=position, velocity=zeros, acceleration=zeros,
-                    yaw=jnp.asarray(yaw, position.dtype))
+    return Setpoint(
+        position=position, velocity=zeros, acceleration=zeros, yaw=jnp.asarray(yaw, position.dtype)
+    )

@@ -31,8 +31,9 @@ class Hold:
         """The setpoint at time ``t``."""
         p = _vec(self.position, t)
         zeros = jnp.zeros_like(p)
-        return Setpoint(position=p, velocity=zeros, acceleration=zeros,
-                        yaw=jnp.asarray(self.yaw, p.dtype))
+        return Setpoint(
+            position=p, velocity=zeros, acceleration=zeros, yaw=jnp.asarray(self.yaw, p.dtype)
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +49,9 @@ class Step:
         """The setpoint at time ``t``."""
         p = jnp.where(t < self.t_step, _vec(self.start, t), _vec(self.end, t))
         zeros = jnp.zeros_like(p)
-        return Setpoint(position=p, velocity=zeros, acceleration=zeros,
-                        yaw=jnp.asarray(self.yaw, p.dtype))
+        return Setpoint(
+            position=p, velocity=zeros, acceleration=zeros, yaw=jnp.asarray(self.yaw, p.dtype)
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +86,12 @@ class Lissajous:
         arg = harm * phase
         position = _vec(self.center, t) + amp * jnp.sin(arg)
         velocity = amp * harm * jnp.cos(arg) * rate
-        acceleration = (amp * harm * jnp.cos(arg) * phase_accel
-                        - amp * harm * harm * jnp.sin(arg) * rate * rate)
-        return Setpoint(position=position, velocity=velocity, acceleration=acceleration,
-                        yaw=jnp.asarray(self.yaw, position.dtype))
+        acceleration = (
+            amp * harm * jnp.cos(arg) * phase_accel - amp * harm * harm * jnp.sin(arg) * rate * rate
+        )
+        return Setpoint(
+            position=position,
+            velocity=velocity,
+            acceleration=acceleration,
+            yaw=jnp.asarray(self.yaw, position.dtype),
+        )

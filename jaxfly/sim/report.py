@@ -11,9 +11,20 @@ import numpy as np
 from jaxfly.dynamics import Airframe
 from jaxfly.sim.sweep import SweepResult
 
-SUMMARY_KEYS = ("policy", "scenario", "backend", "airframes", "seed", "success_rate",
-                "crash_rate", "pos_err_median_m", "pos_err_p90_m", "track_err_mean_m", "wall_s",
-                "env_steps_per_s")
+SUMMARY_KEYS = (
+    "policy",
+    "scenario",
+    "backend",
+    "airframes",
+    "seed",
+    "success_rate",
+    "crash_rate",
+    "pos_err_median_m",
+    "pos_err_p90_m",
+    "track_err_mean_m",
+    "wall_s",
+    "env_steps_per_s",
+)
 
 # CSV parameter column -> (plot label, log-scale x axis)
 PLOTTED_PARAMETERS = {
@@ -84,13 +95,22 @@ def write_summary(result: SweepResult, out: Path) -> Path:
 
 def write_csv(result: SweepResult, out: Path) -> Path:
     """Writes ``airframes.csv``: one row per airframe, parameters then metrics."""
-    columns = {"airframe": np.arange(result.config.airframes), **airframe_table(result.airframes),
-               **airframe_metrics(result)}
+    columns = {
+        "airframe": np.arange(result.config.airframes),
+        **airframe_table(result.airframes),
+        **airframe_metrics(result),
+    }
     path = out / "airframes.csv"
     table = np.column_stack([np.asarray(v, float) for v in columns.values()])
     # Vectorised (a million rows take seconds); NaN (crashed: no error) is written as "nan".
-    np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="",
-               fmt=["%d"] + ["%.6g"] * (table.shape[1] - 1))
+    np.savetxt(
+        path,
+        table,
+        delimiter=",",
+        header=",".join(columns),
+        comments="",
+        fmt=["%d"] + ["%.6g"] * (table.shape[1] - 1),
+    )
     return path
 
 
@@ -111,10 +131,21 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 4))
         x = params[column]
         ax.scatter(x[~crashed], error[~crashed], s=6, alpha=0.6, label="flew")
-        ax.scatter(x[crashed], np.full(crashed.sum(), ceiling), s=10, marker="x", color="red",
-                   label="crashed (plotted at top)")
-        ax.axhline(result.scenario.success_radius_m, color="gray", ls="--", lw=1,
-                   label=f"success radius {result.scenario.success_radius_m} m")
+        ax.scatter(
+            x[crashed],
+            np.full(crashed.sum(), ceiling),
+            s=10,
+            marker="x",
+            color="red",
+            label="crashed (plotted at top)",
+        )
+        ax.axhline(
+            result.scenario.success_radius_m,
+            color="gray",
+            ls="--",
+            lw=1,
+            label=f"success radius {result.scenario.success_radius_m} m",
+        )
         ax.set_xscale("log" if log_x else "linear")
         ax.set_yscale("log")
         ax.set_xlabel(label)
@@ -127,8 +158,15 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    sc = ax.scatter(params["thrust_to_weight"], params["torque_to_inertia"],
-                    c=metrics["success_rate"], cmap="RdYlGn", vmin=0, vmax=1, s=8)
+    sc = ax.scatter(
+        params["thrust_to_weight"],
+        params["torque_to_inertia"],
+        c=metrics["success_rate"],
+        cmap="RdYlGn",
+        vmin=0,
+        vmax=1,
+        s=8,
+    )
     fig.colorbar(sc, ax=ax, label="success rate")
     ax.set_xlabel("thrust-to-weight [-]")
     ax.set_ylabel("torque-to-inertia [rad/s^2]")

@@ -119,12 +119,20 @@ def _select(flag: jax.Array, a: Any, b: Any) -> Any:
     return jax.tree_util.tree_map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
-def _loop_step(policy: Policy, backend: Backend, scenario: Scenario, dt: float,
-               policy_params: Any, world_params: Any, carry: LoopCarry) -> LoopCarry:
+def _loop_step(
+    policy: Policy,
+    backend: Backend,
+    scenario: Scenario,
+    dt: float,
+    policy_params: Any,
+    world_params: Any,
+    carry: LoopCarry,
+) -> LoopCarry:
     t = carry.step * dt
     quad = backend.observe(carry.world)
-    policy_carry, action = policy.step(policy.config, policy_params, carry.policy, quad,
-                                       scenario.reference(t))
+    policy_carry, action = policy.step(
+        policy.config, policy_params, carry.policy, quad, scenario.reference(t)
+    )
     world = backend.step(world_params, carry.world, action)
     quad = backend.observe(world)
     bad = crashed(quad, scenario.limits)
@@ -199,6 +207,13 @@ def episode(
     """A whole episode for one drone: bind, start, advance for the scenario's duration, finish."""
     policy_params = policy.bind(policy.config, shared_params, airframe)
     carry = start(policy, backend, policy_params, world_params, airframe, state)
-    carry = advance(policy, backend, scenario, scenario.n_steps(policy.control_rate_hz),
-                    policy_params, world_params, carry)
+    carry = advance(
+        policy,
+        backend,
+        scenario,
+        scenario.n_steps(policy.control_rate_hz),
+        policy_params,
+        world_params,
+        carry,
+    )
     return finish(policy, backend, scenario, carry)

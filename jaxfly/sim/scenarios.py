@@ -56,8 +56,10 @@ class Scenario:
 
 RECOVER = Scenario(
     name="recover",
-    description=("recover and hover at the origin from l2f's random initial states (<= 0.5 m, "
-                 "90 deg, 1 m/s, 1 rad/s); success: within 0.2 m and not crashed after 5 s"),
+    description=(
+        "recover and hover at the origin from l2f's random initial states (<= 0.5 m, "
+        "90 deg, 1 m/s, 1 rad/s); success: within 0.2 m and not crashed after 5 s"
+    ),
     duration_s=5.0,
     reference=Hold((0.0, 0.0, 0.0)),
     initial=L2F_INIT,
@@ -68,25 +70,42 @@ RECOVER = Scenario(
 
 STEP = Scenario(
     name="step",
-    description=("hover at (0, 0, 1) m, setpoint step to (1, 1, 1.5) m at t = 1 s; success: within "
-                 "0.2 m and not crashed after 6 s (floor at z = 0)"),
+    description=(
+        "hover at (0, 0, 1) m, setpoint step to (1, 1, 1.5) m at t = 1 s; success: within "
+        "0.2 m and not crashed after 6 s (floor at z = 0)"
+    ),
     duration_s=6.0,
     reference=Step(start=(0.0, 0.0, 1.0), end=(1.0, 1.0, 1.5), t_step=1.0),
     initial=None,
-    limits=CrashLimits(floor_z=0.0, max_angular_speed=35.0, bounds_half_extent=(3.0, 3.0, 3.0),
-                       bounds_center=(0.5, 0.5, 1.25)),
+    limits=CrashLimits(
+        floor_z=0.0,
+        max_angular_speed=35.0,
+        bounds_half_extent=(3.0, 3.0, 3.0),
+        bounds_center=(0.5, 0.5, 1.25),
+    ),
 )
 
 FIGURE8 = Scenario(
     name="figure8",
-    description=("figure eight (2 m x 1 m, 6 s period) at 1 m height with velocity feedforward, "
-                 "2 s ramp; success: not crashed and mean tracking error from t = 3 s below 0.2 m"),
+    description=(
+        "figure eight (2 m x 1 m, 6 s period) at 1 m height with velocity feedforward, "
+        "2 s ramp; success: not crashed and mean tracking error from t = 3 s below 0.2 m"
+    ),
     duration_s=12.0,
-    reference=Lissajous(center=(0.0, 0.0, 1.0), amplitude=(1.0, 0.5, 0.0),
-                        harmonics=(1.0, 2.0, 0.0), period_s=6.0, ramp_s=2.0),
+    reference=Lissajous(
+        center=(0.0, 0.0, 1.0),
+        amplitude=(1.0, 0.5, 0.0),
+        harmonics=(1.0, 2.0, 0.0),
+        period_s=6.0,
+        ramp_s=2.0,
+    ),
     initial=None,
-    limits=CrashLimits(floor_z=0.0, max_angular_speed=35.0, bounds_half_extent=(3.0, 3.0, 2.0),
-                       bounds_center=(0.0, 0.0, 1.0)),
+    limits=CrashLimits(
+        floor_z=0.0,
+        max_angular_speed=35.0,
+        bounds_half_extent=(3.0, 3.0, 2.0),
+        bounds_center=(0.0, 0.0, 1.0),
+    ),
     success_metric="track",
     track_from_s=3.0,
 )
@@ -103,5 +122,3 @@ def get_scenario(name: str) -> Scenario:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
     return SCENARIOS[name]
-
-

@@ -59,6 +59,7 @@ def pad_leading(tree: Any, n_total: int) -> Any:
     The padding rows are real, valid problems (copies), so they cannot produce NaNs or slow paths;
     their results are dropped afterwards.
     """
+
     def pad(x: np.ndarray) -> np.ndarray:
         x = np.asarray(x)
         extra = n_total - x.shape[0]
@@ -82,8 +83,9 @@ def replicated_sharding(mesh: Mesh) -> NamedSharding:
 def world_shardings(mesh: Mesh, in_axes: Any) -> Any:
     """Shardings of backend parameters from their vmap ``in_axes``: 0 split, ``None`` copied."""
     batch, replicated = batch_sharding(mesh), replicated_sharding(mesh)
-    return jax.tree_util.tree_map(lambda axis: batch if axis == 0 else replicated, in_axes,
-                                  is_leaf=lambda x: x is None)
+    return jax.tree_util.tree_map(
+        lambda axis: batch if axis == 0 else replicated, in_axes, is_leaf=lambda x: x is None
+    )
 
 
 def place(tree: Any, shardings: Any) -> Any:
@@ -92,6 +94,7 @@ def place(tree: Any, shardings: Any) -> Any:
     Works in single- and multi-process runs alike: each process supplies, from its full host
     copy, exactly the slices its own devices hold.
     """
+
     def put(x: Any, sharding: NamedSharding) -> jax.Array:
         x = np.asarray(x)
         return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
@@ -121,5 +124,6 @@ def maybe_initialize_distributed(
     same sweep command; sampling is deterministic, so all hold the same host arrays.
     """
     if enabled:
-        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                                   process_id=process_id)
+        jax.distributed.initialize(
+            coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+        )

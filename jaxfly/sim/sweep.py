@@ -101,12 +101,19 @@ def sample_problem(config: SweepConfig, scenario: Scenario) -> tuple[Airframe, A
     keys = keys.reshape(config.airframes, config.initial_states)
     per_airframe = jax.vmap(rollout.initial_state, in_axes=(0, None, None))
     states = jax.jit(jax.vmap(per_airframe, in_axes=(0, None, 0)), static_argnums=1)(
-        keys, scenario, airframes)
+        keys, scenario, airframes
+    )
     return jax.tree_util.tree_map(np.asarray, (airframes, states))
 
 
-def _build_fns(policy: Policy, backend: Backend, scenario: Scenario, world_params: Any,
-               segment: int, mesh: Mesh) -> tuple[Callable, Callable, Callable]:
+def _build_fns(
+    policy: Policy,
+    backend: Backend,
+    scenario: Scenario,
+    world_params: Any,
+    segment: int,
+    mesh: Mesh,
+) -> tuple[Callable, Callable, Callable]:
     """Jitted batched ``start``, ``advance`` (one segment) and ``finish``."""
 
     def start_one(wp: Any, airframe: Airframe, shared: Any, state: Any) -> rollout.LoopCarry:
@@ -136,12 +143,18 @@ def _build_fns(policy: Policy, backend: Backend, scenario: Scenario, world_param
     # weights are replicated, so the three programs agree on layouts (and donation works).
     batch, replicated = sharding.batch_sharding(mesh), sharding.replicated_sharding(mesh)
     world = sharding.world_shardings(mesh, backend.in_axes(world_params))
-    start_b = jax.jit(batched(start_one, 1), in_shardings=(world, batch, replicated, batch),
-                      out_shardings=batch)
-    advance_b = jax.jit(batched(advance_one, 1), in_shardings=(world, batch, replicated, batch),
-                        out_shardings=batch, donate_argnums=3)
-    finish_b = jax.jit(batched(finish_one, 0), in_shardings=(world, batch, batch),
-                       out_shardings=batch)
+    start_b = jax.jit(
+        batched(start_one, 1), in_shardings=(world, batch, replicated, batch), out_shardings=batch
+    )
+    advance_b = jax.jit(
+        batched(advance_one, 1),
+        in_shardings=(world, batch, replicated, batch),
+        out_shardings=batch,
+        donate_argnums=3,
+    )
+    finish_b = jax.jit(
+        batched(finish_one, 0), in_shardings=(world, batch, batch), out_shardings=batch
+    )
     return start_b, advance_b, finish_b
 
 
@@ -198,11 +211,13 @@ def run_episodes(
     shared_dev = sharding.place(shared, sharding.replicated_sharding(mesh))
     world_host = backend.make_params(airframes_pad, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
     world_params = sharding.place(
-        world_host, sharding.world_shardings(mesh, backend.in_axes(world_host)))
+        world_host, sharding.world_shardings(mesh, backend.in_axes(world_host))
+    )
     n_steps = scenario.n_steps(policy.control_rate_hz)
     segment = _segment_length(n_steps, segment_steps)
-    start_b, advance_b, finish_b = _build_fns(policy, backend, scenario, world_params, segment,
-                                              mesh)
+    start_b, advance_b, finish_b = _build_fns(
+        policy, backend, scenario, world_params, segment, mesh
+    )
 
     t0 = time.perf_counter()
     start_c = start_b.lower(world_params, airframes_dev, shared_dev, states_dev).compile()
@@ -222,8 +237,9 @@ def run_episodes(
     wall_s = time.perf_counter() - t0
     host = sharding.to_host(metrics)
     episodes = {f.name: np.asarray(getattr(host, f.name))[:n] for f in dataclasses.fields(host)}
-    return EpisodeRun(episodes=episodes, n_steps=n_steps, compile_s=compile_s, wall_s=wall_s,
-                      n_devices=mesh.size)
+    return EpisodeRun(
+        episodes=episodes, n_steps=n_steps, compile_s=compile_s, wall_s=wall_s, n_devices=mesh.size
+    )
 
 
 def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepResult:
@@ -239,11 +255,21 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
     scenario = get_scenario(config.scenario)
     backend = get_backend(config.backend)
     sharding.resolve_devices(config.devices)  # fail on a bad --devices before loading anything
-    policy, shared = get_policy(config.policy, checkpoint=config.checkpoint,
-                                control_rate_hz=config.control_rate_hz)
+    policy, shared = get_policy(
+        config.policy, checkpoint=config.checkpoint, control_rate_hz=config.control_rate_hz
+    )
     airframes, states = sample_problem(config, scenario)
-    run = run_episodes(policy, shared, backend, scenario, airframes, states, config.devices,
-                       config.segment_steps, progress)
+    run = run_episodes(
+        policy,
+        shared,
+        backend,
+        scenario,
+        airframes,
+        states,
+        config.devices,
+        config.segment_steps,
+        progress,
+    )
     n_episodes = config.airframes * config.initial_states
     summary = {
         "policy": config.policy,
@@ -255,6 +281,14 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
         "wall_s": run.wall_s,
         "env_steps_per_s": n_episodes * run.n_steps / run.wall_s,
     }
-    return SweepResult(config=config, scenario=scenario, summary=summary, airframes=airframes,
-                       episodes=run.episodes, success=success_mask(run.episodes, scenario),
-                       n_steps=run.n_steps, compile_s=run.compile_s, n_devices=run.n_devices)
+    return SweepResult(
+        config=config,
+        scenario=scenario,
+        summary=summary,
+        airframes=airframes,
+        episodes=run.episodes,
+        success=success_mask(run.episodes, scenario),
+        n_steps=run.n_steps,
+        compile_s=run.compile_s,
+        n_devices=run.n_devices,
+    )
