@@ -9,7 +9,8 @@
 # loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
 # every slot, as before session 13) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
-# products=fused_reduce); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
+# products=fused_reduce), PLAN_PLANNER_CONFIG --planner-config (EgoConfig fields, e.g. refine_newton_steps=0 for
+# EGO's refinement start, refine_newton_unroll=32 for the Newton solve without loops); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
 # PLAN_PROFILE_TOP sets --profile-top (0: every op), PLAN_PROBLEMS --problems (1024). PLAN_DUMP=1 also has XLA dump the optimised HLO and keeps
 # the largest module's (the batch) as $OUT/plan_hlo[_TAG].txt.gz, so a step's kernels can be read offline.
 # Carry .whl/ (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and raptor_checkpoint.h5
@@ -69,7 +70,8 @@ for job in "${@:-sim}"; do
         --lanes "${PLAN_LANES:-8192}" --search-unroll "${PLAN_UNROLL:-4}" \
         --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems "${PLAN_PROBLEMS:-1024}" --repeats 2 \
         --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG:-}" \
-        --solver-config "${PLAN_SOLVER_CONFIG:-}" --profile-top "${PLAN_PROFILE_TOP:-25}" \
+        --solver-config "${PLAN_SOLVER_CONFIG:-}" --planner-config "${PLAN_PLANNER_CONFIG:-}" \
+        --profile-top "${PLAN_PROFILE_TOP:-25}" \
         ${profile[@]+"${profile[@]}"} \
         --json "$out/plan_flat_lanes${PLAN_LANES:-8192}${PLAN_TAG:+_$PLAN_TAG}.json"
       if [ -n "$dump" ]; then

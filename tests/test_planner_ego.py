@@ -293,10 +293,21 @@ def test_bad_settings_raise_value_error() -> None:
         args = argparse.Namespace(batch="1", density="mid", problems=4, solver_config=text)
         with pytest.raises(ValueError, match=message):
             bench_plan._parse(args)
+    for text, message in [
+        ("rebound=3", "rebound is not a number, flag or string"),  # a nested config
+        ("refine_newton_steps=-1", "refine_newton_steps must be >= 0"),  # EgoConfig.validate
+    ]:
+        args = argparse.Namespace(batch="1", density="mid", problems=4, planner_config=text)
+        with pytest.raises(ValueError, match=message):
+            bench_plan._parse(args)
     fused = argparse.Namespace(solver_config="products=fused_reduce")
     cfg = bench_plan.planner_config(fused)
     assert cfg.rebound.products == cfg.refine.products == "fused_reduce"
     assert cfg.refine.g_epsilon == EgoConfig().refine.g_epsilon  # each stage keeps the rest
+    both = argparse.Namespace(planner_config="refine_newton_steps=0", solver_config="memory=8")
+    cfg = bench_plan.planner_config(both)
+    assert cfg.refine_newton_steps == 0 and cfg.rebound.memory == cfg.refine.memory == 8
+    assert cfg.check_fraction == 1.0  # the bench's own setting stays
 
 
 def test_batch_config_overrides_set_typed_fields() -> None:

@@ -24,9 +24,10 @@ def parse_list(text: str, cast: Callable[[str], Any] = str) -> list[Any]:
 def parse_overrides(default: Any, text: str, flag: str) -> Any:
     """``"name=value,name=value"`` applied to a frozen dataclass instance (``""``: unchanged).
 
-    Each value is cast to the type of the field's current value (int, float, bool or str); the
-    result's ``validate()`` runs when it has one. Raises ValueError naming ``flag`` and the
-    fields on an unknown name or a value that does not parse.
+    Each value is cast to the type of the field's current value (int, float, bool or str; other
+    fields cannot be set this way); the result's ``validate()`` runs when it has one. Raises
+    ValueError naming ``flag`` and the fields on an unknown name, a field of another type or a
+    value that does not parse.
     """
     fields = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)}
     changes = {}
@@ -40,6 +41,8 @@ def parse_overrides(default: Any, text: str, flag: str) -> Any:
                 f"{flag}: expected name=value with a name among {sorted(fields)}, got {item!r}"
             )
         current = fields[name]
+        if not isinstance(current, (bool, int, float, str)):
+            raise ValueError(f"{flag}: {name} is not a number, flag or string; set it in code")
         try:
             if isinstance(current, bool):
                 if value.strip().lower() not in ("true", "false", "1", "0"):

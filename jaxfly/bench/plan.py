@@ -69,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " search_fraction=1.0; unset fields keep their defaults)",
     )
     parser.add_argument(
+        "--planner-config",
+        default="",
+        help="planner.config.EgoConfig fields (numbers and flags) as name=value,... (e.g."
+        " refine_newton_steps=0 for EGO's refinement start; recorded in the JSON's config)",
+    )
+    parser.add_argument(
         "--solver-config",
         default="",
         help="planner.lbfgs.LbfgsConfig fields as name=value,..., applied to both stages'"
@@ -116,7 +122,7 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
         raise ValueError(f"--profile-top must be >= 0 (0: every op), got {args.profile_top}")
     if getattr(args, "batch_config", ""):
         batch_config(args)  # raises on a bad field or value
-    if getattr(args, "solver_config", ""):
+    if getattr(args, "solver_config", "") or getattr(args, "planner_config", ""):
         planner_config(args)
     return batches, densities
 
@@ -130,11 +136,12 @@ def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner 
 
 
 def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
-    """The bench's ``EgoConfig``, ``--solver-config`` applied to both stages' solvers."""
+    """The bench's ``EgoConfig``: ``--planner-config``, then ``--solver-config`` on both stages."""
     from jaxfly.bench.common import parse_overrides
     from jaxfly.planner.config import EgoConfig
 
     cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
+    cfg = parse_overrides(cfg, getattr(args, "planner_config", ""), "--planner-config")
     text = getattr(args, "solver_config", "")
     stages = {
         name: parse_overrides(getattr(cfg, name), text, "--solver-config")

@@ -50,6 +50,9 @@ class BatchConfig:
         search_fraction: Guide-path searches per pass of a round change, as a fraction of its
             lanes' segment slots; a change with more real segments makes more passes
             (:mod:`jaxfly.planner.searches`). 1 searches every slot in one pass.
+        newton_fraction: Newton starts of refinement rounds (``EgoConfig.refine_newton_steps``)
+            per pass of a round change, as a fraction of its lanes: only the lanes that begin
+            a refinement run them, in as many passes as they need. 1 runs every lane in one.
     """
 
     sync_fraction: float = 0.25
@@ -57,6 +60,7 @@ class BatchConfig:
     change_fraction: float = 0.25
     tail_fraction: float = 0.125
     search_fraction: float = 0.3
+    newton_fraction: float = 0.25
 
     def validate(self) -> None:
         """Raises ValueError for settings that cannot work."""
@@ -70,6 +74,8 @@ class BatchConfig:
             raise ValueError(f"tail_fraction must be in (0, 1], got {self.tail_fraction}")
         if not 0.0 < self.search_fraction <= 1.0:
             raise ValueError(f"search_fraction must be in (0, 1], got {self.search_fraction}")
+        if not 0.0 < self.newton_fraction <= 1.0:
+            raise ValueError(f"newton_fraction must be in (0, 1], got {self.newton_fraction}")
 
 
 class _Lanes(NamedTuple):
@@ -194,8 +200,8 @@ def plan_batch_with_steps(
     first = take(prep_small, first_pid)
     p0, st0 = jax.vmap(lambda prep, pid: _load(cfg, maps, prep, pid))(first, first_pid)
     found = _searches(cfg, batch_cfg, maps, p0, first_pid, st0, jnp.ones(lanes, bool))
-    st0, sv0 = jax.vmap(
-        lambda p, pid, s, f: rounds.begin_round(cfg, _with_maps(p, pid, maps), s, None, f)
+    st0, sv0 = jax.vmap(  # first rounds rebound: no Newton start (start=s.q)
+        lambda p, pid, s, f: rounds.begin_round(cfg, _with_maps(p, pid, maps), s, None, f, s.q)
     )(p0, first_pid, st0, found)
     layout0 = jax.vmap(rounds.objective_layout)(st0)
     lane0 = _Lanes(p0, st0, layout0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
@@ -238,6 +244,21 @@ def _searches(cfg, batch_cfg, maps, small, pid, st, begin):  # noqa: ANN001, ANN
         return _with_maps(take(small, lane), pid[lane], maps)
 
     return searches.lane_searches(cfg, problem_of, st, begin, batch_cfg.search_fraction)
+
+
+def _refine_starts(cfg, batch_cfg, small, st, begin):  # noqa: ANN001, ANN202 - lanes
+    """``rounds.refine_start`` of the lanes that begin a refinement (others: zeros), or None.
+
+    Under ``vmap`` every lane would run the Newton steps (a select); most lanes of a change
+    begin a rebound round, so only the refining ones are gathered (:func:`searches.compact_map`).
+    """
+    if cfg.refine_newton_steps == 0:
+        return None
+    real = begin & (st.stage == rounds.REFINE)
+    chunk = math.ceil(batch_cfg.newton_fraction * real.shape[0])
+    return searches.compact_map(
+        lambda i: rounds.refine_start(cfg, small.n[i], take(st, i)), real, chunk
+    )
 
 
 def _stepper(
@@ -291,12 +312,12 @@ def _stepper(
         begin = waiting & (refill | ~ended.done)
         return small_new, pid_new, _where(refill, next_st, ended), next_ok, begin
 
-    def begin_phase(lane, waiting, ended, finished, refill, loaded, found):  # noqa: ANN001, ANN202
+    def begin_phase(lane, waiting, ended, finished, refill, loaded, found, start):  # noqa: ANN001, ANN202
         small, st, _, sv, pid, optimised, active = lane  # one lane
         small_new, pid_new, st_pre, next_ok, begin = loaded
         # A refilled lane starts from initial_rounds (no rebound), so its memory is dropped.
         begun, fresh = rounds.begin_round(
-            cfg, _with_maps(small_new, pid_new, maps), st_pre, sv.mem, found
+            cfg, _with_maps(small_new, pid_new, maps), st_pre, sv.mem, found, start
         )
         st_new = _where(begin, begun, _where(waiting, ended, st))
         sv_new = _where(begin, fresh, sv)
@@ -321,7 +342,10 @@ def _stepper(
         loaded = jax.vmap(load_phase)(sub, waiting, ended, refill, next_pid)
         small, pid, st, _, begin = loaded
         found = _searches(cfg, batch_cfg, maps, small, pid, st, begin)
-        new, out = jax.vmap(begin_phase)(sub, waiting, ended, finished, refill, loaded, found)
+        starts = _refine_starts(cfg, batch_cfg, small, st, begin)
+        new, out = jax.vmap(begin_phase)(
+            sub, waiting, ended, finished, refill, loaded, found, starts
+        )
         return new, out, queued + jnp.sum(refill, dtype=queued.dtype)
 
     def body(c: tuple) -> tuple:

@@ -9,6 +9,8 @@ gradients against finite differences and ``jax.grad``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -218,16 +220,25 @@ def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
     )
 
 
+def _fitness_tangents(ref: jax.Array) -> jax.Array:
+    """Unit tangents ``ref_i - ref_{i-2}`` at knots ``i = 2 .. N - 2`` (axis-major, (3, N - 3)).
+
+    The last knot's is clamped to the last reference point; a tangent of (near) zero length
+    is left as is.
+    """
+    cap = ref.shape[1] + 2
+    tangent = jnp.concatenate([ref[:, 2:], ref[:, -1:]], axis=1) - ref[:, : cap - 3]
+    # sqrt of a sum, not jnp.linalg.norm: XLA:CPU emits the latter as a slower reduction.
+    norm = jnp.sqrt(jnp.sum(tangent * tangent, axis=0, keepdims=True))
+    return tangent / jnp.where(norm > 1e-12, norm, 1.0)
+
+
 def _fitness_vg(q: jax.Array, n: jax.Array, ref: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``Jf`` and its gradient: anisotropic distance of the knot points to the reference."""
     cap = q.shape[1]
     i = jnp.arange(2, cap - 1)
     x = (q[:, 1:-2] + 4.0 * q[:, 2:-1] + q[:, 3:]) / 6.0 - ref[:, 1 : cap - 2]
-    # ref_i - ref_{i-2} for i = 2 .. cap - 2, the last i clamped to the last reference point.
-    tangent = jnp.concatenate([ref[:, 2:], ref[:, -1:]], axis=1) - ref[:, : cap - 3]
-    # sqrt of a sum, not jnp.linalg.norm: XLA:CPU emits the latter as a slower reduction.
-    norm = jnp.sqrt(jnp.sum(tangent * tangent, axis=0, keepdims=True))
-    t = tangent / jnp.where(norm > 1e-12, norm, 1.0)
+    t = _fitness_tangents(ref)
     along = jnp.sum(x * t, axis=0, keepdims=True)
     fit_valid = i <= n - ORDER
     across = _cross(x, t)
@@ -236,6 +247,60 @@ def _fitness_vg(q: jax.Array, n: jax.Array, ref: jax.Array) -> tuple[jax.Array, 
     # C++: df/dx = 2 (x.t) t / a^2 + 2 / b^2 t x (x x t).
     df = jnp.where(fit_valid, 2.0 * along * t / 25.0 + 2.0 * _cross(t, across), 0.0) / 6.0
     return j_f, _adjoint(df, (1.0, 4.0, 1.0), 1, cap)
+
+
+def _refine_sum(shared: tuple, j_f: jax.Array, g_f: jax.Array, lambda_fitness: jax.Array) -> tuple:
+    """``ls Js + ld Jd + lf Jf`` and its gradient, in the one order both callers use."""
+    smooth, feasible, g_smooth, g_feasible = shared
+    return (
+        smooth + feasible + lambda_fitness * j_f,
+        g_smooth + g_feasible + lambda_fitness * g_f,
+    )
+
+
+class RefineTerms(NamedTuple):
+    """What fixes the refinement objective ``ls Js + ld Jd + lf Jf`` besides the points.
+
+    Attributes:
+        n: Number of valid control points.
+        dt: Knot interval.
+        ref: Reference points, axis-major (3, N - 2).
+        lambda_fitness: Fitness weight.
+        weights: ``(lambda_smooth, lambda_feasibility)``.
+        limits: ``(max_vel, max_acc)``.
+    """
+
+    n: jax.Array
+    dt: jax.Array
+    ref: jax.Array
+    lambda_fitness: jax.Array | float
+    weights: tuple[float, float]
+    limits: tuple[float, float]
+
+
+def refine_value_and_grad(q: jax.Array, terms: RefineTerms) -> tuple[jax.Array, jax.Array]:
+    """The refinement objective ``combineCostRefine`` and its gradient, axis-major.
+
+    The same numbers as :func:`combined_value_and_grad` with ``rebound`` False (without its
+    pairs): ``q`` (3, N); returns ``(cost, gradient (3, N))``.
+    """
+    n, dt, ref, lambda_fitness, weights, limits = terms
+    smooth, feasible, _, g_smooth, g_feasible = _smooth_feasible_vg(q, n, dt, weights, limits)
+    shared = (smooth, feasible, g_smooth, g_feasible)
+    return _refine_sum(shared, *_fitness_vg(q, n, ref), lambda_fitness)
+
+
+def fitness_metrics(ref: jax.Array) -> jax.Array:
+    """The 3 x 3 form ``M`` of each knot ``i = 2 .. N - 2`` with ``Jf = sum x^T M x``.
+
+    ``ref`` is axis-major, (3, N - 2); returns (N - 3, 3, 3).
+
+    ``(x.t)^2 / a^2 + |x cross t|^2 = x^T (|t|^2 I + (1 / a^2 - 1) t t^T) x``, ``t`` the
+    tangent of :func:`_fitness_vg` (unit, or as is where the reference does not move).
+    """
+    t = _fitness_tangents(ref).T  # (N - 3, 3)
+    sq = jnp.sum(t * t, axis=-1)[:, None, None]
+    return sq * jnp.eye(3, dtype=ref.dtype) + (1.0 / 25.0 - 1.0) * t[:, :, None] * t[:, None, :]
 
 
 def pairs_axis_major(pairs: tuple) -> tuple:
@@ -307,11 +372,8 @@ def combined_value_and_grad(
         return total, g_smooth + lambda_collision * g_c + g_feasible
 
     def fit() -> tuple[jax.Array, jax.Array]:
-        j_f, g_f = _fitness_vg(q, n, ref)
-        return (
-            smooth + feasible + lambda_fitness * j_f,
-            g_smooth + g_feasible + lambda_fitness * g_f,
-        )
+        shared = (smooth, feasible, g_smooth, g_feasible)
+        return _refine_sum(shared, *_fitness_vg(q, n, ref), lambda_fitness)
 
     if rebound is not None:
         total, grad = lax.cond(rebound, collision, fit)

@@ -7,7 +7,8 @@ weights and tolerance):
   by a new obstacle -> rebound (pending = its segments); converged and the curve hits -> restart
   (pending = polyline segments, lc doubled); converged and clear -> done if feasible, else
   stretch time and go to REFINE.
-* REFINE round: minimise ``ls Js + lf Jf + ld Jd``; a hit fails the plan; limits still exceeded:
+* REFINE round: minimise ``ls Js + lf Jf + ld Jd`` (from its Newton point,
+  :func:`refine_start`); a hit fails the plan; limits still exceeded:
   stretch all intervals (the requested end states re-imposed exactly) and refine again, at most
   ``max_refines`` rounds in all, then INFEASIBLE.
 
@@ -25,7 +26,17 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import branches, bspline, costs, guide, lbfgs, masks, segments, wavefront
+from jaxfly.planner import (
+    branches,
+    bspline,
+    costs,
+    guide,
+    lbfgs,
+    masks,
+    newton,
+    segments,
+    wavefront,
+)
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -115,6 +126,19 @@ def _refine_setup(
     j = jnp.arange(cfg.capacity - 2)
     times = jnp.minimum(j, stretched.n - 3).astype(stretched.dt.dtype) * stretched.dt
     return stretched.ctrl, stretched.dt, bspline.sample(stretched, times)
+
+
+def refine_start(cfg: EgoConfig, n: jax.Array, st: Rounds) -> jax.Array:
+    """Where a REFINE round's solver starts, (N, 3).
+
+    ``cfg.refine_newton_steps`` Newton steps from ``st.q`` (the refitted curve) on the round's
+    objective (:mod:`jaxfly.planner.newton`).
+    """
+    weights, limits = (cfg.lambda_smooth, cfg.lambda_feasibility), (cfg.max_vel, cfg.max_acc)
+    terms = costs.RefineTerms(n, st.dt, st.ref.T, cfg.lambda_fitness, weights, limits)
+    free = costs.free_mask(n, cfg.capacity)
+    steps, unroll = cfg.refine_newton_steps, cfg.refine_newton_unroll
+    return newton.refine_start(st.q.T, terms, free, steps, unroll).T
 
 
 def _feasible(cfg: EgoConfig, spline: Spline) -> tuple[jax.Array, jax.Array]:
@@ -212,6 +236,7 @@ def begin_round(
     st: Rounds,
     memory: lbfgs.Memory | None = None,
     searched: tuple | None = None,
+    start: jax.Array | None = None,
 ) -> tuple[Rounds, lbfgs.SolverState]:
     """Adds the pending segments' pairs (REBOUND) and starts the round's solver.
 
@@ -219,7 +244,8 @@ def begin_round(
     (``st.short`` False) and ``cfg.rebound_keeps_memory``, emptied otherwise; None starts empty.
     ``searched``: the per-slot pairs ``(p, v, has)`` of :func:`round_searches`' segments
     (:func:`jaxfly.planner.guide.segment_pairs`, nothing for slots not searched) when the
-    caller ran the searches; None runs them here.
+    caller ran the searches; None runs them here. ``start``: :func:`refine_start` of ``st``
+    when the caller computed it (used by a REFINE round only); None computes it here.
     """
     rebound = st.stage == REBOUND
 
@@ -241,7 +267,15 @@ def begin_round(
     if memory is not None:
         keep = ~st.short & cfg.rebound_keeps_memory
         memory = memory._replace(count=jnp.where(keep, memory.count, 0))
-    x0 = st.q.T  # the solver's variables are axis-major (see costs.combined_value_and_grad)
+    q0 = st.q
+    if cfg.refine_newton_steps > 0:
+        refine = st.stage == REFINE
+        if start is None:
+            start = branches.cond(
+                cfg.select_branches, refine, lambda: refine_start(cfg, problem.n, st), lambda: st.q
+            )
+        q0 = jnp.where(refine, start, st.q)
+    x0 = q0.T  # the solver's variables are axis-major (see costs.combined_value_and_grad)
     return st, lbfgs.start(vg, x0, cfg.rebound, variables=free, g_epsilon=g_eps, memory=memory)
 
 

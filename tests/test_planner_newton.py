@@ -1,0 +1,164 @@
+"""``jaxfly.planner.newton``: the refinement's Newton start (banded solve, Hessian, steps)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfly.planner import costs, lbfgs, newton
+from jaxfly.planner.config import EgoConfig
+
+CAP, N = 32, 27
+EGO = EgoConfig()
+WEIGHTS, LIMITS = (EGO.lambda_smooth, EGO.lambda_feasibility), (EGO.max_vel, EGO.max_acc)
+SOLVE_RTOL = 1e-4  # float32 banded Cholesky against float64 LAPACK, condition number ~1e3
+
+
+def _band_to_dense(blocks: np.ndarray) -> np.ndarray:
+    """The symmetric matrix (P * 3, P * 3), point-major, of a lower block band."""
+    points = blocks.shape[1]
+    dense = np.zeros((points, 3, points, 3))
+    for d in range(blocks.shape[0]):
+        for p in range(points - d):
+            dense[p + d, :, p, :] = blocks[d, p]
+            dense[p, :, p + d, :] = blocks[d, p].T
+    return dense.reshape(points * 3, points * 3)
+
+
+def _random_band(rng: np.random.Generator, points: int) -> np.ndarray:
+    """A symmetric positive definite block band (BAND + 1, points, 3, 3)."""
+    blocks = rng.normal(size=(newton.BAND + 1, points, 3, 3))
+    blocks[0] = blocks[0] + np.swapaxes(blocks[0], -1, -2)  # symmetric diagonal blocks
+    dense = _band_to_dense(blocks)
+    shift = np.abs(np.linalg.eigvalsh(dense)).max() + 1.0
+    blocks[0] += shift * np.eye(3)
+    return blocks
+
+
+def _curve(seed: int = 1, speed: float = 0.5) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Axis-major control points (3, CAP), reference points (3, CAP - 2) and dt."""
+    rng = np.random.default_rng(seed)
+    steps = rng.normal(size=(3, CAP)) * 0.3 + np.array([[speed], [0.0], [0.0]])
+    q = jnp.asarray(np.cumsum(steps, axis=1), jnp.float32)
+    ref = q[:, 1:-1] + jnp.asarray(0.05 * rng.normal(size=(3, CAP - 2)), jnp.float32)
+    return q, ref, jnp.asarray(0.2, jnp.float32)
+
+
+def _smooth_curve(speed: float = 2.1) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A gentle S-bend flown a little over the speed limit, as a reallocated curve is.
+
+    The reference is the same bend slightly displaced, so a handful of velocity hinges and
+    the fitness term both matter (the refinement's usual situation).
+    """
+    dt = 0.2
+    s = np.arange(CAP) * speed * dt
+    q = np.stack([s, 0.6 * np.sin(s / 2.0), 1.0 + 0.1 * np.cos(s / 3.0)])
+    ref = q[:, 1:-1] + np.stack([0.03 * np.cos(s[1:-1]), 0.02 * np.ones(CAP - 2), 0.0 * s[1:-1]])
+    return jnp.asarray(q, jnp.float32), jnp.asarray(ref, jnp.float32), jnp.asarray(dt, jnp.float32)
+
+
+def _terms(ref: jax.Array, dt: jax.Array) -> costs.RefineTerms:
+    return costs.RefineTerms(N, dt, ref, EGO.lambda_fitness, WEIGHTS, LIMITS)
+
+
+def _objective(q: jax.Array, ref: jax.Array, dt: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return costs.refine_value_and_grad(q, _terms(ref, dt))
+
+
+@pytest.mark.parametrize("unroll", [1, 3])
+def test_banded_solve_matches_a_dense_solve(unroll: int) -> None:
+    rng = np.random.default_rng(0)
+    blocks, rhs = _random_band(rng, 13), rng.normal(size=(13, 3))
+    expected = np.linalg.solve(_band_to_dense(blocks), rhs.reshape(-1)).reshape(13, 3)
+    args = (jnp.asarray(blocks, jnp.float32), jnp.asarray(rhs, jnp.float32))
+    eager = newton.banded_solve(*args, unroll=unroll)
+    jitted = jax.jit(newton.banded_solve, static_argnums=2)(*args, unroll)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(eager, expected, atol=SOLVE_RTOL * scale)
+    np.testing.assert_allclose(jitted, eager, atol=1e-6 * scale)
+
+
+def test_refine_value_and_grad_is_the_combined_refine_stage() -> None:
+    q, ref, dt = _curve()
+    none = jnp.zeros((3, EGO.pairs_per_point, CAP))
+    pairs = (none, none, jnp.zeros((EGO.pairs_per_point, CAP), bool))
+    (total, _), grad = costs.combined_value_and_grad(
+        q, N, dt, pairs, ref, 0.0, EGO.lambda_fitness, WEIGHTS, EGO.clearance, LIMITS,
+        jnp.asarray(False), layout_axis_major=True,
+    )  # fmt: skip
+    value, grad_r = _objective(q, ref, dt)
+    # The same sums in the same order; XLA may fuse the two programs differently (last bits).
+    np.testing.assert_allclose(value, total, rtol=1e-6)
+    np.testing.assert_allclose(grad_r, grad, rtol=1e-6, atol=1e-5)
+
+
+def test_refine_hessian_matches_autodiff_with_active_hinges() -> None:
+    q, ref, dt = _curve(speed=0.5)  # 2.5 m/s per axis on average: velocity hinges active
+    vel = (q[:, 1:] - q[:, :-1]) / dt
+    assert int(jnp.sum(jnp.abs(vel[:, : N - 1]) > EGO.max_vel)) > 10
+    hessian = jax.jit(jax.hessian(lambda x: _objective(x, ref, dt)[0]))(q)  # (3, CAP, 3, CAP)
+    expected = np.asarray(hessian).transpose(1, 0, 3, 2).reshape(CAP * 3, CAP * 3)
+    band = newton.refine_hessian(q, _terms(ref, dt))
+    got = _band_to_dense(np.asarray(band, np.float64))
+    np.testing.assert_allclose(got, expected, atol=1e-5 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("curve, steps", [("smooth", EGO.refine_newton_steps), ("rough", 5)])
+def test_newton_steps_reach_the_minimiser_without_moving_fixed_points(
+    curve: str, steps: int
+) -> None:
+    # rough: a random walk with dozens of hinges active, which takes a few more steps.
+    q, ref, dt = _smooth_curve() if curve == "smooth" else _curve()
+    free = costs.free_mask(N, CAP)
+    start = jax.jit(lambda x: newton.refine_start(x, _terms(ref, dt), free, steps))
+    x = start(q)
+    value0, _ = _objective(q, ref, dt)
+    value, grad = _objective(x, ref, dt)
+    assert float(value) < float(value0)
+    g_free = np.asarray(grad)[:, np.asarray(free)]
+    assert np.linalg.norm(g_free) < EGO.refine.g_epsilon * EGO.gradient_scale  # EGO's test
+    np.testing.assert_array_equal(
+        np.asarray(x)[:, ~np.asarray(free)], np.asarray(q)[:, ~np.asarray(free)]
+    )
+    # Each step only goes down (Armijo), so one step lies between the start and four steps.
+    one, _ = _objective(
+        jax.jit(lambda y: newton.refine_start(y, _terms(ref, dt), free, 1))(q), ref, dt
+    )
+    assert float(value) <= float(one) <= float(value0)
+
+
+def test_the_refinement_solver_stops_almost_at_once_from_the_newton_start() -> None:
+    q, ref, dt = _smooth_curve()
+    free = costs.free_mask(N, CAP)
+    mask = jnp.broadcast_to(free, q.shape)
+
+    def run(x0: jax.Array) -> lbfgs.LbfgsResult:
+        def vg(x: jax.Array) -> tuple:
+            value, grad = _objective(x, ref, dt)
+            return (value, value), grad
+
+        return lbfgs.minimize(vg, x0, EGO.refine, variables=mask, x_scale=EGO.gradient_scale)
+
+    from_refit = jax.jit(run)(q)
+    from_newton = jax.jit(run)(
+        newton.refine_start(q, _terms(ref, dt), free, EGO.refine_newton_steps)
+    )
+    assert int(from_refit.evaluations) > 20
+    assert int(from_newton.evaluations) <= 3
+    assert float(from_newton.value) <= float(from_refit.value) * (1.0 + 1e-4)
+
+
+def test_a_degenerate_reference_gives_finite_points() -> None:
+    q, _, dt = _curve()
+    still = jnp.zeros((3, CAP - 2), jnp.float32)  # no tangent anywhere: the fitness term vanishes
+    free = costs.free_mask(N, CAP)
+    x = jax.jit(lambda y: newton.refine_start(y, _terms(still, dt), free, 3))(q)
+    assert bool(jnp.all(jnp.isfinite(x)))
+    assert float(_objective(x, still, dt)[0]) <= float(_objective(q, still, dt)[0])
+
+
+def test_bad_newton_settings_raise() -> None:
+    with pytest.raises(ValueError, match="refine_newton_steps"):
+        EgoConfig(refine_newton_steps=-1).validate()
+    with pytest.raises(ValueError, match="refine_newton_unroll"):
+        EgoConfig(refine_newton_unroll=0).validate()
