@@ -281,6 +281,7 @@ def test_bad_settings_raise_value_error() -> None:
         ("search_fraction=high", "search_fraction takes a number"),
         ("max_wait=2.5", "max_wait takes an integer"),
         ("search_fraction=2", "search_fraction must be in"),  # BatchConfig.validate
+        ("newton_fraction=0", "newton_fraction must be in"),
     ]:
         args = argparse.Namespace(batch="1", density="mid", problems=4, batch_config=text)
         with pytest.raises(ValueError, match=message):
