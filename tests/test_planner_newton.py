@@ -65,17 +65,33 @@ def _objective(q: jax.Array, ref: jax.Array, dt: jax.Array) -> tuple[jax.Array, 
     return stages.refine_value_and_grad(q, _terms(ref, dt))
 
 
-@pytest.mark.parametrize("solve, unroll", [("banded", 1), ("banded", 3), ("dense", 1)])
-def test_the_solves_match_numpy(solve: str, unroll: int) -> None:
+def _identity_past(blocks: np.ndarray, points: int) -> np.ndarray:
+    """``blocks`` with every point from ``points`` on a decoupled identity row (fixed points)."""
+    out = blocks.copy()
+    for d in range(out.shape[0]):
+        for p in range(out.shape[1]):
+            if p + d >= points:  # the block H[p + d, p] touches a fixed point
+                out[d, p] = np.eye(3) if d == 0 else 0.0
+    return out
+
+
+@pytest.mark.parametrize("solve, points", [("banded", None), ("banded", 9), ("dense", 9)])
+def test_the_solves_match_numpy(solve: str, points: int | None) -> None:
+    # With ``points`` the banded solve's loops stop there; past it the rows are identity.
     rng = np.random.default_rng(0)
     blocks, rhs = _random_band(rng, 13), rng.normal(size=(13, 3))
+    if points is not None:
+        blocks = _identity_past(blocks, points)
     expected = np.linalg.solve(_band_to_dense(blocks), rhs.reshape(-1)).reshape(13, 3)
     args = (jnp.asarray(blocks, jnp.float32), jnp.asarray(rhs, jnp.float32))
-    eager = banded.SOLVES[solve](*args, unroll=unroll)
-    jitted = jax.jit(banded.SOLVES[solve], static_argnums=2)(*args, unroll)
+    count = None if points is None else jnp.asarray(points)
+    eager = banded.SOLVES[solve](*args, count)
+    jitted = jax.jit(banded.SOLVES[solve])(*args, count)
     scale = np.abs(expected).max()
     np.testing.assert_allclose(eager, expected, atol=SOLVE_RTOL * scale)
     np.testing.assert_allclose(jitted, eager, atol=1e-6 * scale)
+    if points is not None:
+        np.testing.assert_array_equal(np.asarray(eager)[points:], np.asarray(args[1])[points:])
 
 
 def test_the_solves_agree_under_vmap_on_refinement_hessians() -> None:
@@ -92,6 +108,10 @@ def test_the_solves_agree_under_vmap_on_refinement_hessians() -> None:
     by_band = jax.jit(jax.vmap(banded.banded_solve))(bands, grads)
     dense = jax.jit(jax.vmap(banded.dense_solve))(bands, grads)
     np.testing.assert_allclose(dense, by_band, atol=SOLVE_RTOL * float(jnp.abs(by_band).max()))
+    # The loops stopped after the last free point (N - 3), per lane: the same directions.
+    points = jnp.full(len(curves), N - 3)
+    leading = jax.jit(jax.vmap(banded.banded_solve))(bands, grads, points)
+    np.testing.assert_allclose(leading, by_band, atol=1e-6 * float(jnp.abs(by_band).max()))
 
 
 def test_auto_picks_the_banded_solve_on_a_cpu_and_the_dense_one_elsewhere() -> None:
@@ -246,7 +266,5 @@ def test_bad_newton_settings_raise() -> None:
         EgoConfig(refine_newton_steps=-1).validate()
     with pytest.raises(ValueError, match="rebound_newton_steps"):
         EgoConfig(rebound_newton_steps=-2).validate()
-    with pytest.raises(ValueError, match="newton_unroll"):
-        EgoConfig(newton_unroll=0).validate()
     with pytest.raises(ValueError, match="unknown Newton solve 'cg'"):
         EgoConfig(newton_solve="cg").validate()

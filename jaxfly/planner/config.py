@@ -88,8 +88,6 @@ class EgoConfig:
         refine_newton_steps: The same for a refinement round (a convex piecewise quadratic;
             300 mid forests: mean evaluations per plan 321 -> 239). 0 is EGO's start, the
             refitted curve.
-        newton_unroll: Points per iteration of the banded Newton solve's loops; the result is
-            the same for any value.
         newton_solve: The Newton step's linear solve (``banded.SOLVES``): ``"banded"``, a loop
             over the unknowns that suits a CPU; ``"dense"``, a batched Cholesky factorisation,
             a few kernels where a GPU pays per kernel; ``"auto"`` picks banded on a CPU and
@@ -140,7 +138,6 @@ class EgoConfig:
     max_dt_halvings: int = 8
     rebound_newton_steps: int = 3
     refine_newton_steps: int = 3
-    newton_unroll: int = 1
     newton_solve: str = "auto"
     rebound_keeps_memory: bool = True
     select_branches: bool = False
@@ -165,11 +162,10 @@ class EgoConfig:
             raise ValueError(f"check_fraction must be in (0, 1], got {self.check_fraction}")
         if min(self.max_vel, self.max_acc, self.ctrl_pt_dist, self.clearance) <= 0.0:
             raise ValueError("max_vel, max_acc, ctrl_pt_dist and clearance must be positive")
-        if min(self.rebound_newton_steps, self.refine_newton_steps) < 0 or self.newton_unroll < 1:
+        if min(self.rebound_newton_steps, self.refine_newton_steps) < 0:
             raise ValueError(
-                "rebound_newton_steps and refine_newton_steps must be >= 0 and newton_unroll "
-                f">= 1, got {self.rebound_newton_steps}, {self.refine_newton_steps} and "
-                f"{self.newton_unroll}"
+                "rebound_newton_steps and refine_newton_steps must be >= 0, got "
+                f"{self.rebound_newton_steps} and {self.refine_newton_steps}"
             )
         # Imported here: banded is a leaf, but planner modules import this one first.
         from jaxfly.planner import banded

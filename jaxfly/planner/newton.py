@@ -145,7 +145,6 @@ def newton_steps(
     hessian: Callable[[jax.Array], jax.Array],
     free: jax.Array,
     steps: int | jax.Array,
-    unroll: int = 1,
     solve: banded.Solve = banded.banded_solve,
 ) -> jax.Array:
     """Damped Newton steps from ``q`` (3, N) on a convex objective.
@@ -157,7 +156,6 @@ def newton_steps(
         free: The points the optimiser moves, (N,).
         steps: Newton steps (each one solve and four trial evaluations at once); a traced
             count runs a loop of that many.
-        unroll: Unknowns per iteration of the banded solve's loops.
         solve: The linear solve (a value of ``banded.SOLVES``).
 
     Returns:
@@ -166,6 +164,8 @@ def newton_steps(
         step that decreases the objective enough (Armijo), or not at all.
     """
     free_t = free.astype(q.dtype)
+    # Past the last free point the restricted system is identity rows: the solve stops there.
+    points = jnp.max(jnp.where(free, jnp.arange(free.shape[0]) + 1, 0))
 
     def value_and_free_grad(x: jax.Array) -> tuple[jax.Array, jax.Array]:
         value, grad = value_and_grad(x)
@@ -174,7 +174,7 @@ def newton_steps(
     def step(_: int, x: jax.Array) -> jax.Array:
         value, grad = value_and_free_grad(x)
         band = _restrict(hessian(x), free)
-        direction = -solve(band, grad.T, unroll).T * free_t
+        direction = -solve(band, grad.T, points).T * free_t
         slope = jnp.sum(grad * direction)
         lengths = jnp.asarray(_STEPS, x.dtype)
         trials = x[None] + lengths[:, None, None] * direction[None]
@@ -199,11 +199,10 @@ def stage_start(
     terms: stages.RefineTerms | stages.ReboundTerms,
     free: jax.Array,
     steps: int,
-    unroll: int = 1,
     solve: banded.Solve = banded.banded_solve,
 ) -> jax.Array:
     """:func:`newton_steps` on one stage's objective, the one ``terms`` is for (else as there)."""
-    return newton_steps(q, *_stage_functions(terms), free, steps, unroll, solve)
+    return newton_steps(q, *_stage_functions(terms), free, steps, solve)
 
 
 def takes_steps(cfg: EgoConfig) -> bool:
@@ -225,7 +224,7 @@ def round_start(
 
     Args:
         cfg: Planner configuration (``rebound_newton_steps``, ``refine_newton_steps``,
-            ``newton_unroll``, ``newton_solve``, the weights and limits).
+            ``newton_solve``, the weights and limits).
         n: Number of valid control points.
         q: Control points (N, 3).
         dt: Knot interval.
@@ -253,5 +252,5 @@ def round_start(
     steps = jnp.where(rebound, cfg.rebound_newton_steps, cfg.refine_newton_steps)
     free = costs.free_mask(n, cfg.capacity)
     solve = banded.solve_for(cfg.newton_solve)
-    x = newton_steps(q.T, value_and_grad, hessian, free, steps, cfg.newton_unroll, solve)
+    x = newton_steps(q.T, value_and_grad, hessian, free, steps, solve)
     return x.T

@@ -55,24 +55,17 @@ def _occupied_cells(fine: jax.Array, st: int) -> jax.Array:
     """Cells of ``st``^3 voxels holding any occupied voxel (``fine``'s shape divides by ``st``).
 
     The ``st`` voxels of a cell's z-run are adjacent bytes, so for strides 2 and 4 they are
-    read as one integer word (a bitcast, no work) and the x and y runs are ORed word-wise: half
-    the time of ORing ``st``^3 strided bool slices (one plan's 240k-voxel map: ~40 vs ~70 us on
-    the CPU), and XLA:CPU's bool reductions (``any``) are slower still.
+    read as one integer word (a bitcast, no work), and the words of a cell's x and y runs are
+    reduced with ``max`` over a reshape (non-zero iff any voxel is): one plan's 240k-voxel map
+    in ~65 % of the time of ORing ``st``^2 strided slices on the CPU, where XLA's bool
+    reductions (``any``) over the same reshape are slower still.
     """
     x, y, z = fine.shape
     if st in _WORDS:
         runs = fine.astype(jnp.uint8).reshape(x, y, z // st, st)
-        cells = lax.bitcast_convert_type(runs, _WORDS[st])
-    else:
-        cells = fine[:, :, 0::st]
-        for c in range(1, st):
-            cells = cells | fine[:, :, c::st]
-    combined = None
-    for a in range(st):
-        for b in range(st):
-            part = cells[a::st, b::st]
-            combined = part if combined is None else combined | part
-    return combined != 0 if st in _WORDS else combined
+        words = lax.bitcast_convert_type(runs, _WORDS[st])
+        return jnp.max(words.reshape(x // st, st, y // st, st, z // st), axis=(1, 3)) != 0
+    return jnp.any(fine.reshape(x // st, st, y // st, st, z // st, st), axis=(1, 3, 5))
 
 
 def coarse_map(cfg: EgoConfig, grid: OccupancyGrid) -> CoarseMap:
