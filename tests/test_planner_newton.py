@@ -112,6 +112,23 @@ def test_the_solves_agree_under_vmap_on_refinement_hessians() -> None:
     points = jnp.full(len(curves), N - 3)
     leading = jax.jit(jax.vmap(banded.banded_solve))(bands, grads, points)
     np.testing.assert_allclose(leading, by_band, atol=1e-6 * float(jnp.abs(by_band).max()))
+    # One system at a time the loops really stop there (custom_vmap: not under vmap).
+    one = jax.jit(banded.banded_solve)
+    looped = jnp.stack([one(b, g, p) for b, g, p in zip(bands, grads, points, strict=True)])
+    np.testing.assert_allclose(looped, by_band, atol=SOLVE_RTOL * float(jnp.abs(by_band).max()))
+
+
+def test_a_batch_of_solves_keeps_the_fixed_length_scans() -> None:
+    # A batched loop of per-lane trip counts selects every lane's carry at each iteration
+    # (4.3x slower for 64 lanes on the CPU): under vmap the solve must run its scans.
+    rng = np.random.default_rng(1)
+    blocks = jnp.asarray(np.stack([_random_band(rng, 13) for _ in range(3)]), jnp.float32)
+    rhs = jnp.asarray(rng.normal(size=(3, 13, 3)), jnp.float32)
+    points = jnp.asarray([13, 13, 13])
+    batched = str(jax.make_jaxpr(jax.vmap(banded.banded_solve))(blocks, rhs, points))
+    single = str(jax.make_jaxpr(banded.banded_solve)(blocks[0], rhs[0], points[0]))
+    assert "scan" in batched and "while" not in batched
+    assert "while" in single
 
 
 def test_auto_picks_the_banded_solve_on_a_cpu_and_the_dense_one_elsewhere() -> None:
