@@ -356,6 +356,16 @@ def test_short_hops_plan_within_the_limits(hop: float, start_vel: float) -> None
     np.testing.assert_allclose(bspline.evaluate(sp, sp.duration), goal, atol=2e-2)
 
 
+def test_bench_plan_keys_each_problem_set_by_its_density_name() -> None:
+    from jaxfly.bench.plan import problem_key
+
+    # A density's problems do not depend on which other densities the run times.
+    assert [problem_key(0, d) for d in ("low", "mid", "high")] == [0, 1, 2]
+    assert problem_key(3, "mid") == 3001
+    with pytest.raises(ValueError, match="dense"):
+        problem_key(0, "dense")
+
+
 def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     import json
 
@@ -375,6 +385,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     for row in report["rows"]:
         assert keys <= set(row)
         assert 0.0 <= row["success_rate"] <= 1.0 and row["plans_per_s"] > 0.0
+        assert row["problem_key"] == 0  # low's set for seed 0, wherever low stands in --density
     breakdown = report["rows"][0]["time_breakdown"]  # batch 1 only
     assert breakdown["evaluations_median"] > 0 and breakdown["rounds_median"] >= 1
     assert "time_breakdown" not in report["rows"][1]

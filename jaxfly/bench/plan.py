@@ -101,6 +101,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def problem_key(seed: int, density: str) -> int:
+    """The integer PRNG key of a density's problem set.
+
+    ``seed * 1000`` plus the density's place in ``forest.DENSITIES`` (low 0, mid 1, high 2): keyed
+    by the name, not by its place in ``--density``, so ``--density mid`` and ``--density
+    low,mid,high`` time the same mid problems (before session 21 a lone ``mid`` got key 0).
+    """
+    from jaxfly.planner.forest import DENSITIES
+
+    if density not in DENSITIES:
+        raise ValueError(f"unknown density {density!r}: choose among {sorted(DENSITIES)}")
+    return seed * 1000 + list(DENSITIES).index(density)
+
+
 def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
     from jaxfly.planner.forest import DENSITIES
 
@@ -316,9 +330,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(many, g, r)))
     rows = []
-    for d_i, density in enumerate(densities):
-        key = jax.random.PRNGKey(args.seed * 1000 + d_i)
-        problems = forest.forest_problems(key, forest.DENSITIES[density], args.problems)
+    for density in densities:
+        problems = forest.forest_problems(
+            jax.random.PRNGKey(problem_key(args.seed, density)),
+            forest.DENSITIES[density],
+            args.problems,
+        )
         grids = jax.jit(jax.vmap(forest.forest_grid))(problems.scene)
         requests = jax.jit(jax.vmap(lambda s, g: ego.make_request(cfg, s, g)))(
             problems.start, problems.goal
@@ -333,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
                 "batch": batch,
                 "density": density,
                 "problems": args.problems,
+                "problem_key": problem_key(args.seed, density),
                 **quality,
                 "latency_ms_median": float(np.median(times) * 1e3),
                 "latency_ms_p90": float(np.percentile(times, 90) * 1e3),
@@ -387,7 +405,9 @@ def run(args: argparse.Namespace) -> int:
         report["batch_config"] = dataclasses.asdict(batch_cfg)
     if args.optax_problems > 0:
         problems = forest.forest_problems(
-            jax.random.PRNGKey(args.seed), forest.DENSITIES[densities[0]], args.optax_problems
+            jax.random.PRNGKey(problem_key(args.seed, densities[0])),
+            forest.DENSITIES[densities[0]],
+            args.optax_problems,
         )
         requests = jax.vmap(lambda s, g: ego.make_request(cfg, s, g))(problems.start, problems.goal)
         report["solver_comparison"] = compare_optax(requests, cfg, args.optax_problems)
