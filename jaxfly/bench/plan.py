@@ -331,10 +331,9 @@ def run(args: argparse.Namespace) -> int:
         batched = jax.jit(jax.vmap(lambda g, r: ego.plan(many, g, r)))
     rows = []
     for density in densities:
+        key = problem_key(args.seed, density)
         problems = forest.forest_problems(
-            jax.random.PRNGKey(problem_key(args.seed, density)),
-            forest.DENSITIES[density],
-            args.problems,
+            jax.random.PRNGKey(key), forest.DENSITIES[density], args.problems
         )
         grids = jax.jit(jax.vmap(forest.forest_grid))(problems.scene)
         requests = jax.jit(jax.vmap(lambda s, g: ego.make_request(cfg, s, g)))(
@@ -350,7 +349,7 @@ def run(args: argparse.Namespace) -> int:
                 "batch": batch,
                 "density": density,
                 "problems": args.problems,
-                "problem_key": problem_key(args.seed, density),
+                "problem_key": key,
                 **quality,
                 "latency_ms_median": float(np.median(times) * 1e3),
                 "latency_ms_p90": float(np.percentile(times, 90) * 1e3),
