@@ -58,6 +58,26 @@ def forest_set(density: str, count: int, seed: int, x64: bool = False) -> tuple:
     return problems, _grids()(problems.scene), _requests()(problems.start, problems.goal)
 
 
+# Scenes with one unambiguous route each (no near-symmetric choice of side), from x = 0 to 6.5.
+SIMPLE = [
+    [],  # empty
+    [[3.0, 0.0, 0.5, 0.0, 3.0]],  # one pillar
+    [[2.6, 0.6, 0.4, 0.0, 3.0], [4.4, -0.5, 0.35, 0.0, 3.0]],  # two pillars
+]
+
+
+@functools.cache
+def simple_set() -> tuple:
+    """(problems, grids, requests) of the SIMPLE scenes, batched (mid forests' capacities)."""
+    cap = forest.DENSITIES["mid"]
+    scenes = [scene.make_scene(c, capacity=(cap.n_cylinders, max(cap.n_walls, 1))) for c in SIMPLE]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *scenes)
+    starts = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.4, 1.0], [0.0, 0.0, 1.0]])
+    goals = jnp.array([[6.5, 0.3, 1.0], [6.5, 0.0, 1.0], [6.5, -0.2, 1.1]])
+    problems = forest.ForestProblem(stacked, starts, goals)
+    return problems, _grids()(stacked), _requests()(starts, goals)
+
+
 def index(tree, i: int):  # noqa: ANN001, ANN201
     """Element i of a batched pytree."""
     return jax.tree_util.tree_map(lambda x: x[i], tree)

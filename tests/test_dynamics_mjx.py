@@ -38,12 +38,13 @@ def batch():
     init = jax.jit(lambda p, s: vmap_init(backend, p, s))
     noise = jax.random.uniform(jax.random.key(1), (100, N_WORLDS, 4), minval=-1, maxval=1)
     actions = jax.vmap(lambda af: af.hover_action())(airframes)[None] + 0.05 * noise
-    return airframes, backend, params, states0, init(params, states0), actions
+    # One jitted batched step for the module's tests (an MJX step compiles for ~20 s on a CPU).
+    batched_step = jax.jit(vmap_step(backend, params))
+    return airframes, backend, params, states0, init(params, states0), actions, batched_step
 
 
 def test_mjx_matches_analytic_after_one_second(batch):
-    airframes, backend, params, states0, mjx_states, actions = batch
-    batched_step = jax.jit(vmap_step(backend, params))
+    airframes, backend, params, states0, mjx_states, actions, batched_step = batch
     analytic_step = jax.jit(jax.vmap(step))
     analytic = states0
     for a in actions:  # 100 steps of 10 ms
@@ -65,8 +66,8 @@ def test_batched_model_carries_each_airframe(batch):
 
 
 def test_vmap_equals_loop(batch):
-    airframes, backend, params, states0, mjx_states, actions = batch
-    batched = jax.jit(vmap_step(backend, params))(params, mjx_states, actions[0])
+    airframes, backend, params, states0, mjx_states, actions, batched_step = batch
+    batched = batched_step(params, mjx_states, actions[0])
     single_step = jax.jit(backend.step)
     for i in (0, N_WORLDS - 1):
         single_params = mjx_backend.make_params(index_airframe(airframes, i))

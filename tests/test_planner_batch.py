@@ -4,8 +4,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from planner_fixtures import EGO, MAP, forest_set, index, plan_flat, plan_many, plan_one
-from test_planner_ego import _quality, _simple_set
+from planner_fixtures import (
+    EGO,
+    MAP,
+    forest_set,
+    index,
+    plan_flat,
+    plan_many,
+    plan_one,
+    simple_set,
+)
+from test_planner_ego import _quality
 
 from jaxfly.planner import batch, ego
 from jaxfly.planner.config import Status
@@ -13,22 +22,69 @@ from jaxfly.planner.config import Status
 
 def _with_rejected_lane() -> tuple:
     """The simple scenes plus a request whose goal lies inside the one-pillar scene's pillar."""
-    _, grids, requests = _simple_set()
+    _, grids, requests = simple_set()
     bad = ego.make_request(EGO, jnp.array([0.0, 0.4, 1.0]), jnp.array([3.0, 0.0, 1.0]))
     grids = jax.tree_util.tree_map(lambda g: jnp.concatenate([g, g[1:2]]), grids)
     requests = jax.tree_util.tree_map(lambda r, b: jnp.concatenate([r, b[None]]), requests, bad)
     return grids, requests
 
 
+def _mixed_set() -> tuple:
+    """The simple scenes, the rejected request, then 12 mid forests: one batch of 16.
+
+    One shape for the flat batch, vmap(plan) and the forests' tests below, so each of the two
+    batched programs compiles once for all of them (a batched plan compiles for ~40-60 s on a
+    CPU).
+    """
+    grids, requests = _with_rejected_lane()
+    _, forest_grids, forest_requests = forest_set("mid", 16, 7)
+    first = np.arange(12)
+
+    def join(a, b):  # noqa: ANN001, ANN202 - pytrees of batched arrays
+        return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+    return join(grids, index(forest_grids, first)), join(requests, index(forest_requests, first))
+
+
+def test_batched_programs_equal_single_plans_and_each_other() -> None:
+    # plan_batch and vmap(plan) run the same functions as plan in other programs: on the simple
+    # scenes (an unambiguous route each) both equal the single plans within the float
+    # reassociation that a few hundred ill-conditioned L-BFGS iterations amplify (float64 too:
+    # the jerk cost is nearly flat along the path and the solver stops at |g| < 0.5; measured up
+    # to 8 cm, so 1.5 voxels; dt, a peak ratio over control points, ~1 % apart). On forests two
+    # single plans of these end FAILED where both batched ones end OK (last-bit differences on
+    # marginal problems), so there the batched programs are compared with each other; a round's
+    # Newton start goes straight to its minimiser, so a last-bit difference in whether a point
+    # lies in an obstacle can send one plan round the other side of a tree: at most one may.
+    grids, requests = _mixed_set()
+    got, counted = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
+    want = plan_many()(EGO, grids, requests)
+    np.testing.assert_array_equal(got.status, want.status)
+    single = plan_one()
+    for i in range(3):  # the simple scenes
+        one = single(EGO, index(grids, i), index(requests, i))
+        assert int(one.status) == int(want.status[i]) == Status.OK, i
+        for result in (got, want):
+            np.testing.assert_allclose(result.spline.ctrl[i], one.spline.ctrl, atol=0.15)
+            np.testing.assert_allclose(result.spline.dt[i], one.spline.dt, rtol=2e-2)
+    for result in (got, want):  # the request whose goal lies in the pillar
+        assert int(result.status[3]) == Status.GOAL_IN_OBSTACLE and int(result.evaluations[3]) == 0
+    ok = np.asarray(want.status) == Status.OK
+    gap = np.abs(np.asarray(got.spline.ctrl) - np.asarray(want.spline.ctrl)).max(axis=(1, 2))
+    assert int(np.sum(gap[ok] > 0.15)) <= 1, gap[ok]
+    assert int(np.sum(ok[4:])) >= 9, want.status
+    # About as many steps as the busiest problem had evaluations, not their sum.
+    evals = np.asarray(got.evaluations)
+    assert evals.max() <= int(counted.steps) < evals.sum()
+
+
 @pytest.mark.parametrize(
     "cfg, lanes",
     [
-        (batch.BatchConfig(), None),
         (batch.BatchConfig(), 2),  # lanes take the next problem when done
-        # Every limit at its tightest, in one program (a flat batch compiles for ~40 s on a
-        # CPU): changes wait for every lane or 3 steps; one lane per round change, so the
-        # other waiting lanes change at later steps; a guide search per pass, so a change with
-        # several segments makes several passes.
+        # Every limit at its tightest, in one program: changes wait for every lane or 3 steps;
+        # one lane per round change, so the other waiting lanes change at later steps; a guide
+        # search per pass, so a change with several segments makes several passes.
         (
             batch.BatchConfig(
                 sync_fraction=1.0, max_wait=3, change_fraction=0.01, search_fraction=0.01
@@ -36,11 +92,10 @@ def _with_rejected_lane() -> tuple:
             None,
         ),
     ],
-    ids=["default", "two-lanes", "tightest"],
+    ids=["two-lanes", "tightest"],
 )
 def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | None) -> None:
-    # Same functions as ego.plan, different program: statuses equal, trajectories within the
-    # float-reassociation tolerance of test_vmap_equals_loop_plans.
+    # As test_batched_programs_equal_single_plans_and_each_other, with other batch settings.
     grids, requests = _with_rejected_lane()
     if lanes is not None:
         # The slower of the two one-pillar problems first: lane 0 plans it, lane 1 the faster.
@@ -53,34 +108,16 @@ def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | Non
         one = single(EGO, index(grids, i), index(requests, i))
         assert int(got.status[i]) == int(one.status), i
         np.testing.assert_allclose(got.spline.ctrl[i], one.spline.ctrl, atol=0.15)
-        # dt comes from the reallocation ratio (a peak over control points): 1.06 % seen.
         np.testing.assert_allclose(got.spline.dt[i], one.spline.dt, rtol=2e-2)
     assert int(got.status[-1]) == Status.GOAL_IN_OBSTACLE and int(got.evaluations[-1]) == 0
     evals = np.asarray(got.evaluations)
     if lanes is None:
-        # About as many steps as the busiest problem had evaluations, not their sum.
         assert evals.max() <= int(steps) < evals.sum()
     else:
         # Two lanes and a work queue: lane 1 finishes first and takes the third problem, so
         # the batch does not pay lanes' fixed shares (lane 0: problems 0 and 2) of the work.
         assert evals[1] < evals[0], evals
         assert evals[1] + evals[2] <= int(steps) < evals[0] + evals[2], (evals, int(steps))
-
-
-def test_flat_batch_on_forests_equals_vmap() -> None:
-    # Against vmap(plan), the other batched program: on these forests two single-problem plans
-    # end FAILED where both batched ones end OK (last-bit differences on marginal problems),
-    # so the batched programs are compared with each other. A round's Newton start goes
-    # straight to its minimiser, so a last-bit difference in whether a point lies in an
-    # obstacle can send one plan round the other side of a tree: at most one of the 16 may.
-    _, grids, requests = forest_set("mid", 16, 7)
-    got, _ = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
-    want = plan_many()(EGO, grids, requests)
-    np.testing.assert_array_equal(got.status, want.status)
-    ok = np.asarray(want.status) == Status.OK
-    gap = np.abs(np.asarray(got.spline.ctrl) - np.asarray(want.spline.ctrl)).max(axis=(1, 2))
-    assert int(np.sum(gap[ok] > 0.15)) <= 1, gap[ok]
-    assert int(np.sum(ok)) >= 12
 
 
 def test_flat_batch_with_fewer_lanes_plans_every_problem() -> None:

@@ -6,29 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from planner_fixtures import EGO, MAP, forest_set, index, plan_many, plan_one
+from planner_fixtures import EGO, MAP, forest_set, index, plan_one
 
-from jaxfly.planner import bspline, ego, forest, guide, occupancy, scene, segments, wavefront
+from jaxfly.planner import bspline, ego, guide, occupancy, scene, segments, wavefront
 from jaxfly.planner.config import Status
 
 N_FOREST = 16
 END_TOLERANCE_M = 3e-3  # start and end of a plan against the request (a refit: 2.07 mm seen)
-SIMPLE = [
-    [],  # empty
-    [[3.0, 0.0, 0.5, 0.0, 3.0]],  # one pillar
-    [[2.6, 0.6, 0.4, 0.0, 3.0], [4.4, -0.5, 0.35, 0.0, 3.0]],  # two pillars
-]
-
-
-def _simple_set() -> tuple:
-    cap = forest.DENSITIES["mid"]
-    scenes = [scene.make_scene(c, capacity=(cap.n_cylinders, max(cap.n_walls, 1))) for c in SIMPLE]
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *scenes)
-    starts = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.4, 1.0], [0.0, 0.0, 1.0]])
-    goals = jnp.array([[6.5, 0.3, 1.0], [6.5, 0.0, 1.0], [6.5, -0.2, 1.1]])
-    grids = jax.vmap(forest.forest_grid)(stacked)
-    requests = jax.vmap(lambda s, g: ego.make_request(EGO, s, g))(starts, goals)
-    return forest.ForestProblem(stacked, starts, goals), grids, requests
 
 
 @pytest.fixture(scope="module")
@@ -138,23 +122,6 @@ def test_vmap_equals_loop_pairs(batch: dict) -> None:
         )
         for a, b in pairs:
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-5)
-
-
-def test_vmap_equals_loop_plans() -> None:
-    # Whole plans: batched and single programs differ in the last bits (float reassociation), and
-    # a few hundred ill-conditioned L-BFGS iterations amplify that (float64 too: the jerk cost is
-    # nearly flat along the path and the solver stops at |g| < 0.5), so two runs end a few
-    # centimetres apart (measured: up to 8 cm). Same status, same route: 1.5 voxels. The simple
-    # scenes keep the outcome unambiguous (no near-symmetric choice of side).
-    _, grids, requests = _simple_set()
-    batched = plan_many()(EGO, grids, requests)
-    single = plan_one()
-    for i in range(len(SIMPLE)):
-        one = single(EGO, index(grids, i), index(requests, i))
-        assert int(one.status) == int(batched.status[i]) == Status.OK
-        np.testing.assert_allclose(one.spline.ctrl, batched.spline.ctrl[i], atol=0.15)
-        # dt is the reallocation ratio of the rebound result: ~1 % apart has been seen.
-        np.testing.assert_allclose(one.spline.dt, batched.spline.dt[i], rtol=2e-2)
 
 
 def test_no_recompilation(batch: dict) -> None:

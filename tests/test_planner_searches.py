@@ -9,6 +9,7 @@ import pytest
 from planner_fixtures import EGO, forest_set, index
 
 from jaxfly.planner import ego, rounds, searches
+from jaxfly.planner.occupancy import OccupancyGrid
 
 
 def _fn(i: jax.Array) -> tuple:
@@ -36,9 +37,14 @@ def _first_rounds(count: int) -> tuple:
     """Mid forests' problems (with maps) and their rounds before the first round."""
     cfg = dataclasses.replace(EGO, select_branches=True)
     _, grids, requests = forest_set("mid", count, 7)
-    prep = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
-    st = jax.vmap(lambda p, s: rounds.initial_rounds(cfg, p, s))(prep.problem, prep.spline)
-    return cfg, prep.problem, st
+
+    @jax.jit  # op by op, the vmapped preparation takes ~4x as long to dispatch as to compile
+    def first(grids: OccupancyGrid, requests: ego.PlanRequest) -> tuple:
+        prep = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
+        st = jax.vmap(lambda p, s: rounds.initial_rounds(cfg, p, s))(prep.problem, prep.spline)
+        return prep.problem, st
+
+    return (cfg, *first(grids, requests))
 
 
 def test_lane_searches_give_each_lanes_own_pairs() -> None:

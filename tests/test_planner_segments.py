@@ -202,31 +202,60 @@ def test_first_index_and_argmin_match_jnp() -> None:
     assert int(masks.argmin(jnp.full(8, jnp.inf))) == 0
 
 
-@pytest.mark.parametrize("span", [(3, 5), (2, 11), (1, 14)])  # 1, 8 and 12 interior points
-def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
-    # guide._interior_pairs computes cuts and anchors CHUNK points at a time; the reference
-    # computes them for every control point in one vmap and keeps the interior ones.
-    from jaxfly.planner import guide, wavefront
+@functools.partial(jax.jit, static_argnums=0)  # op by op these take longer than compiling
+def _bent_search(
+    cfg: EgoConfig,
+    grid: occupancy.OccupancyGrid,
+    request: ego.PlanRequest,
+    seg_in: jax.Array,
+    seg_out: jax.Array,
+) -> tuple:
+    """The initial control points bent sideways, and the guide search between two of them."""
+    from jaxfly.planner import wavefront
 
-    cfg = EgoConfig()
-    _, grids, requests = forest_set("high", 1, 3)
-    grid = index(grids, 0)
-    prep = ego.prepare(cfg, grid, index(requests, 0))
-    q = (
-        prep.spline.ctrl
-        + jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacity))[:, None]
-    )
-    seg_in, seg_out = jnp.asarray(span[0]), jnp.asarray(span[1])
+    prep = ego.prepare(cfg, grid, request)
+    bend = jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacity))[:, None]
+    q = prep.spline.ctrl + bend
     nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out], prep.problem.coarse)
-    assert bool(ok)
-    got = jax.jit(guide._interior_pairs, static_argnums=0)(
-        cfg, grid, q, nodes, count, seg_in, seg_out
-    )
+    return q, nodes, count, ok
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _every_point_pairs(
+    cfg: EgoConfig,
+    grid: occupancy.OccupancyGrid,
+    q: jax.Array,
+    nodes: jax.Array,
+    count: jax.Array,
+) -> tuple:
+    """Cuts and anchors of every control point at once (the reference of the chunked pass)."""
+    from jaxfly.planner import guide
+
     cap = q.shape[0]
     j = jnp.arange(cap)
     normals = q[jnp.clip(j + 1, 0, cap - 1)] - q[jnp.clip(j - 1, 0, cap - 1)]
     cuts, found = jax.vmap(lambda pt, nm: guide._cut(nodes, count, pt, nm))(q, normals)
     p, v, anchored = jax.vmap(lambda c, pt: guide._anchor(cfg, grid, c, pt))(cuts, q)
+    return p, v, found, anchored
+
+
+@pytest.mark.parametrize("span", [(3, 5), (2, 11), (1, 14)])  # 1, 8 and 12 interior points
+def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
+    # guide._interior_pairs computes cuts and anchors CHUNK points at a time; the reference
+    # computes them for every control point in one vmap and keeps the interior ones.
+    from jaxfly.planner import guide
+
+    cfg = EgoConfig()
+    _, grids, requests = forest_set("high", 1, 3)
+    grid = index(grids, 0)
+    seg_in, seg_out = jnp.asarray(span[0]), jnp.asarray(span[1])
+    q, nodes, count, ok = _bent_search(cfg, grid, index(requests, 0), seg_in, seg_out)
+    assert bool(ok)
+    got = jax.jit(guide._interior_pairs, static_argnums=0)(
+        cfg, grid, q, nodes, count, seg_in, seg_out
+    )
+    j = jnp.arange(q.shape[0])
+    p, v, found, anchored = _every_point_pairs(cfg, grid, q, nodes, count)
     own = (j > seg_in) & (j < seg_out) & found & anchored
     np.testing.assert_array_equal(np.asarray(got[2]), np.asarray(own))
     assert int(np.sum(own)) >= 1
