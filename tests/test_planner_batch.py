@@ -20,13 +20,17 @@ from jaxfly.planner import batch, ego
 from jaxfly.planner.config import Status
 
 
+def _join(a, b):  # noqa: ANN001, ANN202 - pytrees of batched arrays
+    """``a``'s problems followed by ``b``'s."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+
 def _with_rejected_lane() -> tuple:
     """The simple scenes plus a request whose goal lies inside the one-pillar scene's pillar."""
     _, grids, requests = simple_set()
     bad = ego.make_request(EGO, jnp.array([0.0, 0.4, 1.0]), jnp.array([3.0, 0.0, 1.0]))
-    grids = jax.tree_util.tree_map(lambda g: jnp.concatenate([g, g[1:2]]), grids)
-    requests = jax.tree_util.tree_map(lambda r, b: jnp.concatenate([r, b[None]]), requests, bad)
-    return grids, requests
+    bad = jax.tree_util.tree_map(lambda x: x[None], bad)
+    return _join(grids, index(grids, np.array([1]))), _join(requests, bad)  # grid 1: one pillar
 
 
 def _mixed_set() -> tuple:
@@ -39,11 +43,7 @@ def _mixed_set() -> tuple:
     grids, requests = _with_rejected_lane()
     _, forest_grids, forest_requests = forest_set("mid", 16, 7)
     first = np.arange(12)
-
-    def join(a, b):  # noqa: ANN001, ANN202 - pytrees of batched arrays
-        return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
-
-    return join(grids, index(forest_grids, first)), join(requests, index(forest_requests, first))
+    return _join(grids, index(forest_grids, first)), _join(requests, index(forest_requests, first))
 
 
 def test_batched_programs_equal_single_plans_and_each_other() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from planner_fixtures import forest_set, index
 
-from jaxfly.planner import costs, ego, masks, occupancy, segments
+from jaxfly.planner import costs, ego, guide, masks, occupancy, segments, wavefront
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
 
@@ -211,8 +211,6 @@ def _bent_search(
     seg_out: jax.Array,
 ) -> tuple:
     """The initial control points bent sideways, and the guide search between two of them."""
-    from jaxfly.planner import wavefront
-
     prep = ego.prepare(cfg, grid, request)
     bend = jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacity))[:, None]
     q = prep.spline.ctrl + bend
@@ -229,8 +227,6 @@ def _every_point_pairs(
     count: jax.Array,
 ) -> tuple:
     """Cuts and anchors of every control point at once (the reference of the chunked pass)."""
-    from jaxfly.planner import guide
-
     cap = q.shape[0]
     j = jnp.arange(cap)
     normals = q[jnp.clip(j + 1, 0, cap - 1)] - q[jnp.clip(j - 1, 0, cap - 1)]
@@ -243,8 +239,6 @@ def _every_point_pairs(
 def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
     # guide._interior_pairs computes cuts and anchors CHUNK points at a time; the reference
     # computes them for every control point in one vmap and keeps the interior ones.
-    from jaxfly.planner import guide
-
     cfg = EgoConfig()
     _, grids, requests = forest_set("high", 1, 3)
     grid = index(grids, 0)
@@ -268,8 +262,6 @@ def test_chunked_interior_pairs_equal_every_point_at_once(span: tuple) -> None:
 def test_coarse_map_matches_a_block_any_in_numpy(stride: int) -> None:
     # wavefront.coarse_map reads a z-run of 2 or 4 voxels as one integer word; the reference is
     # a plain any() over every cell's block, with the virtual ground and ceiling applied.
-    from jaxfly.planner import wavefront
-
     rng = np.random.default_rng(stride)
     shape = (26, 21, 18)  # not multiples of 4: the partial cells at the far ends are dropped
     occupied = rng.random(shape) < 0.02
