@@ -13,6 +13,7 @@ from jaxfly.planner.config import Status
 
 N_FOREST = 16
 END_TOLERANCE_M = 3e-3  # start and end of a plan against the request (a refit: 2.07 mm seen)
+COST_RTOL = 0.01  # final cost of our L-BFGS against optax.lbfgs (0.02 % seen on 8 forests)
 
 
 @pytest.fixture(scope="module")
@@ -378,7 +379,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
 
 
 def test_time_breakdown_recovers_a_known_split() -> None:
-    from jaxfly.bench.plan import time_breakdown
+    from jaxfly.bench.plan_figures import time_breakdown
 
     rng = np.random.default_rng(0)
     work = np.column_stack([rng.integers(50, 700, 40), rng.integers(1, 9, 40)]).astype(float)
@@ -388,3 +389,17 @@ def test_time_breakdown_recovers_a_known_split() -> None:
         [got["fixed_us"], got["per_round_us"], got["per_evaluation_us"]], [600, 220, 8.5], rtol=1e-6
     )
     assert got["evaluations_median"] == np.median(work[:, 0])
+
+
+def test_bench_solver_comparison_reaches_optax_lbfgs_minimum() -> None:
+    from jaxfly.bench.plan_optax import compare_optax
+
+    # optax.lbfgs is the independent reference: both solvers minimise the same smoothness +
+    # feasibility cost from the same start with the same memory and tolerance.
+    _, _, requests = forest_set("mid", 3, 1)
+    out = compare_optax(requests, EGO, count=3)
+    ours, theirs = out["jaxfly"], out["optax"]
+    assert ours["cost_median"] == pytest.approx(theirs["cost_median"], rel=COST_RTOL)
+    assert 1 <= ours["iterations_median"] <= EGO.rebound.max_iterations
+    assert 1 <= theirs["iterations_median"] <= EGO.rebound.max_iterations
+    assert np.isfinite(out["optax_over_jaxfly_time"]) and out["optax_over_jaxfly_time"] > 0

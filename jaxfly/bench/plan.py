@@ -164,39 +164,6 @@ def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planne
     return dataclasses.replace(cfg, **stages).validate()
 
 
-def _quality(problems, result) -> dict:  # noqa: ANN001
-    """Success rate, worst clearance and median path ratio over the successful plans."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxfly.planner import bspline, scene
-    from jaxfly.planner.config import Status
-
-    def one(sc, sp, start, goal):  # noqa: ANN001, ANN202
-        t = jnp.linspace(0.0, 1.0, 800) * sp.duration
-        pts = bspline.sample(sp, t)
-        clearance = jnp.min(scene.distances(sc, pts))
-        length = jnp.sum(jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1))
-        return clearance, length / jnp.linalg.norm(goal - start)
-
-    clearance, ratio = jax.jit(jax.vmap(one))(
-        problems.scene, result.spline, problems.start, problems.goal
-    )
-    ok = np.asarray(result.status) == Status.OK
-    status = np.asarray(result.status)
-    return {
-        "success_rate": float(ok.mean()),
-        "clearance_min_m": float(np.asarray(clearance)[ok].min()) if ok.any() else float("nan"),
-        "clearance_median_m": float(np.median(np.asarray(clearance)[ok]))
-        if ok.any()
-        else float("nan"),
-        "path_ratio": float(np.median(np.asarray(ratio)[ok])) if ok.any() else float("nan"),
-        "status_counts": {s.name: int((status == s).sum()) for s in Status},
-        "refined_rate": float(np.asarray(result.refined).mean()),
-    }
-
-
 def _lanes(args: argparse.Namespace, problems: int) -> int:
     """``plan_batch``'s lanes for a call of ``problems``: ``--lanes``, 0 meaning one each."""
     return min(args.lanes, problems) if args.lanes > 0 else problems
@@ -260,46 +227,6 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
     return np.asarray(times), compile_s, np.asarray(work, float), np.asarray(steps, float)
 
 
-def step_figures(times_s, work, steps, lanes: int) -> dict:  # noqa: ANN001
-    """What a ``plan_batch`` call's steps cost and how busy its lanes were (medians over calls).
-
-    ``steps`` holds each call's (batch steps, lane steps, round changes)
-    (:class:`jaxfly.planner.batch.Steps`).
-    ``lane_utilisation`` is the evaluations done over the lane steps: 1 when no lane ever
-    waits, low when a long tail of busy lanes keeps the batch stepping (the tail's own smaller
-    batch, ``BatchConfig.tail_fraction``, counts its lanes only).
-    """
-    import numpy as np
-
-    steps = np.asarray(steps, float).reshape(-1, 3)
-    return {
-        "steps_median": float(np.median(steps[:, 0])),
-        "changes_median": float(np.median(steps[:, 2])),
-        "step_ms_median": float(np.median(times_s / steps[:, 0]) * 1e3),
-        "lanes": lanes,
-        "lane_utilisation": float(np.median(work[:, 0] / steps[:, 1])),
-    }
-
-
-def time_breakdown(times_s, work) -> dict:  # noqa: ANN001
-    """Least-squares split of single-plan times into fixed, per-round and per-evaluation parts.
-
-    ``time = fixed + per_round * rounds + per_evaluation * evaluations`` over the problems, with
-    the medians of both counts: where a plan's time goes, measured from the same calls.
-    """
-    import numpy as np
-
-    design = np.column_stack([np.ones(len(times_s)), work[:, 1], work[:, 0]])
-    fixed, per_round, per_eval = np.linalg.lstsq(design, np.asarray(times_s) * 1e6, rcond=None)[0]
-    return {
-        "fixed_us": float(fixed),
-        "per_round_us": float(per_round),
-        "per_evaluation_us": float(per_eval),
-        "evaluations_median": float(np.median(work[:, 0])),
-        "rounds_median": float(np.median(work[:, 1])),
-    }
-
-
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints a table, writes the JSON report."""
     batches, densities = _parse(args)
@@ -311,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
+    from jaxfly.bench import plan_figures, plan_optax
     from jaxfly.bench.common import device_description
     from jaxfly.planner import ego, forest
 
@@ -339,7 +267,9 @@ def run(args: argparse.Namespace) -> int:
         requests = jax.jit(jax.vmap(lambda s, g: ego.make_request(cfg, s, g)))(
             problems.start, problems.goal
         )
-        quality = _quality(problems, _solve_all(batched, grids, requests, args.problems))
+        quality = plan_figures.quality(
+            problems, _solve_all(batched, grids, requests, args.problems)
+        )
         for batch in batches:
             chunks = _chunks(args.problems, batch)
             fn = single if batch == 1 else batched
@@ -357,9 +287,9 @@ def run(args: argparse.Namespace) -> int:
                 "compile_s": compile_s,
             }
             if batch == 1 and len(times) >= 3:
-                row["time_breakdown"] = time_breakdown(times, work)
+                row["time_breakdown"] = plan_figures.time_breakdown(times, work)
             if len(steps):
-                row["steps"] = step_figures(times, work, steps, _lanes(args, batch))
+                row["steps"] = plan_figures.step_figures(times, work, steps, _lanes(args, batch))
             if args.profile:
                 from jaxfly.bench.profile import kernel_profile
 
@@ -368,27 +298,8 @@ def run(args: argparse.Namespace) -> int:
                     fn, _take(grids, c), _take(requests, c), top=args.profile_top or None
                 )
             rows.append(row)
-            print(_format_row(row), flush=True)
-            if "steps" in row:
-                sf = row["steps"]
-                print(
-                    f"  plan_batch: {sf['steps_median']:.0f} steps x {sf['step_ms_median']:.3f} ms"
-                    f" on {sf['lanes']} lanes, lane utilisation {sf['lane_utilisation']:.2f},"
-                    f" {sf['changes_median']:.0f} round changes",
-                    flush=True,
-                )
-            if "profile" in row:
-                pf = row["profile"]
-                ops = ", ".join(f"{o['op']} {100 * o['share']:.0f} %" for o in pf["top_ops"][:3])
-                print(f"  profile: {pf['events']} events, {pf['busy_ms']:.1f} ms busy; {ops}")
-            if "time_breakdown" in row:
-                tb = row["time_breakdown"]
-                print(
-                    f"  per plan: {tb['evaluations_median']:.0f} evaluations x "
-                    f"{tb['per_evaluation_us']:.1f} us + {tb['rounds_median']:.0f} rounds x "
-                    f"{tb['per_round_us']:.0f} us + {tb['fixed_us']:.0f} us fixed (least squares)",
-                    flush=True,
-                )
+            for line in (plan_figures.format_row(row), *plan_figures.detail_lines(row)):
+                print(line, flush=True)
     report = {
         "device": device_description(),
         "compile_cache": compile_cache.in_use(),
@@ -409,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
             args.optax_problems,
         )
         requests = jax.vmap(lambda s, g: ego.make_request(cfg, s, g))(problems.start, problems.goal)
-        report["solver_comparison"] = compare_optax(requests, cfg, args.optax_problems)
+        report["solver_comparison"] = plan_optax.compare_optax(requests, cfg, args.optax_problems)
         cmp = report["solver_comparison"]
         print(
             f"L-BFGS, first rebound run: jaxfly {cmp['jaxfly']['time_ms_median']:.2f} ms "
@@ -421,104 +332,3 @@ def run(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=2, default=str)
     return 0
-
-
-def _format_row(row: dict) -> str:
-    return (
-        f"batch {row['batch']:>5}  {row['density']:>4}  success {row['success_rate']:.3f}  "
-        f"clear_min {row['clearance_min_m']:.3f} m  path x{row['path_ratio']:.3f}  "
-        f"lat {row['latency_ms_median']:.2f}/{row['latency_ms_p90']:.2f} ms  "
-        f"{row['plans_per_s']:.0f} plans/s"
-    )
-
-
-def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
-    """Our L-BFGS against ``optax.lbfgs`` (zoom line search) on EGO's first run.
-
-    The objective is the rebound cost without collision pairs (smoothness + feasibility) from the
-    initial spline of each problem, with the same fixed points, memory (16), iteration cap (200)
-    and gradient tolerance; both get the objective through ``jax.value_and_grad``, so only the
-    solvers differ. Returns median single-problem times, iterations and the final-cost ratio.
-    """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    import optax
-    import optax.tree_utils as otu
-
-    from jaxfly.planner import costs, ego, lbfgs, rounds
-
-    tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
-
-    def setup(req):  # noqa: ANN001, ANN202
-        sp, _ = ego.initial_spline(cfg, req)
-        free = costs.free_mask(sp.n, cfg.capacity)[:, None]
-        pairs = rounds._empty_pairs(cfg, sp.ctrl.dtype)[:3]
-        ref = jnp.zeros((cfg.capacity - 2, 3), sp.ctrl.dtype)
-
-        def fun(x):  # noqa: ANN001, ANN202
-            q = jnp.where(free, x, sp.ctrl)
-            return costs.combined_cost(
-                q,
-                sp.n,
-                sp.dt,
-                pairs,
-                ref,
-                0.0,
-                0.0,
-                (cfg.lambda_smooth, cfg.lambda_feasibility),
-                cfg.clearance,
-                (cfg.max_vel, cfg.max_acc),
-            )[0]
-
-        return sp.ctrl, free, fun
-
-    def ours(req):  # noqa: ANN001, ANN202
-        x0, free, fun = setup(req)
-        vg = jax.value_and_grad(lambda x: (fun(x), fun(x)), has_aux=True)
-        res = lbfgs.minimize(vg, x0, cfg.rebound, variables=free, x_scale=cfg.gradient_scale)
-        return fun(res.x), res.iterations
-
-    def theirs(req):  # noqa: ANN001, ANN202
-        x0, _, fun = setup(req)
-        opt = optax.lbfgs(memory_size=cfg.rebound.memory)
-        vg = optax.value_and_grad_from_state(fun)
-
-        def step(carry):  # noqa: ANN001, ANN202
-            x, state = carry
-            value, grad = vg(x, state=state)
-            updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
-            return optax.apply_updates(x, updates), state
-
-        def going(carry):  # noqa: ANN001, ANN202
-            _, state = carry
-            k = otu.tree_get(state, "count")
-            err = otu.tree_l2_norm(otu.tree_get(state, "grad"))
-            return (k == 0) | ((k < cfg.rebound.max_iterations) & (err >= tol))
-
-        x, state = jax.lax.while_loop(going, step, (x0, opt.init(x0)))
-        return fun(x), otu.tree_get(state, "count")
-
-    out = {}
-    for name, solver in (("jaxfly", ours), ("optax", theirs)):
-        fn = jax.jit(solver)
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(jax.tree_util.tree_map(lambda x: x[0], problems)))
-        compile_s = time.perf_counter() - t0
-        times, iters, values = [], [], []
-        for i in range(count):
-            req = jax.tree_util.tree_map(lambda x, i=i: x[i], problems)
-            jax.block_until_ready(fn(req))
-            t0 = time.perf_counter()
-            value, its = jax.block_until_ready(fn(req))
-            times.append(time.perf_counter() - t0)
-            iters.append(int(its))
-            values.append(float(value))
-        out[name] = {
-            "time_ms_median": float(np.median(times) * 1e3),
-            "iterations_median": float(np.median(iters)),
-            "cost_median": float(np.median(values)),
-            "compile_s": compile_s,
-        }
-    out["optax_over_jaxfly_time"] = out["optax"]["time_ms_median"] / out["jaxfly"]["time_ms_median"]
-    return out

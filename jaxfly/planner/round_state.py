@@ -57,7 +57,8 @@ class Rounds(NamedTuple):
     status: jax.Array
 
 
-def _empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
+def empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
+    """No {p, v} anchor pairs: (points, directions, valid, count per point), fixed shapes."""
     cap, k = cfg.capacity, cfg.pairs_per_point
     return (
         jnp.zeros((cap, k, 3), dtype),
@@ -77,7 +78,7 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
         q=spline.ctrl,
         dt=spline.dt,
         ref=jnp.zeros((cfg.capacity - 2, 3), dtype),
-        pairs=_empty_pairs(cfg, dtype),
+        pairs=empty_pairs(cfg, dtype),
         lam=jnp.asarray(cfg.lambda_collision, dtype),
         stage=jnp.asarray(REBOUND, i32),
         rebounds=zero,
