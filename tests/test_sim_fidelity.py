@@ -43,3 +43,25 @@ def test_reference_refuses_what_l2f_cannot_represent() -> None:
     airframes = fidelity_airframes(2, seed=0)
     with pytest.raises(ValueError, match="disturbance"):
         run_reference(airframes.replace(disturbance_force_std=np.ones(2)), RECOVER)
+
+
+def test_bench_sweep_cli_writes_its_three_parts(tmp_path) -> None:
+    import json
+
+    from jaxfly.cli import main
+
+    out = tmp_path / "sweep.json"
+    argv = ["bench", "sweep", "--airframes", "8", "--scale", "8", "--scaling-devices", "1"]
+    assert main([*argv, "--per-device", "8", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    head = report["head_to_head"]  # jaxfly and foundation-policy + l2f on the same 8 airframes
+    assert head["airframes"] == 8 and head["outcome_agreement"] == 1.0
+    assert head["ratio_jaxfly_over_l2f"] == pytest.approx(
+        head["wall_s_jaxfly"] / head["wall_s_l2f"]
+    )
+    assert head["ratio_with_compile"] > head["ratio_jaxfly_over_l2f"]
+    (row,) = report["scaling"]
+    assert row["airframes"] == 8 and row["steps"] == 500  # 5 s at 100 Hz
+    assert row["policy_steps_per_s"] == pytest.approx(8 * 500 / row["wall_s"], rel=1e-6)
+    (weak,) = report["weak_scaling"]
+    assert weak["devices"] == 1 and weak["efficiency"] == pytest.approx(1.0)
