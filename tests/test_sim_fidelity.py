@@ -65,3 +65,17 @@ def test_bench_sweep_cli_writes_its_three_parts(tmp_path) -> None:
     assert row["policy_steps_per_s"] == pytest.approx(8 * 500 / row["wall_s"], rel=1e-6)
     (weak,) = report["weak_scaling"]
     assert weak["devices"] == 1 and weak["efficiency"] == pytest.approx(1.0)
+
+
+def test_fidelity_script_exits_zero_and_writes_the_comparison(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "fidelity.json"
+    cmd = [sys.executable, "scripts/fidelity_l2f.py", "--airframes", "8", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["airframes"] == 8 and result["success_rate_difference_pp"] <= 1.0
+    assert f"wrote {out}" in done.stdout
