@@ -38,30 +38,22 @@ def test_unknown_backend_is_a_clear_error(capsys):
 
 def test_bench_sim_writes_the_report(tmp_path):
     out = tmp_path / "sim.json"
-    code = main(
-        [
-            "bench",
-            "sim",
-            "--backend",
-            "analytic",
-            "--batch",
-            "2",
-            "--steps",
-            "5",
-            "--min-seconds",
-            "0.01",
-            "--json",
-            str(out),
-        ]
-    )
-    assert code == 0
+    # mjx takes the analytic row's code path (its layout is batch-first: vmap_step, which
+    # tests/test_dynamics_mjx.py checks), for ~45 s of compiling here; l2f is the reference.
+    argv = ["bench", "sim", "--backend", "analytic,l2f", "--batch", "2", "--steps", "5"]
+    assert main([*argv, "--min-seconds", "0.01", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert report["device"].startswith("cpu")
     assert report["compile_cache"] is None  # tests run with JAXFLY_COMPILE_CACHE=off (conftest)
-    (row,) = report["rows"]
-    assert row["backend"] == "analytic" and row["batch"] == 2
-    assert row["env_steps_per_s"] > 0 and row["compile_s"] > 0 and row["step_latency_us"] > 0
-    assert set(row) >= {"backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s"}
+    rows = {row["backend"]: row for row in report["rows"]}
+    assert set(rows) == {"analytic", "l2f"}
+    for row in rows.values():
+        assert set(row) >= {"backend", "batch", "env_steps_per_s", "step_latency_us", "vs_l2f"}
+        assert row["batch"] == 2 and row["env_steps_per_s"] > 0 and row["step_latency_us"] > 0
+    assert rows["analytic"]["compile_s"] > 0  # compared with l2f's rate in the same run:
+    ratio = rows["analytic"]["env_steps_per_s"] / rows["l2f"]["env_steps_per_s"]
+    assert rows["analytic"]["vs_l2f"] == pytest.approx(ratio)
+    assert rows["l2f"]["vs_l2f"] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("batch", ["0", "x", ""])
