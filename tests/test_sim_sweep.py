@@ -14,6 +14,7 @@ import pytest
 from jaxfly.cli import main
 from jaxfly.dynamics import crazyflie, hover_state, sample_airframes, stack_airframes
 from jaxfly.dynamics.backends import get_backend
+from jaxfly.dynamics.presets import PRESETS, get_preset
 from jaxfly.dynamics.scene import EMPTY_SCENE
 from jaxfly.policy.registry import get_policy
 from jaxfly.sim import rollout
@@ -26,6 +27,8 @@ from jaxfly.sim.sweep import run_episodes
 from tests.policy_fixtures import shared_raptor_dir
 
 BACKEND = get_backend("analytic")
+# One episode call against the sweep's segmented scans: float32 sums in another order.
+SEGMENTS_ATOL_M = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -203,3 +206,32 @@ def test_sweep_cli_end_to_end(tmp_path) -> None:
     ):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert "success rate" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name", ["step", "figure8"])
+def test_one_drone_episode_equals_the_sweep_runner_for_the_cascade(name: str) -> None:
+    # rollout.episode (one drone, one call) against run_episodes (the sweep's batched, segmented
+    # runner), with the registry's PX4-style cascade on the three presets.
+    policy, shared = get_policy("cascade")
+    scenario = get_scenario(name)
+    airframes = stack_airframes([get_preset(p) for p in sorted(PRESETS)])
+    keys = jax.random.split(jax.random.key(5), len(PRESETS))
+    states = jax.vmap(rollout.initial_state, in_axes=(0, None, 0))(keys, scenario, airframes)
+    world = BACKEND.make_params(airframes, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
+
+    def one(af, st, wp):  # noqa: ANN001, ANN202
+        return rollout.episode(policy, BACKEND, scenario, shared, wp, af, st)
+
+    alone = jax.jit(jax.vmap(one))(airframes, states, world)
+    host = jax.tree_util.tree_map(np.asarray, (airframes, states))
+    run = run_episodes(policy, shared, BACKEND, scenario, host[0], _with_episode_axis(host[1]))
+    for field in ("crashed", "nonfinite", "final_error_m", "track_error_m", "max_error_m"):
+        np.testing.assert_allclose(
+            run.episodes[field][:, 0], np.asarray(getattr(alone, field)), atol=SEGMENTS_ATOL_M
+        )
+    assert not run.episodes["crashed"].any()  # the cascade flies every preset through it
+    assert summarize({k: v[:, 0] for k, v in run.episodes.items()}, scenario)["success_rate"] == 1.0
+
+
+def _with_episode_axis(tree):  # noqa: ANN001, ANN202
+    return jax.tree_util.tree_map(lambda x: x[:, None], tree)
