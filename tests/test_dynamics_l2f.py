@@ -18,7 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.dynamics import attitude_error, crazyflie, rotation_matrix, sample_airframes, step
+from jaxfly.dynamics import (
+    attitude_error,
+    crazyflie,
+    hover_state,
+    rotation_matrix,
+    sample_airframes,
+    step,
+)
 from jaxfly.dynamics.l2f_json import airframe_from_l2f, airframe_to_l2f, l2f_template
 from jaxfly.dynamics.l2f_reference import L2FBatch
 
@@ -29,6 +36,7 @@ from jaxfly.dynamics.l2f_reference import L2FBatch
 # 1e-4 m / 1e-4 rad separates the two by orders of magnitude on both sides.
 POSITION_TOL_M = 1e-4
 ATTITUDE_TOL_RAD = 1e-4
+ONE_STEP_TOL = 1e-6  # one step from states written into l2f, every state component
 # Steps are compared until l2f's own episode termination (|p| > 1 m, |v| > 2 m/s, |w| > 35 rad/s,
 # its training defaults): past it an airframe the policy cannot fly diverges exponentially and
 # round-off is amplified without bound, as in any chaotic comparison.
@@ -206,3 +214,44 @@ def test_bad_l2f_documents(mutate, message):
     mutate(doc)
     with pytest.raises(ValueError, match=message):
         airframe_from_l2f(doc)
+
+
+def test_states_written_into_l2f_read_back_and_step_as_ours() -> None:
+    n = 4
+    ours = sample_airframes(jax.random.key(2), n).replace(disturbance_force_std=jnp.zeros(n))
+    sim = L2FBatch(n, seed=1)
+    sim.set_airframes(ours)
+    rng = np.random.default_rng(4)
+    hover = jax.vmap(hover_state)(ours)
+    axis_angle = 0.3 * rng.standard_normal((n, 3))
+    angle = np.linalg.norm(axis_angle, axis=1, keepdims=True)
+    quaternion = np.concatenate([np.cos(angle / 2), np.sin(angle / 2) * axis_angle / angle], 1)
+    written = hover.replace(
+        position=rng.uniform(-0.5, 0.5, (n, 3)),
+        quaternion=quaternion,
+        velocity=rng.uniform(-1, 1, (n, 3)),
+        angular_velocity=rng.uniform(-1, 1, (n, 3)),
+    )
+    written = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), written)
+    sim.set_states(written)
+    read = sim.get_states()
+    for name in ("position", "quaternion", "velocity", "angular_velocity", "rotor_state"):
+        np.testing.assert_array_equal(getattr(read, name), getattr(written, name))  # float32 both
+    actions = np.asarray(jax.vmap(lambda af: af.hover_action())(ours)) + 0.1 * rng.uniform(
+        -1, 1, (n, 4)
+    )
+    sim.step(actions.astype(np.float32))
+    with jax.enable_x64(True):
+        as64 = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)  # noqa: E731
+        ref = jax.jit(jax.vmap(step))(
+            as64(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), ours)),
+            as64(written),
+            jnp.asarray(actions, jnp.float32).astype(jnp.float64),
+        )
+    stepped = sim.get_states()
+    for name in ("position", "quaternion", "velocity", "angular_velocity", "rotor_state"):
+        # One step: l2f's float32 round-off alone (6e-8 seen), a modelling error is >= 1e-3.
+        np.testing.assert_allclose(getattr(stepped, name), getattr(ref, name), atol=ONE_STEP_TOL)
+    assert np.abs(stepped.velocity - written.velocity).max() > 1e-2  # the step did something
+    with pytest.raises(ValueError, match="disturbance"):
+        sim.set_states(written.replace(disturbance_force=np.ones((n, 3), np.float32)))
