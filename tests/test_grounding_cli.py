@@ -12,7 +12,7 @@ import pytest
 import jaxfly.bench.cli as bench_cli
 import jaxfly.cli as cli
 from jaxfly.grounding.grid import GRID_MODES, cell_names
-from jaxfly.grounding.imageio import load_depth, save_depth_png
+from jaxfly.grounding.imageio import check_rgb, encode_jpeg, load_depth, load_rgb, save_depth_png
 from jaxfly.grounding.oracle import true_cell
 from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply, closed_port
 from tests.grounding_fixtures import bin_frame
@@ -187,3 +187,30 @@ def test_grid_ablation_script_runs(tmp_path, capsys):
     for row in rows.values():
         assert 0.0 <= row["valid_goal_rate"] <= row["depth_valid_rate"] <= 1.0
     assert "valid goal" in capsys.readouterr().out
+
+
+def test_image_files_that_cannot_be_used_say_why(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no image at"):
+        load_rgb(tmp_path / "missing.png")
+    with pytest.raises(FileNotFoundError, match="no depth image at"):
+        load_depth(tmp_path / "missing.png")
+    text = tmp_path / "notes.png"
+    text.write_text("not an image")
+    with pytest.raises(ValueError, match="not an image OpenCV can read"):
+        load_rgb(text)
+    with pytest.raises(ValueError, match="not an image OpenCV can read"):
+        load_depth(text)
+    eight_bit = tmp_path / "depth8.png"
+    cv2.imwrite(str(eight_bit), np.full((4, 6), 7, np.uint8))
+    with pytest.raises(ValueError, match="16-bit single channel"):
+        load_depth(eight_bit)
+    cube = tmp_path / "depth.npy"
+    np.save(cube, np.ones((2, 4, 6), np.float32))
+    with pytest.raises(ValueError, match="must be 2-D metres"):
+        load_depth(cube)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        check_rgb(np.zeros((4, 6, 3), np.float32))
+    # A strong reduction (INTER_AREA) keeps the aspect ratio: 640 x 480 to 160 x 120.
+    jpeg = encode_jpeg(np.zeros((480, 640, 3), np.uint8), max_side=160)
+    small = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert small.shape == (120, 160, 3)
