@@ -13,6 +13,8 @@ every step's action computed from that simulator's own state.
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -255,3 +257,23 @@ def test_states_written_into_l2f_read_back_and_step_as_ours() -> None:
     assert np.abs(stepped.velocity - written.velocity).max() > 1e-2  # the step did something
     with pytest.raises(ValueError, match="disturbance"):
         sim.set_states(written.replace(disturbance_force=np.ones((n, 3), np.float32)))
+
+
+def test_l2f_documents_load_from_files_and_text(tmp_path):
+    doc = airframe_to_l2f(crazyflie(), dt=0.0025)
+    assert doc["integration"]["dt"] == 0.0025
+    path = tmp_path / "crazyflie.json"
+    path.write_text(json.dumps(doc))
+    for source in (path, str(path), json.dumps(doc), doc["dynamics"]):
+        got = airframe_from_l2f(source)
+        np.testing.assert_allclose(got.mass, crazyflie().mass)
+        np.testing.assert_allclose(got.inertia, crazyflie().inertia, rtol=1e-12)
+    with pytest.raises(FileNotFoundError, match="l2f parameter file not found"):
+        airframe_from_l2f(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="not valid l2f parameter JSON"):
+        airframe_from_l2f('{"dynamics": ')
+    doc["dynamics"]["J"] = [1e-5, 1e-5, 2e-5]
+    with pytest.raises(ValueError, match=r"dynamics.J must be 3x3, got shape \(3,\)"):
+        airframe_from_l2f(doc)
+    with pytest.raises(ValueError, match="index the batch first"):
+        airframe_to_l2f(sample_airframes(jax.random.key(0), 2))
