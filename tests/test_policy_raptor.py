@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 
 import h5py
 import jax
@@ -84,6 +85,36 @@ def test_wrong_file_is_rejected(tmp_path) -> None:
         f.create_group("critic")
     with pytest.raises(ValueError, match="actor/layers"):
         raptor.load_params(other)
+
+
+def _edit_layer(layer, how: str) -> None:  # noqa: ANN001
+    if how == "type":
+        layer.attrs["type"] = "gru"
+    elif how == "activation":
+        layer.attrs["activation_function"] = "TANH"
+    elif how == "missing":
+        del layer["weights"]
+    else:  # a layer of another width
+        del layer["weights"]["parameters"]
+        layer["weights"].create_dataset("parameters", data=np.zeros((8, 22), np.float32))
+
+
+@pytest.mark.parametrize(
+    ("how", "message"),
+    [
+        ("type", "layer 0 must be 'dense', got 'gru'"),
+        ("activation", "layer 0 must use activation RELU, got TANH"),
+        ("missing", "has no 'weights'"),
+        ("shape", r"must have shape \(16, 22\), got \(8, 22\)"),
+    ],
+)
+def test_edited_checkpoints_name_what_is_wrong(tmp_path, how: str, message: str) -> None:
+    edited = tmp_path / "edited.h5"
+    shutil.copy(shared_raptor_dir() / "raptor_checkpoint.h5", edited)
+    with h5py.File(edited, "r+") as f:
+        _edit_layer(f["actor"]["layers"]["0"], how)
+    with pytest.raises(ValueError, match=message):
+        raptor.load_params(edited)
 
 
 def _random_states(key: jax.Array, n: int) -> QuadState:
