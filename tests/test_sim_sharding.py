@@ -133,3 +133,17 @@ def test_two_process_distributed_sweep_matches_one_process(tmp_path) -> None:
     csv_single = np.genfromtxt(tmp_path / "single" / "airframes.csv", delimiter=",", names=True)
     np.testing.assert_array_equal(csv_multi["mass_kg"], csv_single["mass_kg"])
     np.testing.assert_array_equal(csv_multi["success_rate"], csv_single["success_rate"])
+
+
+def test_device_specs_resolve_or_say_what_exists() -> None:
+    import jax
+    import pytest
+
+    from jaxfly.sim.sharding import resolve_devices
+
+    assert resolve_devices("all") == jax.devices()
+    assert resolve_devices("1") == jax.devices()[:1]
+    with pytest.raises(ValueError, match="'all' or a positive integer, got 'two'"):
+        resolve_devices("two")
+    with pytest.raises(ValueError, match=r"--devices 99: only \d+ cpu device\(s\) available"):
+        resolve_devices("99")

@@ -169,7 +169,7 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
     assert advance_b._cache_size() == 2
 
 
-def test_sweep_cli_end_to_end(tmp_path) -> None:
+def test_sweep_cli_end_to_end(tmp_path, capsys) -> None:
     out = tmp_path / "sweep"
     code = main(
         [
@@ -184,12 +184,14 @@ def test_sweep_cli_end_to_end(tmp_path) -> None:
             "3",
             "--out",
             str(out),
-            "--no-progress",
             "--checkpoint",
             str(shared_raptor_dir() / "raptor_checkpoint.h5"),
         ]
     )
     assert code == 0
+    captured = capsys.readouterr()
+    assert "sweep raptor/recover" in captured.err and "500/500" in captured.err  # the bar
+    assert "raptor / recover: success" in captured.out
     summary = json.loads((out / "summary.json").read_text())
     assert tuple(summary) == SUMMARY_KEYS
     assert summary["airframes"] == 6 and summary["seed"] == 3 and summary["policy"] == "raptor"
