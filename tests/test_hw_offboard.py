@@ -304,3 +304,26 @@ def test_plain_pymavlink_client_flies_offboard(controller: Controller) -> None:
     finally:
         vehicle.stop()
         conn.close()
+
+
+def test_registry_cascade_flies_the_vehicle_offboard() -> None:
+    # `jaxfly sitl --controller cascade`: the registry's PX4-style cascade, adapted to the
+    # vehicle by hw.sitl.controllers, through the same handshake as any controller.
+    from jaxfly.hw.sitl.controllers import controller_from_policy, controller_names, get_controller
+    from jaxfly.policy.registry import get_policy
+
+    assert {"raptor", "cascade"} <= set(controller_names())
+    cascade = get_controller("cascade", get_preset("x500"))
+    assert cascade.name == "cascade"
+    bridge, vehicle, _ = make_pair(cascade)
+    try:
+        take_off(bridge, altitude=1.0)
+        assert fly_to(bridge, [0.8, 0.4, 1.3])
+        bridge.land()
+        assert wait_until(lambda: not bridge.telemetry().armed, 10.0)
+    finally:
+        bridge.close()
+        vehicle.stop()
+    policy, shared = get_policy("cascade", control_rate_hz=400)
+    with pytest.raises(ValueError, match="sitl vehicle steps at 100 Hz"):
+        controller_from_policy(policy, shared, get_preset("x500"))
