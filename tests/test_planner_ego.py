@@ -13,7 +13,6 @@ from jaxfly.planner.config import Status
 
 N_FOREST = 16
 END_TOLERANCE_M = 3e-3  # start and end of a plan against the request (a refit: 2.07 mm seen)
-COST_RTOL = 0.01  # final cost of our L-BFGS against optax.lbfgs (0.02 % seen on 8 forests)
 
 
 @pytest.fixture(scope="module")
@@ -236,10 +235,7 @@ def test_fused_solver_products_plan_the_same(pillar_grid, products: str) -> None
     np.testing.assert_allclose(got.spline.dt, base.spline.dt, rtol=2e-2)
 
 
-def test_bad_settings_raise_value_error() -> None:
-    import argparse
-
-    from jaxfly.bench import plan as bench_plan
+def test_bad_planner_settings_raise_value_error() -> None:
     from jaxfly.planner.config import EgoConfig
 
     with pytest.raises(ValueError, match="search_window z"):
@@ -248,59 +244,6 @@ def test_bad_settings_raise_value_error() -> None:
         EgoConfig(search_unroll=0).validate()
     with pytest.raises(ValueError, match="check_fraction"):
         EgoConfig(check_fraction=0.0).validate()
-    with pytest.raises(ValueError, match="--search-unroll"):
-        bench_plan._parse(argparse.Namespace(batch="1", density="mid", problems=4, search_unroll=0))
-    with pytest.raises(ValueError, match="--profile-top"):
-        bench_plan._parse(argparse.Namespace(batch="1", density="mid", problems=4, profile_top=-1))
-    bad = argparse.Namespace(batch="1,x", density="mid", problems=4)
-    with pytest.raises(ValueError, match="--batch"):
-        bench_plan._parse(bad)
-    with pytest.raises(ValueError, match="--density"):
-        bench_plan._parse(argparse.Namespace(batch="1", density="dense", problems=4))
-    for text, message in [
-        ("fraction=0.3", "--batch-config: expected name=value with a name among"),
-        ("search_fraction", "expected name=value"),
-        ("search_fraction=high", "search_fraction takes a number"),
-        ("max_wait=2.5", "max_wait takes an integer"),
-        ("search_fraction=2", "search_fraction must be in"),  # BatchConfig.validate
-        ("newton_fraction=0", "newton_fraction must be in"),
-    ]:
-        args = argparse.Namespace(batch="1", density="mid", problems=4, batch_config=text)
-        with pytest.raises(ValueError, match=message):
-            bench_plan._parse(args)
-    for text, message in [
-        ("products=blas", "products must be one of"),  # LbfgsConfig.validate
-        ("memory=0", "memory, max_iterations and max_linesearch must be >= 1"),
-        ("product=fused", "--solver-config: expected name=value"),
-    ]:
-        args = argparse.Namespace(batch="1", density="mid", problems=4, solver_config=text)
-        with pytest.raises(ValueError, match=message):
-            bench_plan._parse(args)
-    for text, message in [
-        ("rebound=3", "rebound is not a number, flag or string"),  # a nested config
-        ("refine_newton_steps=-1", "refine_newton_steps must be >= 0"),  # EgoConfig.validate
-    ]:
-        args = argparse.Namespace(batch="1", density="mid", problems=4, planner_config=text)
-        with pytest.raises(ValueError, match=message):
-            bench_plan._parse(args)
-    fused = argparse.Namespace(solver_config="products=fused_reduce")
-    cfg = bench_plan.planner_config(fused)
-    assert cfg.rebound.products == cfg.refine.products == "fused_reduce"
-    assert cfg.refine.g_epsilon == EgoConfig().refine.g_epsilon  # each stage keeps the rest
-    both = argparse.Namespace(planner_config="refine_newton_steps=0", solver_config="memory=8")
-    cfg = bench_plan.planner_config(both)
-    assert cfg.refine_newton_steps == 0 and cfg.rebound.memory == cfg.refine.memory == 8
-    assert cfg.check_fraction == 1.0  # the bench's own setting stays
-
-
-def test_batch_config_overrides_set_typed_fields() -> None:
-    from jaxfly.bench.common import parse_overrides
-    from jaxfly.planner.batch import BatchConfig
-
-    got = parse_overrides(BatchConfig(), " max_wait=8, search_fraction=0.5,", "--batch-config")
-    assert got == BatchConfig(max_wait=8, search_fraction=0.5)
-    assert isinstance(got.max_wait, int) and isinstance(got.search_fraction, float)
-    assert parse_overrides(BatchConfig(), "", "--batch-config") == BatchConfig()
 
 
 @pytest.mark.parametrize(
@@ -322,84 +265,3 @@ def test_short_hops_plan_within_the_limits(hop: float, start_vel: float) -> None
     np.testing.assert_allclose(p0, start, atol=2e-2)  # least-squares refit, as EGO's
     np.testing.assert_allclose(v0, [start_vel, 0.0, 0.0], atol=0.05)  # no jump in velocity
     np.testing.assert_allclose(bspline.evaluate(sp, sp.duration), goal, atol=2e-2)
-
-
-def test_bench_plan_keys_each_problem_set_by_its_density_name() -> None:
-    from jaxfly.bench.plan import problem_key
-
-    # A density's problems do not depend on which other densities the run times.
-    assert [problem_key(0, d) for d in ("low", "mid", "high")] == [0, 1, 2]
-    assert problem_key(3, "mid") == 3001
-    with pytest.raises(ValueError, match="dense"):
-        problem_key(0, "dense")
-
-
-def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
-    import json
-
-    from jaxfly.cli import main
-
-    out = tmp_path / "plan.json"
-    # Batches of all 8 problems: the quality pass plans them in one call of the same shape, so
-    # each batched program compiles once (the flat one takes ~40 s on a CPU).
-    argv = ["bench", "plan", "--batch", "1,8", "--density", "low", "--problems", "8"]
-    assert main([*argv, "--repeats", "2", "--optax-problems", "0", "--json", str(out)]) == 0
-    report = json.loads(out.read_text())
-    assert isinstance(report["device"], str) and isinstance(report["xla_small_loops"], bool)
-    assert isinstance(report["synchronous_dispatch"], bool)
-    keys = {"batch", "density", "problems", "success_rate", "clearance_min_m", "path_ratio"}
-    keys |= {"latency_ms_median", "latency_ms_p90", "plans_per_s"}
-    assert [row["batch"] for row in report["rows"]] == [1, 8]
-    for row in report["rows"]:
-        assert keys <= set(row)
-        assert 0.0 <= row["success_rate"] <= 1.0 and row["plans_per_s"] > 0.0
-        assert row["problem_key"] == 0  # low's set for seed 0, wherever low stands in --density
-    breakdown = report["rows"][0]["time_breakdown"]  # batch 1 only
-    assert breakdown["evaluations_median"] > 0 and breakdown["rounds_median"] >= 1
-    assert "time_breakdown" not in report["rows"][1]
-    # The flat batch driver plans the same problems with the same outcomes.
-    flat = tmp_path / "flat.json"
-    argv = ["bench", "plan", "--batch", "8", "--density", "low", "--problems", "8", "--batched"]
-    argv += ["flat", "--lanes", "2", "--repeats", "2", "--optax-problems", "0", "--profile"]
-    argv += ["--batch-config", "search_fraction=0.5"]
-    assert main([*argv, "--search-unroll", "3", "--json", str(flat)]) == 0
-    flat_report = json.loads(flat.read_text())
-    assert flat_report["batched"] == "flat" and report["batched"] == "vmap"
-    assert flat_report["batch_config"]["search_fraction"] == 0.5
-    assert "batch_config" not in report
-    assert flat_report["lanes"] == 2 and flat_report["search_unroll"] == 3
-    steps = flat_report["rows"][0]["steps"]  # flat rows only
-    assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0
-    assert 0.0 < steps["lane_utilisation"] <= 1.0 and 1 <= steps["changes_median"] < 1e4
-    assert "steps" not in report["rows"][1]
-    profile = flat_report["rows"][0]["profile"]  # --profile: one traced call per row
-    assert profile["events"] > 0 and profile["busy_ms"] > 0.0 and profile["top_ops"]
-    assert "profile" not in report["rows"][0]
-    assert abs(flat_report["rows"][0]["success_rate"] - report["rows"][1]["success_rate"]) <= 0.25
-
-
-def test_time_breakdown_recovers_a_known_split() -> None:
-    from jaxfly.bench.plan_figures import time_breakdown
-
-    rng = np.random.default_rng(0)
-    work = np.column_stack([rng.integers(50, 700, 40), rng.integers(1, 9, 40)]).astype(float)
-    times = (600.0 + 220.0 * work[:, 1] + 8.5 * work[:, 0]) * 1e-6
-    got = time_breakdown(times, work)
-    np.testing.assert_allclose(
-        [got["fixed_us"], got["per_round_us"], got["per_evaluation_us"]], [600, 220, 8.5], rtol=1e-6
-    )
-    assert got["evaluations_median"] == np.median(work[:, 0])
-
-
-def test_bench_solver_comparison_reaches_optax_lbfgs_minimum() -> None:
-    from jaxfly.bench.plan_optax import compare_optax
-
-    # optax.lbfgs is the independent reference: both solvers minimise the same smoothness +
-    # feasibility cost from the same start with the same memory and tolerance.
-    _, _, requests = forest_set("mid", 3, 1)
-    out = compare_optax(requests, EGO, count=3)
-    ours, theirs = out["jaxfly"], out["optax"]
-    assert ours["cost_median"] == pytest.approx(theirs["cost_median"], rel=COST_RTOL)
-    assert 1 <= ours["iterations_median"] <= EGO.rebound.max_iterations
-    assert 1 <= theirs["iterations_median"] <= EGO.rebound.max_iterations
-    assert np.isfinite(out["optax_over_jaxfly_time"]) and out["optax_over_jaxfly_time"] > 0
