@@ -244,12 +244,11 @@ def test_states_written_into_l2f_read_back_and_step_as_ours() -> None:
     )
     sim.step(actions.astype(np.float32))
     with jax.enable_x64(True):
-        as64 = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)  # noqa: E731
-        ref = jax.jit(jax.vmap(step))(
-            as64(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), ours)),
-            as64(written),
-            jnp.asarray(actions, jnp.float32).astype(jnp.float64),
+        # What l2f holds (float32), stepped by ours in float64.
+        as_l2f = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: jnp.asarray(np.asarray(x, np.float32), jnp.float64), tree
         )
+        ref = jax.jit(jax.vmap(step))(as_l2f(ours), as_l2f(written), as_l2f(actions))
     stepped = sim.get_states()
     for name in ("position", "quaternion", "velocity", "angular_velocity", "rotor_state"):
         # One step: l2f's float32 round-off alone (6e-8 seen), a modelling error is >= 1e-3.
