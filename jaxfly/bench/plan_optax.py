@@ -25,6 +25,7 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     import optax.tree_utils as otu
 
     from jaxfly.planner import costs, ego, lbfgs, round_state
+    from jaxfly.planner.batch import take
 
     tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
 
@@ -53,7 +54,12 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
 
     def ours(req):  # noqa: ANN001, ANN202
         x0, free, fun = setup(req)
-        vg = jax.value_and_grad(lambda x: (fun(x), fun(x)), has_aux=True)
+
+        def value_and_aux(x):  # noqa: ANN001, ANN202 - minimize wants (value, aux)
+            value = fun(x)
+            return value, value
+
+        vg = jax.value_and_grad(value_and_aux, has_aux=True)
         res = lbfgs.minimize(vg, x0, cfg.rebound, variables=free, x_scale=cfg.gradient_scale)
         return fun(res.x), res.iterations
 
@@ -81,11 +87,11 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     for name, solver in (("jaxfly", ours), ("optax", theirs)):
         fn = jax.jit(solver)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(jax.tree_util.tree_map(lambda x: x[0], problems)))
+        jax.block_until_ready(fn(take(problems, 0)))
         compile_s = time.perf_counter() - t0
         times, iters, values = [], [], []
         for i in range(count):
-            req = jax.tree_util.tree_map(lambda x, i=i: x[i], problems)
+            req = take(problems, i)
             jax.block_until_ready(fn(req))
             t0 = time.perf_counter()
             value, its = jax.block_until_ready(fn(req))
