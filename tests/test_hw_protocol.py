@@ -3,6 +3,7 @@
 import select
 import socket
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -137,6 +138,76 @@ def test_endpoint_send_without_peer_is_counted() -> None:
     endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 1, 191)
     assert not endpoint.send(endpoint.encode("heartbeat", 18, 8, 0, 0, 4))
     assert endpoint.counters.send_failures == 1
+    endpoint.close()
+
+
+def _poll_until(endpoint: MavEndpoint, datagrams: int) -> None:
+    for _ in range(100):
+        endpoint.poll(0.02)
+        if endpoint.counters.datagrams >= datagrams:
+            return
+    raise AssertionError(f"{endpoint.counters.datagrams} of {datagrams} datagrams arrived")
+
+
+def _sender() -> socket.socket:
+    """A UDP socket on loopback (bound, so its address is the one the endpoint sees)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+def _got(sock: socket.socket) -> bool:
+    """Whether ``sock`` has a datagram waiting (within 0.2 s), draining it."""
+    if not select.select([sock], [], [], 0.2)[0]:
+        return False
+    sock.recv(2048)
+    return True
+
+
+def test_pinned_endpoint_answers_only_its_first_peer_until_it_falls_silent() -> None:
+    # The bridge pins the first vehicle that talks: a second sender on the same port (another
+    # vehicle, a stray SITL) gets no setpoints while the first is alive.
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 255, 190, pin_first_peer=True,
+                           peer_timeout_s=0.3)  # fmt: skip
+    first, second = _sender(), _sender()
+    dest = endpoint.transport.local_address
+    first.sendto(_heartbeat(1), dest)
+    _poll_until(endpoint, 1)
+    second.sendto(_heartbeat(1), dest)
+    _poll_until(endpoint, 2)
+    assert endpoint.counters.messages == 2  # the second's messages are read, not answered
+    assert endpoint.peers == [first.getsockname()]
+    assert endpoint.send(endpoint.encode("heartbeat", 18, 8, 0, 0, 4))
+    assert _got(first) and not _got(second)
+    time.sleep(0.35)  # the first falls silent past peer_timeout_s
+    second.sendto(_heartbeat(1), dest)
+    _poll_until(endpoint, 3)
+    assert endpoint.peers == [second.getsockname()]
+    for sock in (first, second):
+        sock.close()
+    endpoint.close()
+
+
+def test_unpinned_endpoint_answers_its_newest_peers() -> None:
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0)), 1, 1, max_peers=2)
+    senders = [_sender() for _ in range(3)]
+    for i, sock in enumerate(senders):
+        sock.sendto(_heartbeat(255), endpoint.transport.local_address)
+        _poll_until(endpoint, i + 1)
+    assert endpoint.peers == [s.getsockname() for s in senders[1:]]  # the oldest is dropped
+    assert endpoint.send(endpoint.encode("heartbeat", 2, 12, 0, 0, 3))
+    assert [_got(s) for s in senders] == [False, True, True]
+    assert endpoint.counters.sent == 1
+    for sock in senders:
+        sock.close()
+    endpoint.close()
+
+
+def test_a_value_out_of_a_fields_range_is_a_clear_error_and_sends_nothing() -> None:
+    endpoint = MavEndpoint(UdpTransport(("127.0.0.1", 0), ("127.0.0.1", 9)), 1, 1)
+    with pytest.raises(ValueError, match="cannot pack HEARTBEAT"):
+        endpoint.send(endpoint.encode("heartbeat", 300, 8, 0, 0, 4))  # type is a uint8
+    assert endpoint.counters.sent == endpoint.counters.send_failures == 0
     endpoint.close()
 
 
