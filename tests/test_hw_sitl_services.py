@@ -1,19 +1,23 @@
-"""The fake PX4's parameter service over loopback UDP, read by a plain pymavlink client.
+"""The fake PX4's parameter and message-stream services over loopback UDP, to a pymavlink client.
 
 PX4 answers every PARAM_SET with a PARAM_VALUE of the value it now holds, so a client that asks
 for an impossible value (out of range, an unknown name) learns that nothing changed; the
-commander reads the live table, so a refused set must leave the behaviour as it was.
+commander reads the live table, so a refused set must leave the behaviour as it was. Streams
+are set with SET_MESSAGE_INTERVAL (-1 off, 0 the default rate) and single messages asked for with
+REQUEST_MESSAGE, as MAVSDK and QGC do.
 """
 
 from __future__ import annotations
 
 import struct
+import time
 from collections.abc import Iterator
 
 import pytest
 from pymavlink import mavutil
 
 from jaxfly.dynamics import get_preset
+from jaxfly.hw import px4
 from jaxfly.hw.sitl import params
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from tests.onboard_fixtures import geometric_controller
@@ -89,3 +93,51 @@ def test_refused_sets_leave_the_value_and_say_why(link) -> None:  # noqa: ANN001
     conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", wire, INT32)
     assert _int(_value(conn, "COM_OBL_RC_ACT")) == 4
     assert params.commander_params(vehicle.params).offboard_loss_action == 4
+
+
+def _command(conn: mavutil.mavudp, command: int, *args: float) -> int:
+    """Sends a COMMAND_LONG and returns the MAV_RESULT of its COMMAND_ACK."""
+    values = [*args, *([0.0] * (7 - len(args)))]
+    conn.mav.command_long_send(1, 1, command, 0, *values)
+    for _ in range(200):
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+        if ack is None:
+            break
+        if ack.command == command:
+            return int(ack.result)
+    pytest.fail(f"no COMMAND_ACK for command {command} within 2 s")
+
+
+def _arrivals(conn: mavutil.mavudp, kind: str, seconds: float) -> int:
+    """How many ``kind`` messages arrive in the next ``seconds``."""
+    count, end = 0, time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        if conn.recv_match(type=kind, blocking=True, timeout=left) is not None:
+            count += 1
+    return count
+
+
+def test_message_intervals_and_requests(link) -> None:  # noqa: ANN001
+    conn, vehicle = link
+    interval = px4.MAV_CMD_SET_MESSAGE_INTERVAL
+    accepted, denied = mavutil.mavlink.MAV_RESULT_ACCEPTED, mavutil.mavlink.MAV_RESULT_DENIED
+    assert _command(conn, interval, 32, -1) == accepted  # LOCAL_POSITION_NED off
+    _arrivals(conn, "LOCAL_POSITION_NED", 0.1)  # what was already on its way
+    assert _arrivals(conn, "LOCAL_POSITION_NED", 0.3) == 0
+    assert _command(conn, interval, 32, 100_000) == accepted  # 10 Hz
+    assert vehicle.streams.intervals[32] == pytest.approx(0.1)
+    assert 1 <= _arrivals(conn, "LOCAL_POSITION_NED", 0.5) <= 7
+    assert _command(conn, interval, 32, 0) == accepted  # back to the default, 50 Hz
+    assert vehicle.streams.intervals[32] == pytest.approx(1 / 50)
+    assert _command(conn, interval, 32, -5) == denied
+    assert _command(conn, interval, 148, 1e6) == denied  # AUTOPILOT_VERSION is not a stream
+    unsupported = mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+    assert _command(conn, interval, 999, 1e6) == unsupported
+    assert _command(conn, px4.MAV_CMD_REQUEST_MESSAGE, 999) == unsupported
+    for command, args in [(px4.MAV_CMD_REQUEST_MESSAGE, (148,)),
+                          (px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, (1,))]:  # fmt: skip
+        conn.messages.pop("AUTOPILOT_VERSION", None)
+        assert _command(conn, command, *args) == accepted
+        version = conn.messages.get("AUTOPILOT_VERSION")  # it came before the ack
+        assert version is not None, command
+        assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
