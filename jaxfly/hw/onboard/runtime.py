@@ -16,8 +16,10 @@ on the hover position, then fly to the first goal the supervisor publishes. On `
 and lands.
 
 It fails closed. A supervisor abort, a camera silent for ``camera_timeout_s``, a bridge failsafe,
-the mission timeout and Ctrl-C all end in hold, then land, through the bridge's failsafe. Every
-stage writes to the run log.
+the mission timeout, Ctrl-C and an exception in any stage (a driver error, a bad value, a bug) all
+end in hold, then land, through the bridge's failsafe; the run then reports the exception (status
+``error``, its traceback in the run log) rather than dropping the link with the vehicle in the
+air. Every stage writes to the run log.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+import traceback
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -68,7 +72,7 @@ class RuntimeConfig:
 class Outcome:
     """How a run ended."""
 
-    status: str = "running"  # done, aborted, timeout, interrupted
+    status: str = "running"  # done, aborted, timeout, interrupted, error
     reason: str = ""
     goal: tuple[float, float, float] | None = None
     final_position: tuple[float, float, float] | None = None
@@ -110,6 +114,26 @@ class OnboardRuntime:
                 self._pending_goal = record.goal
         self.log.record("supervisor", record.action, **record.to_dict())
         return record
+
+    def _fault(self, stage: str, err: BaseException) -> None:
+        """An exception in ``stage``: logged with its traceback, then the mission aborts."""
+        reason = f"{stage}: {type(err).__name__}: {err}"
+        if self.outcome.status == "running":
+            self.outcome.status, self.outcome.reason = "error", reason
+        trace = "".join(traceback.format_exception(err))
+        self.log.record("runtime", "error", stage=stage, reason=reason, traceback=trace)
+        self.abort(reason)
+
+    def _guarded(self, loop: Callable[[], None], stage: str) -> Callable[[], None]:
+        """``loop`` for a thread: an exception aborts the mission at once (not after a timeout)."""
+
+        def run() -> None:
+            try:
+                loop()
+            except Exception as err:  # noqa: BLE001 - any fault in a stage: hold, then land
+                self._fault(stage, err)
+
+        return run
 
     def abort(self, reason: str) -> None:
         """Ends the mission: supervisor abort, then the bridge holds and lands."""
@@ -217,6 +241,8 @@ class OnboardRuntime:
             self.abort("operator interrupt (Ctrl-C)")
         except (TimeoutError, RuntimeError) as err:  # CommandError is a RuntimeError
             self.abort(f"{type(err).__name__}: {err}")
+        except Exception as err:  # noqa: BLE001 - a bad value or a bug: land before reporting it
+            self._fault("control", err)
         finally:
             self._stop.set()
             for thread in threads:
@@ -230,7 +256,9 @@ class OnboardRuntime:
         self.planner.reset(hover, self.bridge.telemetry().yaw)
         self._frame_time = time.monotonic()
         loops = ((self._perception_loop, "perception"), (self._grounding_loop, "grounding"))
-        threads += [threading.Thread(target=f, name=n, daemon=True) for f, n in loops]
+        threads += [
+            threading.Thread(target=self._guarded(f, n), name=n, daemon=True) for f, n in loops
+        ]
         for thread in threads:
             thread.start()
         self._control_loop(PlannerReport)
