@@ -327,3 +327,26 @@ def test_registry_cascade_flies_the_vehicle_offboard() -> None:
     policy, shared = get_policy("cascade", control_rate_hz=400)
     with pytest.raises(ValueError, match="sitl vehicle steps at 100 Hz"):
         controller_from_policy(policy, shared, get_preset("x500"))
+
+
+def test_a_raising_event_callback_never_stops_the_stream(controller: Controller) -> None:
+    # The onboard CLI logs every bridge event to disk: a full disk must not kill the threads that
+    # send the heartbeat and the setpoints (PX4 would see the offboard stream stop mid-air).
+    def full_disk(event: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    bridge = MavlinkBridge("udpin:127.0.0.1:0", on_event=full_disk)
+    target = bridge.endpoint.transport.local_address
+    vehicle = SitlVehicle(SitlConfig(target=target, bind=("127.0.0.1", 0)), controller)
+    vehicle.start()
+    bridge.start()
+    try:
+        take_off(bridge, 1.0)  # events: link up, vehicle state changes, the mode switch
+        assert bridge.callback_errors >= 3 and "No space left" in bridge.last_callback_error
+        assert bridge.failsafe_state.phase == failsafe.Phase.NOMINAL
+        assert {"link_restored", "vehicle_state", "mode"} <= {e.kind for e in bridge.events}
+        bridge.land()
+        assert wait_until(lambda: not vehicle.commander.armed, 10.0)
+    finally:
+        bridge.close()
+        vehicle.stop()

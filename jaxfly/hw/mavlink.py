@@ -63,7 +63,10 @@ class MavlinkBridge:
         Args:
             url: Connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``, serial).
             config: Settings (default: :class:`BridgeConfig`).
-            on_event: Called (from the bridge threads) with every :class:`BridgeEvent`.
+            on_event: Called (from the bridge threads) with every :class:`BridgeEvent`. If it
+                raises, the error is counted in :attr:`callback_errors` (the last one kept in
+                :attr:`last_callback_error`) and the bridge goes on: a caller's logging (a full
+                disk) must never stop the heartbeat and setpoint stream.
         """
         config = BridgeConfig() if config is None else config
         self.config = config
@@ -77,6 +80,8 @@ class MavlinkBridge:
             peer_timeout_s=max(1.0, 3.0 * config.failsafe.link_timeout_s),
         )
         self._on_event = on_event
+        self.callback_errors = 0
+        self.last_callback_error = ""
         self._lock = threading.Lock()
         self.commands = CommandChannel(
             self.endpoint,
@@ -156,7 +161,11 @@ class MavlinkBridge:
         event = BridgeEvent(time.monotonic(), kind, detail)
         self.events.append(event)
         if self._on_event is not None:
-            self._on_event(event)
+            try:
+                self._on_event(event)
+            except Exception as err:  # noqa: BLE001 - the stream outranks the caller's callback
+                self.callback_errors += 1
+                self.last_callback_error = f"{type(err).__name__}: {err}"
 
     # ---- receive ---------------------------------------------------------------------------
 
