@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
+import signal
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -11,6 +15,8 @@ import pytest
 
 import jaxfly.bench.cli as bench_cli
 import jaxfly.cli as cli
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import make_backend
 from jaxfly.grounding.grid import GRID_MODES, cell_names
 from jaxfly.grounding.imageio import check_rgb, encode_jpeg, load_depth, load_rgb, save_depth_png
 from jaxfly.grounding.oracle import true_cell
@@ -214,3 +220,23 @@ def test_image_files_that_cannot_be_used_say_why(tmp_path):
     jpeg = encode_jpeg(np.zeros((480, 640, 3), np.uint8), max_side=160)
     small = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert small.shape == (120, 160, 3)
+
+
+def test_replay_server_command_serves_its_replies_in_turn() -> None:
+    # README: `python -m jaxfly.grounding.replay_server` stands in for a VLM without weights.
+    replies = ['{"region": "top-left", "confidence": 0.4}', '{"region": "not visible"}']
+    argv = [sys.executable, "-m", "jaxfly.grounding.replay_server", "--port", "0"]
+    argv += ["--delay", "0.05"] + [arg for reply in replies for arg in ("--reply", reply)]
+    server = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        banner = server.stdout.readline()  # printed once the socket is bound
+        found = re.search(r"at (http://127\.0\.0\.1:\d+/v1) ", banner)
+        assert found, banner
+        request = GroundingRequest(image=np.zeros((48, 64, 3), np.uint8), instruction="the bin")
+        with make_backend("openai", url=found.group(1)) as backend:
+            texts = [backend.query(request).text for _ in range(3)]
+        assert texts == [*replies, replies[0]]  # cycled
+    finally:
+        server.send_signal(signal.SIGINT)  # Ctrl-C: stops serving and exits 0
+        code = server.wait(timeout=10)
+    assert code == 0, server.stderr.read()
