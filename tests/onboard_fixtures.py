@@ -1,4 +1,4 @@
-"""Fixtures of the onboard tests: a geometric controller, a vehicle thread, a cuttable UDP relay.
+"""Onboard test fixtures: a geometric controller, a cuttable UDP relay, a bridge-vehicle pair.
 
 The geometric controller (Lee et al. 2010, SE(3) tracking with an exact rotor allocation) is an
 independent, analytic controller for the simulated vehicle, so that the MAVLink tests do not depend
@@ -18,7 +18,10 @@ import jax
 import jax.numpy as jnp
 
 from jaxfly.dynamics import Airframe, QuadState, rotation_matrix
+from jaxfly.hw.bridge_config import BridgeConfig, BridgeEvent
+from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.sitl.physics import Controller, Reference
+from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 
 
 def geometric_params(airframe: Airframe) -> dict[str, jax.Array]:
@@ -153,3 +156,24 @@ def wait_until(predicate: Any, timeout: float, period: float = 0.02) -> bool:
             break
         time.sleep(period)
     return bool(predicate())
+
+
+def make_pair(
+    controller: Controller,
+    config: BridgeConfig | None = None,
+    relay: bool = False,
+    drop: Callable[[bytes], bool] | None = None,
+    on_event: Callable[[BridgeEvent], None] | None = None,
+) -> tuple[MavlinkBridge, SitlVehicle, UdpRelay | None]:
+    """A started bridge and ``jaxfly sitl`` vehicle on ephemeral loopback ports.
+
+    With ``relay`` the vehicle talks through a :class:`UdpRelay` that ``drop`` can make lossy.
+    """
+    bridge = MavlinkBridge("udpin:127.0.0.1:0", config or BridgeConfig(), on_event=on_event)
+    bridge_addr = bridge.endpoint.transport.local_address
+    link = UdpRelay(bridge_addr, drop) if relay else None
+    target = link.vehicle_side if link else bridge_addr
+    vehicle = SitlVehicle(SitlConfig(target=target, bind=("127.0.0.1", 0)), controller)
+    vehicle.start()
+    bridge.start()
+    return bridge, vehicle, link

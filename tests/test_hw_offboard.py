@@ -8,7 +8,7 @@ wait is bounded in time. The vehicle is flown by the analytic geometric controll
 import math
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -22,7 +22,7 @@ from jaxfly.hw.mavlink import BridgeConfig, CommandError, MavlinkBridge
 from jaxfly.hw.sitl.physics import Controller
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from jaxfly.hw.telemetry import make_setpoint
-from tests.onboard_fixtures import UdpRelay, geometric_controller, wait_until
+from tests.onboard_fixtures import geometric_controller, make_pair, wait_until
 
 TRACK_TOL_M = 0.1  # the acceptance radius
 
@@ -30,22 +30,6 @@ TRACK_TOL_M = 0.1  # the issue's acceptance radius
 @pytest.fixture(scope="module")
 def controller() -> Controller:
     return geometric_controller(get_preset("x500"))
-
-
-def make_pair(
-    controller: Controller,
-    config: BridgeConfig | None = None,
-    relay: bool = False,
-    drop: Callable[[bytes], bool] | None = None,
-) -> tuple[MavlinkBridge, SitlVehicle, UdpRelay | None]:
-    bridge = MavlinkBridge("udpin:127.0.0.1:0", config or BridgeConfig())
-    bridge_addr = bridge.endpoint.transport.local_address
-    link = UdpRelay(bridge_addr, drop) if relay else None
-    target = link.vehicle_side if link else bridge_addr
-    vehicle = SitlVehicle(SitlConfig(target=target, bind=("127.0.0.1", 0)), controller)
-    vehicle.start()
-    bridge.start()
-    return bridge, vehicle, link
 
 
 @pytest.fixture
@@ -335,11 +319,7 @@ def test_a_raising_event_callback_never_stops_the_stream(controller: Controller)
     def full_disk(event: object) -> None:
         raise OSError(28, "No space left on device")
 
-    bridge = MavlinkBridge("udpin:127.0.0.1:0", on_event=full_disk)
-    target = bridge.endpoint.transport.local_address
-    vehicle = SitlVehicle(SitlConfig(target=target, bind=("127.0.0.1", 0)), controller)
-    vehicle.start()
-    bridge.start()
+    bridge, vehicle, _ = make_pair(controller, on_event=full_disk)
     try:
         take_off(bridge, 1.0)  # events: link up, vehicle state changes, the mode switch
         assert bridge.callback_errors >= 3 and "No space left" in bridge.last_callback_error

@@ -24,8 +24,8 @@ from jaxfly.hw.mavlink import BridgeConfig, MavlinkBridge
 from jaxfly.hw.onboard.runlog import RunLog
 from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
 from jaxfly.hw.onboard.stages import TickOutput
-from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
-from tests.onboard_fixtures import geometric_controller
+from jaxfly.hw.sitl.vehicle import SitlVehicle
+from tests.onboard_fixtures import geometric_controller, make_pair
 
 DRIFT_TOL_M = 0.3  # how far the vehicle may wander from the hover point while it holds and lands
 
@@ -73,15 +73,8 @@ class FailingCamera:
 
 @pytest.fixture
 def pair() -> Iterator[tuple[MavlinkBridge, SitlVehicle]]:
-    bridge = MavlinkBridge(
-        "udpin:127.0.0.1:0", BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=0.5))
-    )
-    target = bridge.endpoint.transport.local_address
-    vehicle = SitlVehicle(
-        SitlConfig(target=target, bind=("127.0.0.1", 0)), geometric_controller(get_preset("x500"))
-    )
-    vehicle.start()
-    bridge.start()
+    config = BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=0.5))
+    bridge, vehicle, _ = make_pair(geometric_controller(get_preset("x500")), config)
     yield bridge, vehicle
     bridge.close()
     vehicle.stop()
