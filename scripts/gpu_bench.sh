@@ -4,10 +4,12 @@
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
-# queue); its defaults are the recorded row (65536 mid problems on 8192 lanes, with the settings that planned fastest
-# on an H200 in session 24: --planner-config rebound_newton_steps=5 --batch-config
+# queue); its defaults are the recorded row (1,048,576 mid problems, the bench's 1,024 tiled, on 32,768 lanes: 1.06e5
+# plans/s on one H100 in session 25; sessions 10-24 recorded 65,536 on 8,192: PLAN_BATCH=65536 PLAN_LANES=8192), with
+# the settings that planned fastest on an H200 in session 24: --planner-config rebound_newton_steps=5 --batch-config
 # sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0; set PLAN_PLANNER_CONFIG= and PLAN_BATCH_CONFIG= (empty)
-# for the library's defaults, which the CPU prefers). PLAN_PROFILE=1 adds --profile;
+# for the library's defaults, which the CPU prefers). PLAN_MAPS=copies gives each request a copy of its grid (the
+# rows before session 25; default shared: the call reads the 1,024 grids by index). PLAN_PROFILE=1 adds --profile;
 # PLAN_UNROLL sets --search-unroll (default 4, best on an H200 in session 11); PLAN_GRAPHS=1 also puts XLA's while
 # loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
@@ -70,13 +72,13 @@ for job in "${@:-sim}"; do
       graphs=""; [ "${PLAN_GRAPHS:-0}" = 1 ] && \
         graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
       XLA_FLAGS="${XLA_FLAGS:-} $graphs $dump" timeout "$limit" python3 -m jaxfly bench plan --batched flat \
-        --lanes "${PLAN_LANES:-8192}" --search-unroll "${PLAN_UNROLL:-4}" \
-        --batch "${PLAN_BATCH:-65536}" --density "${PLAN_DENSITY:-mid}" --problems "${PLAN_PROBLEMS:-1024}" --repeats 2 \
+        --lanes "${PLAN_LANES:-32768}" --search-unroll "${PLAN_UNROLL:-4}" --maps "${PLAN_MAPS:-shared}" \
+        --batch "${PLAN_BATCH:-1048576}" --density "${PLAN_DENSITY:-mid}" --problems "${PLAN_PROBLEMS:-1024}" --repeats 2 \
         --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG-sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0}" \
         --solver-config "${PLAN_SOLVER_CONFIG:-}" --planner-config "${PLAN_PLANNER_CONFIG-rebound_newton_steps=5}" \
         --profile-top "${PLAN_PROFILE_TOP:-25}" \
         ${profile[@]+"${profile[@]}"} \
-        --json "$out/plan_flat_lanes${PLAN_LANES:-8192}${PLAN_TAG:+_$PLAN_TAG}.json"
+        --json "$out/plan_flat_lanes${PLAN_LANES:-32768}${PLAN_TAG:+_$PLAN_TAG}.json"
       if [ -n "$dump" ]; then
         biggest=$(ls -S /tmp/plan_hlo/*after_optimizations.txt 2>/dev/null | head -1)
         [ -n "$biggest" ] && gzip -c "$biggest" > "$out/plan_hlo${PLAN_TAG:+_$PLAN_TAG}.txt.gz"

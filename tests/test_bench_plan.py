@@ -112,6 +112,7 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
     assert flat_report["batch_config"]["search_fraction"] == 0.5
     assert "batch_config" not in report
     assert flat_report["lanes"] == 2 and flat_report["search_unroll"] == 3
+    assert flat_report["maps"] == "shared" and report["maps"] == "copies"  # flat: grid_index
     steps = flat_report["rows"][0]["steps"]  # flat rows only
     assert steps["lanes"] == 2 and steps["steps_median"] >= 1 and steps["step_ms_median"] > 0
     assert 0.0 < steps["lane_utilisation"] <= 1.0 and 1 <= steps["changes_median"] < 1e4

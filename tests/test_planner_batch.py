@@ -173,3 +173,39 @@ def test_batch_config_is_validated() -> None:
     grids, requests = _with_rejected_lane()
     with pytest.raises(ValueError, match="lanes"):
         batch.plan_batch(EGO, grids, requests, lanes=5)
+
+
+def test_requests_sharing_grids_plan_as_with_a_copy_each() -> None:
+    # The mixed set's request 3 plans on a copy of grid 1; with grid_index the 16 requests
+    # plan on the 15 distinct grids, each stored once. The lanes read the same voxels through
+    # other layer numbers, so the plans are those of the copies up to the float reassociation
+    # of another program (as in the test above: measured, one forest of 15 took 261 evaluations
+    # instead of 254); a traced index naming no grid makes its request INFEASIBLE and leaves
+    # the others alone.
+    grids, requests = _mixed_set()
+    want, _ = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
+    distinct = index(grids, np.array([0, 1, 2, *range(4, 16)]))
+    grid_index = np.array([0, 1, 2, 1, *range(3, 15)], np.int32)
+    grid_index[7] = 15  # no such grid
+    got, _ = plan_flat()(
+        EGO, distinct, requests, batch.BatchConfig(), None, jnp.asarray(grid_index)
+    )
+    assert int(got.status[7]) == Status.INFEASIBLE and int(got.evaluations[7]) == 0
+    others = np.arange(16) != 7
+    np.testing.assert_array_equal(np.asarray(got.status)[others], np.asarray(want.status)[others])
+    same = np.asarray(got.evaluations)[others] == np.asarray(want.evaluations)[others]
+    assert np.mean(same) >= 0.8, (got.evaluations, want.evaluations)
+    ok = others & (np.asarray(want.status) == Status.OK)
+    gap = np.abs(np.asarray(got.spline.ctrl) - np.asarray(want.spline.ctrl)).max(axis=(1, 2))
+    assert int(np.sum(gap[ok] > 0.15)) <= 1, gap[ok]
+    assert float(np.median(gap[ok])) < 1e-3, gap[ok]
+
+
+def test_grid_index_is_checked() -> None:
+    grids, requests = _with_rejected_lane()
+    with pytest.raises(ValueError, match="4 grids for 3 requests"):
+        batch.plan_batch(EGO, grids, index(requests, np.arange(3)))
+    with pytest.raises(ValueError, match=r"grid_index must be an integer array of shape \(4,\)"):
+        batch.plan_batch(EGO, grids, requests, grid_index=jnp.zeros(3, jnp.int32))
+    with pytest.raises(ValueError, match="request 2 asks for grid 4"):
+        batch.plan_batch(EGO, grids, requests, grid_index=jnp.array([0, 1, 4, 5]))

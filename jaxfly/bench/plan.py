@@ -56,6 +56,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " problems from a work queue)",
     )
     parser.add_argument(
+        "--maps",
+        choices=("shared", "copies"),
+        default="shared",
+        help="--batched flat: the call reads the problem set's grids by index (plan_batch's"
+        " grid_index: a tiled batch stores each grid once), or gets a copy of its problem's"
+        " grid per request (as the rows before session 25 did)",
+    )
+    parser.add_argument(
         "--search-unroll",
         type=int,
         default=1,
@@ -185,7 +193,23 @@ def _take(tree, idx):  # noqa: ANN001, ANN202
     return take(tree, idx)
 
 
-def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
+def _inputs(grids, requests, shared: bool):  # noqa: ANN001, ANN202
+    """A function of problem indices ``idx`` giving the arguments of a call on them.
+
+    (Their grids, their requests), or with ``shared`` (every grid, their requests, which grid
+    each request plans on: ``plan_batch``'s ``grid_index``).
+    """
+    import jax.numpy as jnp
+
+    def of(idx):  # noqa: ANN001, ANN202
+        if shared:
+            return grids, _take(requests, idx), jnp.asarray(idx, jnp.int32)
+        return _take(grids, idx), _take(requests, idx)
+
+    return of
+
+
+def _solve_all(batched, inputs, count: int):  # noqa: ANN001, ANN202
     """Plans every problem once (chunks of up to 256) for the quality figures."""
     import jax
     import numpy as np
@@ -195,14 +219,14 @@ def _solve_all(batched, grids, requests, count: int):  # noqa: ANN001, ANN202
     for start in range(0, count, size):
         idx = np.arange(start, min(start + size, count))
         idx = np.resize(idx, size)  # pad the last chunk to keep one compiled shape
-        out = batched(_take(grids, idx), _take(requests, idx))
+        out = batched(*inputs(idx))
         out = out[0] if isinstance(out, tuple) else out  # plan_batch_with_steps: (result, steps)
         outs.append(_take(out, np.arange(min(size, count - start))))
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *outs)
 
 
-def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
-    """Wall time per call of ``fn`` on each chunk, after one untimed (compiling) call.
+def _timings(fn, inputs, chunks, repeats: int):  # noqa: ANN001, ANN202
+    """Wall time per call of ``fn`` on each chunk (``inputs``), after one untimed call.
 
     Also returns each call's (cost evaluations, optimiser rounds), summed over its problems, and
     its batch steps when ``fn`` returns ``(result, steps)`` (``plan_batch_with_steps``).
@@ -211,14 +235,14 @@ def _timings(fn, grids, requests, chunks, repeats: int):  # noqa: ANN001, ANN202
     import numpy as np
 
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(_take(grids, chunks[0]), _take(requests, chunks[0])))
+    jax.block_until_ready(fn(*inputs(chunks[0])))
     compile_s = time.perf_counter() - t0
     times, work, steps = [], [], []  # steps: (batch steps, lane steps, round changes) per call
     for _ in range(repeats):
         for c in chunks:
-            g, r = jax.block_until_ready((_take(grids, c), _take(requests, c)))
+            args = jax.block_until_ready(inputs(c))
             t0 = time.perf_counter()
-            out = jax.block_until_ready(fn(g, r))
+            out = jax.block_until_ready(fn(*args))
             times.append(time.perf_counter() - t0)
             if isinstance(out, tuple):
                 out, n_steps = out
@@ -244,6 +268,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = planner_config(args)
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
+    shared = args.batched == "flat" and args.maps == "shared"
     many = dataclasses.replace(cfg, search_unroll=args.search_unroll)  # same plans, any value
     batch_cfg = batch_config(args) if args.batched == "flat" else None  # the one recorded, too
     if args.batched == "flat":
@@ -251,8 +276,8 @@ def run(args: argparse.Namespace) -> int:
 
         # Also returns the batch steps (the timed rows report them; _solve_all drops them).
         batched = jax.jit(
-            lambda g, r: flat.plan_batch_with_steps(
-                many, g, r, batch_cfg, lanes=_lanes(args, g.occupied.shape[0])
+            lambda g, r, i=None: flat.plan_batch_with_steps(
+                many, g, r, batch_cfg, lanes=_lanes(args, r.start.shape[0]), grid_index=i
             )
         )
     else:
@@ -268,13 +293,14 @@ def run(args: argparse.Namespace) -> int:
             problems.start, problems.goal
         )
         quality = plan_figures.quality(
-            problems, _solve_all(batched, grids, requests, args.problems)
+            problems, _solve_all(batched, _inputs(grids, requests, shared), args.problems)
         )
         for batch in batches:
             chunks = _chunks(args.problems, batch)
             fn = single if batch == 1 else batched
+            inputs = _inputs(grids, requests, shared and batch > 1)
             repeats = 1 if batch == 1 else max(args.repeats, 1)
-            times, compile_s, work, steps = _timings(fn, grids, requests, chunks, repeats)
+            times, compile_s, work, steps = _timings(fn, inputs, chunks, repeats)
             row = {
                 "batch": batch,
                 "density": density,
@@ -294,9 +320,7 @@ def run(args: argparse.Namespace) -> int:
                 from jaxfly.bench.profile import kernel_profile
 
                 c = chunks[0]
-                row["profile"] = kernel_profile(
-                    fn, _take(grids, c), _take(requests, c), top=args.profile_top or None
-                )
+                row["profile"] = kernel_profile(fn, *inputs(c), top=args.profile_top or None)
             rows.append(row)
             for line in (plan_figures.format_row(row), *plan_figures.detail_lines(row)):
                 print(line, flush=True)
@@ -309,6 +333,7 @@ def run(args: argparse.Namespace) -> int:
         "synchronous_dispatch": synchronous,
         "batched": args.batched,
         "lanes": args.lanes,
+        "maps": args.maps if args.batched == "flat" else "copies",
         "search_unroll": args.search_unroll,
     }
     if batch_cfg is not None:

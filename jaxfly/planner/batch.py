@@ -12,9 +12,10 @@ slowest *problem*. The lanes run the same functions as :func:`jaxfly.planner.ego
 ``vmap``).
 
 The batch-level loop and its round-change test are written over the whole batch (not vmapped),
-so the test is one scalar and the round change a real branch. Every problem's maps stay in one
-stack that the lanes read by index (``OccupancyGrid.layer``); a lane holds only the small rest
-of its problem, so changing or refilling lanes copies no map.
+so the test is one scalar and the round change a real branch. The maps stay in one stack, one
+per grid however many problems share it, that the lanes read by index
+(:mod:`jaxfly.planner.shared_maps`); a lane holds only the small rest of its problem, so
+changing or refilling lanes copies no map.
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import ego, lbfgs, newton, rounds, searches
+from jaxfly.planner import ego, lbfgs, newton, rounds, searches, shared_maps
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid
+from jaxfly.planner.shared_maps import with_maps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,40 +84,18 @@ class BatchConfig:
 class _Lanes(NamedTuple):
     """What each lane holds (leading lane axis)."""
 
-    problem: rounds.Problem  # without its maps (see _shared_maps): a few dozen numbers
+    problem: rounds.Problem  # without its maps (jaxfly.planner.shared_maps): a few dozen numbers
     state: rounds.Rounds
     layout: tuple  # the state's pairs in the cost's layout (rounds.objective_layout)
     solver: lbfgs.SolverState
-    pid: jax.Array  # index of the problem being planned (also its layer of the shared maps)
+    pid: jax.Array  # index of the problem being planned (its maps' layer is in ``problem``)
     optimised: jax.Array  # that problem passed ego.prepare (its outcome is written when done)
     active: jax.Array  # False once the lane has no problem left
 
 
-def _shared_maps(problem: rounds.Problem) -> tuple[rounds.Problem, tuple]:
-    """A batch of problems without their maps, and the maps as stacks every lane reads.
-
-    A problem's maps (the grid and its search cells, ~0.3 MB) are most of its bytes; a lane
-    holds the rest and the index of its maps, so refilling a lane or gathering the lanes of a
-    round change copies a few dozen numbers, not the maps.
-    """
-    small = problem._replace(
-        grid=problem.grid.replace(occupied=None), coarse=problem.coarse.replace(free=None)
-    )
-    return small, (problem.grid.occupied, problem.coarse.free)
-
-
-def _with_maps(small: rounds.Problem, pid: jax.Array, maps: tuple) -> rounds.Problem:
-    """One lane's problem: its own fields and layer ``pid`` of the shared maps."""
-    occupied, free = maps
-    return small._replace(
-        grid=small.grid.replace(occupied=occupied, layer=pid),
-        coarse=small.coarse.replace(free=free, layer=pid),
-    )
-
-
-def _load(cfg: EgoConfig, maps: tuple, prep: ego.Prepared, pid: jax.Array) -> tuple:
+def _load(cfg: EgoConfig, maps: tuple, prep: ego.Prepared) -> tuple:
     """A lane's problem (without its maps) and rounds before its first round."""
-    st = rounds.initial_rounds(cfg, _with_maps(prep.problem, pid, maps), prep.spline)
+    st = rounds.initial_rounds(cfg, with_maps(prep.problem, maps), prep.spline)
     return prep.problem, st._replace(done=prep.pre != Status.OK)
 
 
@@ -132,27 +112,35 @@ def plan_batch(
     requests: ego.PlanRequest,
     batch_cfg: BatchConfig = BatchConfig(),
     lanes: int | None = None,
+    grid_index: jax.Array | None = None,
 ) -> ego.PlanResult:
-    """Plans a batch (leading axis of ``grids`` and ``requests``) like ``vmap(plan)``.
+    """Plans a batch (leading axis of ``requests``) like ``vmap(plan)``.
 
     Args:
         cfg: Planner configuration.
-        grids: One inflated occupancy grid per problem (leading axis P).
+        grids: Inflated occupancy grids (leading axis G): one per request (G = P), or the
+            few that ``grid_index`` picks from.
         requests: One request per problem (leading axis P).
         batch_cfg: When waiting lanes change round.
         lanes: Problems in flight at once (default: all P). With fewer lanes than problems,
             lanes take problems from a queue: lane i starts with problem i, and a lane that
             finishes its plan takes the next problem not yet started, so the batch pays about
-            the mean problem rather than the worst (on an H100 a quarter to an eighth of P
-            did best: ``docs/planner.md``).
+            the mean problem rather than the worst (on an H100 an eighth of 65,536 problems
+            and a 32nd of 1,048,576 did best: ``docs/benchmarks.md``).
+        grid_index: Which of ``grids`` each request plans on (int, shape (P,)); by default
+            request p plans on grid p. Every grid is stored and read once however many
+            requests share it (:mod:`jaxfly.planner.shared_maps`), so a sweep of many
+            start/goal pairs through a few maps costs no copies of them. A traced index naming
+            no grid makes that request ``INFEASIBLE``.
 
     Returns:
         The :class:`~jaxfly.planner.ego.PlanResult` of every problem (leading axis P).
 
     Raises:
-        ValueError: For settings that cannot work (at trace time).
+        ValueError: For settings that cannot work (at trace time), grids that do not match
+            the requests, or a concrete ``grid_index`` naming grids that do not exist.
     """
-    return plan_batch_with_steps(cfg, grids, requests, batch_cfg, lanes)[0]
+    return plan_batch_with_steps(cfg, grids, requests, batch_cfg, lanes, grid_index)[0]
 
 
 def take(tree, idx: jax.Array):  # noqa: ANN001, ANN201 - any pytree of batched arrays
@@ -181,6 +169,7 @@ def plan_batch_with_steps(
     requests: ego.PlanRequest,
     batch_cfg: BatchConfig = BatchConfig(),
     lanes: int | None = None,
+    grid_index: jax.Array | None = None,
 ) -> tuple[ego.PlanResult, Steps]:
     """:func:`plan_batch` and how many batch steps it took (:class:`Steps`)."""
     cfg.validate()
@@ -193,20 +182,19 @@ def plan_batch_with_steps(
     lanes = total if lanes is None else lanes
     if not 1 <= lanes <= total:
         raise ValueError(f"lanes must be in [1, {total}] (the number of problems), got {lanes}")
-    prep_all = jax.vmap(lambda g, r: ego.prepare(cfg, g, r))(grids, requests)
-    small_all, maps = _shared_maps(prep_all.problem)
-    prep_small = prep_all._replace(problem=small_all)
+    grid_index = shared_maps.checked_index(grids, total, grid_index)
+    prep_small, maps = shared_maps.prepare(cfg, grids, requests, grid_index)
 
     first_pid = jnp.arange(lanes)
     first = take(prep_small, first_pid)
-    p0, st0 = jax.vmap(lambda prep, pid: _load(cfg, maps, prep, pid))(first, first_pid)
-    found = _searches(cfg, batch_cfg, maps, p0, first_pid, st0, jnp.ones(lanes, bool))
-    st0, sv0 = jax.vmap(
-        lambda p, pid, s, f: rounds.begin_round(cfg, _with_maps(p, pid, maps), s, None, f)
-    )(p0, first_pid, st0, found)
+    p0, st0 = jax.vmap(lambda prep: _load(cfg, maps, prep))(first)
+    found = _searches(cfg, batch_cfg, maps, p0, st0, jnp.ones(lanes, bool))
+    st0, sv0 = jax.vmap(lambda p, s, f: rounds.begin_round(cfg, with_maps(p, maps), s, None, f))(
+        p0, st0, found
+    )
     layout0 = jax.vmap(rounds.objective_layout)(st0)
     lane0 = _Lanes(p0, st0, layout0, sv0, first_pid, first.pre == Status.OK, jnp.ones(lanes, bool))
-    out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_all)
+    out0 = jax.vmap(lambda pr: ego.rejected_outcome(cfg, pr))(prep_small)
     zero = jnp.asarray(0, jnp.int32)
     body = _stepper(cfg, batch_cfg, maps, prep_small, total, lanes, loads=lanes < total)
     tail = max(1, math.ceil(batch_cfg.tail_fraction * lanes))
@@ -238,11 +226,11 @@ def plan_batch_with_steps(
     return ego.to_result(out), Steps(steps, lane_steps, changes)
 
 
-def _searches(cfg, batch_cfg, maps, small, pid, st, begin):  # noqa: ANN001, ANN202 - lanes
+def _searches(cfg, batch_cfg, maps, small, st, begin):  # noqa: ANN001, ANN202 - lanes
     """The lanes' guide searches for ``begin_round`` (:func:`searches.lane_searches`)."""
 
     def problem_of(lane: jax.Array) -> rounds.Problem:
-        return _with_maps(take(small, lane), pid[lane], maps)
+        return with_maps(take(small, lane), maps)
 
     return searches.lane_searches(cfg, problem_of, st, begin, batch_cfg.search_fraction)
 
@@ -281,7 +269,6 @@ def _stepper(
 
     def advance(
         small: rounds.Problem,
-        pid: jax.Array,
         st: rounds.Rounds,
         layout: tuple,
         sv: lbfgs.SolverState,
@@ -290,13 +277,13 @@ def _stepper(
         # Waiting lanes keep their state; their memory is left untouched inside the step, so
         # the select below skips it (it is most of the state).
         frozen = sv.done | st.done
-        objective = rounds.objective(cfg, _with_maps(small, pid, maps), st, layout)
+        objective = rounds.objective(cfg, with_maps(small, maps), st, layout)
         stepped = rounds.solver_step(cfg, objective, sv, ~frozen)
         return _where(frozen, sv, stepped._replace(mem=sv.mem))._replace(mem=stepped.mem)
 
-    def end_phase(small, st, sv, pid, active):  # noqa: ANN001, ANN202 - one lane
+    def end_phase(small, st, sv, active):  # noqa: ANN001, ANN202 - one lane
         waiting = active & (sv.done | st.done)
-        p = _with_maps(small, pid, maps)
+        p = with_maps(small, maps)
         ended = _where(st.done, st, rounds.end_round(cfg, p, st, rounds.solver_result(sv)))
         return waiting, ended, waiting & ended.done
 
@@ -304,7 +291,7 @@ def _stepper(
         small, st, _, _, pid, optimised, _ = lane
         if loads:
             next_prep = take(prep_small, next_pid)
-            next_small, next_st = _load(cfg, maps, next_prep, next_pid)
+            next_small, next_st = _load(cfg, maps, next_prep)
             small_new = _where(refill, next_small, small)
             pid_new = jnp.where(refill, next_pid, pid)
             next_ok = jnp.where(refill, next_prep.pre == Status.OK, optimised)
@@ -317,7 +304,7 @@ def _stepper(
         small, st, _, sv, pid, optimised, active = lane  # one lane
         small_new, pid_new, _, next_ok, begin = loaded
         # A refilled lane starts from initial_rounds (no rebound), so its memory is dropped.
-        fresh = rounds.start_round(cfg, _with_maps(small_new, pid_new, maps), begun, sv.mem, start)
+        fresh = rounds.start_round(cfg, with_maps(small_new, maps), begun, sv.mem, start)
         st_new = _where(begin, begun, _where(waiting, ended, st))
         sv_new = _where(begin, fresh, sv)
         write = finished & optimised
@@ -333,17 +320,17 @@ def _stepper(
         queue), so no lane is left with a fixed share of slow problems while others idle.
         """
         waiting, ended, finished = jax.vmap(end_phase)(
-            sub.problem, sub.state, sub.solver, sub.pid, sub.active
+            sub.problem, sub.state, sub.solver, sub.active
         )
         next_pid = queued + jnp.cumsum(finished) - 1
         refill = finished & (next_pid < total)
         next_pid = jnp.clip(next_pid, 0, total - 1)
         loaded = jax.vmap(load_phase)(sub, waiting, ended, refill, next_pid)
         small, pid, st, _, begin = loaded
-        found = _searches(cfg, batch_cfg, maps, small, pid, st, begin)
-        paired = jax.vmap(
-            lambda sm, i, s, f: rounds.add_round_pairs(cfg, _with_maps(sm, i, maps), s, f)
-        )(small, pid, st, found)
+        found = _searches(cfg, batch_cfg, maps, small, st, begin)
+        paired = jax.vmap(lambda sm, s, f: rounds.add_round_pairs(cfg, with_maps(sm, maps), s, f))(
+            small, st, found
+        )
         starts = _newton_starts(cfg, batch_cfg, small, paired, begin)
         new, out = jax.vmap(begin_phase)(
             sub, waiting, ended, finished, refill, loaded, paired, starts
@@ -352,7 +339,7 @@ def _stepper(
 
     def body(c: tuple) -> tuple:
         k, lane, waited, out, queued, changes = c
-        solver = jax.vmap(advance)(lane.problem, lane.pid, lane.state, lane.layout, lane.solver)
+        solver = jax.vmap(advance)(lane.problem, lane.state, lane.layout, lane.solver)
         lane = lane._replace(solver=solver)
         waiting = lane.active & (lane.solver.done | lane.state.done)
         waited = jnp.where(jnp.any(waiting), waited + 1, 0)

@@ -28,7 +28,7 @@ from flax import struct
 from jax import lax
 
 from jaxfly import xla_cpu
-from jaxfly.planner import bspline, init, rounds
+from jaxfly.planner import bspline, init, rounds, wavefront
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -176,8 +176,17 @@ class Prepared(NamedTuple):
     start: jax.Array  # sanitised start state (3, 3)
 
 
-def prepare(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> Prepared:
-    """Validity, the initial path and its fit: everything before the optimiser rounds."""
+def prepare(
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    req: PlanRequest,
+    coarse: wavefront.CoarseMap | None = None,
+) -> Prepared:
+    """Validity, the initial path and its fit: everything before the optimiser rounds.
+
+    ``coarse``: the grid's search cells when they are built elsewhere (a layer of a shared
+    stack, :mod:`jaxfly.planner.shared_maps`); built here by default.
+    """
     pre = _validity(cfg, grid, req)
     # Rejected requests still flow through the (vmapped) optimiser; keep them finite and
     # non-degenerate so they cost nothing unusual, then discard the result.
@@ -186,7 +195,8 @@ def prepare(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> Prepared:
     target = jnp.where(pre == Status.OK, req.target, start[:2] + offset)
     spline0, derivs = initial_spline(cfg, req.replace(start=start, target=target))
     goal_state = jnp.concatenate([target, jnp.zeros((1, 3), target.dtype)])
-    problem = rounds.make_problem(cfg, grid, spline0.n, derivs, jnp.stack([start, goal_state]))
+    ends = jnp.stack([start, goal_state])
+    problem = rounds.make_problem(cfg, grid, spline0.n, derivs, ends, coarse)
     return Prepared(pre, problem, spline0, start)
 
 

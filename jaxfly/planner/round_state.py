@@ -26,10 +26,16 @@ class Problem(NamedTuple):
 
 
 def make_problem(
-    cfg: EgoConfig, grid: OccupancyGrid, n: jax.Array, derivs: jax.Array, ends: jax.Array
+    cfg: EgoConfig,
+    grid: OccupancyGrid,
+    n: jax.Array,
+    derivs: jax.Array,
+    ends: jax.Array,
+    coarse: wavefront.CoarseMap | None = None,
 ) -> Problem:
-    """A :class:`Problem` (builds the search cells)."""
-    return Problem(grid, n, derivs, ends, wavefront.coarse_map(cfg, grid))
+    """A :class:`Problem`; builds the search cells unless ``coarse`` gives them (shared maps)."""
+    coarse = wavefront.coarse_map(cfg, grid) if coarse is None else coarse
+    return Problem(grid, n, derivs, ends, coarse)
 
 
 class Rounds(NamedTuple):
