@@ -10,7 +10,7 @@
 # sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0; set PLAN_PLANNER_CONFIG= and PLAN_BATCH_CONFIG= (empty)
 # for the library's defaults, which the CPU prefers). PLAN_MAPS=copies gives each request a copy of its grid (the
 # rows before session 25; default shared: the call reads the 1,024 grids by index). PLAN_PROFILE=1 adds --profile;
-# PLAN_UNROLL sets --search-unroll (default 4, best on an H200 in session 11); PLAN_GRAPHS=1 also puts XLA's while
+# PLAN_UNROLL sets --search-unroll (default 4, best on an H200 in session 11); PLAN_GRAPHS=1 (the default since session 25; 0: off) also puts XLA's while
 # loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
 # every slot, as before session 13) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
@@ -69,7 +69,7 @@ for job in "${@:-sim}"; do
     plan-flat)
       profile=(); [ "${PLAN_PROFILE:-0}" = 1 ] && profile=(--profile)
       dump=""; [ "${PLAN_DUMP:-0}" = 1 ] && dump="--xla_dump_to=/tmp/plan_hlo --xla_dump_hlo_as_text"
-      graphs=""; [ "${PLAN_GRAPHS:-0}" = 1 ] && \
+      graphs=""; [ "${PLAN_GRAPHS:-1}" = 1 ] && \
         graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
       XLA_FLAGS="${XLA_FLAGS:-} $graphs $dump" timeout "$limit" python3 -m jaxfly bench plan --batched flat \
         --lanes "${PLAN_LANES:-32768}" --search-unroll "${PLAN_UNROLL:-4}" --maps "${PLAN_MAPS:-shared}" \
