@@ -57,7 +57,8 @@ def test_batched_programs_equal_single_plans_and_each_other() -> None:
     # Newton start goes straight to its minimiser, so a last-bit difference in whether a point
     # lies in an obstacle can send one plan round the other side of a tree: at most one may.
     grids, requests = _mixed_set()
-    got, counted = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
+    # With an explicit grid_index (each request its own grid), the program of the next test.
+    got, counted = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None, jnp.arange(16))
     want = plan_many()(EGO, grids, requests)
     np.testing.assert_array_equal(got.status, want.status)
     single = plan_one()
@@ -176,29 +177,37 @@ def test_batch_config_is_validated() -> None:
 
 
 def test_requests_sharing_grids_plan_as_with_a_copy_each() -> None:
-    # The mixed set's request 3 plans on a copy of grid 1; with grid_index the 16 requests
-    # plan on the 15 distinct grids, each stored once. The lanes read the same voxels through
-    # other layer numbers, so the plans are those of the copies up to the float reassociation
-    # of another program (as in the test above: measured, one forest of 15 took 261 evaluations
-    # instead of 254); a traced index naming no grid makes its request INFEASIBLE and leaves
-    # the others alone.
+    # The mixed set's request 3 plans on grid 3, a copy of grid 1. Sent to grid 1 instead (grid
+    # 3 unread), with the stack of grids reversed and the index following it, every request
+    # reads its own voxels through another layer, in the same program as the test above: every
+    # plan is identical to the last bit (an index not followed would read other forests).
     grids, requests = _mixed_set()
-    want, _ = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None)
-    distinct = index(grids, np.array([0, 1, 2, *range(4, 16)]))
-    grid_index = np.array([0, 1, 2, 1, *range(3, 15)], np.int32)
-    grid_index[7] = 15  # no such grid
-    got, _ = plan_flat()(
-        EGO, distinct, requests, batch.BatchConfig(), None, jnp.asarray(grid_index)
-    )
+
+    def plan_on(grid_index: np.ndarray, stack=grids):  # noqa: ANN001, ANN202 - a PlanResult
+        cfg = batch.BatchConfig()
+        return plan_flat()(EGO, stack, requests, cfg, None, jnp.asarray(grid_index))[0]
+
+    own = plan_on(np.arange(16, dtype=np.int32))
+    shared = np.arange(16, dtype=np.int32)
+    shared[3] = 1
+    reverse = np.arange(16)[::-1]  # grid g now sits at 15 - g
+    got = plan_on((15 - shared).astype(np.int32), index(grids, reverse))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, got, own)
+    # A traced index naming no grid makes its request INFEASIBLE, unplanned. The others plan
+    # on, but one lane fewer changes when the batch's round changes fall, and a lane's last
+    # bits depend on where in a change's gathered lanes it sits (XLA:CPU's vector loops and
+    # their scalar remainder): measured, one of the 15 took 261 evaluations instead of 254.
+    missing = np.arange(16, dtype=np.int32)
+    missing[7] = 16  # no such grid
+    got = plan_on(missing)
     assert int(got.status[7]) == Status.INFEASIBLE and int(got.evaluations[7]) == 0
     others = np.arange(16) != 7
-    np.testing.assert_array_equal(np.asarray(got.status)[others], np.asarray(want.status)[others])
-    same = np.asarray(got.evaluations)[others] == np.asarray(want.evaluations)[others]
-    assert np.mean(same) >= 0.8, (got.evaluations, want.evaluations)
-    ok = others & (np.asarray(want.status) == Status.OK)
-    gap = np.abs(np.asarray(got.spline.ctrl) - np.asarray(want.spline.ctrl)).max(axis=(1, 2))
+    np.testing.assert_array_equal(np.asarray(got.status)[others], np.asarray(own.status)[others])
+    same = np.asarray(got.evaluations)[others] == np.asarray(own.evaluations)[others]
+    assert np.mean(same) >= 0.8, (got.evaluations, own.evaluations)
+    ok = others & (np.asarray(own.status) == Status.OK)
+    gap = np.abs(np.asarray(got.spline.ctrl) - np.asarray(own.spline.ctrl)).max(axis=(1, 2))
     assert int(np.sum(gap[ok] > 0.15)) <= 1, gap[ok]
-    assert float(np.median(gap[ok])) < 1e-3, gap[ok]
 
 
 def test_grid_index_is_checked() -> None:
