@@ -32,7 +32,7 @@ from jax import lax
 from jaxfly.planner import ego, lbfgs, newton, rounds, searches, shared_maps
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid
-from jaxfly.planner.shared_maps import with_maps
+from jaxfly.planner.shared_maps import take, with_maps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,11 +141,6 @@ def plan_batch(
             the requests, or a concrete ``grid_index`` naming grids that do not exist.
     """
     return plan_batch_with_steps(cfg, grids, requests, batch_cfg, lanes, grid_index)[0]
-
-
-def take(tree, idx: jax.Array):  # noqa: ANN001, ANN201 - any pytree of batched arrays
-    """Rows ``idx`` of every leaf (one problem, or a chunk of problems, of a batch)."""
-    return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
 class Steps(NamedTuple):

@@ -68,8 +68,8 @@ def prepare(
     def one(index: jax.Array, req: ego.PlanRequest) -> ego.Prepared:
         named = (index >= 0) & (index < count)
         layer = jnp.clip(index, 0, count - 1)
-        grid = _at(per_grid, layer).replace(occupied=grids.occupied, layer=layer)
-        cells = _at(per_coarse, layer).replace(free=coarse.free, layer=layer)
+        grid = take(per_grid, layer).replace(occupied=grids.occupied, layer=layer)
+        cells = take(per_coarse, layer).replace(free=coarse.free, layer=layer)
         prep = ego.prepare(cfg, grid, req, cells)
         pre = jnp.where(named, prep.pre, Status.INFEASIBLE).astype(prep.pre.dtype)
         return prep._replace(pre=pre, problem=without_maps(prep.problem))
@@ -77,8 +77,9 @@ def prepare(
     return jax.vmap(one)(grid_index, requests), (grids.occupied, coarse.free)
 
 
-def _at(tree, i: jax.Array):  # noqa: ANN001, ANN202 - a pytree of per-grid arrays
-    return jax.tree_util.tree_map(lambda x: x[i], tree)
+def take(tree, idx: jax.Array):  # noqa: ANN001, ANN201 - any pytree of batched arrays
+    """Rows ``idx`` of every leaf (one problem, or a chunk of problems, of a batch)."""
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
 def without_maps(problem: rounds.Problem) -> rounds.Problem:
