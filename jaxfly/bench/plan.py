@@ -333,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
         "synchronous_dispatch": synchronous,
         "batched": args.batched,
         "lanes": args.lanes,
-        "maps": args.maps if args.batched == "flat" else "copies",
+        "maps": "shared" if shared else "copies",
         "search_unroll": args.search_unroll,
     }
     if batch_cfg is not None:
