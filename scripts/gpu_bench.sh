@@ -1,26 +1,29 @@
 #!/usr/bin/env bash
-# GPU benchmarks on a lent device machine (see docs/benchmarks.md).
+# GPU benchmarks on a device machine with NVIDIA cards (figures and their commands: docs/benchmarks.md).
 # Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat]   (writes JSON under $OUT)
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
-# queue); its defaults are the recorded row (1,048,576 mid problems, the bench's 1,024 tiled, on 32,768 lanes: 1.06e5
-# plans/s on one H100 in session 25; sessions 10-24 recorded 65,536 on 8,192: PLAN_BATCH=65536 PLAN_LANES=8192), with
-# the settings that planned fastest on an H200 in session 24: --planner-config rebound_newton_steps=5 --batch-config
+# queue). Its defaults are the headline row of docs/benchmarks.md (1,048,576 mid problems, the bench's 1,024 tiled, on
+# 32,768 lanes: 1.06e5 plans/s on one H100; PLAN_BATCH=65536 PLAN_LANES=8192 is the smaller row), with the settings
+# that plan fastest on a GPU: --planner-config rebound_newton_steps=5 --batch-config
 # sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0; set PLAN_PLANNER_CONFIG= and PLAN_BATCH_CONFIG= (empty)
-# for the library's defaults, which the CPU prefers). PLAN_MAPS=copies gives each request a copy of its grid (the
-# rows before session 25; default shared: the call reads the 1,024 grids by index). PLAN_PROFILE=1 adds --profile;
-# PLAN_UNROLL sets --search-unroll (default 4, best on an H200 in session 11); PLAN_GRAPHS=1 (the default since session 25; 0: off) also puts XLA's while
-# loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; session 11: 1.03x with unroll 4).
-# PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 for the searches of
-# every slot, as before session 13) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
+# for the library's defaults, which the CPU prefers. PLAN_MAPS=copies gives each request a copy of its grid (default
+# shared: the call reads the 1,024 grids by index). PLAN_PROFILE=1 adds --profile;
+# PLAN_UNROLL sets --search-unroll (default 4, the fastest on an H200); PLAN_GRAPHS=1 (the default; 0: off) also puts
+# XLA's while loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; 1.03x with unroll 4 on an H200).
+# PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 to search every segment
+# slot) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
 # products=fused_reduce), PLAN_PLANNER_CONFIG --planner-config (EgoConfig fields, e.g. refine_newton_steps=0 for
-# EGO's refinement start, rebound_newton_steps=0 for EGO's rebound start, newton_solve=banded for the CPU's solve); PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
-# PLAN_PROFILE_TOP sets --profile-top (0: every op), PLAN_PROBLEMS --problems (1024). PLAN_DUMP=1 also has XLA dump the optimised HLO and keeps
-# the largest module's (the batch) as $OUT/plan_hlo[_TAG].txt.gz, so a step's kernels can be read offline.
-# Carry .whl/ (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and raptor_checkpoint.h5
-# for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl, pyyaml, etils,
-# absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones are installed.
+# EGO's refinement start, rebound_newton_steps=0 for EGO's rebound start, newton_solve=banded for the CPU's solve);
+# PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
+# PLAN_PROFILE_TOP sets --profile-top (0: every op), PLAN_PROBLEMS --problems (1024). PLAN_DUMP=1 also has XLA dump the
+# optimised HLO and keeps the largest module's (the batch) as $OUT/plan_hlo[_TAG].txt.gz, so a step's kernels can be
+# read offline.
+# Copy .whl/ next to the tree (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and
+# raptor_checkpoint.h5 for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl,
+# pyyaml, etils, absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones
+# are installed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-out}"
