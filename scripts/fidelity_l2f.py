@@ -1,4 +1,4 @@
-"""RAPTOR in jaxfly vs RAPTOR in foundation-policy + l2f on 4096 airframes (the issue's check).
+"""RAPTOR in jaxfly vs RAPTOR in foundation-policy + l2f on 4096 airframes (the fidelity check).
 
 Usage (from the repository root):
 

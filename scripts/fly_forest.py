@@ -4,7 +4,7 @@ The map is built from the scene's primitives (the simulated depth camera is not 
 the loop is :mod:`jaxfly.stack.flight` (FSM -> bridge -> policy -> l2f dynamics, 100 Hz). Writes a
 PNG of the planned trajectories against the flown path and prints a summary.
 
-    /work/venv/bin/python scripts/fly_forest.py --out out/fly_forest.png
+    python scripts/fly_forest.py --out out/fly_forest.png
 """
 
 from __future__ import annotations

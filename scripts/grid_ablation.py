@@ -19,7 +19,7 @@ Metrics per mode:
 * jitter_m: mean distance between the goals of consecutive frames (both valid);
 * median_error_m: median horizontal distance of valid goals from the referent.
 
-    /work/venv/bin/python scripts/grid_ablation.py --frames 200 --json out/grid_ablation.json
+    python scripts/grid_ablation.py --frames 200 --json out/grid_ablation.json
 """
 
 from __future__ import annotations

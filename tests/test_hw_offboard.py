@@ -24,7 +24,7 @@ from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from jaxfly.hw.telemetry import make_setpoint
 from tests.onboard_fixtures import geometric_controller, make_pair, wait_until
 
-TRACK_TOL_M = 0.1  # the acceptance radius
+TRACK_TOL_M = 0.1  # the acceptance radius
 
 
 @pytest.fixture(scope="module")

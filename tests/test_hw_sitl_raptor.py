@@ -1,7 +1,7 @@
 """``jaxfly sitl`` as users run it: a subprocess flown by RAPTOR, the default controller.
 
 The bridge does the whole offboard handshake against the CLI vehicle and flies RAPTOR to a setpoint
-within the issue's 0.1 m. The tolerance is RAPTOR's own hover accuracy on the x500: about 2 cm
+within the required 0.1 m. The tolerance is RAPTOR's own hover accuracy on the x500: about 2 cm
 here, without integrators, as on PX4's ``mc_raptor``.
 """
 

@@ -18,7 +18,7 @@ from jaxfly.policy.setpoint import Setpoint, hold
 from tests.policy_fixtures import raptor_params, shared_raptor_dir
 
 # float32 network, 500-step recurrences: the reference loader reaches 8.9e-7 in float64;
-# 1e-5 is the bound and leaves room for float32 accumulation order.
+# 1e-5 is the required bound and leaves room for float32 accumulation order.
 TOLERANCE = 1e-5
 
 

@@ -21,7 +21,7 @@ stream rate and interval jitter come from the bridge's send times.
 The first phase is the reference. In the second, the planner replans at ``--planner-hz`` and
 grounding runs at ``--grounding-hz``, each in its own thread, through the real modules
 (:mod:`jaxfly.bench.onboard_load`). The report gives the loaded figures, the idle ones, and their
-ratio. Targets (issue 6): policy step p99 <= 100 us, < 0.1 % missed deadlines at 400 Hz.
+ratio. Targets: policy step p99 <= 100 us, < 0.1 % missed deadlines at 400 Hz.
 """
 
 from __future__ import annotations

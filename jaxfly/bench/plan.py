@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="shared",
         help="--batched flat: the call reads the problem set's grids by index (plan_batch's"
         " grid_index: a tiled batch stores each grid once), or gets a copy of its problem's"
-        " grid per request (as the rows before session 25 did)",
+        " grid per request",
     )
     parser.add_argument(
         "--search-unroll",
@@ -114,7 +114,7 @@ def problem_key(seed: int, density: str) -> int:
 
     ``seed * 1000`` plus the density's place in ``forest.DENSITIES`` (low 0, mid 1, high 2): keyed
     by the name, not by its place in ``--density``, so ``--density mid`` and ``--density
-    low,mid,high`` time the same mid problems (before session 21 a lone ``mid`` got key 0).
+    low,mid,high`` time the same mid problems.
     """
     from jaxfly.planner.forest import DENSITIES
 

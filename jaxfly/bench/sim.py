@@ -24,7 +24,7 @@ from jaxfly.bench.common import (
 )
 
 BACKENDS = ("analytic", "mjx", "l2f")
-# vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds (shared/notes/peers_sim.md, 3.3).
+# vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds.
 MJX_CPU_MAX_BATCH = 2048
 COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s", "vs_l2f")
 

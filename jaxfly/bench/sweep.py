@@ -9,7 +9,7 @@ Part 2 (``--scale``): closed-loop policy steps per second of the jaxfly sweep fo
 counts (one H100: up to >= 1M airframes, target >= 1e9 steps/s).
 
 Part 3 (``--scaling-devices 1,2,4,8``, optional): weak scaling over the local devices with
-``--per-device`` airframes on each (issue 7: >= 90 % efficiency at >= 1M airframes per GPU);
+``--per-device`` airframes on each (target: >= 90 % efficiency at >= 1M airframes per GPU);
 efficiency = steps/s on d devices / (d x steps/s on 1 device).
 """
 

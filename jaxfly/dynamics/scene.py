@@ -2,7 +2,7 @@
 
 A :class:`Scene` is a frozen, hashable description (it shapes the compiled model, so it is static
 configuration, not traced data). Obstacles are boxes, capsules and spheres; cylinders are given as
-capsules on purpose: ``mjx.ray`` skips cylinder geoms (``shared/notes/peers_sim.md``), and a
+capsules on purpose: ``mjx.ray`` skips cylinder geoms, and a
 capsule's collision shape is a close, conservative stand-in.
 """
 

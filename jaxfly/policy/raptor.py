@@ -1,6 +1,6 @@
 """RAPTOR, the 2084-parameter quadrotor foundation policy, in flax with the official weights.
 
-Architecture (verified from the checkpoint, ``shared/notes/raptor.md`` section 1): Dense(16, ReLU)
+Architecture (verified from the checkpoint): Dense(16, ReLU)
 -> GRU(16, learned initial hidden state) -> Dense(4, identity). The output is the raw normalised
 motor command per rotor (order FR, BR, BL, FL); the dynamics clamp it to [-1, 1].
 
