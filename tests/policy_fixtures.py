@@ -11,10 +11,9 @@ import pytest
 def shared_raptor_dir() -> Path:
     """``shared/raptor`` of the project, or skip with the reason.
 
-    ``Path(__file__).resolve().parents[2] / "shared" / "raptor"`` is the location from the main
-    checkout (``/work/main/tests`` -> ``/work/shared``); from a worktree one level deeper
-    (``/work/wt/<name>/tests``) the same folder is one ancestor further up, so every ancestor is
-    tried in turn, nearest first.
+    ``Path(__file__).resolve().parents[2] / "shared" / "raptor"`` is the location for a checkout
+    whose parent folder also holds ``shared/``; from a checkout one level deeper the same folder
+    is one ancestor further up, so every ancestor is tried in turn, nearest first.
     """
     here = Path(__file__).resolve()
     candidates = [here.parents[2] / "shared" / "raptor"]
