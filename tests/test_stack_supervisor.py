@@ -227,6 +227,11 @@ def test_stage_codes_cover_the_pipelines_stages():
         {"n_cells": 0},
         {"consensus_rule": "majority"},
         {"refine_distance_m": -0.1},
+        {"refine_distance_m": math.nan},
+        {"bounds_m": "2,2,1"},
+        {"consensus_k": None},
+        {"confidence_threshold": "high"},
+        {"refine": 1},
     ],
 )
 def test_bad_configs_are_refused(kwargs):

@@ -60,24 +60,33 @@ class SupervisorConfig:
     refine_distance_m: float = 0.5
 
     def __post_init__(self) -> None:
+        # Normalised on construction (plain floats and ints), so both versions read the same.
         object.__setattr__(self, "consensus_rule", parse_code(ConsensusRule, self.consensus_rule))
-        if len(self.bounds_m) != 3 or not all(math.isfinite(b) and b > 0 for b in self.bounds_m):
-            raise ValueError(f"bounds_m must be three positive numbers, got {self.bounds_m}")
+        bounds = as_vec3(self.bounds_m)
+        if bounds is None or not all(math.isfinite(b) and b > 0 for b in bounds):
+            raise ValueError(f"bounds_m must be three positive numbers, got {self.bounds_m!r}")
+        object.__setattr__(self, "bounds_m", bounds)
         for name in ("consensus_k", "n_cells"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value}")
-        if not 0.0 <= self.confidence_threshold <= 1.0:
-            raise ValueError(
-                f"confidence_threshold must be in [0, 1], got {self.confidence_threshold}"
-            )
-        if not (self.min_goal_separation_m >= 0 and self.min_publish_interval_s >= 0):
-            raise ValueError("min_goal_separation_m and min_publish_interval_s must be >= 0")
-        if not isinstance(self.refine, bool) or not self.refine_distance_m >= 0:
-            raise ValueError(
-                f"refine must be a bool and refine_distance_m >= 0, got {self.refine}, "
-                f"{self.refine_distance_m}"
-            )
+            value = as_real(getattr(self, name))
+            if value is None or not value.is_integer() or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, int(value))
+        for name, high in _LIMITS.items():
+            value = as_real(getattr(self, name))
+            if value is None or not 0.0 <= value <= high:  # NaN fails too
+                raise ValueError(f"{name} must be in [0, {high}], got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"refine must be True or False, got {self.refine!r}")
+
+
+# Upper limits of the real-valued settings (inf: ``refine_distance_m=inf`` never refines).
+_LIMITS = {
+    "confidence_threshold": 1.0,
+    "min_goal_separation_m": math.inf,
+    "min_publish_interval_s": math.inf,
+    "refine_distance_m": math.inf,
+}
 
 
 @dataclasses.dataclass(frozen=True)
