@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 from typing import NamedTuple
 
 from jaxfly.stack.supervisor_codes import (
@@ -317,7 +318,7 @@ def supervisor_step(
         return _record(state, new, kind, ABORT, Reason.ABORTED, typed.t, **extra)
     if kind == EventKind.MALFORMED:
         t = as_real(getattr(event, "t", None))
-        extra = {"detail": f"not a well-typed supervisor event: {event!r}"[:200]}
+        extra = {"detail": f"not a well-typed supervisor event: {reprlib.repr(event)}"}
         t = math.nan if t is None else t
         return _record(state, _broken(state), kind, REJECT, Reason.EVENT_MALFORMED, t, **extra)
     t = typed.t
