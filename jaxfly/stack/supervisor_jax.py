@@ -12,6 +12,9 @@ outside the grid, a NaN confidence, goal or time never publish and never raise; 
 reasons as in the reference. On the host, :func:`encode_event` turns any Python object (a
 ``GroundingResult``, ``PlannerReport``, ``Abort``, a string, None, ...) into an event without
 raising, using the reference's own typing rules (:func:`jaxfly.stack.supervisor_events.classify`).
+
+Numbers are JAX's default float (float32 unless x64 is on): give times relative to the start of
+the mission, not a wall clock, so that the publish interval is resolved to well under 1 ms.
 """
 
 from __future__ import annotations
@@ -189,7 +192,10 @@ def _is_number(x: jax.Array) -> bool:
 
 def _typed(event: SupervisorEvent) -> bool:
     """Static check of dtypes and shapes; an event that fails it is malformed as a whole."""
-    e = jax.tree.map(jnp.asarray, event)
+    try:  # a leaf that is not an array at all (a string, None): only possible outside jit
+        e = jax.tree.map(jnp.asarray, event)
+    except (TypeError, ValueError):
+        return False
     scalars = (e.kind, e.t, e.cell, e.confidence, e.depth_m, e.stage, e.valid, e.status)
     return (
         all(x.shape == () for x in scalars)
