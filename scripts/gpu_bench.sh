@@ -56,14 +56,24 @@ limit="${JOB_TIMEOUT:-580}"
 for job in "${@:-sim}"; do
   case "$job" in
     sim)
-      timeout "$limit" python3 -m jaxfly bench sim --backend analytic --batch 4096,65536,1048576,4194304 --steps 100 \
-        --json "$out/sim_analytic.json"
-      timeout "$limit" python3 -m jaxfly bench sim --backend mjx --batch 4096,65536 --steps 20 --json "$out/sim_mjx.json"
+      # SIM_BATCH: analytic batches; MJX_BATCH: MJX batches, each its own process (a hang or a time limit costs
+      # one row); MJX_STEPS steps per call (100 = 1 s: the rows also give the largest position difference from the
+      # analytic model after that second).
+      timeout "$limit" python3 -m jaxfly bench sim --backend analytic --batch "${SIM_BATCH:-4096,65536,1048576,4194304}" \
+        --steps 100 --json "$out/sim_analytic.json"
+      for b in ${MJX_BATCH:-4096 65536 262144 1048576}; do
+        timeout "$limit" python3 -m jaxfly bench sim --backend mjx --batch "$b" --steps "${MJX_STEPS:-100}" \
+          --min-seconds 0.5 --json "$out/sim_mjx_$b.json"
+      done
       ;;
     sweep)
       # foundation-policy and l2f are not installed there: the checkpoint travels with the wheels.
+      # SWEEP_VARIANTS (e.g. dense/1,unrolled/1,unrolled/2,dense/1/first,unrolled/1/last/no_policy) times closed-loop
+      # variants instead of the default sweep (see jaxfly bench sweep --variants).
+      variants=(); [ -n "${SWEEP_VARIANTS:-}" ] && variants=(--variants "$SWEEP_VARIANTS")
       timeout "$limit" python3 -m jaxfly bench sweep --skip-reference --checkpoint .whl/raptor_checkpoint.h5 \
-        --scale 4096,65536,262144,1048576 --out "$out/sweep.json"
+        --scale "${SWEEP_SCALE:-4096,65536,262144,1048576}" ${variants[@]+"${variants[@]}"} \
+        --out "$out/sweep${SWEEP_TAG:+_$SWEEP_TAG}.json"
       ;;
     plan)
       timeout "$limit" python3 -m jaxfly bench plan --batch "${PLAN_BATCH:-256,4096,16384}" --density "${PLAN_DENSITY:-low,mid,high}" \

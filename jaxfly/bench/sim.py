@@ -9,6 +9,7 @@ compiled ``vectorN`` batch from Python, one call per step. ``compile_s`` is the 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import Any
 
 from jaxfly import compile_cache
@@ -27,6 +28,7 @@ BACKENDS = ("analytic", "mjx", "l2f")
 # vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds.
 MJX_CPU_MAX_BATCH = 2048
 COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s", "vs_l2f")
+COLUMNS_CHECK = (*COLUMNS, "max_dev_vs_analytic_m")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,23 +48,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="OpenMP threads for l2f (0: its default, all cores)",
     )
+    parser.add_argument(
+        "--no-check",
+        action="store_true",
+        help="skip the MJX rows' comparison with the analytic model (max position difference "
+        "after --steps)",
+    )
     parser.add_argument("--json", default=None, help="write the report here")
 
 
-def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float) -> dict[str, Any]:
+def _problem(batch: int, seed: int) -> tuple[Any, Any, Any]:
+    """Sampled airframes, hover states and fixed actions (hover plus a per-rotor offset)."""
     import jax
 
     from jaxfly.dynamics import hover_state, sample_airframes
-    from jaxfly.dynamics.backends import build, to_layout, vmap_init, vmap_step_in_layout
 
     airframes = sample_airframes(jax.random.key(seed), batch)
+    offset = jax.random.uniform(jax.random.key(seed + 1), (batch, 4), minval=-0.02, maxval=0.02)
+
+    @jax.jit
+    def states_and_actions(airframes: Any, offset: jax.Array) -> tuple[Any, jax.Array]:
+        hover = jax.vmap(lambda af: af.hover_action())(airframes)
+        return jax.vmap(hover_state)(airframes), hover + 0.01 + offset
+
+    return (airframes, *states_and_actions(airframes, offset))
+
+
+def _rollout_fn(name: str, airframes: Any, steps: int) -> tuple[Callable, tuple]:
+    """A jitted ``steps``-step scan of the backend's batched step and its arguments (in layout)."""
+    import jax
+
+    from jaxfly.dynamics.backends import build, to_layout, vmap_init, vmap_step_in_layout
+
     backend, params_first = build(name, airframes)
-    states = vmap_init(backend, params_first, jax.vmap(hover_state)(airframes))
-    # Hover plus a fixed per-airframe offset: real motor dynamics, no drift to NaN within a call.
-    actions = jax.vmap(lambda af: af.hover_action())(airframes) + 0.01
     batched_step = vmap_step_in_layout(backend, params_first)
-    # The backend's preferred layout is set up once, outside the timed calls.
-    params, states, actions = (to_layout(backend, t) for t in (params_first, states, actions))
 
     # Everything is an argument, not a closed-over constant: XLA would otherwise embed (and
     # constant-fold) the batch into the program.
@@ -71,6 +90,26 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
         body = lambda s, _: (batched_step(params, s, actions), None)  # noqa: E731
         return jax.lax.scan(body, states, None, length=steps)[0]
 
+    def setup(states: Any) -> Any:
+        return to_layout(backend, vmap_init(backend, params_first, states))
+
+    init = jax.jit(setup)
+    return backend, batched_step, rollout, init, to_layout(backend, params_first)
+
+
+def _jaxfly_row(
+    name: str, batch: int, steps: int, seed: int, min_seconds: float, check: bool
+) -> dict[str, Any]:
+    import jax
+    import numpy as np
+
+    from jaxfly.dynamics.backends import from_layout, to_layout
+
+    airframes, states0, actions0 = _problem(batch, seed)
+    backend, batched_step, rollout, init, params = _rollout_fn(name, airframes, steps)
+    # The backend's preferred layout is set up once, outside the timed calls.
+    states = init(states0)
+    actions = to_layout(backend, actions0)
     single = jax.jit(batched_step)
     compile_s = time_first_call(lambda: rollout(params, states, actions))
     elapsed, calls = time_repeated(
@@ -78,13 +117,23 @@ def _jaxfly_row(name: str, batch: int, steps: int, seed: int, min_seconds: float
     )
     single(params, states, actions)  # compile outside the latency samples
     latencies = latency_samples_us(lambda: single(params, states, actions), samples=30)
-    return {
+    row = {
         "backend": name,
         "batch": batch,
         "env_steps_per_s": batch * steps * calls / elapsed,
         "step_latency_us": median(latencies),
         "compile_s": compile_s,
     }
+    if check and name != "analytic":
+        # The same flight in the analytic model: the largest position difference after `steps`.
+        ours = from_layout(backend, rollout(params, states, actions))
+        ours = jax.vmap(backend.observe)(ours).position
+        a_backend, _, a_rollout, a_init, a_params = _rollout_fn("analytic", airframes, steps)
+        ref = a_rollout(a_params, a_init(states0), to_layout(a_backend, actions0))
+        ref = from_layout(a_backend, ref).position
+        row["max_dev_vs_analytic_m"] = float(np.max(np.abs(np.asarray(ours) - np.asarray(ref))))
+        row["sim_time_s"] = steps * 0.01
+    return row
 
 
 def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int) -> dict[str, Any]:
@@ -95,19 +144,18 @@ def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int
     import sys
     import tempfile
 
-    import jax
     import numpy as np
 
-    from jaxfly.dynamics import index_airframe, sample_airframes
+    from jaxfly.dynamics import index_airframe
     from jaxfly.dynamics.l2f_json import airframe_to_l2f, l2f_template
     from jaxfly.dynamics.l2f_reference import L2F_BATCH_SIZES
 
     if batch not in L2F_BATCH_SIZES:
         raise ValueError(f"l2f is compiled for batch sizes {L2F_BATCH_SIZES}; {batch} is not one")
-    airframes = sample_airframes(jax.random.key(seed), batch)
+    airframes, _, actions = _problem(batch, seed)
     template = l2f_template()
     docs = [airframe_to_l2f(index_airframe(airframes, i), template) for i in range(batch)]
-    actions = np.asarray(jax.vmap(lambda af: af.hover_action())(airframes) + 0.01, np.float32)
+    actions = np.asarray(actions, np.float32)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads)) if threads > 0 else dict(os.environ)
     with tempfile.NamedTemporaryFile("w", suffix=".json") as f:
         json.dump({"documents": docs, "actions": actions.tolist()}, f)
@@ -118,6 +166,10 @@ def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int
     if result.returncode != 0:
         raise RuntimeError(f"l2f timing failed:\n{result.stderr[-2000:]}")
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _columns(rows: list[dict[str, Any]]) -> tuple[str, ...]:
+    return COLUMNS_CHECK if any("max_dev_vs_analytic_m" in r for r in rows) else COLUMNS
 
 
 def _on_cpu() -> bool:
@@ -160,8 +212,12 @@ def run(args: argparse.Namespace) -> int:
                 row = _l2f_row(batch, args.steps, args.seed, args.min_seconds, args.l2f_threads)
                 rows.append(row)
             else:
-                rows.append(_jaxfly_row(name, batch, args.steps, args.seed, args.min_seconds))
-            print_table(rows[-1:], COLUMNS)
+                row = _jaxfly_row(
+                    name, batch, args.steps, args.seed, args.min_seconds, not args.no_check
+                )
+                rows.append(row)
+            print_table(rows[-1:], _columns(rows[-1:]))
+            write_report(args.json, {"steps": args.steps, "rows": rows})  # partial results
     reference = {r["batch"]: r["env_steps_per_s"] for r in rows if r["backend"] == "l2f"}
     for row in rows:
         ref = reference.get(row["batch"])
@@ -173,6 +229,6 @@ def run(args: argparse.Namespace) -> int:
         "rows": rows,
     }
     print(f"\ndevice: {report['device']}")
-    print_table(rows, COLUMNS)
+    print_table(rows, _columns(rows))
     write_report(args.json, report)
     return 0

@@ -54,6 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1048576,
         help="airframes per device in the weak-scaling runs (1048576)",
     )
+    parser.add_argument(
+        "--variants",
+        default=None,
+        help="closed-loop variants at every --scale count, comma-separated "
+        "NETWORK/UNROLL[/LAYOUT][/ABLATION]: NETWORK auto|dense|unrolled, LAYOUT last|first "
+        "(first: the batch-first layout of the earlier loop), ABLATION no_policy (a fixed "
+        "action) or no_dynamics (the state stands still): where the time goes",
+    )
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
@@ -74,6 +82,62 @@ def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -
         "policy_steps_per_s": s["env_steps_per_s"],
         "success_rate": s["success_rate"],
         "devices": result.n_devices,
+    }
+
+
+ABLATIONS = ("none", "no_policy", "no_dynamics")
+
+
+def _variant(text: str) -> dict:
+    parts = text.split("/")
+    network = parts[0]
+    unroll = int(parts[1]) if len(parts) > 1 else 1
+    layout = parts[2] if len(parts) > 2 else "last"
+    ablation = parts[3] if len(parts) > 3 else "none"
+    if layout not in ("last", "first") or ablation not in ABLATIONS:
+        raise ValueError(f"--variants: bad variant {text!r} (NETWORK/UNROLL[/LAYOUT][/ABLATION])")
+    return {"network": network, "unroll": unroll, "layout": layout, "ablation": ablation}
+
+
+def _variant_row(n: int, args: argparse.Namespace, variant: dict) -> dict:
+    """One closed-loop variant (see ``--variants``) on the default sweep's problem."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxfly.dynamics.backends import get_backend
+    from jaxfly.policy.registry import get_policy
+    from jaxfly.sim.scenarios import get_scenario
+    from jaxfly.sim.sweep import SweepConfig, run_episodes, sample_problem
+
+    config = SweepConfig(airframes=n, seed=args.seed, checkpoint=args.checkpoint)
+    scenario = get_scenario(config.scenario)
+    policy, shared = get_policy("raptor", checkpoint=args.checkpoint)
+    policy = dataclasses.replace(
+        policy, config=dataclasses.replace(policy.config, network=variant["network"])
+    )
+    backend = get_backend("analytic")
+    if variant["layout"] == "first":
+        backend = backend._replace(batch_axis=0)
+    if variant["ablation"] == "no_policy":
+        policy = dataclasses.replace(
+            policy, step=lambda cfg, p, carry, state, sp: (carry, jnp.zeros_like(state.rotor_state))
+        )
+    elif variant["ablation"] == "no_dynamics":
+        backend = backend._replace(
+            step=lambda p, state, action: state.replace(rotor_state=jnp.clip(action, 0.0, 1.0))
+        )
+    airframes, states = sample_problem(config, scenario)
+    run = run_episodes(
+        policy, shared, backend, scenario, airframes, states, args.devices, unroll=variant["unroll"]
+    )
+    return {
+        **variant,
+        "airframes": n,
+        "wall_s": run.wall_s,
+        "compile_s": run.compile_s,
+        "policy_steps_per_s": n * run.n_steps / run.wall_s,
+        "step_ns_per_drone": run.wall_s / (n * run.n_steps) * 1e9,
     }
 
 
@@ -107,20 +171,32 @@ def run(args: argparse.Namespace) -> int:
                 "success_rate_l2f",
             ],
         )
-    rows = [_scaling_row(n, args) for n in parse_list(args.scale, int)]
-    report["scaling"] = rows
-    print_table(
-        rows,
-        [
-            "airframes",
-            "steps",
-            "wall_s",
-            "compile_s",
-            "policy_steps_per_s",
-            "success_rate",
-            "devices",
-        ],
-    )
+    if args.variants:
+        variants = [_variant(v) for v in parse_list(args.variants)]
+        columns = ("airframes", "network", "unroll", "layout", "ablation", "wall_s", "compile_s")
+        columns = (*columns, "policy_steps_per_s")
+        report["variants"] = []
+        for n in parse_list(args.scale, int):
+            for v in variants:
+                report["variants"].append(_variant_row(n, args, v))
+                print_table(report["variants"][-1:], columns)
+                write_report(args.out, report)  # partial results survive a time limit
+        print_table(report["variants"], columns)
+    else:
+        rows = [_scaling_row(n, args) for n in parse_list(args.scale, int)]
+        report["scaling"] = rows
+        print_table(
+            rows,
+            [
+                "airframes",
+                "steps",
+                "wall_s",
+                "compile_s",
+                "policy_steps_per_s",
+                "success_rate",
+                "devices",
+            ],
+        )
     if args.scaling_devices:
         weak = [
             _scaling_row(d * args.per_device, args, str(d))

@@ -130,8 +130,7 @@ def _unpack(state: QuadState) -> Scalars:
     return [arr[i] for arr in arrays for i in range(arr.shape[0])]
 
 
-def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> QuadState:
-    """One classical RK4 step with l2f's stage arithmetic (no renormalisation or clamping)."""
+def _rk4_scalars(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> Scalars:
     constants = _Constants(airframe, state)
     cmd = [command[i] for i in range(4)]
     x = _unpack(state)
@@ -139,7 +138,10 @@ def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> 
     k2 = _derivative(constants, _axpy(dt / 2, k1, x), cmd)
     k3 = _derivative(constants, _axpy(dt / 2, k2, x), cmd)
     k4 = _derivative(constants, _axpy(dt, k3, x), cmd)
-    y = _axpy(dt / 6, k4, _axpy(dt / 3, k3, _axpy(dt / 3, k2, _axpy(dt / 6, k1, x))))
+    return _axpy(dt / 6, k4, _axpy(dt / 3, k3, _axpy(dt / 3, k2, _axpy(dt / 6, k1, x))))
+
+
+def _pack(state: QuadState, y: Scalars) -> QuadState:
     return state.replace(
         position=jnp.stack(y[0:3]),
         quaternion=jnp.stack(y[3:7]),
@@ -147,6 +149,11 @@ def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> 
         angular_velocity=jnp.stack(y[10:13]),
         rotor_state=jnp.stack(y[13:17]),
     )
+
+
+def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> QuadState:
+    """One classical RK4 step with l2f's stage arithmetic (no renormalisation or clamping)."""
+    return _pack(state, _rk4_scalars(airframe, state, command, dt))
 
 
 def post_integration(airframe: Airframe, state: QuadState) -> QuadState:
@@ -171,4 +178,10 @@ def step(
         The next state.
     """
     command = action_to_command(airframe, action)
-    return post_integration(airframe, rk4(airframe, state, command, dt))
+    y = _rk4_scalars(airframe, state, command, dt)
+    # post_integration on the scalars (no small reductions between the fused elementwise loops).
+    q = y[3:7]
+    norm = jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    y[3:7] = [e / norm for e in q]
+    y[13:17] = [jnp.clip(u, airframe.action_min, airframe.action_max) for u in y[13:17]]
+    return _pack(state, y)

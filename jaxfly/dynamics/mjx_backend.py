@@ -78,9 +78,7 @@ def _per_world_fields(mj_model: mujoco.MjModel, airframes: Airframe) -> dict[str
     site_pos = np.tile(mj_model.site_pos, (n, 1, 1))
     site_pos[:, site_ids] = np.asarray(airframes.rotor_positions)
     geom_size = np.tile(mj_model.geom_size, (n, 1, 1))
-    geom_size[:, hull] = np.stack(
-        [hull_half_extents(index_airframe(airframes, i)) for i in range(n)]
-    )
+    geom_size[:, hull] = hull_half_extents(airframes)
     return {
         "body_mass": body_mass,
         "body_inertia": body_inertia,

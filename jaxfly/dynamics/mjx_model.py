@@ -24,9 +24,9 @@ def _fmt(values: object) -> str:
 
 
 def hull_half_extents(airframe: Airframe) -> np.ndarray:
-    """Half-extents [m] of the collision box standing in for the frame and props."""
-    arm = np.max(np.abs(np.asarray(airframe.rotor_positions)[..., :2]))
-    return np.array([arm, arm, 0.25 * arm])
+    """Half-extents [m] of the collision box standing in for the frame and props, (..., 3)."""
+    arm = np.max(np.abs(np.asarray(airframe.rotor_positions)[..., :2]), axis=(-2, -1))
+    return np.stack([arm, arm, 0.25 * arm], axis=-1)
 
 
 def rotor_gears(airframe: Airframe) -> np.ndarray:

@@ -24,13 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics import (
-    Airframe,
-    QuadState,
-    quaternion_multiply,
-    rotation_matrix,
-    yaw_quaternion,
-)
+from jaxfly.dynamics import Airframe, QuadState
 from jaxfly.policy.raptor_checkpoint import (
     ACTION_DIM,
     HIDDEN_DIM,
@@ -40,6 +34,7 @@ from jaxfly.policy.raptor_checkpoint import (
 from jaxfly.policy.setpoint import Setpoint
 
 NATIVE_RATE_HZ = 100  # RAPTOR was trained at 100 Hz; its recurrent state must advance at 100 Hz.
+NETWORKS = ("auto", "dense", "unrolled")
 
 
 class RaptorNetwork(nn.Module):
@@ -145,12 +140,17 @@ class RaptorConfig:
         initial_previous_action: Previous action at reset. ``None`` reproduces l2f, whose action
             history starts at the initial motor state mapped to [-1, 1]; a number fills all four
             entries with it (the PX4 module resets to a constant).
+        network: How the closed loop evaluates the network (same outputs): ``"dense"`` (flax's
+            matrix products: fastest to compile and run on a CPU), ``"unrolled"`` (written on
+            scalars, so that XLA fuses it with the dynamics into elementwise loops: the GPU's
+            fast path), or ``"auto"`` (unrolled on a GPU, dense elsewhere).
     """
 
     control_rate_hz: int = NATIVE_RATE_HZ
     max_position_error: float = 0.5
     max_velocity_error: float = 1.0
     initial_previous_action: float | None = None
+    network: str = "auto"
 
     def __post_init__(self) -> None:
         if self.control_rate_hz % NATIVE_RATE_HZ or self.control_rate_hz < NATIVE_RATE_HZ:
@@ -160,6 +160,14 @@ class RaptorConfig:
             )
         if not (self.max_position_error > 0 and self.max_velocity_error > 0):
             raise ValueError("RAPTOR observation clips must be > 0 (use math.inf to disable)")
+        if self.network not in NETWORKS:
+            raise ValueError(f"RAPTOR network must be one of {NETWORKS}, got {self.network!r}")
+
+    def unrolled(self) -> bool:
+        """Whether :func:`control_step` evaluates the network on scalars (see ``network``)."""
+        if self.network == "auto":
+            return jax.default_backend() == "gpu"
+        return self.network == "unrolled"
 
     @property
     def calls_per_commit(self) -> int:
@@ -187,6 +195,114 @@ class RaptorCarry:
     calls: jax.Array
 
 
+def _scalars(x: jax.Array) -> list:
+    """The entries of a small array as 0-d arrays, nested like its shape.
+
+    The network and the observation below are written on these scalars: under ``vmap`` over a
+    batch-last layout every one of them is a contiguous batch vector, so XLA fuses the whole
+    policy step (and the dynamics after it) into a few elementwise loops instead of launching a
+    matrix product per layer and gate (``docs/benchmarks.md``, "where the time goes").
+    """
+    if x.ndim == 0:
+        return x
+    return [_scalars(x[i]) for i in range(x.shape[0])]
+
+
+def _affine(kernel: list, bias: list | None, inputs: list) -> list:
+    """``inputs @ kernel + bias`` on scalars (kernel nested ``[in][out]``, flax's layout)."""
+    outputs = []
+    for j in range(len(kernel[0])):
+        total = kernel[0][j] * inputs[0]
+        for i in range(1, len(inputs)):
+            total = total + kernel[i][j] * inputs[i]
+        outputs.append(total if bias is None else total + bias[j])
+    return outputs
+
+
+def _layer(variables: dict) -> tuple[list, list | None]:
+    bias = variables.get("bias")
+    return _scalars(variables["kernel"]), None if bias is None else _scalars(bias)
+
+
+def _network(params: dict, hidden: list, obs: list) -> tuple[list, list]:
+    """:class:`RaptorNetwork` on scalars: the same layers, gates and activations as flax's."""
+    p = params["params"]
+    features = [jax.nn.relu(x) for x in _affine(*_layer(p["input_layer"]), obs)]
+    gru = {name: _layer(variables) for name, variables in p["gru"].items()}
+    r = [
+        jax.nn.sigmoid(a + b)
+        for a, b in zip(_affine(*gru["ir"], features), _affine(*gru["hr"], hidden), strict=True)
+    ]
+    z = [
+        jax.nn.sigmoid(a + b)
+        for a, b in zip(_affine(*gru["iz"], features), _affine(*gru["hz"], hidden), strict=True)
+    ]
+    n = [
+        jnp.tanh(a + g * b)
+        for a, g, b in zip(
+            _affine(*gru["in"], features), r, _affine(*gru["hn"], hidden), strict=True
+        )
+    ]
+    hidden = [(1.0 - zi) * ni + zi * hi for zi, ni, hi in zip(z, n, hidden, strict=True)]
+    return hidden, _affine(*_layer(p["output_layer"]), hidden)
+
+
+def policy_step_unrolled(
+    params: dict, hidden: jax.Array, obs: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`policy_step` written on scalars (what the closed loop runs; same outputs).
+
+    Args:
+        params: Variables from :func:`load_params`.
+        hidden: GRU hidden state, shape (16,).
+        obs: Observation, shape (22,).
+
+    Returns:
+        ``(next_hidden, raw_action)``.
+    """
+    hidden, action = _network(params, _scalars(hidden), _scalars(obs))
+    return jnp.stack(hidden), jnp.stack(action)
+
+
+def _rotation(w: jax.Array, x: jax.Array, y: jax.Array, z: jax.Array) -> list:
+    """Row-major rotation matrix of a unit quaternion, on scalars (as ``rotation_matrix``)."""
+    return [
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
+    ]
+
+
+def _observation(
+    state: QuadState, setpoint: Setpoint, previous_action: list, config: RaptorConfig
+) -> list:
+    """:func:`observation` as 22 scalars."""
+    half = 0.5 * setpoint.yaw
+    cy, sy = jnp.cos(half), jnp.sin(half)
+    # The yaw frame's rotation, entries as rotation_matrix(yaw_quaternion(yaw)) computes them.
+    c, s = 1 - 2 * (sy * sy), 2 * (cy * sy)
+
+    def to_yaw_frame(d: list, limit: float) -> list:
+        local = [c * d[0] + s * d[1], c * d[1] - s * d[0], d[2]]
+        return [jnp.clip(e, -limit, limit) for e in local]
+
+    p, v = _scalars(state.position), _scalars(state.velocity)
+    p_ref, v_ref = _scalars(setpoint.position), _scalars(setpoint.velocity)
+    pos_err = to_yaw_frame([p[i] - p_ref[i] for i in range(3)], config.max_position_error)
+    vel_err = to_yaw_frame([v[i] - v_ref[i] for i in range(3)], config.max_velocity_error)
+    # q_yaw^-1 (x) q with q_yaw = (cy, 0, 0, sy).
+    qw, qx, qy, qz = _scalars(state.quaternion)
+    relative = _rotation(cy * qw + sy * qz, cy * qx + sy * qy, cy * qy - sy * qx, cy * qz - sy * qw)
+    omega = _scalars(state.angular_velocity)
+    return pos_err + relative + vel_err + omega + list(previous_action)
+
+
 def observation(
     state: QuadState,
     setpoint: Setpoint,
@@ -199,17 +315,7 @@ def observation(
     errors are rotated into the frame of the setpoint's yaw, then clipped per axis; the attitude is
     relative to that yaw. With yaw 0 and no clipping this is exactly l2f's observation.
     """
-    q_yaw = yaw_quaternion(setpoint.yaw)
-    yaw_to_world = rotation_matrix(q_yaw)
-    pos_err = yaw_to_world.T @ (state.position - setpoint.position)
-    vel_err = yaw_to_world.T @ (state.velocity - setpoint.velocity)
-    pos_err = jnp.clip(pos_err, -config.max_position_error, config.max_position_error)
-    vel_err = jnp.clip(vel_err, -config.max_velocity_error, config.max_velocity_error)
-    q_yaw_inv = q_yaw * jnp.array([1.0, -1.0, -1.0, -1.0], q_yaw.dtype)
-    relative = rotation_matrix(quaternion_multiply(q_yaw_inv, state.quaternion))
-    return jnp.concatenate(
-        [pos_err, relative.reshape(9), vel_err, state.angular_velocity, previous_action]
-    )
+    return jnp.stack(_observation(state, setpoint, _scalars(previous_action), config))
 
 
 def init_carry(
@@ -253,8 +359,14 @@ def control_step(
     Returns:
         ``(next_carry, raw_action)``.
     """
-    obs = observation(state, setpoint, carry.previous_action, config)
-    hidden, action = policy_step(params, carry.hidden, obs)
+    obs = _observation(state, setpoint, _scalars(carry.previous_action), config)
+    if config.unrolled():
+        hidden, action = _network(params, _scalars(carry.hidden), obs)
+        hidden, action = jnp.stack(hidden), jnp.stack(action)
+    else:
+        hidden, action = policy_step(params, carry.hidden, jnp.stack(obs))
+    if config.calls_per_commit == 1:  # 100 Hz: every call commits (static, no select)
+        return RaptorCarry(hidden=hidden, previous_action=action, calls=carry.calls + 1), action
     commit = carry.calls % config.calls_per_commit == 0
     next_carry = RaptorCarry(
         hidden=jnp.where(commit, hidden, carry.hidden),

@@ -12,6 +12,8 @@ sweep runs it in segments to drive a progress bar) and :func:`finish`.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -119,6 +121,12 @@ def _select(flag: jax.Array, a: Any, b: Any) -> Any:
     return jax.tree_util.tree_map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
+def _distance(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``|a - b|`` of two 3-vectors, written on components (no reduction inside the fused step)."""
+    d = [a[i] - b[i] for i in range(3)]
+    return jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
 def _loop_step(
     policy: Policy,
     backend: Backend,
@@ -142,7 +150,7 @@ def _loop_step(
     world = _select(now_crashed, carry.world, world)
     policy_carry = _select(now_crashed, carry.policy, policy_carry)
     t_next = t + dt
-    error = jnp.linalg.norm(quad.position - scenario.reference(t_next).position)
+    error = _distance(quad.position, scenario.reference(t_next).position)
     counted = ~now_crashed & (t_next >= scenario.track_from_s - 0.5 * dt)
     return LoopCarry(
         world=world,
@@ -165,15 +173,99 @@ def advance(
     policy_params: Any,
     world_params: Any,
     carry: LoopCarry,
+    unroll: int = 1,
 ) -> LoopCarry:
-    """Runs ``n_steps`` closed-loop steps (one ``lax.scan``) from ``carry``."""
+    """Runs ``n_steps`` closed-loop steps (one ``lax.scan``, ``unroll`` steps per trip)."""
     dt = 1.0 / policy.control_rate_hz
 
     def body(c: LoopCarry, _: None) -> tuple[LoopCarry, None]:
         return _loop_step(policy, backend, scenario, dt, policy_params, world_params, c), None
 
-    carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
+    carry, _ = jax.lax.scan(body, carry, None, length=n_steps, unroll=unroll)
     return carry
+
+
+def _rows(x: jax.Array) -> list[jax.Array]:
+    """A batch-last array ``(*shape, N)`` as its ``prod(shape)`` rows of shape ``(N,)``."""
+    flat = x.reshape(-1, x.shape[-1])
+    return [flat[i] for i in range(flat.shape[0])]
+
+
+def scan_rows(step: Callable[[Any], Any], carry: Any, n_steps: int, unroll: int = 1) -> Any:
+    """``n_steps`` of ``carry = step(carry)`` for a *batched, batch-last* carry.
+
+    The loop carries every component of every leaf as its own ``(N,)`` vector (a leaf
+    ``(3, N)`` travels as three), so every value the fused step reads or writes has one shape:
+    XLA can then emit the whole step, policy, dynamics and metrics, as one multi-output
+    elementwise loop, with no per-leaf kernels and no stacking in between
+    (``docs/benchmarks.md``, where the time goes). Same values as a plain ``lax.scan``.
+
+    Args:
+        step: The batched step ``carry -> carry`` (batch axis last on every leaf).
+        carry: The batched carry.
+        n_steps: Steps (static).
+        unroll: Steps per loop trip (static): more lets XLA fuse consecutive steps.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(carry)
+    shapes = [x.shape for x in leaves]
+    if any(x.ndim == 0 for x in leaves):
+        raise ValueError("scan_rows needs a batched carry (a batch axis on every leaf)")
+
+    def split(tree: Any) -> list[jax.Array]:
+        return [row for x in jax.tree_util.tree_leaves(tree) for row in _rows(x)]
+
+    def join(rows: list[jax.Array]) -> Any:
+        out, at = [], 0
+        for shape in shapes:
+            count = math.prod(shape[:-1])
+            out.append(jnp.stack(rows[at : at + count]).reshape(shape))
+            at += count
+        return jax.tree_util.tree_unflatten(treedef, out)
+
+    def body(rows: list[jax.Array], _: None) -> tuple[list[jax.Array], None]:
+        return split(step(join(rows))), None
+
+    rows, _ = jax.lax.scan(body, split(carry), None, length=n_steps, unroll=unroll)
+    return join(rows)
+
+
+def advance_batch_last(
+    policy: Policy,
+    backend: Backend,
+    scenario: Scenario,
+    n_steps: int,
+    shared_params: Any,
+    world_params: Any,
+    world_axes: Any,
+    airframes: Airframe,
+    carry: LoopCarry,
+    unroll: int = 1,
+) -> LoopCarry:
+    """:func:`advance` for a whole batch laid out batch-last (the sweep's fast path).
+
+    Same closed loop as ``vmap(advance)``; the scan runs outside the vmapped step, over the rows
+    of the carry (:func:`scan_rows`).
+
+    Args:
+        policy: The policy (static); its shared parameters are bound per drone inside the step.
+        backend: The dynamics backend (static).
+        scenario: The scenario (static).
+        n_steps: Steps (static).
+        shared_params: The policy's shared parameters (unbatched).
+        world_params: The backend's batched parameters.
+        world_axes: Their vmap axes (-1 batched, ``None`` shared).
+        airframes: The batched airframes (batch axis last).
+        carry: The batched carry (batch axis last).
+        unroll: Steps per loop trip (static).
+    """
+    dt = 1.0 / policy.control_rate_hz
+
+    def one(wp: Any, airframe: Airframe, c: LoopCarry) -> LoopCarry:
+        params = policy.bind(policy.config, shared_params, airframe)
+        return _loop_step(policy, backend, scenario, dt, params, wp, c)
+
+    batched = jax.vmap(one, in_axes=(world_axes, -1, -1), out_axes=-1)
+    return scan_rows(lambda c: batched(world_params, airframes, c), carry, n_steps, unroll)
 
 
 def finish(
@@ -182,7 +274,7 @@ def finish(
     """Episode metrics from the final carry."""
     dt = 1.0 / policy.control_rate_hz
     quad = backend.observe(carry.world)
-    final = jnp.linalg.norm(quad.position - scenario.reference(carry.step * dt).position)
+    final = _distance(quad.position, scenario.reference(carry.step * dt).position)
     nan = jnp.full_like(final, jnp.nan)
     track = carry.error_sum / jnp.maximum(carry.error_count, 1)
     return EpisodeMetrics(

@@ -9,13 +9,14 @@ ahead of time and is timed separately from the rollout (``wall_s``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxfly.dynamics import Airframe, sample_airframes, validate_airframe
 from jaxfly.dynamics.backends import Backend, get_backend
@@ -26,6 +27,8 @@ from jaxfly.sim.metrics import success_mask, summarize
 from jaxfly.sim.scenarios import Scenario, get_scenario
 
 Progress = Callable[[int, int], None]  # (steps done, steps total)
+# Closed-loop steps per loop trip on a GPU (XLA fuses consecutive steps; docs/benchmarks.md).
+GPU_UNROLL = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +46,9 @@ class SweepConfig:
         control_rate_hz: Closed-loop rate; RAPTOR supports 100 and 400.
         segment_steps: Steps per progress-bar segment (rounded to a divisor of the episode).
         devices: ``"1"``, a device count, or ``"all"`` to shard the airframe axis.
+        network: RAPTOR's network evaluation (``auto``, ``dense``, ``unrolled``; same outputs,
+            see :class:`jaxfly.policy.raptor.RaptorConfig`).
+        unroll: Closed-loop steps per loop trip (None: the platform's default).
     """
 
     policy: str = "raptor"
@@ -55,6 +61,8 @@ class SweepConfig:
     control_rate_hz: int = 100
     segment_steps: int = 50
     devices: str = "1"
+    network: str = "auto"
+    unroll: int | None = None
 
     def __post_init__(self) -> None:
         if self.airframes < 1:
@@ -63,6 +71,8 @@ class SweepConfig:
             raise ValueError(f"--initial-states must be >= 1, got {self.initial_states}")
         if self.segment_steps < 1:
             raise ValueError(f"segment_steps must be >= 1, got {self.segment_steps}")
+        if self.unroll is not None and self.unroll < 1:
+            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
 
 
 @dataclasses.dataclass
@@ -106,56 +116,78 @@ def sample_problem(config: SweepConfig, scenario: Scenario) -> tuple[Airframe, A
     return jax.tree_util.tree_map(np.asarray, (airframes, states))
 
 
+def _layout_shardings(mesh: Mesh, tree: Any, axis: int) -> Any:
+    """Per-leaf shardings that split each leaf's drone axis (``axis``: 0 or -1) over the mesh."""
+
+    def one(x: Any) -> NamedSharding:
+        spec: list[str | None] = [None] * len(x.shape)
+        spec[axis] = sharding.AXIS
+        return NamedSharding(mesh, PartitionSpec(*spec))
+
+    return jax.tree_util.tree_map(one, tree)
+
+
 def _build_fns(
     policy: Policy,
     backend: Backend,
     scenario: Scenario,
-    world_params: Any,
     segment: int,
+    unroll: int,
     mesh: Mesh,
-) -> tuple[Callable, Callable, Callable]:
-    """Jitted batched ``start``, ``advance`` (one segment) and ``finish``."""
+    args: tuple[Any, Any, Any, Any],
+    world_axes: Any,
+    axis: int,
+) -> tuple[Callable, Callable, Callable, tuple]:
+    """Jitted batched ``start``, ``advance`` (one segment), ``finish``, and the inputs' shardings.
+
+    ``args`` are ``(world params, airframes, shared policy params, initial states)`` (arrays or
+    shapes), every per-drone leaf with its drone axis at ``axis`` (-1 for batch-last backends).
+    """
 
     def start_one(wp: Any, airframe: Airframe, shared: Any, state: Any) -> rollout.LoopCarry:
         params = policy.bind(policy.config, shared, airframe)
         return rollout.start(policy, backend, params, wp, airframe, state)
 
-    def advance_one(wp: Any, airframe: Airframe, shared: Any, carry: Any) -> rollout.LoopCarry:
+    def advance_first(wp: Any, airframe: Airframe, shared: Any, carry: Any) -> rollout.LoopCarry:
         params = policy.bind(policy.config, shared, airframe)
-        return rollout.advance(policy, backend, scenario, segment, params, wp, carry)
+        return rollout.advance(policy, backend, scenario, segment, params, wp, carry, unroll)
 
-    def finish_one(wp: Any, airframe: Airframe, carry: Any) -> rollout.EpisodeMetrics:
-        del wp, airframe
+    def advance_last(wp: Any, airframes: Airframe, shared: Any, carry: Any) -> rollout.LoopCarry:
+        return rollout.advance_batch_last(
+            policy, backend, scenario, segment, shared, wp, world_axes, airframes, carry, unroll
+        )
+
+    def finish_one(carry: Any) -> rollout.EpisodeMetrics:
         return rollout.finish(policy, backend, scenario, carry)
 
-    def batched(fn: Callable[..., Any], n_shared: int) -> Callable[..., Any]:
-        axes = backend.in_axes(world_params)
+    per_drone = (world_axes, axis, None, axis)
+    start_v = jax.vmap(start_one, in_axes=per_drone, out_axes=axis)
+    advance_v = advance_last if axis == -1 else jax.vmap(advance_first, in_axes=per_drone)
+    finish_v = jax.vmap(finish_one, in_axes=axis, out_axes=axis)
 
-        def per_airframe(wp: Any, airframe: Airframe, *rest: Any) -> Any:
-            shared, per_episode = rest[:n_shared], rest[n_shared:]
-            return jax.vmap(lambda *e: fn(wp, airframe, *shared, *e))(*per_episode)
-
-        n_episode = 1
-        in_axes = (axes, 0) + (None,) * n_shared + (0,) * n_episode
-        return jax.vmap(per_airframe, in_axes=in_axes)
-
-    # Explicit shardings: every per-drone array is split along the airframe axis, shared
-    # weights are replicated, so the three programs agree on layouts (and donation works).
-    batch, replicated = sharding.batch_sharding(mesh), sharding.replicated_sharding(mesh)
-    world = sharding.world_shardings(mesh, backend.in_axes(world_params))
-    start_b = jax.jit(
-        batched(start_one, 1), in_shardings=(world, batch, replicated, batch), out_shardings=batch
+    # Explicit shardings: every per-drone array is split along its drone axis, shared weights
+    # are replicated, so the three programs agree on layouts (and donation works).
+    world, airframes, shared, states = args
+    replicated = sharding.replicated_sharding(mesh)
+    world_s = jax.tree_util.tree_map(
+        lambda a, x: replicated if a is None else _layout_shardings(mesh, x, axis),
+        world_axes,
+        world,
+        is_leaf=lambda a: a is None,
     )
+    drone = functools.partial(_layout_shardings, mesh, axis=axis)
+    carry = jax.eval_shape(start_v, *args)
+    metrics = jax.eval_shape(finish_v, carry)
+    inputs = (world_s, drone(airframes), replicated)
+    start_b = jax.jit(start_v, in_shardings=(*inputs, drone(states)), out_shardings=drone(carry))
     advance_b = jax.jit(
-        batched(advance_one, 1),
-        in_shardings=(world, batch, replicated, batch),
-        out_shardings=batch,
+        advance_v,
+        in_shardings=(*inputs, drone(carry)),
+        out_shardings=drone(carry),
         donate_argnums=3,
     )
-    finish_b = jax.jit(
-        batched(finish_one, 0), in_shardings=(world, batch, batch), out_shardings=batch
-    )
-    return start_b, advance_b, finish_b
+    finish_b = jax.jit(finish_v, in_shardings=(drone(carry),), out_shardings=drone(metrics))
+    return start_b, advance_b, finish_b, (*inputs, drone(states))
 
 
 def _segment_length(n_steps: int, requested: int) -> int:
@@ -174,6 +206,18 @@ class EpisodeRun:
     n_devices: int
 
 
+def _to_layout(tree: Any, axis: int) -> Any:
+    """Host arrays with the drone axis first, moved to ``axis`` (contiguous NumPy)."""
+    if axis == 0:
+        return tree
+    return jax.tree_util.tree_map(lambda x: np.ascontiguousarray(np.moveaxis(x, 0, axis)), tree)
+
+
+def default_unroll() -> int:
+    """Closed-loop steps per loop trip for this platform (see ``docs/benchmarks.md``)."""
+    return GPU_UNROLL if jax.devices()[0].platform == "gpu" else 1
+
+
 def run_episodes(
     policy: Policy,
     shared: Any,
@@ -184,8 +228,12 @@ def run_episodes(
     devices: str = "1",
     segment_steps: int = 50,
     progress: Progress | None = None,
+    unroll: int | None = None,
 ) -> EpisodeRun:
     """Flies every (airframe, initial state) pair of a host batch through the scenario.
+
+    The N x K episodes are flown as one batch of N K drones (each airframe repeated K times),
+    laid out the way the backend steps fastest (batch-last for the analytic model).
 
     Args:
         policy: The policy (static) and ``shared`` its weights.
@@ -194,36 +242,53 @@ def run_episodes(
         scenario: The scenario.
         airframes: Host airframes, leading axis N.
         states: Host initial states, leading axes (N, K).
-        devices: ``"1"``, a count or ``"all"``: the airframe axis is sharded over them.
+        devices: ``"1"``, a count or ``"all"``: the drone axis is sharded over them.
         segment_steps: Steps per compiled segment (progress granularity).
         progress: Called with (steps done, steps total) after every segment.
+        unroll: Closed-loop steps per loop trip (None: :func:`default_unroll`).
 
     Returns:
         Metrics for the N airframes (padding for the device count dropped) and timings.
     """
     mesh = sharding.make_mesh(sharding.resolve_devices(devices))
+    axis = backend.batch_axis
+    unroll = default_unroll() if unroll is None else unroll
     n = int(np.shape(airframes.mass)[0])
-    n_total = sharding.padded_size(n, mesh)
-    batch = sharding.batch_sharding(mesh)
-    airframes_pad = sharding.pad_leading(airframes, n_total)
-    airframes_dev = sharding.place(airframes_pad, batch)
-    states_dev = sharding.place(sharding.pad_leading(states, n_total), batch)
-    shared_dev = sharding.place(shared, sharding.replicated_sharding(mesh))
-    world_host = backend.make_params(airframes_pad, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
-    world_params = sharding.place(
-        world_host, sharding.world_shardings(mesh, backend.in_axes(world_host))
+    k = int(np.shape(states.position)[1])
+    drones = sharding.padded_size(n * k, mesh)
+    per_episode = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), k, axis=0), airframes)
+    per_episode = sharding.pad_leading(per_episode, drones)
+    flat_states = jax.tree_util.tree_map(
+        lambda x: np.asarray(x).reshape(n * k, *np.shape(x)[2:]), states
     )
+    flat_states = sharding.pad_leading(flat_states, drones)
+    world_host = backend.make_params(per_episode, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
+    world_axes = jax.tree_util.tree_map(
+        lambda a: None if a is None else axis,
+        backend.in_axes(world_host),
+        is_leaf=lambda a: a is None,
+    )
+    world_host = jax.tree_util.tree_map(
+        lambda a, x: x if a is None else _to_layout(np.asarray(x), axis),
+        world_axes,
+        world_host,
+        is_leaf=lambda a: a is None,
+    )
+    host = (world_host, _to_layout(per_episode, axis), shared, _to_layout(flat_states, axis))
     n_steps = scenario.n_steps(policy.control_rate_hz)
     segment = _segment_length(n_steps, segment_steps)
-    start_b, advance_b, finish_b = _build_fns(
-        policy, backend, scenario, world_params, segment, mesh
+    start_b, advance_b, finish_b, shardings = _build_fns(
+        policy, backend, scenario, segment, unroll, mesh, host, world_axes, axis
+    )
+    world_params, airframes_dev, shared_dev, states_dev = (
+        sharding.place(x, s) for x, s in zip(host, shardings, strict=True)
     )
 
     t0 = time.perf_counter()
     start_c = start_b.lower(world_params, airframes_dev, shared_dev, states_dev).compile()
     carry_shape = jax.eval_shape(start_b, world_params, airframes_dev, shared_dev, states_dev)
     advance_c = advance_b.lower(world_params, airframes_dev, shared_dev, carry_shape).compile()
-    finish_c = finish_b.lower(world_params, airframes_dev, carry_shape).compile()
+    finish_c = finish_b.lower(carry_shape).compile()
     compile_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -233,10 +298,13 @@ def run_episodes(
         if progress is not None:
             jax.block_until_ready(carry.step)
             progress(done, n_steps)
-    metrics = jax.block_until_ready(finish_c(world_params, airframes_dev, carry))
+    metrics = jax.block_until_ready(finish_c(carry))
     wall_s = time.perf_counter() - t0
-    host = sharding.to_host(metrics)
-    episodes = {f.name: np.asarray(getattr(host, f.name))[:n] for f in dataclasses.fields(host)}
+    host_metrics = sharding.to_host(metrics)
+    episodes = {
+        f.name: np.asarray(getattr(host_metrics, f.name))[: n * k].reshape(n, k)
+        for f in dataclasses.fields(host_metrics)
+    }
     return EpisodeRun(
         episodes=episodes, n_steps=n_steps, compile_s=compile_s, wall_s=wall_s, n_devices=mesh.size
     )
@@ -258,6 +326,11 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
     policy, shared = get_policy(
         config.policy, checkpoint=config.checkpoint, control_rate_hz=config.control_rate_hz
     )
+    if config.network != "auto":
+        if not hasattr(policy.config, "network"):
+            raise ValueError(f"--network applies to raptor only, not {config.policy!r}")
+        network_config = dataclasses.replace(policy.config, network=config.network)
+        policy = dataclasses.replace(policy, config=network_config)
     airframes, states = sample_problem(config, scenario)
     run = run_episodes(
         policy,
@@ -269,6 +342,7 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
         config.devices,
         config.segment_steps,
         progress,
+        config.unroll,
     )
     n_episodes = config.airframes * config.initial_states
     summary = {
