@@ -100,10 +100,8 @@ def test_paper_rule_against_reset_rule_on_a_noisy_stream():
     events = [prediction(t) if t % 2 == 0 else blink(t) for t in range(6)]
     _, paper = _run(events)
     _, reset = _run(events, RESET)
-    assert [r.action for r in paper] == [Action.HOLD, Action.SKIP] * 2 + [
-        Action.PUBLISH,
-        Action.SKIP,
-    ]
+    hold, skip = Action.HOLD, Action.SKIP
+    assert [r.action for r in paper] == [hold, skip, hold, skip, Action.PUBLISH, skip]
     assert all(r.action != Action.PUBLISH for r in reset)
     events[3] = prediction(3.0, confidence=0.2)
     _, paper = _run(events)
