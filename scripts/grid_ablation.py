@@ -4,7 +4,7 @@ The paper replays logged onboard depth frames through the flight pipeline; here 
 synthetic: a hovering, slowly swaying quadrotor looks at a trash bin (the referent) beside a
 chair-sized distractor, in front of a wall beyond the trusted depth range, and the D435i's depth
 defects (occlusion shadows, the left invalid band, low-texture patches, speckle, range noise) are
-applied to every frame (``jaxfly.grounding.synthetic``). The selected cell is the one holding
+applied to every frame (``jaxfly.world.depth_model``). The selected cell is the one holding
 most referent pixels, either always (``--selection perfect``: isolates the depth readout) or
 through the oracle's Table IV commitment model (``--selection oracle``, the default: the true cell
 with probability ``--p-modal`` = 0.88, otherwise another cell uniformly; "not visible" answers are
@@ -36,8 +36,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import jax  # noqa: E402 - after the path fix, so the checkout's jaxfly is the one imported
 
-from jaxfly.grounding.camera import CameraPose, Intrinsics  # noqa: E402
 from jaxfly.grounding.project import Projection, ProjectionParams  # noqa: E402
+from jaxfly.world.camera import CameraPose, Intrinsics  # noqa: E402
 
 MODES = ("1x1", "3x3", "5x5", "pixel")
 
@@ -76,7 +76,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def _pose_at(rng: np.random.Generator, i: int, n: int, sway: float) -> CameraPose:
-    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
+    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
 
     phase = 2 * math.pi * i / max(n, 1)
     y = sway * math.sin(phase) + rng.normal(0, 0.02)
@@ -104,12 +104,12 @@ def _goal(
     from jaxfly.grounding.grid import GRID_MODES
     from jaxfly.grounding.oracle import OracleParams, oracle_sample, true_cell
     from jaxfly.grounding.project import project_cell, project_pixel
-    from jaxfly.grounding.synthetic import referent_centroid
 
     k_right, k_where = jax.random.split(key)
     right = bool(jax.random.uniform(k_right) < p_modal)  # the same draw for every mode
     if mode == "pixel":
-        pixel = jnp.asarray(referent_centroid(label))
+        v, u = np.nonzero(label == 0)
+        pixel = jnp.asarray([u.mean(), v.mean()], jnp.float32)
         if not right:  # a wrong commitment: some other pixel
             size = jnp.array(label.shape[::-1], jnp.float32)
             pixel = jax.random.uniform(k_where, (2,)) * size - 0.5
@@ -128,27 +128,30 @@ def run(argv: list[str] | None = None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxfly.grounding.camera import d435i_intrinsics
     from jaxfly.grounding.project import make_projection_params
-    from jaxfly.grounding.synthetic import Cylinder, D435Defects, Scene, d435_defects, render
+    from jaxfly.world.camera import d435i_colour
+    from jaxfly.world.depth_model import DepthModel, sensed_numpy
+    from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room
 
     args = _args(argv)
     rng = np.random.default_rng(args.seed)
-    intrinsics = d435i_intrinsics(args.width, args.height)
-    bin_ = Cylinder(2.4, 0.0, 0.17, 0.55, colour=(60, 60, 60))
-    chair = Cylinder(2.0, 1.0, 0.25, 0.9, colour=(150, 90, 40))
-    scene = Scene(objects=(bin_, chair), wall_x=4.0)
-    defects = D435Defects(patches_per_frame=args.patches, speckle_rate=args.speckle)
+    intrinsics = d435i_colour(args.width, args.height)
+    bin_ = Upright(2.4, 0.0, 0.17, 0.55, "trash bin", (0.24, 0.24, 0.24))
+    chair = Upright(2.0, 1.0, 0.25, 0.9, "chair", (0.59, 0.35, 0.16))
+    scene = cylinder_room([bin_, chair], wall_x=4.0)
+    defects = DepthModel(dropout=None, patches_per_frame=args.patches, speckle_rate=args.speckle)
     params = make_projection_params()
     goals = {m: [] for m in MODES}
     in_view = 0
     for i in range(args.frames):
         pose = _pose_at(rng, i, args.frames, args.sway)
-        clean, label, _ = render(scene, intrinsics, pose, args.width, args.height)
+        key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
+        noisy, instance, _ = sensed_numpy(key, scene, pose, intrinsics, defects)
+        label = instance - FIRST_OBJECT
         if not (label == 0).any():
             continue
         in_view += 1
-        noisy = d435_defects(rng, clean, float(intrinsics.fx), defects)
+        noisy = noisy.copy()
         noisy[(label == 0) & (rng.random(label.shape) < args.referent_invalid)] = 0.0
         depth = jnp.asarray(noisy)
         p_modal = args.p_modal if args.selection == "oracle" else 1.0

@@ -15,6 +15,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Tests that call the CLI in-process would otherwise turn on its persistent compilation cache
 # (jaxfly.compile_cache) for the rest of the worker and write to the user's home directory.
 os.environ.setdefault("JAXFLY_COMPILE_CACHE", "off")
+# MuJoCo's renderer without a display: EGL (Mesa's on a CPU machine). MuJoCo reads it on import.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -8,8 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfly.planner import batch, bspline, ego, forest, scene
+from jaxfly.planner import batch, bspline, ego, forest
 from jaxfly.planner.config import EgoConfig
+from jaxfly.world import geometry, scene
+from jaxfly.world.forest import DENSITIES
 
 # Single-shot problems have no later replan, so check the whole trajectory (EGO checks 2/3).
 EGO = EgoConfig(check_fraction=1.0)
@@ -54,7 +56,7 @@ def forest_set(density: str, count: int, seed: int, x64: bool = False) -> tuple:
 
     ``x64`` is only a cache key: call it inside ``jax.enable_x64(True)`` for float64 inputs.
     """
-    problems = forest.forest_problems(jax.random.PRNGKey(seed), forest.DENSITIES[density], count)
+    problems = forest.forest_problems(jax.random.PRNGKey(seed), DENSITIES[density], count)
     return problems, _grids()(problems.scene), _requests()(problems.start, problems.goal)
 
 
@@ -69,7 +71,7 @@ SIMPLE = [
 @functools.cache
 def simple_set() -> tuple:
     """(problems, grids, requests) of the SIMPLE scenes, batched (mid forests' capacities)."""
-    cap = forest.DENSITIES["mid"]
+    cap = DENSITIES["mid"]
     scenes = [scene.make_scene(c, capacity=(cap.n_cylinders, max(cap.n_walls, 1))) for c in SIMPLE]
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *scenes)
     starts = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.4, 1.0], [0.0, 0.0, 1.0]])
@@ -91,7 +93,7 @@ def dense_samples(spline: bspline.Spline, count: int = 600) -> jnp.ndarray:
 
 def min_clearance(problem_scene: scene.Scene, spline: bspline.Spline) -> float:
     """Exact minimum distance from the sampled trajectory to the scene's primitives."""
-    return float(jnp.min(scene.distances(problem_scene, dense_samples(spline))))
+    return float(jnp.min(geometry.distances(problem_scene, dense_samples(spline))))
 
 
 def path_length(spline: bspline.Spline) -> float:

@@ -77,14 +77,14 @@ def test_streaming_times_first_token_and_total(server, name):
 def test_malformed_reply_reaches_the_parser_and_fails_there(server, name):
     server.set_replies([ScriptedReply(content="I think it is on the left.")])
     depth = np.full(IMAGE.shape[:2], 2.0, np.float32)
-    from jaxfly.grounding.camera import d435i_intrinsics, make_camera_pose
+    from jaxfly.world.camera import d435i_colour, make_camera_pose
 
     with make_backend(name, url=server.openai_url if name == "openai" else server.url) as b:
         result = ground_once(
             b,
             REQUEST,
             depth,
-            d435i_intrinsics(64, 48),
+            d435i_colour(64, 48),
             make_camera_pose(),
             make_projection_params(),
             t=1.0,

@@ -14,13 +14,6 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation
 
-from jaxfly.grounding.camera import (
-    FORWARD_CAMERA_ROTATION,
-    camera_extrinsic,
-    d435i_intrinsics,
-    make_camera_pose,
-    make_intrinsics,
-)
 from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.host import project_cell_host
 from jaxfly.grounding.project import (
@@ -37,10 +30,19 @@ from jaxfly.grounding.project import (
     project_cell,
     project_pixel,
 )
-from jaxfly.grounding.synthetic import Scene, render
+from jaxfly.world.camera import (
+    FORWARD_CAMERA_ROTATION,
+    Intrinsics,
+    camera_extrinsic,
+    d435i_colour,
+    from_pinhole,
+    make_camera_pose,
+)
+from jaxfly.world.rendering import render_numpy
+from jaxfly.world.rooms import cylinder_room
 
 W, H = 64, 48
-INTR = make_intrinsics(60.0, 58.0, 31.2, 24.7)
+INTR = Intrinsics(W, H, 59.0, 31.2, 24.7)
 PARAMS = make_projection_params(depth_min_m=0.3, depth_max_m=3.0, altitude_band_m=50.0)
 # float32 arithmetic on goals a few metres away: 1e-4 m is ~30 ulp, far below any real error.
 ATOL = 1e-4
@@ -85,7 +87,7 @@ def test_matches_numpy_scipy_reference_on_random_frames_and_poses(grid_name):
         for cell in range(grid.n_cells):
             out = project_cell(PARAMS, INTR, jnp.asarray(depth), cell, pose, grid=grid)
             goal, d = _reference(
-                depth, grid, (60.0, 58.0, 31.2, 24.7), position, quat_wxyz, r_cb, t_cb, cell
+                depth, grid, (59.0, 59.0, 31.2, 24.7), position, quat_wxyz, r_cb, t_cb, cell
             )
             assert bool(out.valid) and int(out.reason) == OK
             np.testing.assert_allclose(float(out.depth_m), d, rtol=1e-6)
@@ -116,15 +118,15 @@ def test_masked_median_is_numpys_median(values, mask):
 
 
 def test_eq1_back_projection():
-    point = back_project(INTR, jnp.array([31.2 + 60.0, 24.7 - 29.0]), jnp.float32(2.0))
+    point = back_project(INTR, jnp.array([31.2 + 59.0, 24.7 - 29.5]), jnp.float32(2.0))
     np.testing.assert_allclose(np.asarray(point), [2.0, -1.0, 2.0], atol=1e-6)
 
 
 def _wall_frame(position=(0.0, 0.0, 1.0), quat=(1.0, 0.0, 0.0, 0.0), offset=(0.0, 0.0, 0.0)):
     r_cb, t_cb = camera_extrinsic(offset)
     pose = make_camera_pose(position, quat, r_cb, t_cb)
-    intr = d435i_intrinsics(W, H)
-    depth, _, _ = render(Scene(objects=(), wall_x=2.5), intr, pose, W, H)
+    intr = d435i_colour(W, H)
+    depth, _, _ = render_numpy(cylinder_room([], wall_x=2.5), pose, intr)
     return jnp.asarray(depth), intr, pose
 
 
@@ -310,6 +312,6 @@ def test_bad_parameters_are_refused():
     with pytest.raises(ValueError):
         make_projection_params(min_valid_fraction=1.5)
     with pytest.raises(ValueError):
-        make_intrinsics(-1.0, 1.0, 0.0, 0.0)
+        from_pinhole(W, H, -1.0, 1.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="shape"):
         make_camera_pose(position=(0.0, 0.0))

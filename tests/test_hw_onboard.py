@@ -12,13 +12,13 @@ from jaxfly.hw.onboard.stages import standoff
 
 
 def _frame(rng: np.random.Generator, t: float) -> Frame:
-    from jaxfly.grounding.camera import make_intrinsics
+    from jaxfly.world.camera import from_pinhole
 
     rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
     depth = rng.uniform(0.3, 5.0, (24, 32)).astype(np.float32)
     depth[0, :5] = np.nan  # no data
     seg = rng.random((24, 32)) < 0.2
-    return Frame(t, rgb, depth, make_intrinsics(30.0, 31.0, 15.5, 11.5), seg)
+    return Frame(t, rgb, depth, from_pinhole(rgb.shape[1], rgb.shape[0], 30.5, 30.5, 15.5, 11.5), seg)
 
 
 def test_recording_replays_frame_for_frame(tmp_path: Path) -> None:
@@ -36,7 +36,7 @@ def test_recording_replays_frame_for_frame(tmp_path: Path) -> None:
         np.testing.assert_allclose(got.depth, f.depth, atol=0.5e-3 + 1e-6)
         np.testing.assert_array_equal(np.isnan(got.depth), np.isnan(f.depth))
         np.testing.assert_array_equal(got.segmentation, f.segmentation)
-        assert float(got.intrinsics.fy) == pytest.approx(31.0)
+        assert float(got.intrinsics.fy) == pytest.approx(30.5)
     assert replay.read() is None  # end of the recording
 
 
@@ -80,8 +80,9 @@ def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
 
 
 def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
+    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
+
     from jaxfly.grounding.backends import make_backend
-    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
     from jaxfly.hw.onboard.camera import SimCamera, default_scene
     from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
 
@@ -89,17 +90,19 @@ def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
     camera = SimCamera(lambda: (position, quaternion), defects=False)
     frame = camera.read()
     assert frame.rgb.shape == (240, 320, 3) and frame.segmentation.any()
-    stage = GroundingStage(make_backend("oracle"), GroundingConfig(standoff_m=0.6, seed=3))
+    # The first query compiles the projection, seconds after the frame: not a stale answer here.
+    config = GroundingConfig(standoff_m=0.6, seed=3, max_age_s=60.0)
+    stage = GroundingStage(make_backend("oracle"), config)
     pose = make_camera_pose(position, quaternion, *camera_extrinsic())
-    referent = default_scene().objects[0]
+    referent_xy = np.asarray(default_scene().cylinders[0, :2])  # the bin
     for _ in range(30):  # the oracle reports the present referent not visible ~half the time
-        result, raw = stage.query(frame, pose)
+        result, raw = stage.query(camera.read(), pose)  # a fresh frame: answers must not be stale
         if raw.valid:
             break
     assert raw.valid, raw.reason
     # The raw goal is the cell centre's ray at the cell's median depth: near the bin, not on its
     # axis (a 3 x 3 cell of 320 x 240 spans ~0.8 m at 2.4 m).
-    offset = np.hypot(raw.goal[0] - referent.x, raw.goal[1] - referent.y)
+    offset = np.hypot(raw.goal[0] - referent_xy[0], raw.goal[1] - referent_xy[1])
     assert offset < 0.6
     # The stand-off pulls it 0.6 m back towards the camera, keeping its height.
     pulled = np.subtract(raw.goal[:2], result.goal[:2])
@@ -120,3 +123,27 @@ def test_rerun_recording_holds_the_logged_entities(tmp_path: Path) -> None:
     for entity in (b"world/vehicle", b"world/setpoint", b"camera/rgb"):
         assert entity in data
     assert read_log(tmp_path / "run.jsonl")[0]["stage"] == "runtime"
+
+
+def test_an_answer_older_than_max_age_is_no_goal() -> None:
+    import time
+
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
+    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
+    from jaxfly.world.camera import make_camera_pose
+
+    reply = ScriptedReply(content='{"region": "center", "confidence": 0.9}', delay_s=0.4)
+    with ReplayServer([reply]) as server, make_backend("openai", url=server.openai_url) as vlm:
+        warm_up = GroundingStage(vlm, GroundingConfig())
+        warm_up.query(_frame(np.random.default_rng(0), 0.0), make_camera_pose())  # compiles
+        results = {}
+        for max_age_s in (3.0, 0.3):  # the VLM answers 0.4 s after the frame
+            stage = GroundingStage(vlm, GroundingConfig(max_age_s=max_age_s))
+            frame = _frame(np.random.default_rng(0), time.monotonic())
+            results[max_age_s] = stage.query(frame, make_camera_pose())
+    fresh, _ = results[3.0]
+    assert fresh.stage == "ok" and fresh.valid and fresh.goal is not None
+    stale, raw = results[0.3]
+    assert stale is raw and not stale.valid and stale.goal is None
+    assert stale.stage == "backend" and stale.reason.startswith("stale answer: its frame is 0.4")

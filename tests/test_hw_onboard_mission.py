@@ -51,11 +51,11 @@ def test_onboard_cli_flies_the_instruction_against_sitl(tmp_path: Path) -> None:
     assert summary["status"] == "done", (summary, runtime, onboard.stderr[-2000:])
     assert onboard.returncode == 0
     assert summary["goal_error_m"] < SUCCESS_RADIUS_M
-    bin_ = default_scene().objects[0]
+    bin_x, bin_y, bin_r = np.asarray(default_scene().cylinders[0, :3], np.float64)
     # The published goal is the stand-off point in front of the bin, and the flight kept clear.
-    assert np.hypot(summary["goal"][0] - bin_.x, summary["goal"][1] - bin_.y) > bin_.radius + 0.3
+    assert np.hypot(summary["goal"][0] - bin_x, summary["goal"][1] - bin_y) > bin_r + 0.3
     flown = np.array([r["vehicle"] for r in records if r["stage"] == "setpoint"])
-    assert (np.hypot(flown[:, 0] - bin_.x, flown[:, 1] - bin_.y) - bin_.radius).min() > 0.2
+    assert (np.hypot(flown[:, 0] - bin_x, flown[:, 1] - bin_y) - bin_r).min() > 0.2
     end = records[-1]
     assert end["kind"] == "end" and end["armed"] is False  # landed and disarmed
     stages = {r["stage"] for r in records}

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from planner_fixtures import EGO, MAP, forest_set, index, plan_one
 
-from jaxfly.planner import bspline, ego, guide, occupancy, scene, segments, wavefront
+from jaxfly.planner import bspline, ego, guide, occupancy, segments, wavefront
 from jaxfly.planner.config import Status
+from jaxfly.world import geometry, scene
 
 N_FOREST = 16
 END_TOLERANCE_M = 3e-3  # start and end of a plan against the request (a refit: 2.07 mm seen)
@@ -37,7 +38,7 @@ def _quality(sc: scene.Scene, sp: bspline.Spline) -> tuple:
     """Samples, exact clearance, per-axis peak speed and acceleration along the whole span."""
     t = jnp.linspace(0.0, 1.0, 600) * sp.duration
     pts = bspline.sample(sp, t)
-    clearance = jnp.min(scene.distances(sc, pts))
+    clearance = jnp.min(geometry.distances(sc, pts))
     vel = jnp.max(jnp.abs(bspline.sample(sp, t, 1)))
     acc = jnp.max(jnp.abs(bspline.sample(sp, t, 2)))
     feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import scipy.ndimage
 
-from jaxfly.planner import occupancy, scene
+from jaxfly.planner import occupancy
 from jaxfly.planner.occupancy import MapConfig
+from jaxfly.world import camera, geometry, rendering, scene
 
 RES = 0.1
 SHAPE = (60, 40, 30)
@@ -35,10 +36,10 @@ def _centres() -> np.ndarray:
 
 def test_rasterize_is_conservative_and_tight(primitives: scene.Scene) -> None:
     occ = np.asarray(
-        jax.jit(scene.rasterize, static_argnums=(2, 3))(primitives, jnp.asarray(ORIGIN), SHAPE, RES)
+        jax.jit(geometry.rasterize, static_argnums=(2, 3))(primitives, jnp.asarray(ORIGIN), SHAPE, RES)
     )
     sdf = np.asarray(
-        jax.jit(scene.distances)(primitives, jnp.asarray(_centres().reshape(-1, 3)))
+        jax.jit(geometry.distances)(primitives, jnp.asarray(_centres().reshape(-1, 3)))
     ).reshape(SHAPE)
     half_diag = RES * np.sqrt(3) / 2
     assert np.all(occ[sdf < 0.0]), "a voxel whose centre is inside a primitive must be occupied"
@@ -67,7 +68,7 @@ def test_free_voxels_keep_the_inflation_distance(primitives: scene.Scene) -> Non
     lo, hi = ORIGIN, ORIGIN + np.array(SHAPE) * RES
     pts = rng.uniform(lo, hi, size=(20000, 3)).astype(np.float32)
     free = ~np.asarray(jax.jit(occupancy.is_occupied)(grid, jnp.asarray(pts)))
-    sdf = np.asarray(jax.jit(scene.distances)(primitives, jnp.asarray(pts[free])))
+    sdf = np.asarray(jax.jit(geometry.distances)(primitives, jnp.asarray(pts[free])))
     assert free.sum() > 10000
     assert sdf.min() >= 0.2 - 1e-5, "a point in a free voxel is at least the inflation away"
     # The same lookups with the points given axis-major (the optimiser's layout).
@@ -108,11 +109,11 @@ WALL_X = 2.95  # wall front face mid-voxel, so endpoint voxels are unambiguous
 @pytest.fixture(scope="module")
 def fused() -> dict:
     wall = scene.make_scene(boxes=[[WALL_X + 0.1, 0.0, 1.0, 0.1, 1.6, 1.0, 0.0]])
-    intr = scene.Intrinsics().scaled(0.125)  # 80 x 60 pixels
+    intr = camera.EGO_DEPTH_640X480.scaled(0.125)  # 80 x 60 pixels
     cfg = MapConfig(resolution=RES, shape=SHAPE, inflation=0.0, pixel_skip=1)
     cam_pos = jnp.array([0.02, 0.03, 1.01], jnp.float32)
-    cam_rot = jnp.asarray(scene.optical_from_body())  # body = world: looking along +x
-    depth = scene.render_depth(wall, cam_pos, cam_rot, intr)
+    cam_rot = jnp.asarray(camera.FORWARD_CAMERA_ROTATION)  # body = world: looking along +x
+    depth = rendering.render_depth(wall, cam_pos, cam_rot, intr)
     m0 = occupancy.LogOddsMap(log_odds=jnp.full(SHAPE, cfg.unknown), origin=jnp.asarray(ORIGIN))
     fuse = jax.jit(occupancy.fuse_depth, static_argnums=(0, 5))
     maps = [m0]

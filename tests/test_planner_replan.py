@@ -13,9 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.planner import bridge, bspline, forest, occupancy, replan, scene
+from jaxfly.planner import bridge, bspline, forest, occupancy, replan
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.replan import FsmConfig, FsmInput, Mode, Report
+from jaxfly.world import geometry, scene
+from jaxfly.world.forest import DENSITIES, random_forest
 
 EGO = EgoConfig()  # EGO's defaults: 2/3 of each trajectory checked, replanning does the rest
 FSM = FsmConfig(max_failures=10)
@@ -67,9 +69,9 @@ def _fly(start, goal, grids, seconds: int) -> dict:
 
 @pytest.fixture(scope="module")
 def forest_flight() -> dict:
-    spec = dataclasses.replace(forest.DENSITIES["mid"], n_cylinders=16, x_range=(1.5, 12.5))
+    spec = dataclasses.replace(DENSITIES["mid"], n_cylinders=16, x_range=(1.5, 12.5))
     start, goal = jnp.array([0.0, 0.0, 1.0]), jnp.array([14.0, 0.5, 1.0])
-    sc = forest.random_forest(jax.random.PRNGKey(3), spec, jnp.stack([start, goal]))
+    sc = random_forest(jax.random.PRNGKey(3), spec, jnp.stack([start, goal]))
     grid = occupancy.grid_from_scene(LONG_MAP, sc, ORIGIN)
     flight = _fly(start, goal, grid, seconds=14)
     flight["scene"] = sc
@@ -90,7 +92,7 @@ def test_replans_along_the_way_and_keeps_clearance(forest_flight: dict) -> None:
     # 14 m with a replan every 1.5 m of travel: at least 8 plans (first plan included).
     assert n_plans >= 8
     clearance = np.asarray(
-        scene.distances(forest_flight["scene"], jnp.asarray(forest_flight["path"]))
+        geometry.distances(forest_flight["scene"], jnp.asarray(forest_flight["path"]))
     )
     assert clearance.min() >= LONG_MAP.inflation - LONG_MAP.resolution
 

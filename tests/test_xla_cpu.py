@@ -54,9 +54,10 @@ def test_xla_compiles_a_small_loop_into_one_call_only_when_asked(hoist: bool) ->
 _PLAN_PROBE = """
 import jax, jax.numpy as jnp
 from jaxfly.planner import ego, forest
+from jaxfly.world.forest import DENSITIES
 from jaxfly.planner.config import EgoConfig
 cfg = EgoConfig()
-probs = forest.forest_problems(jax.random.PRNGKey(0), forest.DENSITIES["mid"], 1)
+probs = forest.forest_problems(jax.random.PRNGKey(0), DENSITIES["mid"], 1)
 grid = forest.forest_grid(jax.tree_util.tree_map(lambda x: x[0], probs.scene))
 req = ego.make_request(cfg, probs.start[0], probs.goal[0])
 text = jax.jit(lambda g, r: ego.plan(cfg, g, r)).lower(grid, req).compile().as_text()

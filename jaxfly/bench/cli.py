@@ -12,6 +12,7 @@ BENCHMARKS: dict[str, str] = {
     "ground": "jaxfly.bench.ground",
     "sweep": "jaxfly.bench.sweep",
     "plan": "jaxfly.bench.plan",
+    "camera": "jaxfly.bench.camera",
 }
 
 

@@ -27,9 +27,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # annotations only: heavy imports stay inside run() so --help is instant
-    from jaxfly.grounding.camera import CameraPose, Intrinsics
     from jaxfly.grounding.grid import GridSpec
     from jaxfly.grounding.project import Projection, ProjectionParams
+    from jaxfly.world.camera import CameraPose, Intrinsics
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -144,15 +144,18 @@ def numpy_project(
 
 
 def _frame(width: int, height: int) -> tuple:
-    from jaxfly.grounding.camera import camera_extrinsic, d435i_intrinsics, make_camera_pose
-    from jaxfly.grounding.synthetic import Cylinder, Scene, d435_defects, render
+    import jax
 
-    intrinsics = d435i_intrinsics(width, height)
+    from jaxfly.world.camera import camera_extrinsic, d435i_colour, make_camera_pose
+    from jaxfly.world.depth_model import sensed_numpy
+    from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room
+
+    intrinsics = d435i_colour(width, height)
     rotation, translation = camera_extrinsic((0.05, 0.0, 0.0), np.deg2rad(15.0))
     pose = make_camera_pose((0.0, 0.0, 1.0), (1, 0, 0, 0), rotation, translation)
-    scene = Scene(objects=(Cylinder(2.5, 0.0, 0.2, 0.6),))
-    depth, label, rgb = render(scene, intrinsics, pose, width, height)
-    depth = d435_defects(np.random.default_rng(0), depth, float(intrinsics.fx))
+    scene = cylinder_room([Upright(2.5, 0.0, 0.2, 0.6)])
+    depth, instance, rgb = sensed_numpy(jax.random.key(0), scene, pose, intrinsics)
+    label = instance - FIRST_OBJECT  # 0 on the referent, as the report's segmentation expects
     return rgb, np.where(depth > 0, depth, np.nan).astype(np.float32), label, intrinsics, pose
 
 
@@ -194,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly.grounding.pipeline import assemble_result
     from jaxfly.grounding.project import make_projection_params, project_cell
     from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
-    from jaxfly.grounding.supervisor import SupervisorConfig, init_supervisor, supervisor_step
+    from jaxfly.stack.supervisor import SupervisorConfig, init_supervisor, supervisor_step
 
     if args.queries < 1 or args.vlm_queries < 1:
         raise ValueError("--queries and --vlm-queries must be >= 1")
@@ -237,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     result = assemble_result(
         0.0, replies[-1], parse_reply(reply_text, grid), projection, {"parse": 0.0}
     )
-    config, state = SupervisorConfig(), init_supervisor((0.0, 0.0, 1.0))
+    config, state = SupervisorConfig(n_cells=grid.n_cells), init_supervisor((0.0, 0.0, 1.0))
     stages["supervisor_step"] = _time(lambda: supervisor_step(config, state, result), n)
     stats = {name: _stats(samples) for name, samples in stages.items()}
     # What ground_once runs for one query: the host path (only the cell's pixels go to JAX).

@@ -65,8 +65,9 @@ def planner_task() -> Callable[[int], None]:
 
     from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
     from jaxfly.planner.ego import make_request, plan  # noqa: PLC0415
-    from jaxfly.planner.forest import DENSITIES, forest_problem  # noqa: PLC0415
+    from jaxfly.planner.forest import forest_problem
     from jaxfly.planner.occupancy import MapConfig, grid_from_scene  # noqa: PLC0415
+    from jaxfly.world.forest import DENSITIES  # noqa: PLC0415
 
     cfg, map_cfg = EgoConfig(), MapConfig()
     problem = forest_problem(jax.random.PRNGKey(0), DENSITIES["mid"])
@@ -88,25 +89,26 @@ def grounding_task() -> Callable[[int], None]:
     """One grounding query per call: render, oracle, parse, back-project."""
     from jaxfly.grounding.backend_types import GroundingRequest  # noqa: PLC0415
     from jaxfly.grounding.backends import make_backend, oracle_key  # noqa: PLC0415
-    from jaxfly.grounding.camera import d435i_intrinsics, make_camera_pose  # noqa: PLC0415
     from jaxfly.grounding.pipeline import ground_once  # noqa: PLC0415
     from jaxfly.grounding.project import make_projection_params  # noqa: PLC0415
-    from jaxfly.grounding.synthetic import Cylinder, Scene, render  # noqa: PLC0415
+    from jaxfly.world.camera import d435i_colour, make_camera_pose  # noqa: PLC0415
+    from jaxfly.world.rendering import render_numpy  # noqa: PLC0415
+    from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room  # noqa: PLC0415
 
     width, height = 640, 480
-    intrinsics = d435i_intrinsics(width, height)
-    scene = Scene(objects=(Cylinder(3.0, 0.3, 0.3, 0.8),))
+    intrinsics = d435i_colour(width, height)
+    scene = cylinder_room([Upright(3.0, 0.3, 0.3, 0.8)])
     backend = make_backend("oracle")
     params = make_projection_params()
 
     def query(k: int) -> None:
         pose = make_camera_pose(position=(0.0, 0.02 * (k % 10), 1.0))
-        depth, label, rgb = render(scene, intrinsics, pose, width, height)
+        depth, instance, rgb = render_numpy(scene, pose, intrinsics)
         request = GroundingRequest(
-            image=rgb, instruction="go to the trash bin", segmentation=label == 0,
+            image=rgb, instruction="go to the trash bin", segmentation=instance == FIRST_OBJECT,
             key=oracle_key(0, k),
         )  # fmt: skip
-        ground_once(backend, request, np.where(np.isfinite(depth), depth, 0.0), intrinsics,
+        ground_once(backend, request, depth, intrinsics,
                     pose, params)  # fmt: skip
 
     query(0)

@@ -112,11 +112,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def problem_key(seed: int, density: str) -> int:
     """The integer PRNG key of a density's problem set.
 
-    ``seed * 1000`` plus the density's place in ``forest.DENSITIES`` (low 0, mid 1, high 2): keyed
+    ``seed * 1000`` plus the density's place in ``DENSITIES`` (low 0, mid 1, high 2): keyed
     by the name, not by its place in ``--density``, so ``--density mid`` and ``--density
     low,mid,high`` time the same mid problems.
     """
-    from jaxfly.planner.forest import DENSITIES
+    from jaxfly.world.forest import DENSITIES
 
     if density not in DENSITIES:
         raise ValueError(f"unknown density {density!r}: choose among {sorted(DENSITIES)}")
@@ -124,7 +124,7 @@ def problem_key(seed: int, density: str) -> int:
 
 
 def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
-    from jaxfly.planner.forest import DENSITIES
+    from jaxfly.world.forest import DENSITIES
 
     try:
         batches = [int(b) for b in args.batch.split(",") if b]
@@ -265,6 +265,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly.bench import plan_figures, plan_optax
     from jaxfly.bench.common import device_description
     from jaxfly.planner import ego, forest
+    from jaxfly.world.forest import DENSITIES
 
     cfg = planner_config(args)
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
@@ -286,7 +287,7 @@ def run(args: argparse.Namespace) -> int:
     for density in densities:
         key = problem_key(args.seed, density)
         problems = forest.forest_problems(
-            jax.random.PRNGKey(key), forest.DENSITIES[density], args.problems
+            jax.random.PRNGKey(key), DENSITIES[density], args.problems
         )
         grids = jax.jit(jax.vmap(forest.forest_grid))(problems.scene)
         requests = jax.jit(jax.vmap(lambda s, g: ego.make_request(cfg, s, g)))(
@@ -341,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
     if args.optax_problems > 0:
         problems = forest.forest_problems(
             jax.random.PRNGKey(problem_key(args.seed, densities[0])),
-            forest.DENSITIES[densities[0]],
+            DENSITIES[densities[0]],
             args.optax_problems,
         )
         requests = jax.vmap(lambda s, g: ego.make_request(cfg, s, g))(problems.start, problems.goal)

@@ -13,13 +13,14 @@ def quality(problems, result) -> dict:  # noqa: ANN001
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxfly.planner import bspline, scene
+    from jaxfly.planner import bspline
     from jaxfly.planner.config import Status
+    from jaxfly.world import geometry
 
     def one(sc, sp, start, goal):  # noqa: ANN001, ANN202
         t = jnp.linspace(0.0, 1.0, 800) * sp.duration
         pts = bspline.sample(sp, t)
-        clearance = jnp.min(scene.distances(sc, pts))
+        clearance = jnp.min(geometry.distances(sc, pts))
         length = jnp.sum(jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1))
         return clearance, length / jnp.linalg.norm(goal - start)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfly.grounding.camera import CameraPose, Intrinsics
 from jaxfly.grounding.grid import GridSpec
 from jaxfly.grounding.project import (
     CellWindow,
@@ -22,6 +21,7 @@ from jaxfly.grounding.project import (
     project_window,
     window_shape,
 )
+from jaxfly.world.camera import CameraPose, Intrinsics
 
 
 def host_cell_window(grid: GridSpec, height: int, width: int, cell: int) -> CellWindow:

@@ -12,7 +12,7 @@ import os
 import cv2
 import numpy as np
 
-from jaxfly.grounding.camera import D435I_DEPTH_SCALE_M
+from jaxfly.world.camera import D435I_DEPTH_SCALE_M
 
 
 def check_rgb(image: np.ndarray) -> np.ndarray:

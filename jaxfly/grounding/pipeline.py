@@ -13,10 +13,10 @@ import time
 import numpy as np
 
 from jaxfly.grounding.backend_types import Backend, BackendReply, GroundingRequest
-from jaxfly.grounding.camera import CameraPose, Intrinsics
 from jaxfly.grounding.host import project_cell_host
 from jaxfly.grounding.parse import ParsedReply, parse_reply
 from jaxfly.grounding.project import Projection, ProjectionParams, reason_text
+from jaxfly.world.camera import CameraPose, Intrinsics
 
 STAGES = ("backend", "parse", "not_visible", "projection", "ok")
 

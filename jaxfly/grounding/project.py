@@ -24,13 +24,13 @@ import numpy as np
 from flax import struct
 
 from jaxfly.dynamics.state import rotation_matrix
-from jaxfly.grounding.camera import (
+from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
+from jaxfly.world.camera import (
     D435I_DEPTH_MAX_M,
     D435I_DEPTH_MIN_M,
     CameraPose,
     Intrinsics,
 )
-from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
 
 # Reason codes (index into REASONS). Kept as integers so they survive jit and vmap.
 OK, NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE = range(6)

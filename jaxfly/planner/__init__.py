@@ -16,13 +16,7 @@ from jaxfly.planner.bridge import BridgeConfig, BridgeState, Setpoint, bridge_in
 from jaxfly.planner.bspline import Spline, hover_spline, make_spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.ego import PlanRequest, PlanResult, make_request, plan
-from jaxfly.planner.forest import (
-    DENSITIES,
-    ForestProblem,
-    ForestSpec,
-    forest_problems,
-    random_forest,
-)
+from jaxfly.planner.forest import ForestProblem, forest_problems
 from jaxfly.planner.lbfgs import LbfgsConfig
 from jaxfly.planner.occupancy import (
     LogOddsMap,
@@ -45,22 +39,18 @@ from jaxfly.planner.replan import (
     fsm_init,
     fsm_step,
 )
-from jaxfly.planner.scene import Intrinsics, Scene, make_scene, render_depth
 
 __all__ = [
-    "DENSITIES",
     "BridgeConfig",
     "BridgeState",
     "EgoConfig",
     "ForestProblem",
-    "ForestSpec",
     "FsmConfig",
     "FsmInput",
     "FsmOutput",
     "FsmState",
     "InitMode",
     "BatchConfig",
-    "Intrinsics",
     "LbfgsConfig",
     "LogOddsMap",
     "MapConfig",
@@ -69,7 +59,6 @@ __all__ = [
     "PlanRequest",
     "PlanResult",
     "Report",
-    "Scene",
     "Setpoint",
     "Spline",
     "Status",
@@ -83,13 +72,10 @@ __all__ = [
     "inflate",
     "is_occupied",
     "make_request",
-    "make_scene",
     "make_spline",
     "plan",
     "plan_batch",
-    "random_forest",
     "recenter",
-    "render_depth",
     "fsm_init",
     "fsm_step",
 ]

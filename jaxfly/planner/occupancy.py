@@ -19,7 +19,9 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
-from jaxfly.planner.scene import Intrinsics, Scene, rasterize
+from jaxfly.world.camera import Intrinsics
+from jaxfly.world.geometry import rasterize
+from jaxfly.world.scene import Scene
 
 _RAY_CHUNK = 4096  # rays per scan step in the fusion (bounds the (rays, samples) temporaries)
 

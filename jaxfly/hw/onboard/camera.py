@@ -4,9 +4,9 @@ Every source returns :class:`Frame`: RGB, depth in metres aligned to the RGB ima
 the colour intrinsics and the capture time. The runtime pairs each frame with the vehicle pose
 from the bridge at that time.
 
-- ``sim``: the synthetic D435i of :mod:`jaxfly.grounding.synthetic`, rendered from the vehicle's
-  pose (from telemetry). It returns the referent's segmentation as well (the oracle grounder needs
-  it), and optionally the D435i's depth defects.
+- ``sim``: the JAX camera and D435i depth model of :mod:`jaxfly.world`, rendered from the
+  vehicle's pose (from telemetry). It returns the referent's segmentation as well (the oracle
+  grounder needs it), and optionally the D435i's depth defects.
 - ``replay:DIR``: ``DIR/frames.jsonl``, one JSON object per frame (``t``, ``rgb``, ``depth``,
   ``intrinsics`` ``[fx, fy, cx, cy]``, optional ``segmentation``), with files relative to DIR. This
   is the format :class:`FrameRecorder` writes, so every flight can be replayed.
@@ -24,7 +24,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import jax
 import numpy as np
+
+from jaxfly.world.camera import camera_extrinsic, d435i_colour, from_pinhole, make_camera_pose
+from jaxfly.world.depth_model import IDEAL, DepthModel, sensed_numpy
+from jaxfly.world.rooms import Upright, cylinder_room
+from jaxfly.world.scene import Scene, class_id, class_mask
 
 PoseFn = Callable[[], tuple[np.ndarray, np.ndarray]]  # () -> (position ENU, quaternion wxyz)
 
@@ -36,7 +42,7 @@ class Frame(NamedTuple):
         t: Capture time (``time.monotonic``) [s].
         rgb: (H, W, 3) uint8.
         depth: (H, W) float32 metres aligned to ``rgb``, NaN where there is no data.
-        intrinsics: ``jaxfly.grounding.camera.Intrinsics`` of the colour image.
+        intrinsics: ``jaxfly.world.camera.Intrinsics`` of the colour image.
         segmentation: (H, W) bool mask of the referent (simulation and labelled replays only).
     """
 
@@ -48,70 +54,66 @@ class Frame(NamedTuple):
 
 
 class SimCamera:
-    """The synthetic D435i over a scene of cylinders, rendered from the vehicle's pose."""
+    """The simulated D435i over a :class:`jaxfly.world.scene.Scene`, from the vehicle's pose."""
 
     def __init__(
         self,
         pose_fn: PoseFn,
-        scene: Any = None,
+        scene: Scene | None = None,
         width: int = 320,
         height: int = 240,
         defects: bool = True,
         seed: int = 0,
         extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
+        referent: str = "trash bin",
     ) -> None:
         """Sets up the camera.
 
         Args:
             pose_fn: Returns the vehicle pose (ENU position, body-to-world quaternion) now.
-            scene: A ``jaxfly.grounding.synthetic.Scene`` (default: a trash bin 2.5 m ahead).
+            scene: The scene (default: :func:`default_scene`, a trash bin 2.6 m ahead).
             width: Image width [px] (the D435i's 640 x 480 field of view at half resolution by
                 default: grounding uses 3 x 3 cells, the map 0.1 m voxels, neither needs more).
             height: Image height [px].
-            defects: Apply the D435i's depth defects (holes, noise, shadows).
-            seed: Seed of the defects' random generator.
+            defects: Apply the D435i's depth model (holes, noise, shadows).
+            seed: Seed of the depth model's random stream.
             extrinsic: (camera->body rotation, translation); default a forward camera.
+            referent: Class whose pixels form the segmentation (for the oracle grounder).
         """
-        from jaxfly.grounding import synthetic  # noqa: PLC0415
-        from jaxfly.grounding.camera import camera_extrinsic, d435i_intrinsics  # noqa: PLC0415
-
-        self._synthetic = synthetic
         self.scene = scene if scene is not None else default_scene()
         self.width, self.height = width, height
-        self.intrinsics = d435i_intrinsics(width, height)
+        self.intrinsics = d435i_colour(width, height)
         self.extrinsic = extrinsic if extrinsic is not None else camera_extrinsic()
         self._pose_fn = pose_fn
-        self._rng = np.random.default_rng(seed) if defects else None
+        self._model = DepthModel() if defects else IDEAL
+        self._key = jax.random.key(seed)
+        class_id(referent)  # an unknown class name fails here, listing the known ones
+        self._referent = referent
+        # Compile the renderer now, not in the first read: a frame must not age while it compiles.
+        sensed_numpy(self._key, self.scene, make_camera_pose(), self.intrinsics, self._model)
 
     def read(self) -> Frame | None:
         """Renders the view from the current pose."""
-        from jaxfly.grounding.camera import make_camera_pose  # noqa: PLC0415
-
         t = time.monotonic()
         position, quaternion = self._pose_fn()
         pose = make_camera_pose(position, quaternion, *self.extrinsic)
-        depth, label, rgb = self._synthetic.render(
-            self.scene, self.intrinsics, pose, self.width, self.height
-        )
-        if self._rng is not None:
-            fx = float(np.asarray(self.intrinsics.fx))
-            depth = self._synthetic.d435_defects(self._rng, depth, fx)
+        self._key, key = jax.random.split(self._key)
+        depth, instance, rgb = sensed_numpy(key, self.scene, pose, self.intrinsics, self._model)
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-        return Frame(t, rgb, depth, self.intrinsics, label == 0)
+        segmentation = np.asarray(class_mask(self.scene, instance, self._referent))
+        return Frame(t, rgb, depth, self.intrinsics, segmentation)
 
     def close(self) -> None:
         """Nothing to release."""
 
 
-def default_scene() -> Any:
+def default_scene() -> Scene:
     """The simulated flight volume: a trash bin (the referent) and a chair, 2-3 m ahead."""
-    from jaxfly.grounding.synthetic import Cylinder, Scene  # noqa: PLC0415
-
-    return Scene(
-        objects=(
-            Cylinder(2.6, 0.4, 0.22, 0.7, colour=(40, 140, 60)),  # the referent: a trash bin
-            Cylinder(2.2, -1.0, 0.3, 0.9, colour=(150, 60, 40)),  # a distractor: a chair
-        )
+    return cylinder_room(
+        [
+            Upright(2.6, 0.4, 0.22, 0.7, "trash bin", (0.16, 0.55, 0.24)),
+            Upright(2.2, -1.0, 0.3, 0.9, "chair", (0.59, 0.24, 0.16)),
+        ]
     )
 
 
@@ -146,7 +148,6 @@ class ReplayCamera:
 
     def read(self) -> Frame | None:
         """The next frame, or None at the end of the recording."""
-        from jaxfly.grounding.camera import make_intrinsics  # noqa: PLC0415
         from jaxfly.grounding.imageio import load_depth, load_rgb  # noqa: PLC0415
 
         if self._next >= len(self._entries):
@@ -165,7 +166,13 @@ class ReplayCamera:
         seg = None
         if entry.get("segmentation"):
             seg = np.load(self.directory / entry["segmentation"], allow_pickle=False).astype(bool)
-        return Frame(time.monotonic(), rgb, depth, make_intrinsics(*entry["intrinsics"]), seg)
+        return Frame(
+            time.monotonic(),
+            rgb,
+            depth,
+            from_pinhole(depth.shape[1], depth.shape[0], *entry["intrinsics"]),
+            seg,
+        )
 
     def close(self) -> None:
         """Nothing to release."""
@@ -240,8 +247,6 @@ class RealSenseCamera:
                 "--camera realsense needs pyrealsense2: `pip install pyrealsense2` (x86/arm64), "
                 "or on a Jetson a build with the RSUSB backend"
             ) from err
-        from jaxfly.grounding.camera import make_intrinsics  # noqa: PLC0415
-
         self._rs = rs
         self._pipeline = rs.pipeline()
         config = rs.config()
@@ -254,7 +259,9 @@ class RealSenseCamera:
         self._depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
         self._align = rs.align(rs.stream.color)
         color = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-        self.intrinsics = make_intrinsics(color.fx, color.fy, color.ppx, color.ppy)
+        self.intrinsics = from_pinhole(
+            color.width, color.height, color.fx, color.fy, color.ppx, color.ppy
+        )
 
     def read(self) -> Frame | None:
         """The next aligned frame pair (None if the camera stopped delivering)."""
