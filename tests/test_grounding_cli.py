@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -240,3 +241,34 @@ def test_replay_server_command_serves_its_replies_in_turn() -> None:
         server.send_signal(signal.SIGINT)  # Ctrl-C: stops serving and exits 0
         code = server.wait(timeout=10)
     assert code == 0, server.stderr.read()
+
+
+def test_ground_json_prints_json_with_non_finite_numbers_as_null(
+    only_our_commands, capsys, frame_files
+):
+    # A reply whose confidence overflows to infinity, and server timings that are NaN.
+    content = json.dumps('{"region": "center", "confidence": 1e999}')
+    timings = '"timings": {"prompt_ms": NaN}'  # Python's json writes NaN, llama.cpp could too
+    body = f'{{"choices": [{{"message": {{"content": {content}}}}}], {timings}}}'
+    with ReplayServer([ScriptedReply(raw_body=body.encode())]) as server:
+        code, out = _ground(capsys, frame_files[0], "--url", server.openai_url, "--no-stream",
+                            "--json")  # fmt: skip
+    assert code == 1, out.err
+    result = json.loads(out.out)  # strict JSON: no NaN or Infinity tokens
+    assert result["stage"] == "parse" and "not finite" in result["reason"]
+    assert result["confidence"] is None and result["server_timings"]["prompt_ms"] is None
+    assert sorted(result["nonfinite"]) == ["confidence was inf", "server_timings.prompt_ms was nan"]
+
+
+def test_ground_timeout_bounds_a_trickled_body(only_our_commands, capsys, frame_files):
+    # A plain JSON body a byte every 50 ms (~5 s in all): each wait is short, the whole is not.
+    body = json.dumps({"choices": [{"message": {"content": '{"region": "center"}'}}]}).encode()
+    trickle = ScriptedReply(raw_body=body, trickle_bytes=1, token_delay_s=0.05)
+    with ReplayServer([trickle]) as server:
+        t0 = time.perf_counter()
+        code, out = _ground(capsys, frame_files[0], "--url", server.openai_url, "--no-stream",
+                            "--timeout", "1.5", "--json")  # fmt: skip
+        waited = time.perf_counter() - t0
+    result = json.loads(out.out)
+    assert code == 1 and result["stage"] == "backend" and "timeout after 1.5 s" in result["reason"]
+    assert result["goal"] is None and waited < 1.5 + 1.0  # the deadline plus loading the frame

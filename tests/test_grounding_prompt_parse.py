@@ -311,3 +311,32 @@ def test_adversarial_inputs_are_fast():
         t0 = time.perf_counter()
         assert not parse_reply(text, G3).valid
         assert time.perf_counter() - t0 < 0.5
+
+
+# The key-value pattern the forgiving scan used to be: cubic on long runs of spaces, but on short
+# text it is the reference for what the linear scan that replaced it must find.
+_OLD_KEY_VALUE = re.compile(
+    r"\b(?P<key>[a-z_]+)\b\W{0,3}[:=]\s*\"?(?P<value>[A-Za-z0-9 ._+\-]+?)\"?\s*(?:[,;}\n]|$)",
+    re.IGNORECASE,
+)
+_KV_PIECES = ["a", "c", "region", "confidence", ":", "=", " ", "  ", '"', ",", ";", "}", "\n",
+              "\t", "0.9", "!", "-", ".", "_", "x1", "é", "top left"]  # fmt: skip
+
+
+def test_key_value_scan_finds_what_the_regex_it_replaced_found() -> None:
+    import random
+
+    from jaxfly.grounding.parse import _key_values
+
+    rng = random.Random(5)
+    differ = 0
+    for _ in range(20_000):
+        text = "".join(rng.choice(_KV_PIECES) for _ in range(rng.randint(0, 14)))
+        old = {m["key"].lower(): m["value"] for m in _OLD_KEY_VALUE.finditer(text)}
+        new = _key_values(text)
+        # One deliberate difference: a value of spaces alone counts as none (the regex kept a
+        # lone space, which no region or confidence can be), so an earlier value of that key stays.
+        if new != {k: v for k, v in old.items() if v.strip()}:
+            differ += 1
+            assert " " in old.values(), (text, old, new)
+    assert differ < 20  # the deliberate difference is rare

@@ -9,6 +9,7 @@ as it was.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from jaxfly.hw import px4
 from jaxfly.hw.sitl import commander as cmdr
+from jaxfly.hw.sitl.limits import SetpointLimits, SetpointRejected
 from jaxfly.hw.sitl.offboard import OffboardSetpoint, Tracked, decode_setpoint, track
 
 PARAMS = cmdr.CommanderParams()
@@ -61,14 +63,46 @@ def test_local_ned_setpoint_decodes_to_enu() -> None:
         (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_FRD, {}),  # not a frame PX4 takes here
         (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_BODY_FRD, {}),
         (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_BODY_NED, {}),  # body-frame positions
-        (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_NED, {"x": math.nan}),
-        (px4.IGNORE_POSITION | px4.IGNORE_ACCEL, px4.MAV_FRAME_LOCAL_NED, {"vy": math.inf}),
     ],
     ids=["partial-position", "partial-velocity", "nothing", "local-frd", "body-frd",
-         "body-ned-position", "nan-position", "inf-velocity"],
+         "body-ned-position"],
 )  # fmt: skip
 def test_setpoints_px4_would_not_use_decode_to_none(mask: int, frame: int, values: dict) -> None:
     assert decode_setpoint(_setpoint(mask, frame, **values), current_yaw_enu=0.0) is None
+
+
+VELOCITY_ONLY = px4.IGNORE_POSITION | px4.IGNORE_ACCEL | px4.IGNORE_YAW | px4.IGNORE_YAW_RATE
+
+
+@pytest.mark.parametrize(
+    "mask, frame, values, reason",
+    [
+        (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_NED, {"x": math.nan}, "x is nan"),
+        (VELOCITY_ONLY, px4.MAV_FRAME_LOCAL_NED, {"vy": math.inf}, "vy is inf"),
+        # Finite as a float32 but far beyond any speed: the reported 3.4e38 m/s.
+        (VELOCITY_ONLY, px4.MAV_FRAME_LOCAL_NED, {"vx": 3.4e38}, "vx 3.4e+38 outside"),
+        (VELOCITY_ONLY, px4.MAV_FRAME_BODY_NED, {"vx": 3.4e38, "vy": 3.4e38}, "vx 3.4e+38"),
+        (VELOCITY_ONLY, px4.MAV_FRAME_LOCAL_NED, {"vz": -400.0}, "vz -400 outside"),
+        # A float64 that does not fit the wire's float32 is infinite there.
+        (VELOCITY_ONLY, px4.MAV_FRAME_LOCAL_NED, {"vx": 1e39}, "vx is inf"),
+        (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_NED, {"y": 5e3}, "y 5e+03 outside"),
+        (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_NED, {"z": -2e3}, "z -2e+03 outside"),
+        (px4.TYPE_MASK_POS_VEL_YAW, px4.MAV_FRAME_LOCAL_NED, {"yaw": math.inf}, "yaw is inf"),
+        (px4.IGNORE_POSITION | px4.IGNORE_ACCEL | px4.IGNORE_YAW, px4.MAV_FRAME_LOCAL_NED,
+         {"yaw_rate": 1e6}, "yaw_rate 1e+06 outside"),
+    ],
+    ids=["nan-position", "inf-velocity", "huge-velocity", "huge-body-velocity", "400-m-s",
+         "float64-overflow", "beyond-the-world", "above-the-ceiling", "inf-yaw", "huge-yaw-rate"],
+)  # fmt: skip
+def test_setpoints_with_unusable_fields_are_rejected_with_the_reason(
+    mask: int, frame: int, values: dict, reason: str
+) -> None:
+    msg = _setpoint(mask, frame, **values)
+    with pytest.raises(SetpointRejected, match=re.escape(reason)):
+        decode_setpoint(msg, current_yaw_enu=0.3)
+    # Fields the type mask ignores are not looked at (NaN there is the convention).
+    ignored = _setpoint(px4.TYPE_MASK_POS_VEL_YAW | px4.IGNORE_VELOCITY, vx=math.nan, yaw=0.0)
+    assert decode_setpoint(ignored, 0.0).velocity is None
 
 
 @pytest.mark.parametrize(
@@ -87,20 +121,86 @@ def test_body_ned_velocity_turns_with_the_heading(yaw_enu: float, forward, right
     np.testing.assert_allclose(velocity(vz=1.0), [0.0, 0.0, -1.0], atol=1e-12)  # down
 
 
+UNLIMITED = SetpointLimits(1e9, 1e9, 1e9, 1e9, 1e9, 1e9, 1e9)
+
+
 def test_velocity_and_yaw_rate_streams_integrate_the_reference() -> None:
-    start = Tracked(np.array([0.0, 0.0, 1.0]), np.zeros(3), yaw=math.pi - 0.05)
+    start = Tracked(np.array([0.0, 0.0, 1.0]), np.array([1.0, -2.0, 0.0]), yaw=math.pi - 0.05)
     stream = OffboardSetpoint(position=None, velocity=np.array([1.0, -2.0, 0.0]), yaw=None,
                               yaw_rate=1.0)  # fmt: skip
-    got = track(start, stream, dt=0.1)
+    got = track(start, stream, UNLIMITED, dt=0.1)
     np.testing.assert_allclose(got.position, [0.1, -0.2, 1.0])
     assert got.yaw == pytest.approx(-math.pi + 0.05)  # wrapped past pi
-    hold = track(got, OffboardSetpoint(None, None, None, None), dt=0.1)
-    np.testing.assert_allclose(hold.position, got.position)  # no velocity: the point stays
-    np.testing.assert_allclose(hold.velocity, 0.0)
+    hold = track(got, OffboardSetpoint(None, None, None, None), UNLIMITED, dt=0.1)
+    np.testing.assert_allclose(hold.velocity, 0.0)  # no velocity: the point stays
+    np.testing.assert_allclose(hold.position, got.position)
     assert hold.yaw == got.yaw
-    jump = track(got, OffboardSetpoint(np.array([5.0, 5.0, 2.0]), None, 0.2, 3.0), dt=0.1)
-    np.testing.assert_allclose(jump.position, [5.0, 5.0, 2.0])
+    jump = track(got, OffboardSetpoint(np.array([5.0, 5.0, 2.0]), None, 0.2, 3.0), UNLIMITED, 0.1)
+    np.testing.assert_allclose(jump.position, [5.0, 5.0, 2.0])  # unlimited: there in one step
     assert jump.yaw == 0.2  # a yaw wins over a yaw rate
+
+
+def _fly_reference(setpoint: OffboardSetpoint, limits: SetpointLimits, seconds: float,
+                   dt: float = 0.01) -> np.ndarray:  # fmt: skip
+    """The reference's (position, velocity) rows while tracking ``setpoint`` from rest."""
+    ref, rows = Tracked(np.zeros(3), np.zeros(3), 0.0), []
+    for _ in range(int(round(seconds / dt))):
+        ref = track(ref, setpoint, limits, dt)
+        rows.append(np.concatenate([ref.position, ref.velocity]))
+    return np.array(rows)
+
+
+def _check_within(rows: np.ndarray, limits: SetpointLimits, dt: float = 0.01) -> None:
+    v = rows[:, 3:]
+    assert np.hypot(v[:, 0], v[:, 1]).max() <= limits.xy_vel + 1e-9
+    assert v[:, 2].max() <= limits.z_vel_up + 1e-9 and v[:, 2].min() >= -limits.z_vel_down - 1e-9
+    a = np.diff(np.vstack([np.zeros(3), v]), axis=0) / dt
+    assert np.hypot(a[:, 0], a[:, 1]).max() <= limits.xy_acc + 1e-6
+    assert a[:, 2].max() <= limits.z_acc_up + 1e-6 and a[:, 2].min() >= -limits.z_acc_down - 1e-6
+
+
+def test_fast_velocity_setpoints_are_cut_to_px4s_velocity_and_acceleration_limits() -> None:
+    limits = SetpointLimits()  # PX4's defaults: 12 m/s, 3 up, 1.5 down, 5 / 4 / 3 m/s^2
+    rows = _fly_reference(OffboardSetpoint(None, np.array([60.0, 80.0, 90.0]), None, 5.0),
+                          limits, 5.0)  # fmt: skip
+    _check_within(rows, limits)
+    v = rows[-1, 3:]
+    # Cut to the limits keeping the horizontal direction: 12 m/s along (0.6, 0.8), 3 m/s up.
+    np.testing.assert_allclose(v, [7.2, 9.6, 3.0], atol=1e-9)
+    # Reached at the acceleration limits: 12 m/s after 2.4 s at 5 m/s^2, not before.
+    speed = np.hypot(rows[:, 3], rows[:, 4])
+    assert speed[238] < 12.0 and speed[240] == pytest.approx(12.0)
+    down = _fly_reference(OffboardSetpoint(None, np.array([0.0, 0.0, -50.0]), None, None),
+                          limits, 2.0)  # fmt: skip
+    _check_within(down, limits)
+    assert down[-1, 5] == pytest.approx(-1.5)
+
+
+def test_far_position_setpoints_are_approached_within_the_limits_without_overshoot() -> None:
+    limits = SetpointLimits()
+    target = np.array([100.0, -50.0, 20.0])
+    rows = _fly_reference(OffboardSetpoint(target, None, 0.0, None), limits, 25.0)
+    _check_within(rows, limits)
+    np.testing.assert_allclose(rows[-1, :3], target, atol=1e-6)  # there, and stopped
+    np.testing.assert_allclose(rows[-1, 3:], 0.0, atol=1e-6)
+    # Never past the target along the way (it brakes in time; 1 mm is rounding).
+    assert np.max((rows[:, :3] - target) * np.sign(target)) < 1e-3
+
+
+def test_a_moving_setpoint_with_feed_forward_is_followed_without_lag() -> None:
+    limits, dt = SetpointLimits(), 0.01
+    ref = Tracked(np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.0)
+    for k in range(1, 300):  # 1 m/s along x, as the planner streams it
+        sp = OffboardSetpoint(np.array([k * dt, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), 0.0, None)
+        ref = track(ref, sp, limits, dt)
+        np.testing.assert_allclose(ref.position, sp.position, atol=1e-9)
+
+
+def test_yaw_rates_are_cut_to_mc_yawrate_max() -> None:
+    limits = SetpointLimits()
+    got = track(Tracked(np.zeros(3), np.zeros(3), 0.0), OffboardSetpoint(None, None, None, 30.0),
+                limits, 0.01)  # fmt: skip
+    assert got.yaw == pytest.approx(math.radians(200.0) * 0.01)
 
 
 def test_arming_preflight_checks_refuse_and_change_nothing() -> None:

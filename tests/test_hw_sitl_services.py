@@ -141,3 +141,25 @@ def test_message_intervals_and_requests(link) -> None:  # noqa: ANN001
         version = conn.messages.get("AUTOPILOT_VERSION")  # it came before the ack
         assert version is not None, command
         assert version.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+
+
+def test_a_stream_set_back_to_its_default_resumes_at_once(link) -> None:  # noqa: ANN001
+    conn, vehicle = link
+    interval = px4.MAV_CMD_SET_MESSAGE_INTERVAL
+    accepted = mavutil.mavlink.MAV_RESULT_ACCEPTED
+    try:
+        # A minute between heartbeats, then back to the default 1 Hz: before, the next one came
+        # only when the minute was up, and a ground station declared the link lost meanwhile.
+        assert _command(conn, interval, 0, 60e6) == accepted
+        _arrivals(conn, "HEARTBEAT", 0.1)  # what was already on its way
+        assert _arrivals(conn, "HEARTBEAT", 1.2) == 0
+        assert _command(conn, interval, 0, 0) == accepted
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.3) is not None
+        assert 1 <= _arrivals(conn, "HEARTBEAT", 1.5) <= 3  # and on at 1 Hz
+        # The same for a stream set from slow to fast.
+        assert _command(conn, interval, 32, 30e6) == accepted
+        _arrivals(conn, "LOCAL_POSITION_NED", 0.1)
+        assert _command(conn, interval, 32, 20_000) == accepted  # 50 Hz
+        assert conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.2) is not None
+    finally:
+        vehicle.streams.intervals[0], vehicle.streams.intervals[32] = 1.0, 1 / 50

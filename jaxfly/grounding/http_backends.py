@@ -7,8 +7,13 @@ token (TTFT: vision encoding + prompt prefill, 0.60 s of the paper's 0.79 s medi
 separately from the total. ``ollama`` speaks ``POST {url}/api/chat`` (base64 ``images``, NDJSON
 streaming, JSON-schema ``format``).
 
-Failures (refused connection, timeout, HTTP errors, malformed bodies) come back as a reply with an
-``error``, never as an exception: the supervisor then simply gets no goal.
+Failures (refused connection, timeout, HTTP errors, malformed bodies of any shape) come back as a
+reply with an ``error``, never as an exception: the supervisor then simply gets no goal. One
+deadline, ``timeout_s`` from the moment the request is sent, covers the whole query: connecting,
+waiting, reading the body (a server trickling bytes is cut at the deadline) and decoding it. The
+exchange runs on a worker thread and the caller waits for it until the deadline at most, so no
+stall anywhere in httpx or the socket can hold the caller longer. Bodies are bounded
+(``MAX_BODY_BYTES``).
 """
 
 from __future__ import annotations
@@ -16,8 +21,10 @@ from __future__ import annotations
 import abc
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Iterator, Mapping
+from typing import Any
 
 import httpx
 
@@ -26,6 +33,8 @@ from jaxfly.grounding.imageio import jpeg_base64
 from jaxfly.grounding.prompt import build_prompt, gbnf_grammar, response_schema
 
 STRUCTURED_MODES = ("json_schema", "grammar", "none")
+MAX_BODY_BYTES = 1 << 20  # a contract reply streams in ~10 kB; anything far larger is not one
+MAX_ERROR_BODY_BYTES = 4096  # of an HTTP error's body, for its message
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +45,8 @@ class OpenAIConfig:
         url: base URL including ``/v1`` (llama-server: ``http://HOST:8080/v1``).
         model: model name sent in the body (llama-server accepts any; vLLM needs the served name).
         api_key: sent as ``Authorization: Bearer``; None sends no header.
-        timeout_s: limit on the whole query, also each wait for bytes [s].
+        timeout_s: deadline of the whole query from sending it (connect, wait, body, decoding),
+            also the limit of each wait for bytes [s].
         connect_timeout_s: limit on opening the connection [s].
         stream: stream the reply (needed for TTFT).
         max_tokens: reply budget; the contract needs ~20 tokens.
@@ -106,10 +116,10 @@ def _check_common(url: str, timeout_s: float, connect_timeout_s: float, max_toke
 
 
 class _Deadline(Exception):
-    """The whole-query time limit passed while bytes were still trickling in."""
+    """The whole-query deadline passed (or the caller stopped waiting) while bytes came in."""
 
 
-def _failure(err: Exception, timeout_s: float, total_s: float, encode_s: float) -> BackendReply:
+def _failure(err: Exception, timeout_s: float, total_s: float) -> BackendReply:
     """Maps an httpx or decoding failure to an error reply."""
     if isinstance(err, httpx.ConnectError):
         message = f"connection failed: {err}"
@@ -119,11 +129,83 @@ def _failure(err: Exception, timeout_s: float, total_s: float, encode_s: float) 
         message = f"malformed response: {err}"
     else:
         message = f"{type(err).__name__}: {err}"
-    return BackendReply(text=None, error=message, total_s=total_s, encode_s=encode_s)
+    return BackendReply(text=None, error=message, total_s=total_s)
+
+
+def _object(value: object, what: str, optional: bool = False) -> dict:
+    """``value`` if it is a JSON object (or null, when ``optional``: {}), else ValueError."""
+    if optional and value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"{what} is {type(value).__name__}, not an object")
+    return value
+
+
+def _text(value: object, what: str) -> str:
+    """A text field: a string, or "" for null/missing; ValueError for anything else."""
+    if value is None:
+        return ""
+    if not isinstance(value, str):
+        raise ValueError(f"{what} is {type(value).__name__}, not text")
+    return value
+
+
+def _timings(value: object) -> dict:
+    """A server's timings object, keeping only scalar entries (anything else: none)."""
+    if not isinstance(value, dict):
+        return {}
+    scalar = (str, int, float, bool, type(None))
+    return {str(k): v for k, v in value.items() if isinstance(v, scalar)}
+
+
+class _Exchange:
+    """One query's HTTP exchange, shared by the worker thread and the caller waiting for it."""
+
+    def __init__(self, deadline: float) -> None:
+        self.deadline = deadline
+        self.abandoned = threading.Event()
+        self.reply: BackendReply | None = None
+        self.response: httpx.Response | None = None
+
+    def chunks(self, response: httpx.Response, limit: int = MAX_BODY_BYTES) -> Iterator[bytes]:
+        """The body's bytes as they arrive, cut at the deadline and at ``limit`` bytes."""
+        size = 0
+        for chunk in response.iter_bytes():
+            if self.abandoned.is_set() or time.perf_counter() > self.deadline:
+                raise _Deadline
+            size += len(chunk)
+            if size > limit:
+                raise ValueError(f"body longer than {limit} bytes")
+            yield chunk
+
+    def body(self, response: httpx.Response, limit: int = MAX_BODY_BYTES) -> bytes:
+        """The whole body, under the same limits."""
+        return b"".join(self.chunks(response, limit))
+
+    def lines(self, response: httpx.Response) -> Iterator[str]:
+        """The body's lines (SSE, NDJSON) as they complete."""
+        pending = b""
+        for chunk in self.chunks(response):
+            pending += chunk
+            *complete, pending = pending.split(b"\n")
+            for line in complete:
+                yield line.rstrip(b"\r").decode("utf-8", "replace")
+        if pending:
+            yield pending.decode("utf-8", "replace")
+
+    def abandon(self) -> None:
+        """The caller stopped waiting: stop reading and close the response."""
+        self.abandoned.set()
+        response = self.response
+        if response is not None:
+            try:
+                response.close()
+            except Exception:  # noqa: BLE001, S110 - closing a half-read stream may fail; moot
+                pass
 
 
 class _HTTPBackend(Backend):
-    """Shared plumbing: one httpx client, timing, error mapping."""
+    """Shared plumbing: one httpx client, the deadline, timing, error mapping."""
 
     def __init__(
         self, config: OpenAIConfig | OllamaConfig, client: httpx.Client | None = None
@@ -155,56 +237,73 @@ class _HTTPBackend(Backend):
 
     @abc.abstractmethod
     def _read_stream(self, lines: Iterator[str], t_send: float) -> tuple[str, float | None, dict]:
-        """Reads a streamed reply: (text, TTFT, server timings)."""
+        """Reads a streamed reply: (text, TTFT, server timings); ValueError if malformed."""
 
     @abc.abstractmethod
-    def _read_whole(self, payload: dict) -> tuple[str, dict]:
-        """Reads a non-streamed reply: (text, server timings)."""
+    def _read_whole(self, payload: Any) -> tuple[str, dict]:
+        """Reads a non-streamed reply: (text, server timings); ValueError if malformed."""
 
     def query(self, request: GroundingRequest) -> BackendReply:
-        """Sends one grounding query and returns its text and timings (never raises)."""
+        """Sends one grounding query and returns its text and timings (never raises).
+
+        The reply comes by ``timeout_s`` after sending at the latest, whatever the server does.
+        """
         cfg = self.config
         t0 = time.perf_counter()
         body = self._body(request, jpeg_base64(request.image, cfg.jpeg_quality, cfg.image_max_side))
         t_send = time.perf_counter()
-        encode_s = t_send - t0
-        try:
-            with self._client.stream(
-                "POST", self._endpoint(), json=body, headers=self._headers()
-            ) as response:
-                if response.status_code >= 400:
-                    response.read()
-                    return BackendReply(
-                        text=None,
-                        error=f"HTTP {response.status_code}: {response.text[:300]}",
-                        total_s=time.perf_counter() - t_send,
-                        encode_s=encode_s,
-                        http_status=response.status_code,
-                    )
-                # A server may ignore "stream" and answer one JSON document; read that as such.
-                content_type = response.headers.get("content-type", "")
-                streamed = not content_type.startswith("application/json")
-                if cfg.stream and streamed:
-                    text, ttft, timings = self._read_stream(response.iter_lines(), t_send)
-                else:
-                    response.read()
-                    (text, timings), ttft = self._read_whole(response.json()), None
-                return BackendReply(
-                    text=text,
-                    ttft_s=ttft,
-                    total_s=time.perf_counter() - t_send,
-                    encode_s=encode_s,
-                    http_status=response.status_code,
-                    server_timings=timings,
-                )
-        except (httpx.HTTPError, _Deadline, ValueError, KeyError, TypeError) as err:
-            return _failure(err, cfg.timeout_s, time.perf_counter() - t_send, encode_s)
+        exchange = _Exchange(deadline=t_send + cfg.timeout_s)
+        worker = threading.Thread(
+            target=self._run, args=(exchange, body, t_send), name=f"jaxfly-{self.name}", daemon=True
+        )
+        worker.start()
+        worker.join(timeout=cfg.timeout_s)
+        reply = exchange.reply
+        if worker.is_alive() or reply is None:
+            exchange.abandon()  # the worker ends at its next byte or its read timeout
+            reply = _failure(_Deadline(), cfg.timeout_s, time.perf_counter() - t_send)
+        return dataclasses.replace(reply, encode_s=t_send - t0)
 
-    def _check_deadline(self, t_send: float) -> float:
-        now = time.perf_counter()
-        if now - t_send > self.config.timeout_s:
-            raise _Deadline
-        return now
+    def _run(self, exchange: _Exchange, body: dict, t_send: float) -> None:
+        """The worker: the exchange, every failure of it turned into an error reply."""
+        try:
+            reply = self._exchange(exchange, body, t_send)
+        except Exception as err:  # noqa: BLE001 - the contract: failures are replies
+            reply = _failure(err, self.config.timeout_s, time.perf_counter() - t_send)
+        exchange.reply = reply
+
+    def _exchange(self, exchange: _Exchange, body: dict, t_send: float) -> BackendReply:
+        cfg = self.config
+        with self._client.stream(
+            "POST", self._endpoint(), json=body, headers=self._headers()
+        ) as response:
+            exchange.response = response
+            status = response.status_code
+            if status >= 400:
+                raw = exchange.body(response, limit=MAX_BODY_BYTES)[:MAX_ERROR_BODY_BYTES]
+                return BackendReply(
+                    text=None,
+                    error=f"HTTP {status}: {raw.decode('utf-8', 'replace')[:300]}",
+                    total_s=time.perf_counter() - t_send,
+                    http_status=status,
+                )
+            # A server may ignore "stream" and answer one JSON document; read that as such.
+            content_type = response.headers.get("content-type", "")
+            streamed = not content_type.startswith("application/json")
+            if cfg.stream and streamed:
+                text, ttft, timings = self._read_stream(exchange.lines(response), t_send)
+            else:
+                payload = json.loads(exchange.body(response))
+                (text, timings), ttft = self._read_whole(payload), None
+            if time.perf_counter() > exchange.deadline:
+                raise _Deadline  # decoding is inside the deadline too
+            return BackendReply(
+                text=text,
+                ttft_s=ttft,
+                total_s=time.perf_counter() - t_send,
+                http_status=status,
+                server_timings=timings,
+            )
 
 
 class OpenAIBackend(_HTTPBackend):
@@ -253,27 +352,36 @@ class OpenAIBackend(_HTTPBackend):
     def _read_stream(self, lines: Iterator[str], t_send: float) -> tuple[str, float | None, dict]:
         parts, ttft, timings = [], None, {}
         for line in lines:
-            now = self._check_deadline(t_send)
+            now = time.perf_counter()
             if not line.startswith("data:"):
                 continue  # SSE comments, event names and keep-alives
             data = line[len("data:") :].strip()
             if data == "[DONE]":
                 break
-            chunk = json.loads(data)
+            chunk = _object(json.loads(data), "a stream event")
             if "error" in chunk:
                 raise ValueError(f"server error in stream: {str(chunk['error'])[:200]}")
-            for choice in chunk.get("choices") or []:
-                delta = choice.get("delta") or {}
-                piece = delta.get("content") or ""
+            choices = chunk.get("choices", [])  # the usage event has none
+            if not isinstance(choices, list):
+                raise ValueError(f"choices is {type(choices).__name__}, not a list")
+            for choice in choices:
+                delta = _object(_object(choice, "a choice").get("delta"), "a delta", optional=True)
+                piece = _text(delta.get("content"), "delta content")
                 if ttft is None and (piece or delta.get("reasoning_content")):
                     ttft = now - t_send
                 parts.append(piece)
-            timings = chunk.get("timings") or timings
-        return "".join(parts), ttft, dict(timings)
+            timings = _timings(chunk.get("timings")) or timings
+        return "".join(parts), ttft, timings
 
-    def _read_whole(self, payload: dict) -> tuple[str, dict]:
-        message = payload["choices"][0]["message"]
-        return message.get("content") or "", dict(payload.get("timings") or {})
+    def _read_whole(self, payload: Any) -> tuple[str, dict]:
+        payload = _object(payload, "the response")
+        if "error" in payload:
+            raise ValueError(f"server error: {str(payload['error'])[:200]}")
+        choices = payload.get("choices")
+        if not isinstance(choices, list) or not choices:
+            raise ValueError(f"no choices in the response (choices: {str(choices)[:80]})")
+        message = _object(_object(choices[0], "a choice").get("message"), "the choice's message")
+        return _text(message.get("content"), "message content"), _timings(payload.get("timings"))
 
 
 class OllamaBackend(_HTTPBackend):
@@ -308,26 +416,33 @@ class OllamaBackend(_HTTPBackend):
     def _durations(payload: dict) -> dict:
         """Ollama's nanosecond durations in seconds, plus the token counts."""
         keys = ("total_duration", "load_duration", "prompt_eval_duration", "eval_duration")
+        number = (int, float)
         out = {
             k.replace("_duration", "_s"): payload[k] / 1e9
             for k in keys
-            if isinstance(payload.get(k), int | float)
+            if isinstance(payload.get(k), number) and not isinstance(payload.get(k), bool)
         }
-        out.update({k: payload[k] for k in ("prompt_eval_count", "eval_count") if k in payload})
+        counts = ("prompt_eval_count", "eval_count")
+        out.update({k: payload[k] for k in counts if isinstance(payload.get(k), number)})
         return out
+
+    @staticmethod
+    def _content(chunk: dict) -> tuple[str, bool]:
+        """A chunk's message content, and whether it carried any thinking."""
+        message = _object(chunk.get("message"), "the message", optional=True)
+        return _text(message.get("content"), "message content"), bool(message.get("thinking"))
 
     def _read_stream(self, lines: Iterator[str], t_send: float) -> tuple[str, float | None, dict]:
         parts, ttft, timings = [], None, {}
         for line in lines:
-            now = self._check_deadline(t_send)
+            now = time.perf_counter()
             if not line.strip():
                 continue
-            chunk = json.loads(line)
+            chunk = _object(json.loads(line), "a stream line")
             if "error" in chunk:
                 raise ValueError(f"server error in stream: {str(chunk['error'])[:200]}")
-            message = chunk.get("message") or {}
-            piece = message.get("content") or ""
-            if ttft is None and (piece or message.get("thinking")):
+            piece, thinking = self._content(chunk)
+            if ttft is None and (piece or thinking):
                 ttft = now - t_send
             parts.append(piece)
             if chunk.get("done"):
@@ -335,7 +450,8 @@ class OllamaBackend(_HTTPBackend):
                 break
         return "".join(parts), ttft, timings
 
-    def _read_whole(self, payload: dict) -> tuple[str, dict]:
+    def _read_whole(self, payload: Any) -> tuple[str, dict]:
+        payload = _object(payload, "the response")
         if "error" in payload:
             raise ValueError(f"server error: {str(payload['error'])[:200]}")
-        return (payload.get("message") or {}).get("content") or "", self._durations(payload)
+        return self._content(payload)[0], self._durations(payload)

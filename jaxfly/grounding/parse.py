@@ -6,6 +6,10 @@ block, other letter case, spaces or underscores instead of hyphens, swapped word
 ("middle", "centre", "upper left corner") and a few key synonyms. Anything it cannot map to exactly
 one cell (or ``not_visible``) is ``valid=False`` with a reason. Confidence must be a finite number
 in [0, 1]; NaN, infinities, booleans and out-of-range values are invalid. It never raises.
+
+Every scan is linear in the reply's length (and the reply is bounded): no regular expression here
+has two quantifiers that can match the same characters, so adversarial text (long runs of spaces
+after a key, unclosed ``<think>`` blocks, thousands of braces) cannot make it backtrack.
 """
 
 from __future__ import annotations
@@ -30,11 +34,12 @@ _FILLER_WORDS = frozenset(
     {"the", "of", "in", "image", "frame", "cell", "region", "area", "part", "side", "corner"}
 )
 _CENTRE_WORDS = ("center", "centre", "middle", "mid", "central")
-_THINK_BLOCK = re.compile(r"<think>.*?</think>", re.DOTALL | re.IGNORECASE)
-_KEY_VALUE = re.compile(
-    r"\b(?P<key>[a-z_]+)\b\W{0,3}[:=]\s*\"?(?P<value>[A-Za-z0-9 ._+\-]+?)\"?\s*(?:[,;}\n]|$)",
-    re.IGNORECASE,
-)
+# A key and its separator; the value after it is read by _key_values without backtracking.
+_KEY = re.compile(r"\b([a-z_]+)\b(?=\W{0,3}[:=])", re.IGNORECASE)
+_NON_WORD = re.compile(r"\W{0,3}")
+_SPACES = re.compile(r"\s*")
+_VALUE_CHARS = re.compile(r"[A-Za-z0-9 ._+\-]*")
+_TERMINATORS = frozenset(",;}\n")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,8 +187,67 @@ def _parse_strict(text: str, grid: GridSpec) -> ParsedReply | None:
     return dataclasses.replace(parsed, strict=True) if parsed.valid else parsed
 
 
+def _strip_think(text: str) -> str:
+    """``text`` without its ``<think>...</think>`` blocks (an unclosed one is kept), linearly."""
+    lowered, out, index = text.lower(), [], 0
+    while (start := lowered.find("<think>", index)) >= 0:
+        end = lowered.find("</think>", start + 7)
+        if end < 0:
+            break
+        out.append(text[index:start])
+        out.append(" ")
+        index = end + 8
+    out.append(text[index:])
+    return "".join(out)
+
+
+def _value_after(text: str, sep_end: int) -> tuple[str, int] | None:
+    """The value after a key's separator and the end of the pair, or None if there is none."""
+    n = len(text)
+    i = _SPACES.match(text, sep_end).end()
+    i += i < n and text[i] == '"'
+    run_end = _VALUE_CHARS.match(text, i).end()
+    j = run_end + (run_end < n and text[run_end] == '"')
+    tail_end = _SPACES.match(text, j).end()
+    if tail_end < n and text[tail_end] in _TERMINATORS:
+        end = tail_end + 1
+    elif tail_end == n:
+        end = n
+    elif (newline := text.rfind("\n", j, tail_end)) >= 0:
+        end = newline + 1
+    else:
+        return None
+    # Before a closing quote the value keeps its trailing spaces, as the regex's lazy value did.
+    value = text[i:run_end] if j > run_end else text[i:run_end].rstrip()
+    return (value, end) if value.strip() else None  # spaces alone: no value
+
+
+def _key_values(text: str) -> dict[str, str]:
+    r"""``key: value`` pairs, as ``key\W{0,3}[:=]\s*"?value"?\s*[,;}\n|end]`` finds them.
+
+    Read by hand instead of with that one regular expression: the spaces before, inside and after
+    a value would be matched three ways, and a long run of them (``confidence:``, thousands of
+    spaces, then no terminator) backtracks in cubic time. A value run stops at the next ``:`` or
+    ``=``, so the runs of different keys never overlap and the whole scan is linear. As with
+    ``finditer``, the search resumes after a pair's terminator and the last pair of a key wins.
+    """
+    fields: dict[str, str] = {}
+    pos = 0
+    while (match := _KEY.search(text, pos)) is not None:
+        pos = match.start() + 1
+        gap = _NON_WORD.match(text, match.end()).end()
+        # The separator is the last ':' or '=' of the (at most 3) non-word characters, then
+        # the earlier ones: the order the regex's backtracking tried them in.
+        for sep in range(min(gap, len(text) - 1), match.end() - 1, -1):
+            if text[sep] in ":=" and (found := _value_after(text, sep + 1)) is not None:
+                fields[match.group(1).lower()] = found[0]
+                pos = found[1]
+                break
+    return fields
+
+
 def _parse_forgiving(text: str, grid: GridSpec) -> ParsedReply:
-    text = _THINK_BLOCK.sub(" ", text).replace("```json", " ").replace("```", " ")
+    text = _strip_think(text).replace("```json", " ").replace("```", " ")
     candidates = [o for o in _json_objects(text) if _lookup(o, _REGION_KEYS)[0]]
     if candidates:
         obj = candidates[-1]  # reasoning or an echoed example comes first, the answer last
@@ -191,7 +255,7 @@ def _parse_forgiving(text: str, grid: GridSpec) -> ParsedReply:
         if not has_confidence:
             return _invalid("the JSON object has no confidence")
         return _from_fields(_lookup(obj, _REGION_KEYS)[1], confidence, grid)
-    fields = {m["key"].lower(): m["value"] for m in _KEY_VALUE.finditer(text)}
+    fields = _key_values(text)
     region = next((fields[k] for k in _REGION_KEYS if k in fields), None)
     confidence = next((fields[k] for k in _CONFIDENCE_KEYS if k in fields), None)
     if region is None:

@@ -6,7 +6,9 @@ It speaks OpenAI chat completions (``POST /v1/chat/completions``, JSON or server
 ``GET /health`` and ``GET /api/tags``, over HTTP/1.1 with chunked streams. It checks each request
 like a real server would (messages present, the frame a base64 JPEG) and answers 400 otherwise.
 Each request consumes the next ``ScriptedReply``: good or malformed text, slow prefill or decode,
-HTTP errors, or a dropped connection. Use it in tests, or to run the stack without weights::
+HTTP errors, a dropped connection, a body of any shape sent verbatim (``raw_body``), or a body
+trickled a few bytes at a time (``trickle_bytes``). Use it in tests, or to run the stack without
+weights::
 
     python -m jaxfly.grounding.replay_server --port 8080 \\
         --reply '{"region": "center", "confidence": 0.9}' --delay 0.6
@@ -39,6 +41,11 @@ class ScriptedReply:
         token_delay_s: wait between streamed pieces (emulates decoding).
         chunk_chars: characters per streamed piece.
         drop_connection: close the socket without any response.
+        raw_body: sent verbatim (with ``Content-Length`` and ``raw_content_type``) instead of the
+            protocol's body: malformed payloads of every shape, for the clients' tests.
+        raw_content_type: the Content-Type of ``raw_body``.
+        trickle_bytes: when > 0, a whole (non-streamed or raw) body goes out this many bytes at a
+            time, ``token_delay_s`` apart: a server that holds a client by trickling.
     """
 
     content: str = GOOD_REPLY
@@ -47,6 +54,9 @@ class ScriptedReply:
     token_delay_s: float = 0.0
     chunk_chars: int = 4
     drop_connection: bool = False
+    raw_body: bytes | None = None
+    raw_content_type: str = "application/json"
+    trickle_bytes: int = 0
 
 
 def closed_port(host: str = "127.0.0.1") -> int:
@@ -94,19 +104,34 @@ def _ollama_request_problem(body: dict) -> str | None:
 
 class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
+    # Headers and body go out as separate writes; with Nagle's algorithm the body then waits for
+    # the client's delayed ACK (~40 ms on Linux) on every non-streamed reply.
+    disable_nagle_algorithm = True
     server: _Server
 
     def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - stdlib name
         """Silent: tests and the stack log what matters."""
 
     # -- plumbing -------------------------------------------------------------------------------
-    def _send_json(self, status: int, payload: dict) -> None:
-        data = json.dumps(payload).encode()
+    def _send_json(self, status: int, payload: dict, reply: ScriptedReply | None = None) -> None:
+        self._send_body(status, json.dumps(payload).encode(), "application/json", reply)
+
+    def _send_body(
+        self, status: int, data: bytes, content_type: str, reply: ScriptedReply | None = None
+    ) -> None:
         self.send_response(status)
-        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(data)))
         self.end_headers()
-        self.wfile.write(data)
+        step = reply.trickle_bytes if reply is not None else 0
+        if step <= 0:
+            self.wfile.write(data)
+            return
+        for i in range(0, len(data), step):
+            if i and self.server.wait(reply.token_delay_s):
+                return
+            self.wfile.write(data[i : i + step])
+            self.wfile.flush()
 
     def _start_chunked(self, content_type: str) -> None:
         self.send_response(200)
@@ -180,6 +205,9 @@ class _Handler(BaseHTTPRequestHandler):
             )
             self._send_json(reply.status, error)
             return
+        if reply.raw_body is not None:
+            self._send_body(reply.status, reply.raw_body, reply.raw_content_type, reply)
+            return
         stream = body.get("stream", ollama)  # Ollama streams unless told not to; OpenAI doesn't
         if ollama:
             self._ollama(reply, body, bool(stream))
@@ -201,7 +229,7 @@ class _Handler(BaseHTTPRequestHandler):
             "total_tokens": 1 + len(pieces),
         }
         if not stream:
-            if self.server.wait(reply.token_delay_s * len(pieces)):
+            if not reply.trickle_bytes and self.server.wait(reply.token_delay_s * len(pieces)):
                 return
             message = {"role": "assistant", "content": reply.content}
             choice = {"index": 0, "message": message, "finish_reason": "stop"}
@@ -214,6 +242,7 @@ class _Handler(BaseHTTPRequestHandler):
                     "usage": usage,
                     "timings": self._timings(reply, pieces, t0),
                 },
+                reply,
             )
             return
         self._start_chunked("text/event-stream")
@@ -288,10 +317,10 @@ class _Handler(BaseHTTPRequestHandler):
             }
 
         if not stream:
-            if self.server.wait(reply.token_delay_s * len(pieces)):
+            if not reply.trickle_bytes and self.server.wait(reply.token_delay_s * len(pieces)):
                 return
             message = {"role": "assistant", "content": reply.content}
-            self._send_json(200, {**final(), "message": message})
+            self._send_json(200, {**final(), "message": message}, reply)
             return
         self._start_chunked("application/x-ndjson")
         for i, piece in enumerate(pieces):

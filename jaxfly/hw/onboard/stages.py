@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
+import time
 from typing import Any, NamedTuple
 
 import jax
@@ -180,11 +181,14 @@ class GroundingConfig:
         instruction: The operator's instruction.
         standoff_m: Horizontal distance kept from the projected goal [m].
         seed: Seed of the oracle's noise (one key per query).
+        max_age_s: An answer that comes back later than this after its frame was captured is
+            not used (the scene may have changed since): it becomes "no goal this frame".
     """
 
     instruction: str = "go to the trash bin"
     standoff_m: float = 0.6
     seed: int = 0
+    max_age_s: float = 3.0
 
 
 class GroundingStage:
@@ -215,6 +219,10 @@ class GroundingStage:
         self.queries += 1
         raw = ground_once(self.backend, request, frame.depth, frame.intrinsics, pose, self.params,
                           t=frame.t)  # fmt: skip
+        age = time.monotonic() - frame.t  # Frame.t is time.monotonic() at capture
+        if age > self.config.max_age_s:
+            why = f"stale answer: its frame is {age:.1f} s old (limit {self.config.max_age_s:g} s)"
+            raw = dataclasses.replace(raw, valid=False, stage="backend", reason=why, goal=None)
         if not raw.valid or raw.goal is None:
             return raw, raw
         camera = np.asarray(pose.position, np.float64)

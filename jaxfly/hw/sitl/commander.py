@@ -14,6 +14,8 @@ commander where an offboard client can observe it:
 - Disarm needs the vehicle landed unless forced (param2 = 21196); after a landing the vehicle
   disarms itself after ``COM_DISARM_LAND``, and after arming without take-off after
   ``COM_DISARM_PRFLT``.
+- A crash (the vehicle's physics says which) disarms it in Hold; arming is then refused, forced
+  or not, until a reboot.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ class Commander(NamedTuple):
         hold_yaw: Heading held [rad] ENU.
         mode_entered: When the current mode was entered.
         failsafe: Reason of the last failsafe ("" if none fired).
+        crashed: Why the vehicle crashed ("" if it has not).
     """
 
     mode: px4.Px4Mode = HOLD
@@ -87,6 +90,7 @@ class Commander(NamedTuple):
     hold_yaw: float = 0.0
     mode_entered: float = 0.0
     failsafe: str = ""
+    crashed: str = ""
 
 
 def offboard_available(cmd: Commander, params: CommanderParams, now: float) -> bool:
@@ -144,6 +148,8 @@ def request_arm(
     if arm:
         if cmd.armed:
             return cmd, RESULT_ACCEPTED, ""
+        if cmd.crashed:
+            return cmd, RESULT_DENIED, "Arming denied: crashed, reboot first"
         if not force:
             if cmd.mode == OFFBOARD and not offboard_available(cmd, params, now):
                 return cmd, RESULT_TEMPORARILY_REJECTED, "Arming denied: no offboard signal"
@@ -163,6 +169,11 @@ def request_arm(
 def disarm(cmd: Commander, kin: Kinematics, now: float) -> Commander:
     """Disarms; the vehicle falls back to Hold on the ground (as PX4 does after landing)."""
     return enter_mode(cmd._replace(armed=False, has_flown=False), HOLD, kin, now)
+
+
+def crash(cmd: Commander, reason: str, kin: Kinematics, now: float) -> Commander:
+    """The vehicle crashed: disarmed in Hold where it lies, the reason kept until a reboot."""
+    return disarm(cmd, kin, now)._replace(crashed=reason, failsafe=f"crash: {reason}")
 
 
 def tick(

@@ -6,6 +6,10 @@ optional velocity feed-forward), velocity only (the position reference then inte
 from where the vehicle was), yaw or yaw rate. Acceleration-only and attitude setpoints are not what
 RAPTOR consumes and are refused (counted by the vehicle). Frames: ``MAV_FRAME_LOCAL_NED``, and
 ``MAV_FRAME_BODY_NED`` for velocities (rotated by the current heading, as PX4 does).
+
+The fields a setpoint uses are checked first (:func:`jaxfly.hw.sitl.limits.check_fields`: finite as
+float32, in range; else :class:`~jaxfly.hw.sitl.limits.SetpointRejected`), and the reference that
+:func:`track` hands the controller obeys PX4's velocity and acceleration limits.
 """
 
 from __future__ import annotations
@@ -17,6 +21,13 @@ import numpy as np
 
 from jaxfly.hw import frames, px4
 from jaxfly.hw.sitl import commander as cmdr
+from jaxfly.hw.sitl.limits import (
+    SetpointLimits,
+    approach_velocity,
+    check_fields,
+    limit_velocity,
+    slew,
+)
 
 
 class OffboardSetpoint(NamedTuple):
@@ -29,7 +40,11 @@ class OffboardSetpoint(NamedTuple):
 
 
 def decode_setpoint(msg: Any, current_yaw_enu: float) -> OffboardSetpoint | None:
-    """Decodes a SET_POSITION_TARGET_LOCAL_NED, or returns None if PX4 would not use it."""
+    """Decodes a SET_POSITION_TARGET_LOCAL_NED, or returns None if PX4 would not use it.
+
+    Raises:
+        SetpointRejected: If a field it uses is not finite or out of range (see limits.py).
+    """
     mask = int(msg.type_mask)
     use_pos = not mask & px4.IGNORE_POSITION
     use_vel = not mask & px4.IGNORE_VELOCITY
@@ -42,6 +57,7 @@ def decode_setpoint(msg: Any, current_yaw_enu: float) -> OffboardSetpoint | None
         return None
     if frame == px4.MAV_FRAME_BODY_NED and use_pos:
         return None  # body-frame positions are not supported here (PX4 deprecates them)
+    check_fields(msg)
     position = velocity = None
     if use_pos:
         position = frames.ned_to_enu([msg.x, msg.y, msg.z])
@@ -52,9 +68,6 @@ def decode_setpoint(msg: Any, current_yaw_enu: float) -> OffboardSetpoint | None
             c, s = math.cos(current_yaw_enu), math.sin(current_yaw_enu)
             fwd, right, down = msg.vx, msg.vy, msg.vz
             velocity = np.array([c * fwd + s * right, s * fwd - c * right, -down])
-    for value in (position, velocity):
-        if value is not None and not np.all(np.isfinite(value)):
-            return None
     yaw = (
         None
         if mask & px4.IGNORE_YAW or not math.isfinite(msg.yaw)
@@ -74,17 +87,28 @@ class Tracked(NamedTuple):
     yaw: float
 
 
-def track(previous: Tracked, setpoint: OffboardSetpoint, dt: float) -> Tracked:
-    """Advances the offboard reference by ``dt`` under the latest setpoint."""
-    velocity = np.zeros(3) if setpoint.velocity is None else setpoint.velocity
-    if setpoint.position is not None:
-        position = setpoint.position
+def track(
+    previous: Tracked, setpoint: OffboardSetpoint, limits: SetpointLimits, dt: float
+) -> Tracked:
+    """Advances the offboard reference by ``dt`` towards the latest setpoint, within PX4's limits.
+
+    A velocity-only setpoint is integrated from where the reference is; a position setpoint is
+    approached (its velocity, if any, fed forward). Either way the reference's velocity stays
+    within the velocity limits and changes within the acceleration limits.
+    """
+    feed_forward = np.zeros(3) if setpoint.velocity is None else setpoint.velocity
+    if setpoint.position is None:
+        desired = limit_velocity(feed_forward, limits)
     else:
-        position = previous.position + velocity * dt
+        gap = np.asarray(setpoint.position, np.float64) - previous.position
+        desired = approach_velocity(gap, feed_forward, limits, dt) if dt > 0 else previous.velocity
+    velocity = slew(previous.velocity, desired, limits, dt)
+    position = previous.position + velocity * dt
     if setpoint.yaw is not None:
         yaw = setpoint.yaw
     elif setpoint.yaw_rate is not None:
-        yaw = float(frames.wrap_angle(previous.yaw + setpoint.yaw_rate * dt))
+        rate = min(max(setpoint.yaw_rate, -limits.yaw_rate), limits.yaw_rate)
+        yaw = float(frames.wrap_angle(previous.yaw + rate * dt))
     else:
         yaw = previous.yaw
     return Tracked(np.asarray(position, np.float64), np.asarray(velocity, np.float64), yaw)

@@ -13,6 +13,7 @@ import struct
 from typing import NamedTuple
 
 from jaxfly.hw.sitl.commander import CommanderParams
+from jaxfly.hw.sitl.limits import SetpointLimits
 
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
@@ -28,6 +29,8 @@ class ParamSpec(NamedTuple):
 
 
 # PX4 names and defaults (the RAPTOR notes' recommended values are documented in docs/onboard.md).
+# The MPC_* and MC_YAWRATE_MAX defaults and ranges are PX4's (mc_pos_control's
+# multicopter_*_params.c, mc_att_control_params.c): the limits of every offboard setpoint.
 PARAMS: dict[str, ParamSpec] = {
     "COM_OF_LOSS_T": ParamSpec(MAV_PARAM_TYPE_REAL32, 1.0, 0.0, 60.0),
     "COM_OBL_RC_ACT": ParamSpec(MAV_PARAM_TYPE_INT32, 0, 0, 7),
@@ -42,6 +45,13 @@ PARAMS: dict[str, ParamSpec] = {
     "EKF2_EV_CTRL": ParamSpec(MAV_PARAM_TYPE_INT32, 0, 0, 15),
     "EKF2_HGT_REF": ParamSpec(MAV_PARAM_TYPE_INT32, 1, 0, 3),
     "IMU_GYRO_RATEMAX": ParamSpec(MAV_PARAM_TYPE_INT32, 400, 100, 2000),
+    "MPC_XY_VEL_MAX": ParamSpec(MAV_PARAM_TYPE_REAL32, 12.0, 0.0, 20.0),
+    "MPC_Z_VEL_MAX_UP": ParamSpec(MAV_PARAM_TYPE_REAL32, 3.0, 0.5, 8.0),
+    "MPC_Z_VEL_MAX_DN": ParamSpec(MAV_PARAM_TYPE_REAL32, 1.5, 0.5, 4.0),
+    "MPC_ACC_HOR_MAX": ParamSpec(MAV_PARAM_TYPE_REAL32, 5.0, 2.0, 15.0),
+    "MPC_ACC_UP_MAX": ParamSpec(MAV_PARAM_TYPE_REAL32, 4.0, 2.0, 15.0),
+    "MPC_ACC_DOWN_MAX": ParamSpec(MAV_PARAM_TYPE_REAL32, 3.0, 2.0, 15.0),
+    "MC_YAWRATE_MAX": ParamSpec(MAV_PARAM_TYPE_REAL32, 200.0, 0.0, 1800.0),
 }
 
 
@@ -61,7 +71,7 @@ def decode_value(spec: ParamSpec, wire: float, wire_type: int) -> float:
     if spec.type == MAV_PARAM_TYPE_INT32 and wire_type == MAV_PARAM_TYPE_INT32:
         value: float = struct.unpack("<i", struct.pack("<f", wire))[0]
     elif spec.type == MAV_PARAM_TYPE_INT32:
-        value = float(round(wire))
+        value = float(round(wire)) if math.isfinite(wire) else float(wire)
     else:
         value = float(wire)
     if not math.isfinite(value) or not spec.minimum <= value <= spec.maximum:
@@ -89,4 +99,17 @@ def commander_params(values: dict[str, float]) -> CommanderParams:
         disarm_preflight_s=values["COM_DISARM_PRFLT"],
         takeoff_altitude_m=values["MIS_TAKEOFF_ALT"],
         land_speed_m_s=values["MPC_LAND_SPEED"],
+    )
+
+
+def setpoint_limits(values: dict[str, float]) -> SetpointLimits:
+    """The offboard reference's limits from the live parameter values (SI units)."""
+    return SetpointLimits(
+        xy_vel=values["MPC_XY_VEL_MAX"],
+        z_vel_up=values["MPC_Z_VEL_MAX_UP"],
+        z_vel_down=values["MPC_Z_VEL_MAX_DN"],
+        xy_acc=values["MPC_ACC_HOR_MAX"],
+        z_acc_up=values["MPC_ACC_UP_MAX"],
+        z_acc_down=values["MPC_ACC_DOWN_MAX"],
+        yaw_rate=math.radians(values["MC_YAWRATE_MAX"]),
     )

@@ -1,7 +1,10 @@
 """The simulated vehicle's outgoing telemetry: per-message rates, SET_MESSAGE_INTERVAL, requests.
 
 Default rates follow PX4 SITL's onboard link (50 Hz position and attitude). All values are converted
-from the simulation's ENU/FLU to NED/FRD here, through :mod:`jaxfly.hw.frames`.
+from the simulation's ENU/FLU to NED/FRD here, through :mod:`jaxfly.hw.frames`. A changed interval
+applies at once (the stream is due now), so a stream set back to its default after a long interval
+does not stay silent for the rest of the old one. Integer fields are clipped to their wire ranges,
+and a message that still cannot be packed is counted (``pack_failures``), never raised.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_PX4 = 12
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
+MAV_STATE_EMERGENCY = 6
+INT16, INT32 = (-(2**15), 2**15 - 1), (-(2**31), 2**31 - 1)
 MAV_MODE_FLAG_STABILIZE_ENABLED = 16
 MAV_MODE_FLAG_GUIDED_ENABLED = 8
 MAV_MODE_FLAG_AUTO_ENABLED = 4
@@ -52,6 +57,13 @@ DEFAULT_RATES: dict[int, tuple[str, float]] = {
 AUTOPILOT_VERSION_ID = 148
 
 
+def _int(value: float, bounds: tuple[int, int]) -> int:
+    """``value`` as an integer field: rounded towards zero, clipped to the field's range."""
+    if not math.isfinite(value):
+        return 0
+    return int(min(max(value, bounds[0]), bounds[1]))
+
+
 class TelemetryStreams:
     """Schedules and encodes the vehicle's telemetry."""
 
@@ -59,6 +71,7 @@ class TelemetryStreams:
         self.vehicle = vehicle
         self.intervals = {mid: 1.0 / hz for mid, (_, hz) in DEFAULT_RATES.items()}
         self.next_due = {mid: 0.0 for mid in DEFAULT_RATES}
+        self.pack_failures = 0
         self.senders = {
             0: self.send_heartbeat,
             1: self._sys_status,
@@ -76,20 +89,26 @@ class TelemetryStreams:
         """Sends every stream whose interval has elapsed."""
         for mid, interval in self.intervals.items():
             if interval > 0 and now >= self.next_due[mid]:
-                self.senders[mid]()
+                self._send_one(mid)
                 # Keep the phase but never queue a burst after a stall.
                 self.next_due[mid] = max(self.next_due[mid] + interval, now)
 
-    def handle_command(self, command: int, p: tuple[float, ...]) -> int:
+    def _send_one(self, mid: int) -> None:
+        try:
+            self.senders[mid]()
+        except ValueError:  # a value that does not fit its field: counted, the stream goes on
+            self.pack_failures += 1
+
+    def handle_command(self, command: int, p: tuple[float, ...], now: float) -> int:
         """SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES -> MAV_RESULT."""
         if command == px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._autopilot_version()
+            self._send_one(AUTOPILOT_VERSION_ID)
             return cmdr.RESULT_ACCEPTED
         mid = int(p[0])
         if mid not in self.senders:
             return cmdr.RESULT_UNSUPPORTED
         if command == px4.MAV_CMD_REQUEST_MESSAGE:
-            self.senders[mid]()
+            self._send_one(mid)
             return cmdr.RESULT_ACCEPTED
         if mid not in self.intervals:
             return cmdr.RESULT_DENIED
@@ -102,6 +121,7 @@ class TelemetryStreams:
             self.intervals[mid] = max(us * 1e-6, 0.005)  # at most 200 Hz
         else:
             return cmdr.RESULT_DENIED
+        self.next_due[mid] = now  # the new interval applies at once, not after the old one
         return cmdr.RESULT_ACCEPTED
 
     # ---- encoders --------------------------------------------------------------------------
@@ -120,6 +140,8 @@ class TelemetryStreams:
         if c.armed:
             base |= px4.MAV_MODE_FLAG_SAFETY_ARMED
         status = MAV_STATE_ACTIVE if c.armed else MAV_STATE_STANDBY
+        if c.crashed:
+            status = MAV_STATE_EMERGENCY
         self._send(
             "heartbeat", MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, self.vehicle.custom_mode(),
             status,
@@ -165,9 +187,9 @@ class TelemetryStreams:
         lon = lon0 + math.degrees(p[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
         heading = float(frames.yaw_of_quaternion(q)) % (2 * math.pi)
         self._send(
-            "global_position_int", self.vehicle.time_boot_ms(), int(lat * 1e7), int(lon * 1e7),
-            int((alt0 - p[2]) * 1000), int(-p[2] * 1000), *(int(x * 100) for x in v),
-            int(math.degrees(heading) * 100) % 36000,
+            "global_position_int", self.vehicle.time_boot_ms(), _int(lat * 1e7, INT32),
+            _int(lon * 1e7, INT32), _int((alt0 - p[2]) * 1000, INT32), _int(-p[2] * 1000, INT32),
+            *(_int(x * 100, INT16) for x in v), _int(math.degrees(heading) * 100, INT32) % 36000,
         )  # fmt: skip
 
     def _home_position(self) -> None:

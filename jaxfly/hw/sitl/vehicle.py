@@ -13,10 +13,18 @@ ATTITUDE_QUATERNION, ATTITUDE, ODOMETRY, GLOBAL_POSITION_INT, HOME_POSITION, SYS
 EXTENDED_SYS_STATE, AUTOPILOT_VERSION, STATUSTEXT, PARAM_REQUEST_LIST/READ, PARAM_SET ->
 PARAM_VALUE; ODOMETRY / VISION_POSITION_ESTIMATE in (the external pose is recorded and counted; the
 simulated estimator is perfect).
+
+No datagram ends the process: malformed input is counted and dropped by the endpoint, a message
+that cannot be handled is counted in :attr:`SitlVehicle.rejected` (with its reason in
+:attr:`SitlVehicle.rejections`), setpoints are checked and limited as :mod:`.limits` says, and a
+simulated crash (leaving the world, hitting the floor at speed, a non-finite state) is a state of
+the vehicle: disarmed, on the floor, ``MAV_STATE_EMERGENCY`` in the heartbeat and a critical
+STATUSTEXT, until MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1) puts it back at its start.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import threading
@@ -31,7 +39,7 @@ from jaxfly.hw import frames, px4
 from jaxfly.hw.endpoint import MavEndpoint
 from jaxfly.hw.link import Address, UdpTransport
 from jaxfly.hw.sitl import commander as cmdr
-from jaxfly.hw.sitl import offboard, params
+from jaxfly.hw.sitl import limits, offboard, params
 from jaxfly.hw.sitl.physics import Controller, Reference, make_stepper
 from jaxfly.hw.sitl.telemetry_out import TelemetryStreams
 
@@ -44,6 +52,9 @@ MAV_CMD_HANDLERS = (
     px4.MAV_CMD_REQUEST_MESSAGE,
     px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
 )
+MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+SEVERITY_CRITICAL = 2
+STATUSTEXT_MIN_INTERVAL_S = 1.0  # one STATUSTEXT a second per kind of rejection, not a flood
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +71,7 @@ class SitlConfig:
         max_catchup_steps: Most steps run in one loop pass to catch up after a stall; beyond it
             simulated time slips (counted as overruns) rather than bursting.
         initial_position: Start position (ENU), on the floor by default.
+        crash_speed_m_s: Touching the floor faster than this is a crash.
     """
 
     target: Address = ("127.0.0.1", 14540)
@@ -70,6 +82,7 @@ class SitlConfig:
     dt: float = 0.01
     max_catchup_steps: int = 5
     initial_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    crash_speed_m_s: float = limits.CRASH_SPEED_M_S
 
 
 class SitlVehicle:
@@ -86,9 +99,7 @@ class SitlVehicle:
             config.component_id,
         )
         self._advance = make_stepper(controller.init_carry, controller.step, config.dt, 1)
-        self.state = hover_state(self.airframe, np.asarray(config.initial_position, np.float32))
-        self.state = self.state.replace(rotor_state=self.state.rotor_state * 0.0)
-        self.carry = controller.init_carry(controller.params, self.airframe, self.state)
+        self._place(np.asarray(config.initial_position, np.float64))
         self._warm_up()
         self.params = params.defaults()
         self.params["MAV_SYS_ID"] = config.system_id
@@ -106,8 +117,17 @@ class SitlVehicle:
         self.unsupported = 0
         self.peer_heartbeats = 0
         self.rejected = 0
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.crashes: list[str] = []
         self.statustext: list[str] = []
+        self._last_note: dict[str, float] = {}
         self.streams = TelemetryStreams(self)
+
+    def _place(self, position: np.ndarray) -> None:
+        """Puts the vehicle at rest, level and unpowered at ``position`` (start, reboot, crash)."""
+        self.state = hover_state(self.airframe, np.asarray(position, np.float32))
+        self.state = self.state.replace(rotor_state=self.state.rotor_state * 0.0)
+        self.carry = self.controller.init_carry(self.controller.params, self.airframe, self.state)
         self._snapshot = jax.device_get(self.state)
 
     def _warm_up(self) -> None:
@@ -191,32 +211,60 @@ class SitlVehicle:
         self.commander, notes = cmdr.tick(self.commander, cp, kin, now)
         for note in notes:
             self.send_statustext(note)
-        if self._offboard_sp is not None:
-            self._tracked = offboard.track(self._tracked, self._offboard_sp, self.config.dt)
-        position, velocity, yaw = offboard.mode_reference(self.commander, cp, self._tracked, now)
         active = offboard.controller_active(self.commander, kin.landed)
+        if self._offboard_sp is not None and active and self.commander.mode == cmdr.OFFBOARD:
+            sp_limits = params.setpoint_limits(self.params)
+            self._tracked = offboard.track(self._tracked, self._offboard_sp, sp_limits,
+                                           self.config.dt)  # fmt: skip
+        else:
+            # Not flying offboard: the reference waits where the vehicle is, moving as it moves,
+            # so that engaging never steps it.
+            velocity = np.asarray(self._snapshot.velocity, np.float64)
+            self._tracked = offboard.Tracked(kin.position, velocity, kin.yaw)
+        position, velocity, yaw = offboard.mode_reference(self.commander, cp, self._tracked, now)
         reference = Reference(
             np.asarray(position, np.float32), np.asarray(velocity, np.float32), np.float32(yaw)
         )
+        previous = self._snapshot
         self.carry, self.state, _ = self._advance(
             self.airframe, self.controller.params, self.carry, self.state, reference,
             np.bool_(active),
         )  # fmt: skip
         self._snapshot = jax.device_get(self.state)
-        if not np.all(np.isfinite(self._snapshot.position)):
-            raise RuntimeError("simulated vehicle state became non-finite")
         self.steps += 1
         self.sim_time = self.steps * self.config.dt
+        reason = limits.crash_reason(previous, self._snapshot, self.config.crash_speed_m_s)
+        if reason:
+            self._crash(reason, previous, now)
+
+    def _crash(self, reason: str, previous: Any, now: float) -> None:
+        """A simulated crash: disarmed, at rest on the floor where it came down, and reported."""
+        self.crashes.append(reason)
+        self._place(limits.world_clip(previous.position))
+        self._offboard_sp = None
+        kin = self.kinematics()
+        self.commander = cmdr.crash(self.commander, reason, kin, now)
+        self.send_statustext(f"Crash: {reason}", severity=SEVERITY_CRITICAL)
+        self.streams.send_heartbeat()
 
     # ---- receive ---------------------------------------------------------------------------
 
     def _handle(self, msg: Any, now: float) -> None:
         try:
             self._dispatch(msg, now)
-        except (ValueError, TypeError, OverflowError) as err:
+        except Exception as err:  # noqa: BLE001 - no message may end the vehicle's loop
             # A well-formed message with values we cannot use: refuse it, never crash.
-            self.rejected += 1
-            self.send_statustext(f"rejected {msg.get_type()}: {err}"[:50])
+            self._reject(msg.get_type(), f"{type(err).__name__}: {err}", now)
+
+    def _reject(self, kind: str, why: str, now: float) -> None:
+        """Counts a refused message with its reason; says so at most once a second per reason."""
+        self.rejected += 1
+        key = f"{kind}: {why}"
+        self.rejections[key[:120]] += 1
+        topic = f"{kind}:{why.split(' ', 1)[0]}"
+        if now - self._last_note.get(topic, -math.inf) >= STATUSTEXT_MIN_INTERVAL_S:
+            self._last_note[topic] = now
+            self.send_statustext(f"rejected {key}"[:50])
 
     def _dispatch(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
@@ -241,16 +289,21 @@ class SitlVehicle:
 
     def _handle_setpoint(self, msg: Any, now: float) -> None:
         kin = self.kinematics()
-        setpoint = offboard.decode_setpoint(msg, kin.yaw)
+        try:
+            setpoint = offboard.decode_setpoint(msg, kin.yaw)
+        except limits.SetpointRejected as err:
+            # Never flown, and no proof of life either: a stream of bad setpoints is no stream.
+            self._reject("setpoint", str(err), now)
+            return
         if setpoint is None:
             self.unsupported += 1
             return
         fresh_stream = now - self.commander.last_setpoint > cmdr.PROOF_OF_LIFE_S
         if fresh_stream or self._offboard_sp is None:
-            # A new stream starts integrating from where the vehicle is, facing where it faces.
-            self._tracked = offboard.Tracked(kin.position, np.zeros(3), kin.yaw)
+            # A new stream starts from where the vehicle is, moving as it moves.
+            velocity = np.asarray(self._snapshot.velocity, np.float64)
+            self._tracked = offboard.Tracked(kin.position, velocity, kin.yaw)
         self._offboard_sp = setpoint
-        self._tracked = offboard.track(self._tracked, setpoint, 0.0)
         self.commander = cmdr.on_setpoint(self.commander, now)
 
     def _command_args(self, msg: Any) -> tuple[float, ...]:
@@ -289,8 +342,10 @@ class SitlVehicle:
             self.commander, result, reason = cmdr.request_mode(
                 self.commander, cp, cmdr.LAND, kin, now
             )
+        elif command == MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            result, reason = self._reboot(int(p[0]), kin, now)
         elif command in MAV_CMD_HANDLERS:
-            result = self.streams.handle_command(command, p)
+            result = self.streams.handle_command(command, p, now)
         if reason:
             self.send_statustext(reason)
         ack = self.endpoint.encode(
@@ -299,6 +354,17 @@ class SitlVehicle:
         self.endpoint.send(ack)
         if command == px4.MAV_CMD_DO_SET_MODE or command == px4.MAV_CMD_COMPONENT_ARM_DISARM:
             self.streams.send_heartbeat()  # report the new state at once, as PX4 does
+
+    def _reboot(self, action: int, kin: cmdr.Kinematics, now: float) -> tuple[int, str]:
+        """PREFLIGHT_REBOOT_SHUTDOWN param1 = 1: back at the start, disarmed, crash cleared."""
+        if action != 1:
+            return cmdr.RESULT_UNSUPPORTED, ""
+        if self.commander.armed:
+            return cmdr.RESULT_DENIED, "Reboot denied: vehicle armed"
+        self._place(np.asarray(self.config.initial_position, np.float64))
+        self._offboard_sp = None
+        self.commander = cmdr.enter_mode(cmdr.Commander(), cmdr.HOLD, self.kinematics(), now)
+        return cmdr.RESULT_ACCEPTED, ""
 
     def _send_param(self, name: str, index: int) -> None:
         spec = params.PARAMS[name]
@@ -344,6 +410,11 @@ class SitlVehicle:
     def time_boot_ms(self) -> int:
         """Milliseconds since the loop started."""
         return int((time.monotonic() - self._t0) * 1000.0) & 0xFFFFFFFF
+
+    @property
+    def reference(self) -> offboard.Tracked:
+        """The offboard reference the controller tracks in OFFBOARD (ENU, within PX4's limits)."""
+        return self._tracked
 
     @property
     def snapshot(self) -> Any:
