@@ -13,7 +13,7 @@ deadline, ``timeout_s`` from the moment the request is sent, covers the whole qu
 waiting, reading the body (a server trickling bytes is cut at the deadline) and decoding it. The
 exchange runs on a worker thread and the caller waits for it until the deadline at most, so no
 stall anywhere in httpx or the socket can hold the caller longer. Bodies are bounded
-(``MAX_BODY_BYTES``).
+(``http_exchange.MAX_BODY_BYTES``).
 """
 
 from __future__ import annotations
@@ -29,12 +29,20 @@ from typing import Any
 import httpx
 
 from jaxfly.grounding.backend_types import Backend, BackendReply, GroundingRequest
+from jaxfly.grounding.http_exchange import (
+    MAX_BODY_BYTES,
+    MAX_ERROR_BODY_BYTES,
+    Deadline,
+    Exchange,
+    failure_reply,
+    json_object,
+    json_text,
+    scalar_timings,
+)
 from jaxfly.grounding.imageio import jpeg_base64
 from jaxfly.grounding.prompt import build_prompt, gbnf_grammar, response_schema
 
 STRUCTURED_MODES = ("json_schema", "grammar", "none")
-MAX_BODY_BYTES = 1 << 20  # a contract reply streams in ~10 kB; anything far larger is not one
-MAX_ERROR_BODY_BYTES = 4096  # of an HTTP error's body, for its message
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,95 +123,6 @@ def _check_common(url: str, timeout_s: float, connect_timeout_s: float, max_toke
         raise ValueError(f"max_tokens must be >= 1, got {max_tokens}")
 
 
-class _Deadline(Exception):
-    """The whole-query deadline passed (or the caller stopped waiting) while bytes came in."""
-
-
-def _failure(err: Exception, timeout_s: float, total_s: float) -> BackendReply:
-    """Maps an httpx or decoding failure to an error reply."""
-    if isinstance(err, httpx.ConnectError):
-        message = f"connection failed: {err}"
-    elif isinstance(err, httpx.TimeoutException | _Deadline):
-        message = f"timeout after {timeout_s:g} s"
-    elif isinstance(err, ValueError):  # json.JSONDecodeError and malformed payload shapes
-        message = f"malformed response: {err}"
-    else:
-        message = f"{type(err).__name__}: {err}"
-    return BackendReply(text=None, error=message, total_s=total_s)
-
-
-def _object(value: object, what: str, optional: bool = False) -> dict:
-    """``value`` if it is a JSON object (or null, when ``optional``: {}), else ValueError."""
-    if optional and value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise ValueError(f"{what} is {type(value).__name__}, not an object")
-    return value
-
-
-def _text(value: object, what: str) -> str:
-    """A text field: a string, or "" for null/missing; ValueError for anything else."""
-    if value is None:
-        return ""
-    if not isinstance(value, str):
-        raise ValueError(f"{what} is {type(value).__name__}, not text")
-    return value
-
-
-def _timings(value: object) -> dict:
-    """A server's timings object, keeping only scalar entries (anything else: none)."""
-    if not isinstance(value, dict):
-        return {}
-    scalar = (str, int, float, bool, type(None))
-    return {str(k): v for k, v in value.items() if isinstance(v, scalar)}
-
-
-class _Exchange:
-    """One query's HTTP exchange, shared by the worker thread and the caller waiting for it."""
-
-    def __init__(self, deadline: float) -> None:
-        self.deadline = deadline
-        self.abandoned = threading.Event()
-        self.reply: BackendReply | None = None
-        self.response: httpx.Response | None = None
-
-    def chunks(self, response: httpx.Response, limit: int = MAX_BODY_BYTES) -> Iterator[bytes]:
-        """The body's bytes as they arrive, cut at the deadline and at ``limit`` bytes."""
-        size = 0
-        for chunk in response.iter_bytes():
-            if self.abandoned.is_set() or time.perf_counter() > self.deadline:
-                raise _Deadline
-            size += len(chunk)
-            if size > limit:
-                raise ValueError(f"body longer than {limit} bytes")
-            yield chunk
-
-    def body(self, response: httpx.Response, limit: int = MAX_BODY_BYTES) -> bytes:
-        """The whole body, under the same limits."""
-        return b"".join(self.chunks(response, limit))
-
-    def lines(self, response: httpx.Response) -> Iterator[str]:
-        """The body's lines (SSE, NDJSON) as they complete."""
-        pending = b""
-        for chunk in self.chunks(response):
-            pending += chunk
-            *complete, pending = pending.split(b"\n")
-            for line in complete:
-                yield line.rstrip(b"\r").decode("utf-8", "replace")
-        if pending:
-            yield pending.decode("utf-8", "replace")
-
-    def abandon(self) -> None:
-        """The caller stopped waiting: stop reading and close the response."""
-        self.abandoned.set()
-        response = self.response
-        if response is not None:
-            try:
-                response.close()
-            except Exception:  # noqa: BLE001, S110 - closing a half-read stream may fail; moot
-                pass
-
-
 class _HTTPBackend(Backend):
     """Shared plumbing: one httpx client, the deadline, timing, error mapping."""
 
@@ -252,7 +171,7 @@ class _HTTPBackend(Backend):
         t0 = time.perf_counter()
         body = self._body(request, jpeg_base64(request.image, cfg.jpeg_quality, cfg.image_max_side))
         t_send = time.perf_counter()
-        exchange = _Exchange(deadline=t_send + cfg.timeout_s)
+        exchange = Exchange(deadline=t_send + cfg.timeout_s)
         worker = threading.Thread(
             target=self._run, args=(exchange, body, t_send), name=f"jaxfly-{self.name}", daemon=True
         )
@@ -261,18 +180,18 @@ class _HTTPBackend(Backend):
         reply = exchange.reply
         if worker.is_alive() or reply is None:
             exchange.abandon()  # the worker ends at its next byte or its read timeout
-            reply = _failure(_Deadline(), cfg.timeout_s, time.perf_counter() - t_send)
+            reply = failure_reply(Deadline(), cfg.timeout_s, time.perf_counter() - t_send)
         return dataclasses.replace(reply, encode_s=t_send - t0)
 
-    def _run(self, exchange: _Exchange, body: dict, t_send: float) -> None:
+    def _run(self, exchange: Exchange, body: dict, t_send: float) -> None:
         """The worker: the exchange, every failure of it turned into an error reply."""
         try:
             reply = self._exchange(exchange, body, t_send)
         except Exception as err:  # noqa: BLE001 - the contract: failures are replies
-            reply = _failure(err, self.config.timeout_s, time.perf_counter() - t_send)
+            reply = failure_reply(err, self.config.timeout_s, time.perf_counter() - t_send)
         exchange.reply = reply
 
-    def _exchange(self, exchange: _Exchange, body: dict, t_send: float) -> BackendReply:
+    def _exchange(self, exchange: Exchange, body: dict, t_send: float) -> BackendReply:
         cfg = self.config
         with self._client.stream(
             "POST", self._endpoint(), json=body, headers=self._headers()
@@ -296,7 +215,7 @@ class _HTTPBackend(Backend):
                 payload = json.loads(exchange.body(response))
                 (text, timings), ttft = self._read_whole(payload), None
             if time.perf_counter() > exchange.deadline:
-                raise _Deadline  # decoding is inside the deadline too
+                raise Deadline  # decoding is inside the deadline too
             return BackendReply(
                 text=text,
                 ttft_s=ttft,
@@ -358,30 +277,33 @@ class OpenAIBackend(_HTTPBackend):
             data = line[len("data:") :].strip()
             if data == "[DONE]":
                 break
-            chunk = _object(json.loads(data), "a stream event")
+            chunk = json_object(json.loads(data), "a stream event")
             if "error" in chunk:
                 raise ValueError(f"server error in stream: {str(chunk['error'])[:200]}")
             choices = chunk.get("choices", [])  # the usage event has none
             if not isinstance(choices, list):
                 raise ValueError(f"choices is {type(choices).__name__}, not a list")
             for choice in choices:
-                delta = _object(_object(choice, "a choice").get("delta"), "a delta", optional=True)
-                piece = _text(delta.get("content"), "delta content")
+                delta = json_object(choice, "a choice").get("delta")
+                delta = json_object(delta, "a delta", optional=True)
+                piece = json_text(delta.get("content"), "delta content")
                 if ttft is None and (piece or delta.get("reasoning_content")):
                     ttft = now - t_send
                 parts.append(piece)
-            timings = _timings(chunk.get("timings")) or timings
+            timings = scalar_timings(chunk.get("timings")) or timings
         return "".join(parts), ttft, timings
 
     def _read_whole(self, payload: Any) -> tuple[str, dict]:
-        payload = _object(payload, "the response")
+        payload = json_object(payload, "the response")
         if "error" in payload:
             raise ValueError(f"server error: {str(payload['error'])[:200]}")
         choices = payload.get("choices")
         if not isinstance(choices, list) or not choices:
             raise ValueError(f"no choices in the response (choices: {str(choices)[:80]})")
-        message = _object(_object(choices[0], "a choice").get("message"), "the choice's message")
-        return _text(message.get("content"), "message content"), _timings(payload.get("timings"))
+        message = json_object(choices[0], "a choice").get("message")
+        message = json_object(message, "the choice's message")
+        text = json_text(message.get("content"), "message content")
+        return text, scalar_timings(payload.get("timings"))
 
 
 class OllamaBackend(_HTTPBackend):
@@ -429,8 +351,8 @@ class OllamaBackend(_HTTPBackend):
     @staticmethod
     def _content(chunk: dict) -> tuple[str, bool]:
         """A chunk's message content, and whether it carried any thinking."""
-        message = _object(chunk.get("message"), "the message", optional=True)
-        return _text(message.get("content"), "message content"), bool(message.get("thinking"))
+        message = json_object(chunk.get("message"), "the message", optional=True)
+        return json_text(message.get("content"), "message content"), bool(message.get("thinking"))
 
     def _read_stream(self, lines: Iterator[str], t_send: float) -> tuple[str, float | None, dict]:
         parts, ttft, timings = [], None, {}
@@ -438,7 +360,7 @@ class OllamaBackend(_HTTPBackend):
             now = time.perf_counter()
             if not line.strip():
                 continue
-            chunk = _object(json.loads(line), "a stream line")
+            chunk = json_object(json.loads(line), "a stream line")
             if "error" in chunk:
                 raise ValueError(f"server error in stream: {str(chunk['error'])[:200]}")
             piece, thinking = self._content(chunk)
@@ -451,7 +373,7 @@ class OllamaBackend(_HTTPBackend):
         return "".join(parts), ttft, timings
 
     def _read_whole(self, payload: Any) -> tuple[str, dict]:
-        payload = _object(payload, "the response")
+        payload = json_object(payload, "the response")
         if "error" in payload:
             raise ValueError(f"server error: {str(payload['error'])[:200]}")
         return self._content(payload)[0], self._durations(payload)
