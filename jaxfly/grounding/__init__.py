@@ -1,1 +1,1 @@
-"""Language grounding: VLM grid prompts, backends, parsing, depth back-projection, supervisor."""
+"""Language grounding: VLM grid prompts, backends, parsing, depth back-projection."""
