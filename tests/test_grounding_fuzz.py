@@ -9,7 +9,6 @@ server sends each body verbatim), and a body trickled past the whole-query deadl
 from __future__ import annotations
 
 import json
-import math
 import random
 import subprocess
 import sys
@@ -20,6 +19,16 @@ import pytest
 
 from jaxfly.grounding.backend_types import GroundingRequest
 from jaxfly.grounding.backends import make_backend
+from jaxfly.grounding.fuzz import (
+    JSON,
+    NDJSON,
+    SSE,
+    contract_problem,
+    openai_whole,
+    payload_mutations,
+    random_reply,
+    sse,
+)
 from jaxfly.grounding.grid import GRID_MODES, NOT_VISIBLE, cell_names
 from jaxfly.grounding.parse import MAX_REPLY_CHARS, ParsedReply, parse_reply
 from jaxfly.grounding.replay_server import GOOD_REPLY, ReplayServer, ScriptedReply
@@ -72,12 +81,7 @@ def _parse_in_a_child(texts: list[str], bound_s: float) -> list[dict]:
 
 def _check_contract(parsed: ParsedReply) -> None:
     """What any parse must satisfy: a ParsedReply, and a valid one inside the contract."""
-    assert isinstance(parsed, ParsedReply) and isinstance(parsed.reason, str)
-    if parsed.valid:
-        assert parsed.region in (*cell_names(G3), NOT_VISIBLE)
-        assert math.isfinite(parsed.confidence) and 0.0 <= parsed.confidence <= 1.0
-        expected = -1 if parsed.region == NOT_VISIBLE else cell_names(G3).index(parsed.region)
-        assert parsed.cell == expected
+    assert contract_problem(parsed, G3) is None, contract_problem(parsed, G3)
 
 
 ADVERSARIAL = {
@@ -119,27 +123,11 @@ def _summary(parsed: ParsedReply) -> dict:
             "reason": parsed.reason}  # fmt: skip
 
 
-_PIECES = [
-    '{"region": "center", "confidence": 0.9}', '{"region": ', '"confidence": ', "}", "{", '"',
-    "region", "confidence", "cell", "score", ":", "=", ",", ";", "\n", " ", "   ", "\t", "top",
-    "left", "bottom-right", "middle", "not_visible", "upper left corner", "0.7", "1.0", "1e999",
-    "NaN", "-0.1", "true", "null", "[", "]", "<think>", "</think>", "```json", "```", "é", "\u200b",
-    "I think", "the bin is in the", "!",
-]  # fmt: skip
-
-
-def _random_reply(rng: random.Random) -> str:
-    if rng.random() < 0.02:  # a few long ones, up to the bound
-        piece = rng.choice(_PIECES)
-        return (piece * (MAX_REPLY_CHARS // max(len(piece), 1)))[: rng.randint(1, MAX_REPLY_CHARS)]
-    return "".join(rng.choice(_PIECES) for _ in range(rng.randint(0, 30)))
-
-
 def test_seeded_random_replies_never_raise_and_valid_ones_honour_the_contract() -> None:
     rng = random.Random(1234)
     names = [*cell_names(G3), NOT_VISIBLE]
     for _ in range(3000):
-        _check_contract(parse_reply(_random_reply(rng), G3))
+        _check_contract(parse_reply(random_reply(rng), G3))
     # Replies that are the contract exactly parse to what they say (the independent reference).
     for _ in range(500):
         region, confidence = rng.choice(names), round(rng.random(), 3)
@@ -151,18 +139,6 @@ def test_seeded_random_replies_never_raise_and_valid_ones_honour_the_contract() 
 # --- the HTTP backends -----------------------------------------------------------------------
 
 
-def _openai_whole(content: object = GOOD_REPLY, **extra: object) -> dict:
-    return {"choices": [{"message": {"role": "assistant", "content": content}}], **extra}
-
-
-def _sse(*events: object, done: bool = True) -> bytes:
-    lines = [f"data: {json.dumps(e)}\n\n" for e in events] + (["data: [DONE]\n\n"] if done else [])
-    return "".join(lines).encode()
-
-
-JSON = "application/json"
-SSE = "text/event-stream"
-NDJSON = "application/x-ndjson"
 # (backend, content type, body): every one is malformed, so every one must be an error reply.
 MALFORMED = [
     ("openai", JSON, b'{"choices": []}'),
@@ -182,13 +158,13 @@ MALFORMED = [
     ("openai", SSE, b"data: []\n\n"),
     ("openai", SSE, b"data: null\n\n"),
     ("openai", SSE, b"data: 7\n\n"),
-    ("openai", SSE, _sse({"choices": [1]})),
-    ("openai", SSE, _sse({"choices": {"delta": {}}})),
-    ("openai", SSE, _sse({"choices": [{"delta": []}]})),
-    ("openai", SSE, _sse({"choices": [{"delta": {"content": {}}}]})),
-    ("openai", SSE, _sse({"choices": [{"delta": {"content": ["center"]}}]})),
+    ("openai", SSE, sse({"choices": [1]})),
+    ("openai", SSE, sse({"choices": {"delta": {}}})),
+    ("openai", SSE, sse({"choices": [{"delta": []}]})),
+    ("openai", SSE, sse({"choices": [{"delta": {"content": {}}}]})),
+    ("openai", SSE, sse({"choices": [{"delta": {"content": ["center"]}}]})),
     ("openai", SSE, b"data: {bad json\n\n"),
-    ("openai", SSE, _sse({"error": "boom"})),
+    ("openai", SSE, sse({"error": "boom"})),
     ("ollama", JSON, b"[]"),
     ("ollama", JSON, b'{"message": []}'),
     ("ollama", JSON, b'{"message": {"content": 1}}'),
@@ -222,45 +198,9 @@ def test_every_malformed_payload_shape_is_an_error_reply(server, index: int) -> 
     assert reply.error and ("malformed" in reply.error or "server error" in reply.error), reply
 
 
-def _mutations(rng: random.Random, n: int) -> list[tuple[str, str, bytes]]:
-    """Seeded bodies: good responses with a random subtree replaced, truncated or bit-flipped."""
-    junk = [None, [], {}, [None], 0, -1, 1e308, "", "x" * 50, True, {"content": 3}, [[{}]]]
-
-    def replace_somewhere(value: object) -> object:
-        if isinstance(value, dict) and value and rng.random() < 0.7:
-            key = rng.choice(list(value))
-            return {**value, key: replace_somewhere(value[key])}
-        if isinstance(value, list) and value and rng.random() < 0.7:
-            i = rng.randrange(len(value))
-            return [*value[:i], replace_somewhere(value[i]), *value[i + 1 :]]
-        return rng.choice(junk)
-
-    good = {
-        ("openai", JSON): lambda: json.dumps(_openai_whole(timings={"prompt_ms": 1.0})),
-        ("openai", SSE): lambda: None,
-        ("ollama", JSON): lambda: json.dumps({"message": {"content": GOOD_REPLY}, "done": True}),
-    }
-    out = []
-    for _ in range(n):
-        name, content_type = rng.choice(list(good))
-        if content_type == SSE:
-            event = {"choices": [{"index": 0, "delta": {"content": GOOD_REPLY}}]}
-            body = _sse(replace_somewhere(event), replace_somewhere({"choices": [], "usage": {}}))
-        else:
-            body = json.dumps(replace_somewhere(json.loads(good[(name, content_type)]()))).encode()
-        cut = rng.random()
-        if cut < 0.2:
-            body = body[: rng.randrange(len(body) + 1)]
-        elif cut < 0.3:
-            i = rng.randrange(len(body))
-            body = body[:i] + bytes([body[i] ^ (1 << rng.randrange(8))]) + body[i + 1 :]
-        out.append((name, content_type, body))
-    return out
-
-
 def test_seeded_payload_mutations_over_http_never_raise(server) -> None:  # noqa: ANN001
     rng = random.Random(7)
-    cases = _mutations(rng, 1200)
+    cases = payload_mutations(rng, 1200)
     for name in ("openai", "ollama"):
         mine = [c for c in cases if c[0] == name]
         for stream in (True, False):
@@ -276,7 +216,7 @@ def test_seeded_payload_mutations_over_http_never_raise(server) -> None:  # noqa
 
 
 def test_an_oversized_body_is_cut_not_read_whole(server) -> None:  # noqa: ANN001
-    huge = json.dumps(_openai_whole("x" * (2 << 20))).encode()  # 2 MB, twice the bound
+    huge = json.dumps(openai_whole("x" * (2 << 20))).encode()  # 2 MB, twice the bound
     (reply,) = _ask(server, "openai", [ScriptedReply(raw_body=huge)], 1, stream=False)
     assert not reply.ok and "longer than" in reply.error
 
@@ -284,8 +224,8 @@ def test_an_oversized_body_is_cut_not_read_whole(server) -> None:  # noqa: ANN00
 @pytest.mark.parametrize(
     "name, content_type, body",
     [
-        ("openai", JSON, json.dumps(_openai_whole()).encode()),  # a plain JSON body
-        ("openai", SSE, _sse({"choices": [{"delta": {"content": GOOD_REPLY}}]})),
+        ("openai", JSON, json.dumps(openai_whole()).encode()),  # a plain JSON body
+        ("openai", SSE, sse({"choices": [{"delta": {"content": GOOD_REPLY}}]})),
         ("openai", SSE, b"data: " + b" " * 400),  # a line that never ends
         ("ollama", JSON, json.dumps({"message": {"content": GOOD_REPLY}}).encode()),
     ],
@@ -306,3 +246,20 @@ def test_a_trickled_body_is_cut_at_the_whole_query_deadline(
     assert len(body) * 0.05 > 3.0  # the whole body would take longer than 3 s
     assert not reply.ok and "timeout after 0.5 s" in reply.error, reply
     assert waited < 0.5 + 0.4, waited  # the deadline plus encoding and thread start-up
+
+
+def test_bench_faults_runs_the_campaigns_and_reports_findings(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+    import jaxfly.bench.cli as bench_cli
+    import jaxfly.cli as cli
+
+    monkeypatch.setattr(cli, "COMMANDS", {"bench": "jaxfly.bench.cli"})
+    monkeypatch.setattr(bench_cli, "BENCHMARKS", {"faults": "jaxfly.bench.faults"})
+    out = tmp_path / "faults.json"
+    argv = ["bench", "faults", "--fuzz", "--inputs", "60", "--campaigns", "parse,http"]
+    assert cli.main([*argv, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    parse, http = report["campaigns"]["parse"], report["campaigns"]["http"]
+    assert parse["inputs"] == 60 and parse["findings"] == 0 and parse["parse_max_ms"] > 0
+    assert http["inputs"] == 60 and http["findings"] == 0
+    assert http.get("text", 0) + http.get("error", 0) == 60 and http["error"] > 0
+    assert cli.main(["bench", "faults", "--inputs", "5"]) == 2  # --fuzz is required

@@ -11,29 +11,25 @@ from __future__ import annotations
 
 import itertools
 import math
-import random
-import struct
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from pymavlink.generator.mavcrc import x25crc
 
 from jaxfly.dynamics import get_preset
 from jaxfly.hw import px4
 from jaxfly.hw.sitl import params
+from jaxfly.hw.sitl.client import VELOCITY_MASK, SitlClient
+from jaxfly.hw.sitl.fuzz import REBOOT, campaign, finite, telemetry_problems
 from jaxfly.hw.sitl.physics import Controller
 from jaxfly.hw.sitl.telemetry_out import DEFAULT_RATES, MAV_STATE_EMERGENCY, MAV_STATE_STANDBY
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from tests.onboard_fixtures import geometric_controller, geometric_step
-from tests.sitl_client import VELOCITY_MASK, SitlClient
 
-REBOOT = 246
 FORCE = float(px4.ARM_FORCE_MAGIC)
 
 
@@ -54,17 +50,10 @@ def flying() -> Iterator[tuple[SitlClient, SitlVehicle]]:
         client.close()
 
 
-def _finite(msg: object) -> bool:
-    """Every float field finite (covariances excepted: NaN there means "unknown" in MAVLink)."""
-    values = [getattr(msg, n) for n in msg.get_fieldnames() if "covariance" not in n]
-    flat = [x for v in values for x in (v if isinstance(v, list) else [v])]
-    return all(math.isfinite(x) for x in flat if isinstance(x, float))
-
-
 def _speeds(msgs: list, last: int | None = None) -> tuple[float, float, float]:
     """Largest horizontal speed, climb and sink rates in LOCAL_POSITION_NED (the ``last`` few)."""
     pos = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-last if last else 0 :]
-    assert pos and all(_finite(m) for m in pos)
+    assert pos and all(finite(m) for m in pos)
     return (max(math.hypot(m.vx, m.vy) for m in pos), max(-m.vz for m in pos),
             max(m.vz for m in pos))  # fmt: skip
 
@@ -118,7 +107,7 @@ def test_hitting_the_floor_at_speed_is_a_reported_crash_and_a_reboot_clears_it(f
     assert beat.system_status == MAV_STATE_EMERGENCY and not beat.base_mode & 128
     ext = client.wait(lambda m: m.get_type() == "EXTENDED_SYS_STATE", 2.0)
     assert ext.landed_state == 1  # on the ground
-    assert all(_finite(m) for m in client.collect(0.3))
+    assert all(finite(m) for m in client.collect(0.3))
     denied = mavlink.MAV_RESULT_DENIED
     assert client.command(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, FORCE) == denied
     assert client.command(REBOOT, 1.0) == 0
@@ -150,7 +139,7 @@ def test_leaving_the_world_and_a_non_finite_state_are_crashes_not_exits() -> Non
         # NED yaw -1.5 rad is ENU yaw 3.07 rad: the controller's commands become NaN.
         client.stream(1.0, client.setpoint(px4.TYPE_MASK_POS_VEL_YAW, y=999.5, z=-1.0, yaw=-1.5))
         assert vehicle.crashes[1:] == ["non-finite state"]
-        assert all(_finite(m) for m in client.collect(0.5))
+        assert all(finite(m) for m in client.collect(0.5))
         assert vehicle._thread.is_alive() and vehicle.streams.pack_failures == 0
     finally:
         vehicle.stop()
@@ -159,114 +148,26 @@ def test_leaving_the_world_and_a_non_finite_state_are_crashes_not_exits() -> Non
 
 # --- the fuzz campaign ------------------------------------------------------------------------
 
-FLOATS = [0.0, -0.0, 1.0, -1.0, 0.5, 12.0, -60.0, 400.0, 1e6, -1e6, 3.4e38, -3.4e38, 1e-45,
-          math.nan, math.inf, -math.inf]  # fmt: skip
-INT_RANGES = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-(2**15), 2**15 - 1),
-              "uint16_t": (0, 2**16 - 1), "int32_t": (-(2**31), 2**31 - 1),
-              "uint32_t": (0, 2**32 - 1), "int64_t": (-(2**63), 2**63 - 1),
-              "uint64_t": (0, 2**64 - 1)}  # fmt: skip
-HANDLED = ["HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED",
-           "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "ODOMETRY",
-           "VISION_POSITION_ESTIMATE", "SET_ATTITUDE_TARGET",
-           "SET_POSITION_TARGET_GLOBAL_INT"]  # fmt: skip
-COMMANDS = [176, 400, 22, 21, 511, 512, 520, REBOOT, 0, 65535]
-CLASSES = {cls.msgname: cls for cls in mavlink.mavlink_map.values()}
-
-
-def _value(rng: random.Random, kind: str, name: str) -> object:
-    if kind in ("float", "double"):
-        if rng.random() < 0.2:  # any bit pattern: NaN payloads, denormals
-            return struct.unpack("<f", rng.randbytes(4))[0]
-        return rng.choice(FLOATS) if rng.random() < 0.7 else rng.uniform(-1e3, 1e3)
-    if kind == "char":
-        return (
-            rng.choice([*params.PARAMS, ""]).encode() if rng.random() < 0.6 else rng.randbytes(16)
-        )
-    low, high = INT_RANGES[kind]
-    if name == "target_system":
-        return rng.choice([1, 1, 1, 0, rng.randint(low, high)])
-    if name == "command":
-        return rng.choice(COMMANDS)
-    if name in ("type_mask", "coordinate_frame") and rng.random() < 0.5:
-        return rng.choice([2496, 3527, 3576, 4095, 0, 1, 8])
-    return rng.choice([low, high, 0, 1, rng.randint(low, high)])
-
-
-def _random_message(rng: random.Random, cls: type) -> object:
-    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
-    values = []
-    for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True):
-        n = lengths.get(name, 0)
-        if n and kind != "char":
-            values.append([_value(rng, kind, name) for _ in range(n)])
-        else:
-            values.append(_value(rng, kind, name))
-    msg = cls(*values)
-    if cls.__name__ == "MAVLink_command_long_message" and msg.command == 511 and rng.random() < 0.5:
-        msg.param1 = float(rng.choice(list(DEFAULT_RATES)))  # real streams, random intervals
-    return msg
-
-
-def _relength(frame: bytes, rng: random.Random) -> bytes:
-    """A MAVLink 2 frame with another payload length and a CRC that matches it."""
-    if frame[0] != 0xFD or len(frame) < 12:
-        return frame
-    msgid = int.from_bytes(frame[7:10], "little")
-    payload = frame[10 : 10 + frame[1]]
-    n = rng.choice([0, 1, max(len(payload) - 1, 0), len(payload) + 1, rng.randint(0, 255)])
-    payload = (payload + rng.randbytes(255))[:n]
-    header = bytes([0xFD, n]) + frame[2:10]
-    crc = x25crc(header[1:] + payload)
-    crc.accumulate(bytes([mavlink.mavlink_map[msgid].crc_extra]))
-    return header + payload + struct.pack("<H", crc.crc)
-
-
-def _datagrams(rng: random.Random, client: SitlClient, n: int) -> Iterator[bytes]:
-    others = [c for name, c in CLASSES.items() if name not in HANDLED]
-    for _ in range(n):
-        roll = rng.random()
-        if roll < 0.2:
-            yield rng.randbytes(rng.randint(0, 300))
-            continue
-        cls = CLASSES[rng.choice(HANDLED)] if roll < 0.75 else rng.choice(others)
-        try:
-            frame = bytes(_random_message(rng, cls).pack(client.mav))
-        except (struct.error, OverflowError, TypeError, ValueError):
-            continue  # not representable on the wire (e.g. a float beyond float32)
-        if roll > 0.88:
-            frame = rng.choice([frame[: rng.randint(0, len(frame))], frame + rng.randbytes(9),
-                                _relength(frame, rng), frame * 2])  # fmt: skip
-        yield frame
-
 
 def test_seeded_datagram_fuzz_leaves_the_vehicle_running_with_finite_telemetry(flying) -> None:  # noqa: ANN001
     client, vehicle = flying
-    rng = random.Random(2024)
-    steps, t0, sent, seen = vehicle.steps, time.monotonic(), 0, []
-    for data in _datagrams(rng, client, 3000):
-        client.send_raw(data)
-        sent += 1
-        if sent % 20 == 0:  # paced: the vehicle drains its socket every few ms
-            seen += client.poll(0.004)
-    seen += client.collect(0.3)
+    steps = vehicle.steps
+    sent, seen = campaign(client, 3000, seed=2024)
     assert sent > 2500
     assert vehicle._thread.is_alive(), "the vehicle's loop ended"
     counters = vehicle.endpoint.counters
     assert counters.bad_data > 100 and counters.truncated > 50 and counters.messages > 1000
     assert vehicle.rejected > 0 and vehicle.streams.pack_failures == 0
-    # It kept stepping in real time (at most the catch-up limit slipped).
-    assert vehicle.steps - steps >= 0.5 * (time.monotonic() - t0) / vehicle.config.dt
-    assert all(_finite(m) for m in seen if m.get_type() != "PARAM_VALUE")
+    # It kept stepping (how close to real time under a flood: `jaxfly bench faults` reports it).
+    assert vehicle.steps - steps >= 50
+    assert telemetry_problems(seen, client.mav) == []
     # Every stream back at its default: all of them come, finite and packable again.
     for mid in DEFAULT_RATES:
         client.command(px4.MAV_CMD_SET_MESSAGE_INTERVAL, float(mid), 0.0)
     tail = client.collect(2.2)  # HOME_POSITION comes at 0.5 Hz
     kinds = {m.get_type() for m in tail}
     assert {name for name, _ in DEFAULT_RATES.values()} <= kinds, kinds
-    for msg in tail:
-        if msg.get_type() != "PARAM_VALUE":
-            assert _finite(msg), msg
-        msg.pack(client.mav)  # packable as received
+    assert telemetry_problems(tail, client.mav) == []  # finite, and packable as received
     state = vehicle.snapshot
     assert all(np.all(np.isfinite(np.asarray(x))) for x in (state.position, state.velocity))
 

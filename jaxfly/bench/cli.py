@@ -13,6 +13,7 @@ BENCHMARKS: dict[str, str] = {
     "sweep": "jaxfly.bench.sweep",
     "plan": "jaxfly.bench.plan",
     "camera": "jaxfly.bench.camera",
+    "faults": "jaxfly.bench.faults",
 }
 
 

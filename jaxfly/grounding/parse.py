@@ -23,6 +23,9 @@ from jaxfly.grounding.grid import NOT_VISIBLE, GridSpec, cell_names, col_words, 
 
 MAX_REPLY_CHARS = 20_000  # a contract reply is ~50 characters; anything huge is not an answer
 _MAX_JSON_ATTEMPTS = 256  # bounds the work of the forgiving scan on adversarial input
+# ... and so does the text the decoder may read in all: each attempt can read to the end (nested,
+# unclosed objects), so attempts alone would allow 256 readings of the whole reply.
+_MAX_JSON_SCAN_CHARS = 4 * MAX_REPLY_CHARS
 
 _REGION_KEYS = ("region", "cell", "grid_cell", "area", "location", "position")
 _CONFIDENCE_KEYS = ("confidence", "conf", "score", "probability")
@@ -131,17 +134,23 @@ def _read_confidence(value: object) -> float | None:
 def _json_objects(text: str) -> list[dict]:
     """Every JSON object embedded in ``text`` (left to right), found with a bounded scan."""
     decoder = json.JSONDecoder()
-    found, index, attempts = [], 0, 0
-    while attempts < _MAX_JSON_ATTEMPTS:
+    found, index, attempts, scanned = [], 0, 0, 0
+    while attempts < _MAX_JSON_ATTEMPTS and scanned < _MAX_JSON_SCAN_CHARS:
         start = text.find("{", index)
         if start < 0:
             break
         attempts += 1
         try:
             obj, end = decoder.raw_decode(text, start)
-        except (ValueError, RecursionError):
+        except json.JSONDecodeError as err:
+            scanned += err.pos - start + 1  # it read up to where it failed
             index = start + 1
             continue
+        except (ValueError, RecursionError):
+            scanned += len(text) - start  # no position: count it as read to the end
+            index = start + 1
+            continue
+        scanned += end - start
         if isinstance(obj, dict):
             found.append(obj)
         index = end

@@ -1,7 +1,8 @@
-"""A bare MAVLink client for ``jaxfly sitl`` tests: one UDP socket, pymavlink's packer and parser.
+"""A bare MAVLink client of ``jaxfly sitl``: one UDP socket, pymavlink's packer and parser.
 
-Unlike the bridge it sends whatever it is given (extreme values, raw bytes, frames of the wrong
-length), so tests can feed the vehicle what a faulty or hostile link carries.
+Unlike the bridge (:mod:`jaxfly.hw.mavlink`) it sends whatever it is given (extreme values, raw
+bytes, frames of the wrong length), so the tests and ``jaxfly bench faults`` can feed the vehicle
+what a faulty or hostile link carries.
 """
 
 from __future__ import annotations
