@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "onboard": "jaxfly.hw.onboard.cli",
     "ground": "jaxfly.ground_cli",
     "sweep": "jaxfly.sim.cli",
+    "fly": "jaxfly.sim.fly_cli",
 }
 
 
