@@ -7,20 +7,18 @@ import json
 
 import cv2
 import httpx
-import jax
 import numpy as np
 import pytest
 
 from jaxfly.grounding.backend_types import GroundingRequest
 from jaxfly.grounding.backends import (
     MALFORMED_ORACLE_REPLY,
-    OracleConfig,
     make_backend,
     make_config,
     oracle_key,
 )
 from jaxfly.grounding.grid import GRID_MODES, cell_names
-from jaxfly.grounding.oracle import OracleParams, cell_pixel_counts, oracle_sample, true_cell
+from jaxfly.grounding.oracle import OracleParams, cell_pixel_counts, true_cell
 from jaxfly.grounding.pipeline import ground_once
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.grounding.prompt import gbnf_grammar, response_schema
@@ -204,61 +202,7 @@ def test_cell_pixel_counts_match_a_loop():
     assert not bool(present)
 
 
-N_SAMPLES = 20_000
-
-
-@pytest.fixture(scope="module")
-def sample_many():
-    keys = jax.random.split(jax.random.PRNGKey(0), N_SAMPLES)
-
-    def draw(params, cell, present, n_cells=9):
-        fn = jax.vmap(lambda k: oracle_sample(params, k, cell, present, n_cells))
-        cells, conf, malformed = fn(keys)
-        return np.asarray(cells), np.asarray(conf), np.asarray(malformed)
-
-    return draw
-
-
-def _close(rate, expected, n):
-    # 5 binomial standard deviations: a false alarm in ~1 of 1.7 million runs.
-    return abs(rate - expected) <= 5 * np.sqrt(expected * (1 - expected) / n)
-
-
-def test_oracle_rates_follow_table_iv(sample_many):
-    params = OracleParams()
-    cells, conf, malformed = sample_many(params, 0, True)
-    committed = cells[cells >= 0]
-    assert _close(np.mean(cells < 0), 0.485, N_SAMPLES)
-    assert _close(np.mean(committed == 0), 0.88, committed.size)
-    others = np.bincount(committed[committed != 0], minlength=9)[1:]
-    assert np.all([_close(c / committed.size, 0.12 / 8, committed.size) for c in others])
-    assert conf.min() >= 0.6 and conf.max() <= 0.95 and not malformed.any()
-    cells, _, _ = sample_many(params, 0, False)  # absent referent
-    committed = cells[cells >= 0]
-    assert _close(np.mean(cells < 0), 0.66, N_SAMPLES)
-    assert _close(np.mean(committed == 4), 0.79, committed.size)  # hallucinated onto the centre
-
-
-def test_oracle_rates_are_parameters(sample_many):
-    params = OracleParams(
-        p_not_visible_present=0.0,
-        p_modal_region=1.0,
-        p_malformed=0.25,
-        confidence_low=0.2,
-        confidence_high=0.3,
-        hallucination_cell=2,
-        p_not_visible_absent=0.0,
-        p_hallucination_modal=1.0,
-    )
-    cells, conf, malformed = sample_many(params, 7, True)
-    assert np.all(cells == 7) and conf.min() >= 0.2 and conf.max() <= 0.3
-    assert _close(malformed.mean(), 0.25, N_SAMPLES)
-    cells, _, _ = sample_many(params, 7, False)
-    assert np.all(cells == 2)
-    cells, _, _ = sample_many(OracleParams(p_not_visible_present=0.0), 0, True, n_cells=1)
-    assert np.all(cells == 0)
-    with pytest.raises(ValueError, match="p_modal_region"):
-        OracleConfig(params=OracleParams(p_modal_region=1.5))
+# The noise model's rates, neighbours and confidences: tests/test_grounding_oracle.py.
 
 
 def test_oracle_backend_answers_in_the_contract_from_the_segmentation():
