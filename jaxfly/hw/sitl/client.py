@@ -7,6 +7,7 @@ what a faulty or hostile link carries.
 
 from __future__ import annotations
 
+import collections
 import math
 import select
 import socket
@@ -33,7 +34,7 @@ class SitlClient:
         self.mav = new_parser(255, 190)
         self.vehicle: tuple[str, int] | None = None
         self.latest: dict[str, Any] = {}
-        self.statustext: list[Any] = []
+        self.statustext: collections.deque[Any] = collections.deque(maxlen=1000)  # newest
 
     @property
     def address(self) -> tuple[str, int]:

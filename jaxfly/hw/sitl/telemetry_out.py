@@ -96,7 +96,7 @@ class TelemetryStreams:
     def _send_one(self, mid: int) -> None:
         try:
             self.senders[mid]()
-        except ValueError:  # a value that does not fit its field: counted, the stream goes on
+        except Exception:  # noqa: BLE001 - a value that does not fit: counted, streams go on
             self.pack_failures += 1
 
     def handle_command(self, command: int, p: tuple[float, ...], now: float) -> int:

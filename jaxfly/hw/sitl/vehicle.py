@@ -55,6 +55,7 @@ MAV_CMD_HANDLERS = (
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 SEVERITY_CRITICAL = 2
 STATUSTEXT_MIN_INTERVAL_S = 1.0  # one STATUSTEXT a second per kind of rejection, not a flood
+MAX_REJECTION_REASONS = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +120,7 @@ class SitlVehicle:
         self.rejected = 0
         self.rejections: collections.Counter[str] = collections.Counter()
         self.crashes: list[str] = []
-        self.statustext: list[str] = []
+        self.statustext: collections.deque[str] = collections.deque(maxlen=1000)  # newest
         self._last_note: dict[str, float] = {}
         self.streams = TelemetryStreams(self)
 
@@ -259,8 +260,10 @@ class SitlVehicle:
     def _reject(self, kind: str, why: str, now: float) -> None:
         """Counts a refused message with its reason; says so at most once a second per reason."""
         self.rejected += 1
-        key = f"{kind}: {why}"
-        self.rejections[key[:120]] += 1
+        key = f"{kind}: {why}"[:120]
+        if key not in self.rejections and len(self.rejections) >= MAX_REJECTION_REASONS:
+            key = f"{kind}: other reasons"  # bounded memory under a flood of distinct values
+        self.rejections[key] += 1
         topic = f"{kind}:{why.split(' ', 1)[0]}"
         if now - self._last_note.get(topic, -math.inf) >= STATUSTEXT_MIN_INTERVAL_S:
             self._last_note[topic] = now
@@ -403,9 +406,13 @@ class SitlVehicle:
     # ---- send ------------------------------------------------------------------------------
 
     def send_statustext(self, text: str, severity: int = 6) -> None:
-        """Sends a STATUSTEXT (and keeps it in :attr:`statustext`)."""
+        """Sends a STATUSTEXT (and keeps it in :attr:`statustext`); never raises."""
         self.statustext.append(text)
-        self.endpoint.send(self.endpoint.encode("statustext", severity, text[:50].encode()))
+        try:
+            msg = self.endpoint.encode("statustext", severity, text.encode()[:50])
+            self.endpoint.send(msg)
+        except ValueError:  # it is the report of a fault: it must not become one
+            self.streams.pack_failures += 1
 
     def time_boot_ms(self) -> int:
         """Milliseconds since the loop started."""
