@@ -5,9 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfly.dynamics import get_preset, hover_state
-from jaxfly.planner import Report, forest, occupancy, scene
+from jaxfly.planner import Report, forest, occupancy
 from jaxfly.policy import get_policy
 from jaxfly.stack import flight
+from jaxfly.world import geometry, scene
 
 
 def test_raptor_flies_planned_trajectory_around_a_pillar() -> None:
@@ -33,7 +34,7 @@ def test_raptor_flies_planned_trajectory_around_a_pillar() -> None:
     # RAPTOR tracks the bridge's setpoints (the paper reports 17.6 cm mean tracking error).
     tracking = np.linalg.norm(trace.position - trace.setpoint, axis=1)
     assert tracking.mean() < 0.2
-    clearance = np.asarray(jax.jit(scene.distances)(pillar, jnp.asarray(trace.position)))
+    clearance = np.asarray(jax.jit(geometry.distances)(pillar, jnp.asarray(trace.position)))
     # The plan keeps the 0.2 m inflation; the flown path may lag it by the tracking error.
     assert clearance.min() > 0.2 - 0.1
     np.testing.assert_allclose(trace.position[-1], goal, atol=0.2)

@@ -1,16 +1,16 @@
 """Closed loop of the onboard stack's lower half: EGO planner -> tracking bridge -> policy -> drone.
 
-Every 10 ms tick: the replan FSM (:func:`jaxfly.planner.fsm_step`) sees the drone's odometry and
-may plan; the bridge turns the active B-spline into a position + velocity setpoint; the low-level
-policy (RAPTOR, or any :mod:`jaxfly.policy` entry) maps the setpoint-relative state to motor
-commands; the l2f-exact dynamics advance 10 ms. Written for one drone; :func:`advance` runs ticks
-in one ``lax.scan``, so a flight is a few jitted calls (the map is an argument: swap it between
-calls as the sensor sees more).
+Every 10 ms tick: the stack's planner tick (:func:`jaxfly.stack.tick.tick`: the replan FSM sees
+the drone's odometry and may plan, then the bridge turns the active B-spline into a position +
+velocity setpoint), the low-level policy (RAPTOR, or any :mod:`jaxfly.policy` entry) maps the
+setpoint-relative state to motor commands, and the l2f-exact dynamics advance 10 ms. Written for
+one drone; :func:`advance` runs ticks in one ``lax.scan``, so a flight is a few jitted calls (the
+map is an argument: swap it between calls as the sensor sees more, e.g. with :func:`fuse_view`,
+the same fusion the onboard perception runs).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -18,30 +18,15 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxfly.dynamics import Airframe, QuadState, step
-from jaxfly.planner import (
-    BridgeConfig,
-    BridgeState,
-    EgoConfig,
-    FsmConfig,
-    FsmInput,
-    FsmState,
-    OccupancyGrid,
-    bridge_init,
-    bridge_step,
-    fsm_init,
-    fsm_step,
-)
+from jaxfly.planner import LogOddsMap, MapConfig, OccupancyGrid
 from jaxfly.planner.bspline import Spline
 from jaxfly.policy import Policy, Setpoint
+from jaxfly.stack import fusion
+from jaxfly.stack import tick as stack_tick
+from jaxfly.world.camera import CameraMount, Intrinsics, mounted_pose
 
-
-@dataclasses.dataclass(frozen=True)
-class FlightConfig:
-    """Planner, FSM and bridge settings of the loop (hashable: a static jit argument)."""
-
-    ego: EgoConfig = EgoConfig()
-    fsm: FsmConfig = FsmConfig()
-    bridge: BridgeConfig = BridgeConfig()
+# The loop's planner, FSM and bridge settings are the stack tick's (hashable: a static argument).
+FlightConfig = stack_tick.TickConfig
 
 
 @struct.dataclass
@@ -50,8 +35,7 @@ class FlightCarry:
 
     quad: QuadState
     policy: Any
-    fsm: FsmState
-    bridge: BridgeState
+    stack: stack_tick.TickState
 
 
 class FlightTrace(NamedTuple):
@@ -74,12 +58,10 @@ def init(
     key: jax.Array,
 ) -> FlightCarry:
     """A loop at ``quad`` with no goal yet (the FSM holds the current position)."""
-    fsm = fsm_init(cfg.ego, quad.position, key)
     return FlightCarry(
         quad=quad,
         policy=policy.init(policy.config, policy_params, airframe, quad),
-        fsm=fsm,
-        bridge=bridge_init(fsm.traj),
+        stack=stack_tick.init(cfg, quad.position, key),
     )
 
 
@@ -95,9 +77,9 @@ def tick(
 ) -> tuple[FlightCarry, FlightTrace]:
     """One 10 ms tick of plan -> setpoint -> policy -> dynamics."""
     quad = carry.quad
-    obs = FsmInput(quad.position, quad.velocity, carry.bridge.time, goal, new_goal)
-    fsm, out = fsm_step(cfg.fsm, cfg.ego, carry.fsm, obs, grid)
-    bridge, sp, report = bridge_step(cfg.bridge, carry.bridge, out, quad.position)
+    inputs = stack_tick.TickInputs(quad.position, quad.velocity, goal, new_goal, grid)
+    stack, out = stack_tick.tick(cfg, carry.stack, inputs)
+    sp = out.setpoint
     target = Setpoint(
         position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
     )
@@ -106,12 +88,33 @@ def tick(
     trace = FlightTrace(
         position=quad.position,
         setpoint=sp.position,
-        report=report,
-        mode=fsm.mode,
+        report=out.report,
+        mode=out.mode,
         new_trajectory=out.new_trajectory,
         trajectory=out.trajectory,
     )
-    return FlightCarry(quad=quad, policy=policy_carry, fsm=fsm, bridge=bridge), trace
+    return FlightCarry(quad=quad, policy=policy_carry, stack=stack), trace
+
+
+def fuse_view(
+    map_cfg: MapConfig,
+    log_map: LogOddsMap,
+    quad: QuadState,
+    depth: jax.Array,
+    mount: CameraMount,
+    intrinsics: Intrinsics,
+) -> tuple[LogOddsMap, OccupancyGrid]:
+    """Fuses a depth frame taken from the drone's mounted camera into its map.
+
+    :func:`jaxfly.stack.fusion.fuse` (what the onboard perception runs) with the camera pose of
+    ``quad`` and ``mount`` (static, as ``map_cfg`` and ``intrinsics`` are); ``depth`` is e.g.
+    ``world.depth_model.sense_depth`` of a frame rendered from that pose.
+
+    Returns:
+        ``(log_map, grid)``: the map recentred on the drone with the frame fused, and its grid.
+    """
+    pose = mounted_pose(quad.position, quad.quaternion, mount)
+    return fusion.fuse(map_cfg, log_map, depth, pose, intrinsics)
 
 
 def advance(
