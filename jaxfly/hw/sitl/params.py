@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from jaxfly.hw.sitl.commander import CommanderParams
 from jaxfly.hw.sitl.limits import SetpointLimits
@@ -113,3 +113,35 @@ def setpoint_limits(values: dict[str, float]) -> SetpointLimits:
         z_acc_down=values["MPC_ACC_DOWN_MAX"],
         yaw_rate=math.radians(values["MC_YAWRATE_MAX"]),
     )
+
+
+def param_value_fields(values: dict[str, float], name: str) -> tuple[Any, ...]:
+    """The fields of the PARAM_VALUE that reports ``name`` (id, wire value, type, count, index)."""
+    spec = PARAMS[name]
+    wire = encode_value(spec, values[name])
+    return name.encode("ascii"), wire, spec.type, len(PARAMS), list(PARAMS).index(name)
+
+
+def answer(values: dict[str, float], msg: Any) -> tuple[list[str], str]:
+    """Handles PARAM_REQUEST_LIST, PARAM_REQUEST_READ or PARAM_SET (which updates ``values``).
+
+    Returns:
+        ``(names, note)``: the parameters to answer with PARAM_VALUE, in order, and a STATUSTEXT
+        line ("" for none): an unknown name, or why a PARAM_SET was refused (the reply then
+        carries the value kept, as on PX4).
+    """
+    names = list(PARAMS)
+    if msg.get_type() == "PARAM_REQUEST_LIST":
+        return names, ""
+    name = param_name(msg.param_id)
+    if msg.get_type() == "PARAM_REQUEST_READ":
+        if msg.param_index >= 0:
+            return names[msg.param_index : msg.param_index + 1], ""
+        return ([name] if name in PARAMS else []), ""
+    if name not in PARAMS:
+        return [], f"unknown parameter {name}"
+    try:
+        values[name] = decode_value(PARAMS[name], msg.param_value, msg.param_type)
+    except ValueError as err:
+        return [name], f"{name}: {err}"
+    return [name], ""

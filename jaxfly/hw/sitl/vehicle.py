@@ -277,13 +277,13 @@ class SitlVehicle:
             self._handle_command(msg, now)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(msg, now)
-        elif kind == "PARAM_REQUEST_LIST":
-            for index, name in enumerate(params.PARAMS):
-                self._send_param(name, index)
-        elif kind == "PARAM_REQUEST_READ":
-            self._handle_param_read(msg)
-        elif kind == "PARAM_SET":
-            self._handle_param_set(msg)
+        elif kind in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            names, note = params.answer(self.params, msg)
+            if note:
+                self.send_statustext(note)
+            for name in names:
+                fields = params.param_value_fields(self.params, name)
+                self.endpoint.send(self.endpoint.encode("param_value", *fields))
         elif kind in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
             self.external_pose = (now, msg)
             self.external_poses += 1
@@ -368,40 +368,6 @@ class SitlVehicle:
         self._offboard_sp = None
         self.commander = cmdr.enter_mode(cmdr.Commander(), cmdr.HOLD, self.kinematics(), now)
         return cmdr.RESULT_ACCEPTED, ""
-
-    def _send_param(self, name: str, index: int) -> None:
-        spec = params.PARAMS[name]
-        msg = self.endpoint.encode(
-            "param_value",
-            name.encode("ascii"),
-            params.encode_value(spec, self.params[name]),
-            spec.type,
-            len(params.PARAMS),
-            index,
-        )
-        self.endpoint.send(msg)
-
-    def _handle_param_read(self, msg: Any) -> None:
-        names = list(params.PARAMS)
-        name = params.param_name(msg.param_id)
-        if msg.param_index >= 0:
-            if msg.param_index < len(names):
-                self._send_param(names[msg.param_index], msg.param_index)
-        elif name in params.PARAMS:
-            self._send_param(name, names.index(name))
-
-    def _handle_param_set(self, msg: Any) -> None:
-        name = params.param_name(msg.param_id)
-        if name not in params.PARAMS:
-            self.send_statustext(f"unknown parameter {name}")
-            return
-        try:
-            self.params[name] = params.decode_value(
-                params.PARAMS[name], msg.param_value, msg.param_type
-            )
-        except ValueError as err:
-            self.send_statustext(f"{name}: {err}")
-        self._send_param(name, list(params.PARAMS).index(name))
 
     # ---- send ------------------------------------------------------------------------------
 
