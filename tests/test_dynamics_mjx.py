@@ -14,10 +14,11 @@ from jaxfly.dynamics import (
     index_airframe,
     mjx_backend,
     sample_airframes,
+    stack_airframes,
     step,
 )
 from jaxfly.dynamics.backends import build, get_backend, vmap_init, vmap_step
-from jaxfly.dynamics.scene import Box, Capsule, Scene
+from jaxfly.dynamics.geometry import layout_from_rows
 
 # The MJX step feeds each rotor's exact mean thrust over the step while the analytic RK4 varies
 # the thrust inside the step; the difference is second order in dt and stays under 1 mm over 1 s
@@ -101,34 +102,49 @@ def test_step_matches_mujoco_c():
     np.testing.assert_allclose(ours.data.qvel, mj_data.qvel, atol=_MJX_VS_C_TOL)
 
 
-def test_contacts_follow_the_scene():
+def test_contacts_follow_the_layout():
     empty = mjx_backend.compile_model(crazyflie())
     assert empty.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
-    scene = Scene(
+    layout = layout_from_rows(
+        cylinders=[[0.0, 2.0, 0.1, 0.0, 2.0]],
+        boxes=[[2.0, 0.0, 1.0, 0.5, 0.5, 1.0, 0.3]],
+        capsules=[[0.0, -2.0, 0.5, 0.0, -2.0, 1.5, 0.1]],
         floor_z=0.0,
-        boxes=(Box((2.0, 0.0, 1.0), (0.5, 0.5, 1.0)),),
-        capsules=(Capsule((0.0, 2.0, 0.0), 0.1, 2.0),),
     )
-    with_scene = mjx_backend.compile_model(crazyflie(), scene)
-    assert not with_scene.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
-    assert with_scene.ngeom == 4  # floor, box, capsule and the hull
+    with_layout = mjx_backend.compile_model(crazyflie(), layout)
+    assert not with_layout.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    assert with_layout.ngeom == 5  # floor, cylinder (as a capsule), box, capsule and the hull
 
 
-def test_floor_stops_a_falling_quadrotor():
-    airframe = crazyflie()
-    backend, params = build("mjx", airframe, Scene(floor_z=0.0))
-    state = jax.jit(backend.init)(params, hover_state(airframe, jnp.array([0.0, 0.0, 0.2])))
-    off = -jnp.ones(4)
-    step_fn = jax.jit(backend.step)
+def test_each_world_collides_with_its_own_layout():
+    """Two worlds, one model: a floor in the first, a box 1 m lower in the second.
+
+    The second world's floor and the cylinder slot of both are masked, so parked out of reach.
+    """
+    airframes = stack_airframes([crazyflie(), crazyflie()])
+    layout = layout_from_rows(
+        cylinders=[[[0.0, 0.0, 0.3, -3.0, 3.0]]] * 2,
+        cylinder_mask=[[False], [False]],
+        boxes=[[[0.0, 0.0, -1.5, 0.5, 0.5, 0.5, 0.4]]] * 2,
+        box_mask=[[False], [True]],
+        floor_z=[0.0, float("nan")],
+    )
+    backend, params = build("mjx", airframes, layout)
+    assert "geom_pos" in params.batched_fields
+    start = jax.vmap(hover_state)(airframes, jnp.array([[0.0, 0.0, 0.2]] * 2))
+    states = jax.jit(lambda p, s: vmap_init(backend, p, s))(params, start)
+    step_fn = jax.jit(vmap_step(backend, params))
+    off = -jnp.ones((2, 4))
     for _ in range(100):  # 1 s with the motors off: free fall would reach z = -4.7 m
-        state = step_fn(params, state, off)
-    z = float(backend.observe(state).position[2])
-    assert -0.02 < z < 0.05
+        states = step_fn(params, states, off)
+    z = np.asarray(jax.vmap(backend.observe)(states).position[:, 2])
+    assert -0.02 < z[0] < 0.05  # on the floor
+    assert -1.02 < z[1] < -0.95  # on the box's top face, 1 m lower
 
 
-def test_analytic_backend_rejects_scenes():
+def test_analytic_backend_rejects_layouts():
     with pytest.raises(ValueError, match="use --backend mjx"):
-        build("analytic", crazyflie(), Scene(floor_z=0.0))
+        build("analytic", crazyflie(), layout_from_rows(floor_z=0.0))
 
 
 def test_unknown_backend():

@@ -14,8 +14,8 @@ import pytest
 from jaxfly.cli import main
 from jaxfly.dynamics import crazyflie, hover_state, sample_airframes, stack_airframes
 from jaxfly.dynamics.backends import get_backend
+from jaxfly.dynamics.geometry import EMPTY
 from jaxfly.dynamics.presets import PRESETS, get_preset
-from jaxfly.dynamics.scene import EMPTY_SCENE
 from jaxfly.policy.registry import get_policy
 from jaxfly.sim import rollout
 from jaxfly.sim.initial_state import L2F_INIT, sample_initial_state
@@ -135,7 +135,7 @@ def test_scan_segments_vmap_and_loop_agree(raptor_policy) -> None:
     airframes = sample_airframes(jax.random.key(1), 3)
     keys = jax.random.split(jax.random.key(2), 3)
     states = jax.vmap(rollout.initial_state, in_axes=(0, None, 0))(keys, RECOVER, airframes)
-    world = BACKEND.make_params(airframes, EMPTY_SCENE, 0.01)
+    world = BACKEND.make_params(airframes, EMPTY, 0.01)
 
     def start(af, st, wp):
         return rollout.start(policy, BACKEND, policy.bind(policy.config, shared, af), wp, af, st)
@@ -221,7 +221,7 @@ def test_one_drone_episode_equals_the_sweep_runner_for_the_cascade(name: str) ->
     airframes = stack_airframes([get_preset(p) for p in sorted(PRESETS)])
     keys = jax.random.split(jax.random.key(5), len(PRESETS))
     states = jax.vmap(rollout.initial_state, in_axes=(0, None, 0))(keys, scenario, airframes)
-    world = BACKEND.make_params(airframes, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
+    world = BACKEND.make_params(airframes, EMPTY, 1.0 / policy.control_rate_hz)
 
     def one(af, st, wp):  # noqa: ANN001, ANN202
         return rollout.episode(policy, BACKEND, scenario, shared, wp, af, st)

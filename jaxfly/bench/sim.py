@@ -27,7 +27,15 @@ from jaxfly.bench.common import (
 BACKENDS = ("analytic", "mjx", "l2f")
 # vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds.
 MJX_CPU_MAX_BATCH = 2048
-COLUMNS = ("backend", "batch", "env_steps_per_s", "step_latency_us", "compile_s", "vs_l2f")
+COLUMNS = (
+    "backend",
+    "batch",
+    "threads",
+    "env_steps_per_s",
+    "step_latency_us",
+    "compile_s",
+    "vs_l2f",
+)
 COLUMNS_CHECK = (*COLUMNS, "max_dev_vs_analytic_m")
 
 
@@ -44,9 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--l2f-threads",
-        type=int,
-        default=0,
-        help="OpenMP threads for l2f (0: its default, all cores)",
+        default="1,2",
+        help="comma list of OpenMP thread counts for l2f (0: its default, all cores); every "
+        "count gets a row and vs_l2f compares with the fastest of them",
     )
     parser.add_argument(
         "--no-check",
@@ -200,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--steps and every --batch must be >= 1")
     backends = _available(backends)
     rows = []
+    threads_list = parse_list(args.l2f_threads, int)
     for batch in batches:
         for name in backends:
             if name == "mjx" and batch > MJX_CPU_MAX_BATCH and _on_cpu():
@@ -209,16 +218,19 @@ def run(args: argparse.Namespace) -> int:
                 )
                 continue
             if name == "l2f":
-                row = _l2f_row(batch, args.steps, args.seed, args.min_seconds, args.l2f_threads)
-                rows.append(row)
+                for threads in threads_list:
+                    rows.append(_l2f_row(batch, args.steps, args.seed, args.min_seconds, threads))
             else:
                 row = _jaxfly_row(
                     name, batch, args.steps, args.seed, args.min_seconds, not args.no_check
                 )
                 rows.append(row)
-            print_table(rows[-1:], _columns(rows[-1:]))
+            print_table(rows[-1:] if name != "l2f" else rows[-len(threads_list) :], _columns(rows))
             write_report(args.json, {"steps": args.steps, "rows": rows})  # partial results
-    reference = {r["batch"]: r["env_steps_per_s"] for r in rows if r["backend"] == "l2f"}
+    reference: dict[int, float] = {}  # the fastest l2f row of each batch
+    for r in rows:
+        if r["backend"] == "l2f":
+            reference[r["batch"]] = max(reference.get(r["batch"], 0.0), r["env_steps_per_s"])
     for row in rows:
         ref = reference.get(row["batch"])
         row["vs_l2f"] = row["env_steps_per_s"] / ref if ref else None

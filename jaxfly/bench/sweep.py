@@ -16,6 +16,11 @@ efficiency = steps/s on d devices / (d x steps/s on 1 device).
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
 
 from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, parse_list, print_table, write_report
@@ -58,9 +63,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--variants",
         default=None,
         help="closed-loop variants at every --scale count, comma-separated "
-        "NETWORK/UNROLL[/LAYOUT][/ABLATION]: NETWORK auto|dense|unrolled, LAYOUT last|first "
-        "(first: the batch-first layout of the earlier loop), ABLATION no_policy (a fixed "
+        "NETWORK/UNROLL[/LAYOUT][/ABLATION]: NETWORK auto|dense|fused|unrolled|staged, LAYOUT "
+        "last|first|auto (the drone axis), ABLATION no_policy (a fixed "
         "action) or no_dynamics (the state stands still): where the time goes",
+    )
+    parser.add_argument(
+        "--first-run",
+        action="store_true",
+        help="also time the default `jaxfly sweep` (--airframes) in fresh processes: once with an "
+        "empty compile cache (cold), once with the cache it left (warm)",
     )
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
@@ -94,7 +105,7 @@ def _variant(text: str) -> dict:
     unroll = int(parts[1]) if len(parts) > 1 else 1
     layout = parts[2] if len(parts) > 2 else "last"
     ablation = parts[3] if len(parts) > 3 else "none"
-    if layout not in ("last", "first") or ablation not in ABLATIONS:
+    if layout not in ("last", "first", "auto") or ablation not in ABLATIONS:
         raise ValueError(f"--variants: bad variant {text!r} (NETWORK/UNROLL[/LAYOUT][/ABLATION])")
     return {"network": network, "unroll": unroll, "layout": layout, "ablation": ablation}
 
@@ -117,8 +128,6 @@ def _variant_row(n: int, args: argparse.Namespace, variant: dict) -> dict:
         policy, config=dataclasses.replace(policy.config, network=variant["network"])
     )
     backend = get_backend("analytic")
-    if variant["layout"] == "first":
-        backend = backend._replace(batch_axis=0)
     if variant["ablation"] == "no_policy":
         policy = dataclasses.replace(
             policy, step=lambda cfg, p, carry, state, sp: (carry, jnp.zeros_like(state.rotor_state))
@@ -129,7 +138,15 @@ def _variant_row(n: int, args: argparse.Namespace, variant: dict) -> dict:
         )
     airframes, states = sample_problem(config, scenario)
     run = run_episodes(
-        policy, shared, backend, scenario, airframes, states, args.devices, unroll=variant["unroll"]
+        policy,
+        shared,
+        backend,
+        scenario,
+        airframes,
+        states,
+        args.devices,
+        unroll=variant["unroll"],
+        layout=variant["layout"],
     )
     return {
         **variant,
@@ -139,6 +156,47 @@ def _variant_row(n: int, args: argparse.Namespace, variant: dict) -> dict:
         "policy_steps_per_s": n * run.n_steps / run.wall_s,
         "step_ns_per_drone": run.wall_s / (n * run.n_steps) * 1e9,
     }
+
+
+def _first_run_child(argv: list[str]) -> int:
+    """In a fresh process: the default sweep (``airframes``, ``cache dir``); prints its times."""
+    start = time.perf_counter()
+    n, cache = int(argv[0]), argv[1]
+    compile_cache.configure(cache, min_compile_s=0.0)
+    from jaxfly.sim.sweep import SweepConfig, run_sweep
+
+    imported = time.perf_counter()
+    result = run_sweep(SweepConfig(airframes=n, checkpoint=argv[2] if len(argv) > 2 else None))
+    done = time.perf_counter()
+    times = {
+        "import_s": imported - start,
+        "sweep_s": done - imported,
+        "compile_s": result.compile_s,
+        "rollout_s": result.summary["wall_s"],
+        "success_rate": result.summary["success_rate"],
+    }
+    print(json.dumps(times))
+    return 0
+
+
+def first_run(n: int, checkpoint: str | None) -> dict:
+    """The default sweep from a cold start (empty compile cache), then warm (its cache).
+
+    Each run is a fresh process; ``sweep_s`` is ``run_sweep`` (sampling, compilation, rollout)
+    after the imports, ``process_s`` the whole process, interpreter start and imports included.
+    """
+    out: dict = {"airframes": n}
+    with tempfile.TemporaryDirectory() as cache:
+        for name in ("cold", "warm"):
+            cmd = [sys.executable, "-m", "jaxfly.bench.sweep", str(n), cache]
+            cmd += [checkpoint] if checkpoint else []
+            start = time.perf_counter()
+            done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"the {name} sweep failed:\n{done.stderr[-2000:]}")
+            times = json.loads(done.stdout.strip().splitlines()[-1])
+            out[name] = {**times, "process_s": time.perf_counter() - start}
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,6 +217,12 @@ def run(args: argparse.Namespace) -> int:
             "wall_s_l2f"
         ]
         report["head_to_head"] = head
+        if args.first_run:
+            first = first_run(args.airframes, args.checkpoint)
+            for name in ("cold", "warm"):
+                first[f"ratio_{name}"] = first[name]["sweep_s"] / head["wall_s_l2f"]
+            report["first_run"] = first
+            print(json.dumps(first, indent=1))
         print_table(
             [head],
             [
@@ -211,3 +275,7 @@ def run(args: argparse.Namespace) -> int:
         print_table(weak, ["devices", "airframes", "wall_s", "policy_steps_per_s", "efficiency"])
     write_report(args.out, report)
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_first_run_child(sys.argv[1:]))

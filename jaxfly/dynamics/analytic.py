@@ -79,8 +79,10 @@ class _Constants:
         self.inertia = [airframe.inertia[k] for k in range(3)]
         self.force = [state.disturbance_force[k] for k in range(3)]
         self.torque = [state.disturbance_torque[k] for k in range(3)]
-        self.tau_rise = [airframe.motor_tau_rise[i] for i in range(4)]
-        self.tau_fall = [airframe.motor_tau_fall[i] for i in range(4)]
+        # Reciprocals once per step: the four RK4 stages then multiply instead of dividing.
+        self.inv_inertia = [1.0 / airframe.inertia[k] for k in range(3)]
+        self.inv_tau_rise = [1.0 / airframe.motor_tau_rise[i] for i in range(4)]
+        self.inv_tau_fall = [1.0 / airframe.motor_tau_fall[i] for i in range(4)]
 
 
 def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
@@ -99,7 +101,7 @@ def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
         for a in range(3)
     ]
     gyro = _cross(omega, [k.inertia[a] * omega[a] for a in range(3)])
-    angular_accel = [(torque[a] - gyro[a] + k.torque[a]) / k.inertia[a] for a in range(3)]
+    angular_accel = [(torque[a] - gyro[a] + k.torque[a]) * k.inv_inertia[a] for a in range(3)]
     qw, qx, qy, qz = q
     wx, wy, wz = omega
     q_dot = [
@@ -109,7 +111,7 @@ def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
         0.5 * (qw * wz + qx * wy - qy * wx),
     ]
     u_dot = [
-        (command[i] - u[i]) / jnp.where(command[i] >= u[i], k.tau_rise[i], k.tau_fall[i])
+        (command[i] - u[i]) * jnp.where(command[i] >= u[i], k.inv_tau_rise[i], k.inv_tau_fall[i])
         for i in range(4)
     ]
     return v + q_dot + accel + angular_accel + u_dot

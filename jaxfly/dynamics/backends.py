@@ -11,7 +11,7 @@ for MJX) by converting once with :func:`to_layout` / :func:`from_layout` and ste
 :func:`vmap_step_in_layout`.
 
 * ``analytic``: :func:`jaxfly.dynamics.analytic.step`, the l2f model (fast path).
-* ``mjx``: :mod:`jaxfly.dynamics.mjx_backend`, MuJoCo XLA with contacts for scenes.
+* ``mjx``: :mod:`jaxfly.dynamics.mjx_backend`, MuJoCo XLA with contacts for obstacle layouts.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from flax import struct
 from jaxfly.dynamics import analytic
 from jaxfly.dynamics.airframe import Airframe
 from jaxfly.dynamics.batching import to_batch_first, to_batch_last
-from jaxfly.dynamics.scene import EMPTY_SCENE, Scene
+from jaxfly.dynamics.geometry import EMPTY, Geometry
 from jaxfly.dynamics.state import QuadState
 
 
@@ -41,7 +41,7 @@ class Backend(NamedTuple):
     """A dynamics backend (see the module docstring for the contract)."""
 
     name: str
-    make_params: Callable[[Airframe, Scene, float], Any]
+    make_params: Callable[[Airframe, Geometry, float], Any]
     in_axes: Callable[[Any], Any]
     init: Callable[[Any, QuadState], Any]
     step: Callable[[Any, Any, jax.Array], Any]
@@ -49,10 +49,10 @@ class Backend(NamedTuple):
     batch_axis: int = 0
 
 
-def _analytic_params(airframes: Airframe, scene: Scene, dt: float) -> AnalyticParams:
-    if scene.has_geometry:
+def _analytic_params(airframes: Airframe, layout: Geometry, dt: float) -> AnalyticParams:
+    if layout.has_geometry:
         raise ValueError(
-            "the analytic backend is contact-free; use --backend mjx for scenes with geometry"
+            "the analytic backend is contact-free; use --backend mjx for layouts with obstacles"
         )
     return AnalyticParams(airframe=airframes, dt=dt)
 
@@ -104,11 +104,18 @@ def get_backend(name: str) -> Backend:
 
 
 def build(
-    name: str, airframes: Airframe, scene: Scene = EMPTY_SCENE, dt: float = analytic.DEFAULT_DT
+    name: str, airframes: Airframe, layout: Geometry = EMPTY, dt: float = analytic.DEFAULT_DT
 ) -> tuple[Backend, Any]:
-    """Resolves a backend by name and builds its parameters once."""
+    """Resolves a backend by name and builds its parameters once.
+
+    Args:
+        name: A registry key (``analytic``, ``mjx``).
+        airframes: One airframe or a batch (leading axis).
+        layout: Obstacles (:mod:`jaxfly.dynamics.geometry`), shared or one per world (mjx only).
+        dt: Step length [s].
+    """
     backend = get_backend(name)
-    return backend, backend.make_params(airframes, scene, dt)
+    return backend, backend.make_params(airframes, layout, dt)
 
 
 def vmap_init(backend: Backend, params: Any, states: QuadState) -> Any:

@@ -3,9 +3,10 @@
 Per step, outside MuJoCo: the motor command follows the asymmetric first-order lag in closed
 form, and the actuators receive each rotor's *mean* thrust over the step (exact for the lag, so
 the impulse matches the analytic model's); inside MuJoCo: RK4 of the free body with body-frame
-site actuators, contacts when the scene has geometry. Per-world airframe values live in the
-batched ``mjx.Model`` fields listed in :data:`BATCHED_FIELDS`; :func:`params_in_axes` gives the
-matching ``in_axes`` pytree for ``jax.vmap``.
+site actuators, contacts when the obstacle layout has any slot. Per-world airframe values live
+in the batched ``mjx.Model`` fields listed in :data:`BATCHED_FIELDS`, and a batched layout
+(:mod:`jaxfly.dynamics.geometry`: one obstacle layout per world) adds :data:`GEOMETRY_FIELDS`;
+:func:`params_in_axes` gives the matching ``in_axes`` pytree for ``jax.vmap``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from mujoco import mjx
 
 from jaxfly.dynamics.airframe import N_ROTORS, Airframe, index_airframe
 from jaxfly.dynamics.analytic import action_to_command
+from jaxfly.dynamics.geometry import EMPTY, Geometry, mujoco_geoms, slot_names
 from jaxfly.dynamics.mjx_model import (
     HULL_GEOM,
     QUAD_BODY,
@@ -26,11 +28,18 @@ from jaxfly.dynamics.mjx_model import (
     hull_half_extents,
     rotor_gears,
 )
-from jaxfly.dynamics.scene import EMPTY_SCENE, Scene
 from jaxfly.dynamics.state import QuadState, rotation_matrix
 
 # mjx.Model fields that carry one value per world when the airframes are batched.
 BATCHED_FIELDS = ("body_mass", "body_inertia", "site_pos", "actuator_gear", "geom_size")
+# ... and with one obstacle layout per world (geometry.mujoco_geoms's keys).
+GEOMETRY_FIELDS = {
+    "geom_pos": "pos",
+    "geom_quat": "quat",
+    "geom_size": "size",
+    "geom_rbound": "rbound",
+    "geom_aabb": "aabb",
+}
 
 
 @struct.dataclass
@@ -38,12 +47,14 @@ class MjxParams:
     """Parameters of the MJX backend (single world or batched over worlds).
 
     Attributes:
-        model: The MJX model; with a batch, the :data:`BATCHED_FIELDS` have a leading axis.
+        model: The MJX model; with a batch, the ``batched_fields`` have a leading axis.
         airframe: The airframe(s) (thrust curve and motor lag are applied outside MuJoCo).
+        batched_fields: The model fields that carry one value per world (static).
     """
 
     model: mjx.Model
     airframe: Airframe
+    batched_fields: tuple[str, ...] = struct.field(pytree_node=False, default=BATCHED_FIELDS)
 
 
 @struct.dataclass
@@ -56,11 +67,9 @@ class MjxState:
     disturbance_torque: jax.Array
 
 
-def compile_model(
-    airframe: Airframe, scene: Scene = EMPTY_SCENE, dt: float = 0.01
-) -> mujoco.MjModel:
-    """Compiles the MuJoCo C model of one airframe in a scene."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(airframe, scene, dt))
+def compile_model(airframe: Airframe, layout: Geometry = EMPTY, dt: float = 0.01) -> mujoco.MjModel:
+    """Compiles the MuJoCo C model of one airframe among a layout's obstacle slots."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(airframe, layout, dt))
 
 
 def _per_world_fields(mj_model: mujoco.MjModel, airframes: Airframe) -> dict[str, np.ndarray]:
@@ -88,33 +97,64 @@ def _per_world_fields(mj_model: mujoco.MjModel, airframes: Airframe) -> dict[str
     }
 
 
-def make_params(airframes: Airframe, scene: Scene = EMPTY_SCENE, dt: float = 0.01) -> MjxParams:
+def _per_world_geometry(
+    mj_model: mujoco.MjModel, layout: Geometry, fields: dict[str, np.ndarray]
+) -> None:
+    """Writes a batched layout's slots into the (per-world) geometry fields, in place."""
+    n = layout.batch_shape[0]
+    ids = [
+        mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        for name, _ in slot_names(layout)
+    ]
+    values = mujoco_geoms(layout)
+    for field, key in GEOMETRY_FIELDS.items():
+        base = getattr(mj_model, field)
+        target = fields.get(field)
+        if target is None:
+            target = np.tile(base, (n,) + (1,) * base.ndim)
+        target[:, ids] = values[key]
+        fields[field] = target
+
+
+def make_params(airframes: Airframe, layout: Geometry = EMPTY, dt: float = 0.01) -> MjxParams:
     """Builds MJX parameters for one airframe or a batch (leading axis).
 
     Args:
         airframes: A single airframe or a batch.
-        scene: Static geometry shared by all worlds.
+        layout: Obstacle slots: one layout for every world, or (batched, leading axis the
+            airframes') one per world.
         dt: Step length [s].
 
     Returns:
         The parameters; batched fields have a leading axis when ``airframes`` is batched.
+
+    Raises:
+        ValueError: If a batched layout's world count is not the airframes'.
     """
     batched = bool(airframes.batch_shape)
+    if layout.batch_shape and layout.batch_shape != airframes.batch_shape[:1]:
+        raise ValueError(
+            f"a batched layout needs one airframe per world: layout {layout.batch_shape}, "
+            f"airframes {airframes.batch_shape}"
+        )
     template = index_airframe(airframes, 0) if batched else airframes
-    mj_model = compile_model(template, scene, dt)
+    mj_model = compile_model(template, layout, dt)
     model = mjx.put_model(mj_model)
+    fields: dict[str, np.ndarray] = {}
     if batched:
         fields = _per_world_fields(mj_model, airframes)
-        model = model.tree_replace({k: jnp.asarray(v) for k, v in fields.items()})
-    return MjxParams(model=model, airframe=airframes)
+    if layout.batch_shape and layout.has_geometry:
+        _per_world_geometry(mj_model, layout, fields)
+    model = model.tree_replace({k: jnp.asarray(v, np.float32) for k, v in fields.items()})
+    return MjxParams(model=model, airframe=airframes, batched_fields=tuple(fields))
 
 
 def params_in_axes(params: MjxParams) -> MjxParams:
     """The ``in_axes`` pytree for vmapping a batched :class:`MjxParams` (0 on batched leaves)."""
     model_axes = jax.tree_util.tree_map(lambda _: None, params.model)
-    model_axes = model_axes.tree_replace({k: 0 for k in BATCHED_FIELDS})
+    model_axes = model_axes.tree_replace({k: 0 for k in params.batched_fields})
     airframe_axes = jax.tree_util.tree_map(lambda _: 0, params.airframe)
-    return MjxParams(model=model_axes, airframe=airframe_axes)
+    return MjxParams(model=model_axes, airframe=airframe_axes, batched_fields=params.batched_fields)
 
 
 def init_state(params: MjxParams, state: QuadState) -> MjxState:

@@ -1,4 +1,4 @@
-"""MJCF generation: one quadrotor free body (from an :class:`Airframe`) in a :class:`Scene`.
+"""MJCF generation: one quadrotor free body (from an :class:`Airframe`) among obstacle slots.
 
 The four rotors are site actuators (``<motor site=... gear=...>``) whose sites sit at the rotor
 hubs with the body's orientation, so each actuator applies its thrust along the rotor's thrust
@@ -6,6 +6,10 @@ direction *in the body frame* and its reaction torque ``k * torque_direction``; 
 moment arm ``r x f`` itself. ``ctrl`` is therefore the rotor thrust in newtons. Motor lag and the
 thrust curve live outside MuJoCo (see :mod:`jaxfly.dynamics.mjx_backend`), since MuJoCo's
 actuator gains are affine and its filters symmetric.
+
+The obstacles are the slots of a :class:`~jaxfly.dynamics.geometry.Geometry` (floor, cylinders as
+capsules, yawed boxes, capsules), written with their first world's values; a batch's per-world
+values go into the compiled model's batched fields afterwards.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxfly.dynamics.airframe import N_ROTORS, Airframe
-from jaxfly.dynamics.scene import Scene
+from jaxfly.dynamics.geometry import EMPTY, Geometry, mujoco_geoms, slot_names
 
 QUAD_BODY = "quad"
 HULL_GEOM = "hull"
@@ -38,37 +42,51 @@ def rotor_gears(airframe: Airframe) -> np.ndarray:
     return np.concatenate([np.asarray(airframe.rotor_thrust_directions), torque], axis=-1)
 
 
-def _scene_xml(scene: Scene) -> list[str]:
+def _geometry_xml(layout: Geometry) -> list[str]:
+    """One geom per slot, with the first world's values (parked where masked)."""
+    if not layout.has_geometry:
+        return []
+    first = layout
+    while first.batch_shape:
+        first = world(first, 0)
+    values = mujoco_geoms(first)
     lines = []
-    if scene.floor_z is not None:
-        lines.append(f'<geom name="floor" type="plane" size="0 0 0.05" pos="0 0 {scene.floor_z}"/>')
-    for i, box in enumerate(scene.boxes):
+    for i, (name, kind) in enumerate(slot_names(layout)):
+        size = values["size"][i] if kind != "plane" else np.array([0.0, 0.0, 0.05])
+        size = size[:2] if kind == "capsule" else size
         lines.append(
-            f'<geom name="box{i}" type="box" pos="{_fmt(box.center)}" '
-            f'size="{_fmt(box.half_extents)}"/>'
-        )
-    for i, cap in enumerate(scene.capsules):
-        half = 0.5 * cap.height
-        x, y, z0 = cap.base
-        lines.append(
-            f'<geom name="capsule{i}" type="capsule" size="{cap.radius} {half}" '
-            f'pos="{_fmt((x, y, z0 + half))}"/>'
-        )
-    for i, sphere in enumerate(scene.spheres):
-        lines.append(
-            f'<geom name="sphere{i}" type="sphere" size="{sphere.radius}" '
-            f'pos="{_fmt(sphere.center)}"/>'
+            f'<geom name="{name}" type="{kind}" pos="{_fmt(values["pos"][i])}" '
+            f'quat="{_fmt(values["quat"][i])}" size="{_fmt(size)}"/>'
         )
     return lines
 
 
-def build_mjcf(airframe: Airframe, scene: Scene, dt: float) -> str:
-    """MJCF text of one quadrotor in a scene.
+def world(layout: Geometry, i: int) -> Geometry:
+    """World ``i`` of a batched layout (host NumPy)."""
+    return Geometry(
+        *(np.asarray(getattr(layout, f))[i] for f in _ROW_FIELDS), has_floor=layout.has_floor
+    )
+
+
+_ROW_FIELDS = (
+    "cylinders",
+    "cylinder_mask",
+    "boxes",
+    "box_mask",
+    "capsules",
+    "capsule_mask",
+    "floor_z",
+)
+
+
+def build_mjcf(airframe: Airframe, layout: Geometry = EMPTY, dt: float = 0.01) -> str:
+    """MJCF text of one quadrotor among the layout's obstacle slots.
 
     Args:
         airframe: A single airframe (a batch's per-world values are written into the compiled
             model later; this one shapes the template).
-        scene: Static geometry; contacts are disabled when it has none.
+        layout: Obstacle slots (their first world's values); contacts are disabled when it has
+            none.
         dt: Integration step [s] (RK4).
 
     Returns:
@@ -76,7 +94,13 @@ def build_mjcf(airframe: Airframe, scene: Scene, dt: float) -> str:
     """
     if airframe.batch_shape:
         raise ValueError("build_mjcf needs a single airframe; batch values are set per world")
-    contact = "enable" if scene.has_geometry else "disable"
+    # Free flight: no contacts, and none of the constraint, spring, damper and sensor stages
+    # (each costs MJX kernels per RK4 stage; docs/benchmarks.md, MJX at scale).
+    free_flight = (
+        'contact="disable" constraint="disable" spring="disable" damper="disable" '
+        'frictionloss="disable" limit="disable" equality="disable" sensor="disable"'
+    )
+    flags = 'contact="enable"' if layout.has_geometry else free_flight
     sites = "\n      ".join(
         f'<site name="rotor{i}" pos="{_fmt(airframe.rotor_positions[i])}" size="0.005"/>'
         for i in range(N_ROTORS)
@@ -85,10 +109,10 @@ def build_mjcf(airframe: Airframe, scene: Scene, dt: float) -> str:
     motors = "\n    ".join(
         f'<motor name="motor{i}" site="rotor{i}" gear="{_fmt(gears[i])}"/>' for i in range(N_ROTORS)
     )
-    scene_geoms = "\n    ".join(_scene_xml(scene))
+    scene_geoms = "\n    ".join(_geometry_xml(layout))
     return f"""<mujoco model="jaxfly_quadrotor">
   <option timestep="{dt}" integrator="RK4" gravity="{_fmt(airframe.gravity)}">
-    <flag contact="{contact}"/>
+    <flag {flags}/>
   </option>
   <worldbody>
     {scene_geoms}

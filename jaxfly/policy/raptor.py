@@ -34,7 +34,8 @@ from jaxfly.policy.raptor_checkpoint import (
 from jaxfly.policy.setpoint import Setpoint
 
 NATIVE_RATE_HZ = 100  # RAPTOR was trained at 100 Hz; its recurrent state must advance at 100 Hz.
-NETWORKS = ("auto", "dense", "unrolled")
+NETWORKS = ("auto", "dense", "fused", "unrolled")
+AUTO_GPU = "fused"  # what "auto" means on a GPU (docs/benchmarks.md: where the time goes)
 
 
 class RaptorNetwork(nn.Module):
@@ -140,10 +141,12 @@ class RaptorConfig:
         initial_previous_action: Previous action at reset. ``None`` reproduces l2f, whose action
             history starts at the initial motor state mapped to [-1, 1]; a number fills all four
             entries with it (the PX4 module resets to a constant).
-        network: How the closed loop evaluates the network (same outputs): ``"dense"`` (flax's
-            matrix products: fastest to compile and run on a CPU), ``"unrolled"`` (written on
-            scalars, so that XLA fuses it with the dynamics into elementwise loops: the GPU's
-            fast path), or ``"auto"`` (unrolled on a GPU, dense elsewhere).
+        network: How the closed loop evaluates the network (same function): ``"dense"`` (flax's
+            layers, eight matrix products: fastest to compile and run on a CPU), ``"fused"``
+            (three products, the six GRU gate products as one), ``"unrolled"`` (on scalars,
+            for XLA to fuse with the dynamics; XLA recomputes layers in every consumer, so it
+            compiles and runs slowly: kept as the measured alternative), or ``"auto"``
+            (:data:`AUTO_GPU` on a GPU, dense elsewhere).
     """
 
     control_rate_hz: int = NATIVE_RATE_HZ
@@ -163,11 +166,11 @@ class RaptorConfig:
         if self.network not in NETWORKS:
             raise ValueError(f"RAPTOR network must be one of {NETWORKS}, got {self.network!r}")
 
-    def unrolled(self) -> bool:
-        """Whether :func:`control_step` evaluates the network on scalars (see ``network``)."""
+    def resolved_network(self) -> str:
+        """The network evaluation ``"auto"`` stands for on the default backend."""
         if self.network == "auto":
-            return jax.default_backend() == "gpu"
-        return self.network == "unrolled"
+            return AUTO_GPU if jax.default_backend() == "gpu" else "dense"
+        return self.network
 
     @property
     def calls_per_commit(self) -> int:
@@ -245,6 +248,36 @@ def _network(params: dict, hidden: list, obs: list) -> tuple[list, list]:
     ]
     hidden = [(1.0 - zi) * ni + zi * hi for zi, ni, hi in zip(z, n, hidden, strict=True)]
     return hidden, _affine(*_layer(p["output_layer"]), hidden)
+
+
+def _network_fused(params: dict, hidden: jax.Array, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:class:`RaptorNetwork` as three matrix products: the GRU's six gate products in one.
+
+    ``[features, hidden] @ W`` with ``W`` (32, 64) = ``[[K_ir, K_iz, K_in, 0], [K_hr, K_hz, 0,
+    K_hn]]`` gives the r and z pre-activations, ``W_in x + b_in`` and ``W_hn h + b_hn`` at once.
+    """
+    p = params["params"]
+    g = p["gru"]
+    zeros = jnp.zeros_like(g["hn"]["kernel"])
+    kernel = jnp.concatenate(
+        [
+            jnp.concatenate([g["ir"]["kernel"], g["iz"]["kernel"], g["in"]["kernel"], zeros], 1),
+            jnp.concatenate([g["hr"]["kernel"], g["hz"]["kernel"], zeros, g["hn"]["kernel"]], 1),
+        ],
+        0,
+    )
+    bias = jnp.concatenate([g["ir"]["bias"], g["iz"]["bias"], g["in"]["bias"], g["hn"]["bias"]])
+    h = HIDDEN_DIM
+    with jax.default_matmul_precision("float32"):
+        layer = p["input_layer"]
+        features = jax.nn.relu(obs @ layer["kernel"] + layer["bias"])
+        gates = jnp.concatenate([features, hidden]) @ kernel + bias
+        r = jax.nn.sigmoid(gates[0:h])
+        z = jax.nn.sigmoid(gates[h : 2 * h])
+        n = jnp.tanh(gates[2 * h : 3 * h] + r * gates[3 * h :])
+        hidden = (1.0 - z) * n + z * hidden
+        out = p["output_layer"]
+        return hidden, hidden @ out["kernel"] + out["bias"]
 
 
 def policy_step_unrolled(
@@ -360,9 +393,12 @@ def control_step(
         ``(next_carry, raw_action)``.
     """
     obs = _observation(state, setpoint, _scalars(carry.previous_action), config)
-    if config.unrolled():
+    network = config.resolved_network()
+    if network == "unrolled":
         hidden, action = _network(params, _scalars(carry.hidden), obs)
         hidden, action = jnp.stack(hidden), jnp.stack(action)
+    elif network == "fused":
+        hidden, action = _network_fused(params, carry.hidden, jnp.stack(obs))
     else:
         hidden, action = policy_step(params, carry.hidden, jnp.stack(obs))
     if config.calls_per_commit == 1:  # 100 Hz: every call commits (static, no select)

@@ -18,17 +18,19 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxfly.dynamics import Airframe, sample_airframes, validate_airframe
+from jaxfly.dynamics import Airframe, crazyflie, sample_airframes, validate_airframe
 from jaxfly.dynamics.backends import Backend, get_backend
-from jaxfly.dynamics.scene import EMPTY_SCENE
+from jaxfly.dynamics.geometry import EMPTY
 from jaxfly.policy.registry import Policy, get_policy
 from jaxfly.sim import rollout, sharding
 from jaxfly.sim.metrics import success_mask, summarize
 from jaxfly.sim.scenarios import Scenario, get_scenario
 
 Progress = Callable[[int, int], None]  # (steps done, steps total)
-# Closed-loop steps per loop trip on a GPU (XLA fuses consecutive steps; docs/benchmarks.md).
+# Closed-loop steps per loop trip and drone-axis layout on a GPU (measured: docs/benchmarks.md).
 GPU_UNROLL = 1
+GPU_LAYOUT = "first"
+LAYOUTS = ("auto", "first", "last")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +51,8 @@ class SweepConfig:
         network: RAPTOR's network evaluation (``auto``, ``dense``, ``unrolled``; same outputs,
             see :class:`jaxfly.policy.raptor.RaptorConfig`).
         unroll: Closed-loop steps per loop trip (None: the platform's default).
+        layout: Where the drone axis sits in the closed loop: ``first``, ``last`` (batch-last:
+            the analytic model's fastest layout on a CPU) or ``auto`` (the platform's best).
     """
 
     policy: str = "raptor"
@@ -63,6 +67,7 @@ class SweepConfig:
     devices: str = "1"
     network: str = "auto"
     unroll: int | None = None
+    layout: str = "auto"
 
     def __post_init__(self) -> None:
         if self.airframes < 1:
@@ -71,6 +76,8 @@ class SweepConfig:
             raise ValueError(f"--initial-states must be >= 1, got {self.initial_states}")
         if self.segment_steps < 1:
             raise ValueError(f"segment_steps must be >= 1, got {self.segment_steps}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
         if self.unroll is not None and self.unroll < 1:
             raise ValueError(f"unroll must be >= 1, got {self.unroll}")
 
@@ -102,18 +109,34 @@ class SweepResult:
     n_devices: int
 
 
-def sample_problem(config: SweepConfig, scenario: Scenario) -> tuple[Airframe, Any]:
-    """Airframes (N,) and initial states (N, K) for the config's seed, as host arrays."""
-    key_airframes, key_states = jax.random.split(jax.random.key(config.seed))
-    airframes = sample_airframes(key_airframes, config.airframes)
-    validate_airframe(airframes)
-    keys = jax.random.split(key_states, config.airframes * config.initial_states)
-    keys = keys.reshape(config.airframes, config.initial_states)
+# The sampling program runs once per sweep: LLVM's optimisations would cost more time than they
+# save (the 4096-airframe sampler compiles ~5x faster at level 0; the samples are the same draws).
+_SAMPLER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+def _sample(
+    key: jax.Array, nominal: Airframe, scenario: Scenario, n: int, k: int
+) -> tuple[Airframe, Any]:
+    key_airframes, key_states = jax.random.split(key)
+    airframes = sample_airframes(key_airframes, n, nominal=nominal)
+    keys = jax.random.split(key_states, n * k).reshape(n, k)
     per_airframe = jax.vmap(rollout.initial_state, in_axes=(0, None, None))
-    states = jax.jit(jax.vmap(per_airframe, in_axes=(0, None, 0)), static_argnums=1)(
-        keys, scenario, airframes
-    )
-    return jax.tree_util.tree_map(np.asarray, (airframes, states))
+    return airframes, jax.vmap(per_airframe, in_axes=(0, None, 0))(keys, scenario, airframes)
+
+
+def sample_problem(config: SweepConfig, scenario: Scenario) -> tuple[Airframe, Any]:
+    """Airframes (N,) and initial states (N, K) for the config's seed, as host arrays.
+
+    One program (airframes and states), compiled without LLVM's optimisations on a CPU.
+    """
+    sampler = jax.jit(_sample, static_argnums=(2, 3, 4))
+    args = (jax.random.key(config.seed), crazyflie(), scenario, config.airframes)
+    lowered = sampler.lower(*args, config.initial_states)
+    on_cpu = jax.devices()[0].platform == "cpu"
+    compiled = lowered.compile(_SAMPLER_OPTIONS if on_cpu else None)
+    airframes, states = jax.tree_util.tree_map(np.asarray, compiled(args[0], args[1]))
+    validate_airframe(airframes)
+    return airframes, states
 
 
 def _layout_shardings(mesh: Mesh, tree: Any, axis: int) -> Any:
@@ -218,6 +241,20 @@ def default_unroll() -> int:
     return GPU_UNROLL if jax.devices()[0].platform == "gpu" else 1
 
 
+def batch_axis(backend: Backend, layout: str = "auto") -> int:
+    """The drone axis of the closed loop: 0 (first) or -1 (last) for ``layout``.
+
+    ``auto``: :data:`GPU_LAYOUT` on a GPU; elsewhere the backend's preference (batch-last for
+    the analytic model, whose scalar step runs fastest so on a CPU).
+    """
+    if layout == "auto":
+        if jax.devices()[0].platform == "gpu" and backend.batch_axis == -1:
+            layout = GPU_LAYOUT
+        else:
+            return backend.batch_axis
+    return -1 if layout == "last" else 0
+
+
 def run_episodes(
     policy: Policy,
     shared: Any,
@@ -229,6 +266,7 @@ def run_episodes(
     segment_steps: int = 50,
     progress: Progress | None = None,
     unroll: int | None = None,
+    layout: str = "auto",
 ) -> EpisodeRun:
     """Flies every (airframe, initial state) pair of a host batch through the scenario.
 
@@ -246,12 +284,14 @@ def run_episodes(
         segment_steps: Steps per compiled segment (progress granularity).
         progress: Called with (steps done, steps total) after every segment.
         unroll: Closed-loop steps per loop trip (None: :func:`default_unroll`).
+        layout: The drone axis's place (:func:`batch_axis`; ``last`` needs a backend that
+            steps in either layout, as the analytic one does).
 
     Returns:
         Metrics for the N airframes (padding for the device count dropped) and timings.
     """
     mesh = sharding.make_mesh(sharding.resolve_devices(devices))
-    axis = backend.batch_axis
+    axis = batch_axis(backend, layout)
     unroll = default_unroll() if unroll is None else unroll
     n = int(np.shape(airframes.mass)[0])
     k = int(np.shape(states.position)[1])
@@ -262,7 +302,7 @@ def run_episodes(
         lambda x: np.asarray(x).reshape(n * k, *np.shape(x)[2:]), states
     )
     flat_states = sharding.pad_leading(flat_states, drones)
-    world_host = backend.make_params(per_episode, EMPTY_SCENE, 1.0 / policy.control_rate_hz)
+    world_host = backend.make_params(per_episode, EMPTY, 1.0 / policy.control_rate_hz)
     world_axes = jax.tree_util.tree_map(
         lambda a: None if a is None else axis,
         backend.in_axes(world_host),
@@ -343,6 +383,7 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
         config.segment_steps,
         progress,
         config.unroll,
+        config.layout,
     )
     n_episodes = config.airframes * config.initial_states
     summary = {
