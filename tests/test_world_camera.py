@@ -96,6 +96,13 @@ def test_jit_equals_eager_and_vmap_equals_a_loop():
     batched = jax.jit(
         jax.vmap(rendering.render, in_axes=(0, 0, None, None)), static_argnums=(2, 3)
     )(batch.scene, poses, INTR, CFG)
+    chunked = jax.jit(rendering.render_batch, static_argnums=(2, 3, 4))(
+        batch.scene, poses, INTR, CFG, 1
+    )
+    np.testing.assert_array_equal(np.asarray(chunked.instance), np.asarray(batched.instance))
+    np.testing.assert_allclose(
+        np.asarray(chunked.depth), np.asarray(batched.depth), atol=REASSOCIATION_ATOL
+    )
     for i in range(2):
         one = jax.tree.map(lambda x, i=i: x[i], (batch.scene, poses))
         jitted = RENDER(*one, INTR, CFG)

@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-seconds", type=float, default=1.0, help="timing window per row")
     parser.add_argument("--max-pixels", type=float, default=2e8, help="skip rows above this")
     parser.add_argument("--reference-rays", type=int, default=200_000, help="mj_multiRay budget")
+    parser.add_argument(
+        "--chunk", type=int, default=4096, help="cameras per vectorised chunk (bounds memory)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the report here")
 
@@ -88,7 +91,8 @@ def _row(args: argparse.Namespace, batch: int, width: int, height: int) -> dict:
     positions = offsets + jnp.asarray([0.0, 0.0, 1.2])
     quat = jnp.asarray([1.0, 0.0, 0.0, 0.0])
     poses = jax.vmap(lambda p: camera.mounted_pose(p, quat, camera.VLN_MOUNT))(positions)
-    fn = jax.jit(jax.vmap(lambda s, p: rendering.render(s, p, intr, cfg)))
+    chunk = min(batch, args.chunk) if args.chunk > 0 else batch
+    fn = jax.jit(lambda s, p: rendering.render_batch(s, p, intr, cfg, chunk))
     compile_s = time_first_call(lambda: fn(scenes, poses))
     elapsed, calls = time_repeated(lambda: fn(scenes, poses), min_seconds=args.min_seconds)
     frames_per_s = batch * calls / elapsed
@@ -98,6 +102,7 @@ def _row(args: argparse.Namespace, batch: int, width: int, height: int) -> dict:
     per_core = frames_per_s * width * height / cores
     return {
         "batch": batch,
+        "chunk": chunk,
         "resolution": f"{width}x{height}",
         "compile_s": compile_s,
         "frames_per_s": frames_per_s,

@@ -153,3 +153,23 @@ def render_numpy(
     """:func:`render`, jitted once per image size, as numpy: (depth, instance, rgb)."""
     frame = jax.device_get(_render_jit(scene, check_pose(pose), intrinsics, cfg))
     return np.asarray(frame.depth), np.asarray(frame.instance), np.asarray(frame.rgb)
+
+
+def render_batch(
+    scenes: Scene,
+    poses: CameraPose,
+    intrinsics: Intrinsics,
+    cfg: RenderConfig = RenderConfig(),
+    chunk: int | None = None,
+) -> Frame:
+    """:func:`render` for a batch of cameras (leading axis), ``chunk`` cameras at a time.
+
+    Without ``chunk`` the whole batch is one vectorised program; with it the batch runs as a
+    sequential map over chunks of that many cameras (``lax.map``), which bounds the memory of the
+    per-primitive hit parameters to one chunk's (large batches on a GPU).
+    """
+
+    def one(x: tuple[Scene, CameraPose]) -> Frame:
+        return render(x[0], x[1], intrinsics, cfg)
+
+    return jax.lax.map(one, (scenes, poses), batch_size=chunk)
