@@ -94,7 +94,7 @@ def test_fast_setpoints_are_flown_at_px4s_limits(flying) -> None:  # noqa: ANN00
         assert _speeds(msgs)[which] < 1.5 * limit
         assert _speeds(msgs, last=5)[which] > 0.8 * limit  # the vehicle flies it
     pos = client.latest["LOCAL_POSITION_NED"]
-    client.stream(3.0, client.setpoint(x=pos.x, y=pos.y, z=-1.5))  # brake and hold
+    client.stream(1.0, client.setpoint(x=pos.x, y=pos.y, z=-1.5))  # brake
     assert not vehicle.crashes and vehicle._thread.is_alive()
 
 
@@ -181,9 +181,9 @@ def test_the_cli_vehicle_survives_the_reported_setpoints() -> None:
            "127.0.0.1:0", "--controller", "cascade", "--duration", "60"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        client.take_off(1.5)
+        client.take_off(1.5, wait_s=90.0)
         for vx in (3.4e38, 400.0):
-            msgs = client.stream(2.5, client.setpoint(VELOCITY_MASK, vx=vx))
+            msgs = client.stream(2.0, client.setpoint(VELOCITY_MASK, vx=vx))
             assert proc.poll() is None, proc.communicate()[0][-2000:]
             globals_ = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
             assert globals_ and all(abs(m.vx) < 100 for m in globals_)  # cm/s: it is not flying

@@ -118,9 +118,15 @@ class SitlClient:
             received += self.poll(max(min(next_send, end) - time.monotonic(), 0.0))
         return received
 
-    def take_off(self, altitude: float = 1.5, north: float = 0.0, east: float = 0.0) -> None:
-        """Streams a hover setpoint, switches to OFFBOARD, arms and climbs (fails if it cannot)."""
-        if self.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0) is None:
+    def take_off(
+        self, altitude: float = 1.5, north: float = 0.0, east: float = 0.0, wait_s: float = 30.0
+    ) -> None:
+        """Streams a hover setpoint, switches to OFFBOARD, arms and climbs (fails if it cannot).
+
+        ``wait_s`` bounds the wait for the vehicle's first heartbeat (a ``jaxfly sitl`` process
+        imports JAX and compiles its step first).
+        """
+        if self.wait(lambda m: m.get_type() == "HEARTBEAT", wait_s) is None:
             raise AssertionError("no heartbeat from the vehicle")
         hover = self.setpoint(x=north, y=east, z=-altitude)
         self.stream(1.0, hover)
