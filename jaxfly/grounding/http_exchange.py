@@ -89,15 +89,18 @@ class Exchange:
         return b"".join(self.chunks(response, limit))
 
     def lines(self, response: httpx.Response) -> Iterator[str]:
-        """The body's lines (SSE, NDJSON) as they complete."""
-        pending = b""
+        """The body's lines (SSE, NDJSON) as they complete (linear in the body, however cut)."""
+        pending: list[bytes] = []  # the unfinished line, in pieces: no re-scan per chunk
         for chunk in self.chunks(response):
-            pending += chunk
-            *complete, pending = pending.split(b"\n")
+            if b"\n" not in chunk:
+                pending.append(chunk)
+                continue
+            *complete, rest = b"".join([*pending, chunk]).split(b"\n")
+            pending = [rest]
             for line in complete:
                 yield line.rstrip(b"\r").decode("utf-8", "replace")
-        if pending:
-            yield pending.decode("utf-8", "replace")
+        if tail := b"".join(pending):
+            yield tail.decode("utf-8", "replace")
 
     def abandon(self) -> None:
         """The caller stopped waiting: stop reading and close the response."""
