@@ -147,7 +147,7 @@ def _backend_options(args: argparse.Namespace) -> dict:
 def _pose(args: argparse.Namespace) -> object:
     import numpy as np
 
-    from jaxfly.grounding.camera import camera_extrinsic, make_camera_pose
+    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
 
     values = _floats(args.pose, 7, "pose") if args.pose else (0, 0, 0, 1, 0, 0, 0)
     offset = _floats(args.camera_offset, 3, "camera-offset")
@@ -189,19 +189,19 @@ def run(args: argparse.Namespace) -> int:
 
     from jaxfly.grounding.backend_types import GroundingRequest
     from jaxfly.grounding.backends import make_backend, oracle_key
-    from jaxfly.grounding.camera import d435i_intrinsics, make_intrinsics
     from jaxfly.grounding.grid import get_grid_mode
     from jaxfly.grounding.imageio import load_depth, load_rgb
     from jaxfly.grounding.pipeline import ground_once
     from jaxfly.grounding.project import make_projection_params
+    from jaxfly.world.camera import d435i_colour, from_pinhole
 
     image = load_rgb(args.image)
     depth = load_depth(args.depth, args.depth_scale)
     height, width = image.shape[:2]
     if args.intrinsics:
-        intrinsics = make_intrinsics(*_floats(args.intrinsics, 4, "intrinsics"))
+        intrinsics = from_pinhole(width, height, *_floats(args.intrinsics, 4, "intrinsics"))
     else:
-        intrinsics = d435i_intrinsics(width, height)
+        intrinsics = d435i_colour(width, height)
     range_options = {
         k: v
         for k, v in (("depth_min_m", args.depth_min), ("depth_max_m", args.depth_max))
