@@ -18,7 +18,9 @@ def _frame(rng: np.random.Generator, t: float) -> Frame:
     depth = rng.uniform(0.3, 5.0, (24, 32)).astype(np.float32)
     depth[0, :5] = np.nan  # no data
     seg = rng.random((24, 32)) < 0.2
-    return Frame(t, rgb, depth, from_pinhole(rgb.shape[1], rgb.shape[0], 30.5, 30.5, 15.5, 11.5), seg)
+    return Frame(
+        t, rgb, depth, from_pinhole(rgb.shape[1], rgb.shape[0], 30.5, 30.5, 15.5, 11.5), seg
+    )
 
 
 def test_recording_replays_frame_for_frame(tmp_path: Path) -> None:
@@ -80,11 +82,10 @@ def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
 
 
 def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
-    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
-
     from jaxfly.grounding.backends import make_backend
     from jaxfly.hw.onboard.camera import SimCamera, default_scene
     from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
+    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
 
     position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
     camera = SimCamera(lambda: (position, quaternion), defects=False)
@@ -147,3 +148,25 @@ def test_an_answer_older_than_max_age_is_no_goal() -> None:
     stale, raw = results[0.3]
     assert stale is raw and not stale.valid and stale.goal is None
     assert stale.stage == "backend" and stale.reason.startswith("stale answer: its frame is 0.4")
+
+
+def test_planner_stage_fuses_sim_frames_and_keeps_its_map_on_a_lost_pose() -> None:
+    from jaxfly.hw.onboard.camera import SimCamera, default_scene
+    from jaxfly.hw.onboard.stages import PlannerStage
+    from jaxfly.planner.occupancy import is_occupied
+    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
+
+    position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
+    camera = SimCamera(lambda: (position, quaternion), defects=False)
+    stage = PlannerStage(position, 0.0)  # jits lazily: only the fusion compiles here
+    for _ in range(6):  # EGO's log-odds: six hits take an unknown voxel past "occupied"
+        stage.fuse(camera.read(), make_camera_pose(position, quaternion, *camera_extrinsic()))
+    bin_x, bin_y, bin_r = np.asarray(default_scene().cylinders[0, :3], np.float64)
+    inside_face = [bin_x - bin_r + 0.05, bin_y, 0.4]  # just behind the face the camera sees
+    on_the_way = [1.0, 0.2, 0.8]  # between the camera and the bin
+    occupied = np.asarray(is_occupied(stage.grid, np.array([inside_face, on_the_way])))
+    assert occupied.tolist() == [True, False]
+    before = stage.grid
+    lost = make_camera_pose([np.nan, 0.0, 1.0], quaternion, *camera_extrinsic())
+    stage.fuse(camera.read(), lost)  # a lost odometry fix: the frame is not fused
+    np.testing.assert_array_equal(stage.grid.occupied, before.occupied)

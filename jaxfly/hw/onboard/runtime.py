@@ -12,8 +12,8 @@ Threads:
   planner's reports (done, rejected, failed) go back to the supervisor.
 
 Mission: take off to ``takeoff_altitude_m`` above the start, centre the supervisor's operating box
-on the hover position, then fly to the first goal the supervisor publishes. On ``done`` it holds
-and lands.
+on the hover position, then fly to the goal the supervisor publishes (and to its refinements, when
+a new consensus moves it). On ``done`` it holds and lands.
 
 It fails closed. A supervisor abort, a camera silent for ``camera_timeout_s``, a bridge failsafe,
 the mission timeout, Ctrl-C and an exception in any stage (a driver error, a bad value, a bug) all
@@ -38,9 +38,7 @@ from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.onboard.camera import Frame, FrameRecorder
 from jaxfly.hw.onboard.runlog import RunLog
 from jaxfly.hw.onboard.stages import GroundingStage, PlannerStage
-from jaxfly.hw.telemetry import make_setpoint, rotation_matrix
-
-REPORT_NAMES = {1: "done", 2: "rejected", 3: "failed"}
+from jaxfly.hw.telemetry import make_setpoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,14 +103,15 @@ class OnboardRuntime:
         return tele.position.copy(), tele.quaternion.copy()
 
     def _supervise(self, event: Any) -> Any:
-        from jaxfly.grounding.supervisor import PUBLISH, supervisor_step  # noqa: PLC0415
+        from jaxfly.stack.supervisor import PUBLISH, supervisor_step  # noqa: PLC0415
 
         with self._lock:
             self._supervisor, record = supervisor_step(self.supervisor_config, self._supervisor,
                                                        event)  # fmt: skip
             if record.action == PUBLISH:
                 self._pending_goal = record.goal
-        self.log.record("supervisor", record.action, **record.to_dict())
+        entry = record.to_dict()
+        self.log.record("supervisor", entry["action"], **entry)
         return record
 
     def _fault(self, stage: str, err: BaseException) -> None:
@@ -137,7 +136,7 @@ class OnboardRuntime:
 
     def abort(self, reason: str) -> None:
         """Ends the mission: supervisor abort, then the bridge holds and lands."""
-        from jaxfly.grounding.supervisor import Abort  # noqa: PLC0415
+        from jaxfly.stack.supervisor import Abort  # noqa: PLC0415
 
         if self.outcome.status == "running":
             self.outcome.status, self.outcome.reason = "aborted", reason
@@ -150,6 +149,8 @@ class OnboardRuntime:
     # ---- threads ---------------------------------------------------------------------------
 
     def _perception_loop(self) -> None:
+        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
+
         period = 1.0 / self.config.camera_hz
         while not self._stop.is_set():
             t0 = time.monotonic()
@@ -157,9 +158,8 @@ class OnboardRuntime:
             if frame is not None:
                 self._frame_time = time.monotonic()  # the camera is alive, however slow fusion is
                 position, quaternion = self._pose()
-                rotation = rotation_matrix(quaternion)
                 t_fuse = time.perf_counter()
-                self.planner.fuse(frame, position, rotation, *self.extrinsic)
+                self.planner.fuse(frame, make_camera_pose(position, quaternion, *self.extrinsic))
                 fuse_ms = (time.perf_counter() - t_fuse) * 1e3
                 with self._lock:
                     self._frame = (frame, position, quaternion)
@@ -172,7 +172,7 @@ class OnboardRuntime:
             self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
     def _grounding_loop(self) -> None:
-        from jaxfly.grounding.camera import make_camera_pose  # noqa: PLC0415
+        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
 
         period = 1.0 / self.config.grounding_hz
         while not self._stop.is_set():
@@ -192,7 +192,7 @@ class OnboardRuntime:
 
     def _prepare(self) -> None:
         """Waits for the vehicle, then compiles every jitted stage on the ground (see warm_up)."""
-        from jaxfly.grounding.camera import make_camera_pose  # noqa: PLC0415
+        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
 
         self.bridge.wait_vehicle(timeout=10.0)
         position, quaternion = self._pose()
@@ -250,7 +250,7 @@ class OnboardRuntime:
         return self._finish()
 
     def _start_mission(self, hover: np.ndarray, threads: list[threading.Thread]) -> None:
-        from jaxfly.grounding.supervisor import PlannerReport, init_supervisor  # noqa: PLC0415
+        from jaxfly.stack.supervisor import init_supervisor  # noqa: PLC0415
 
         self._supervisor = init_supervisor(tuple(float(x) for x in hover))
         self.planner.reset(hover, self.bridge.telemetry().yaw)
@@ -261,9 +261,13 @@ class OnboardRuntime:
         ]
         for thread in threads:
             thread.start()
-        self._control_loop(PlannerReport)
+        self._control_loop()
 
-    def _control_loop(self, planner_report: Any) -> None:
+    def _control_loop(self) -> None:
+        from jaxfly.planner import Report  # noqa: PLC0415
+        from jaxfly.stack.supervisor import PlannerReport  # noqa: PLC0415
+        from jaxfly.stack.supervisor_codes import code_name  # noqa: PLC0415
+
         cfg, planner = self.config, self.planner
         period = 1.0 / planner.rate_hz
         deadline = time.monotonic() + cfg.mission_timeout_s
@@ -298,11 +302,11 @@ class OnboardRuntime:
                                 status=out.status, vehicle=tele.position)  # fmt: skip
                 self.log.points("world/vehicle", tele.position)
                 self.log.points("world/setpoint", out.position)
-            if out.report in REPORT_NAMES:
-                name = REPORT_NAMES[out.report]
-                self.log.record("planner", name)
-                self._supervise(planner_report(time.monotonic(), name))
-                if name == "done":
+            report = Report(out.report)
+            if report != Report.NONE:
+                self.log.record("planner", code_name(report))
+                self._supervise(PlannerReport(time.monotonic(), report))
+                if report == Report.DONE:
                     self.outcome.status = "done"
                     return
             ticks += 1

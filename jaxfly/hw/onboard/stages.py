@@ -1,9 +1,11 @@
 """The onboard runtime's stages, each wrapping one package: mapping + planning, and grounding.
 
-- :class:`PlannerStage` runs the occupancy map fused from depth (``jaxfly.planner.occupancy``) and
-  one 100 Hz tick of EGO's replan FSM plus the tracking bridge (``jaxfly.planner.replan`` and
-  ``.bridge``), both jitted. The tick takes odometry and an optional new goal, and returns the
-  setpoint (position, velocity feed-forward, yaw) and the planner's report.
+- :class:`PlannerStage` holds the vehicle's map and planner state and runs the stack's own
+  functions on them, jitted once: the depth fusion (:func:`jaxfly.stack.fusion.fuse`) on each
+  frame, and the 100 Hz planner tick (:func:`jaxfly.stack.tick.tick`: EGO's replan FSM plus the
+  tracking bridge, as simulation flies it). The tick takes odometry and an optional new goal, and
+  returns the setpoint (position, velocity feed-forward, yaw) and the planner's report. Only the
+  lock between the perception and control threads and the host transfers are its own.
 - :class:`GroundingStage` runs one query of the grounding pipeline
   (``jaxfly.grounding.pipeline``) on a frame and the pose at capture. It then applies the stand-off:
   the projected goal lies on the referent's surface, which the inflated map marks occupied (the
@@ -17,7 +19,7 @@ import dataclasses
 import functools
 import threading
 import time
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,39 +27,20 @@ import numpy as np
 
 from jaxfly.hw.onboard.camera import Frame
 
+if TYPE_CHECKING:
+    from jaxfly.planner.replan import Report
+
 
 class TickOutput(NamedTuple):
-    """One planner tick's result (numpy, ENU)."""
+    """One planner tick's result on the host (numpy, ENU): ``stack.tick.TickOutputs`` fetched."""
 
     position: np.ndarray
     velocity: np.ndarray
     yaw: float
-    report: int  # jaxfly.planner.replan.Report: 0 none, 1 done, 2 rejected, 3 failed
-    mode: int  # jaxfly.planner.replan.Mode
+    report: Report  # the planner's verdict, as the supervisor takes it (NONE on most ticks)
+    mode: int  # jaxfly.planner.Mode
     planned: bool
-    status: int  # jaxfly.planner.config.Status of the plan, when one ran
-
-
-def _tick(fsm_cfg: Any, ego: Any, bridge_cfg: Any, fsm_state: Any, bridge_state: Any,
-          position: jax.Array, velocity: jax.Array, goal: jax.Array, new_goal: jax.Array,
-          grid: Any) -> tuple[Any, ...]:  # fmt: skip
-    from jaxfly.planner.bridge import bridge_step  # noqa: PLC0415
-    from jaxfly.planner.replan import FsmInput, fsm_step  # noqa: PLC0415
-
-    obs = FsmInput(position=position, velocity=velocity, traj_time=bridge_state.time, goal=goal,
-                   new_goal=new_goal)  # fmt: skip
-    fsm_state, out = fsm_step(fsm_cfg, ego, fsm_state, obs, grid)
-    bridge_state, setpoint, report = bridge_step(bridge_cfg, bridge_state, out, position)
-    return fsm_state, bridge_state, setpoint, report, fsm_state.mode, out.planned, out.status
-
-
-def _fuse(map_cfg: Any, log_map: Any, depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array,
-          intrinsics: Any, center: jax.Array) -> tuple[Any, Any]:  # fmt: skip
-    from jaxfly.planner.occupancy import fuse_depth, inflate, recenter  # noqa: PLC0415
-
-    log_map = recenter(map_cfg, log_map, center)
-    log_map = fuse_depth(map_cfg, log_map, depth, cam_pos, cam_rot, intrinsics)
-    return log_map, inflate(map_cfg, log_map)
+    status: int  # jaxfly.planner.Status of the plan, when one ran
 
 
 class PlannerStage:
@@ -78,34 +61,35 @@ class PlannerStage:
                 RAPTOR's PX4 observation clips velocity errors at 1 m/s).
             max_acc: Per-axis acceleration limit [m/s^2].
         """
-        from jaxfly.planner.bridge import BridgeConfig  # noqa: PLC0415
-        from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
-        from jaxfly.planner.occupancy import MapConfig  # noqa: PLC0415
-        from jaxfly.planner.replan import FsmConfig  # noqa: PLC0415
+        from jaxfly.planner import BridgeConfig, EgoConfig, FsmConfig, MapConfig  # noqa: PLC0415
+        from jaxfly.stack import fusion  # noqa: PLC0415
+        from jaxfly.stack import tick as stack_tick  # noqa: PLC0415
 
-        self.ego, self.fsm_cfg = EgoConfig(max_vel=max_vel, max_acc=max_acc), FsmConfig()
-        self.bridge_cfg = BridgeConfig(rate_hz=1.0 / self.fsm_cfg.tick)
+        fsm = FsmConfig()
+        self.config = stack_tick.TickConfig(
+            ego=EgoConfig(max_vel=max_vel, max_acc=max_acc),
+            fsm=fsm,
+            bridge=BridgeConfig(rate_hz=1.0 / fsm.tick),
+        )
         # Every 4th pixel: at 320 x 240 that is 4800 rays, ~4 cm apart at 2 m, finer than a voxel.
         self.map_cfg = MapConfig(shape=map_shape, pixel_skip=4)
         self._seed = seed
         self._map_lock = threading.Lock()
-        self._tick_fn = jax.jit(functools.partial(_tick, self.fsm_cfg, self.ego, self.bridge_cfg))
-        self._fuse_fn = jax.jit(functools.partial(_fuse, self.map_cfg), static_argnums=(4,))
-        self.rate_hz = self.bridge_cfg.rate_hz
+        self._tick_fn = jax.jit(functools.partial(stack_tick.tick, self.config))
+        self._fuse_fn = jax.jit(functools.partial(fusion.fuse, self.map_cfg))
+        self.rate_hz = self.config.bridge.rate_hz
         self.reset(position, yaw)
 
     def reset(self, position: np.ndarray, yaw: float) -> None:
         """Hovering at ``position`` with an empty map around it (no recompilation)."""
-        from jaxfly.planner.bridge import bridge_init  # noqa: PLC0415
-        from jaxfly.planner.occupancy import empty_map, inflate  # noqa: PLC0415
-        from jaxfly.planner.replan import fsm_init  # noqa: PLC0415
+        from jaxfly.stack import fusion  # noqa: PLC0415
+        from jaxfly.stack import tick as stack_tick  # noqa: PLC0415
 
         position = jnp.asarray(position, jnp.float32)
-        self.fsm_state = fsm_init(self.ego, position, jax.random.PRNGKey(self._seed))
-        self.bridge_state = bridge_init(self.fsm_state.traj, yaw)
+        key = jax.random.PRNGKey(self._seed)
+        self.state = stack_tick.init(self.config, position, key, yaw)
         with self._map_lock:
-            self.log_map = empty_map(self.map_cfg, position)
-            self.grid = inflate(self.map_cfg, self.log_map)
+            self.log_map, self.grid = fusion.empty(self.map_cfg, position)
 
     def warm_up(
         self, frame: Frame, optical_to_body: np.ndarray, camera_offset: np.ndarray
@@ -115,36 +99,23 @@ class PlannerStage:
         Tracing the planner holds the GIL for seconds; done in flight it would starve the
         bridge's threads into a lost-link failsafe. The state is reset afterwards.
         """
-        import time  # noqa: PLC0415
+        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
 
         t0 = time.perf_counter()
-        position = np.asarray(jax.device_get(self.fsm_state.goal), np.float64)
-        yaw = float(jax.device_get(self.bridge_state.yaw))
-        self.fuse(frame, position, np.eye(3), optical_to_body, camera_offset)
+        position = np.asarray(jax.device_get(self.state.fsm.goal), np.float64)
+        yaw = float(jax.device_get(self.state.bridge.yaw))
+        self.fuse(frame, make_camera_pose(position, (1.0, 0.0, 0.0, 0.0), optical_to_body,
+                                          camera_offset))  # fmt: skip
         self.tick(position, np.zeros(3), position + np.array([1.0, 0.0, 0.0]))
         self.tick(position, np.zeros(3), None)
         self.reset(position, yaw)
         return time.perf_counter() - t0
 
-    def fuse(self, frame: Frame, body_position: np.ndarray, body_rotation: np.ndarray,
-             optical_to_body: np.ndarray, camera_offset: np.ndarray) -> None:  # fmt: skip
-        """Fuses one depth frame, taken at the given body pose, into the map."""
-        from jaxfly.planner.occupancy import camera_pose  # noqa: PLC0415
-        from jaxfly.planner.scene import Intrinsics  # noqa: PLC0415
-
-        intr = frame.intrinsics
-        height, width = frame.depth.shape
-        planner_intr = Intrinsics(width, height, *(float(np.asarray(getattr(intr, k)))
-                                                   for k in ("fx", "fy", "cx", "cy")))  # fmt: skip
-        cam_pos, cam_rot = camera_pose(jnp.asarray(body_position, jnp.float32),
-                                       jnp.asarray(body_rotation, jnp.float32),
-                                       jnp.asarray(optical_to_body, jnp.float32),
-                                       jnp.asarray(camera_offset, jnp.float32))  # fmt: skip
-        depth = jnp.asarray(np.nan_to_num(frame.depth, nan=0.0), jnp.float32)
+    def fuse(self, frame: Frame, pose: Any) -> None:
+        """Fuses a depth frame seen from ``pose`` (a ``world.camera.CameraPose``), into the map."""
         with self._map_lock:
             log_map = self.log_map
-        log_map, grid = self._fuse_fn(log_map, depth, cam_pos, cam_rot, planner_intr,
-                                      jnp.asarray(body_position, jnp.float32))  # fmt: skip
+        log_map, grid = self._fuse_fn(log_map, frame.depth, pose, frame.intrinsics)
         jax.block_until_ready(grid)
         with self._map_lock:
             self.log_map, self.grid = log_map, grid
@@ -153,20 +124,28 @@ class PlannerStage:
         self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray | None
     ) -> TickOutput:
         """One 100 Hz tick: the FSM (planning when it must), then the tracking bridge."""
+        from jaxfly.planner.replan import Report  # noqa: PLC0415
+        from jaxfly.stack.tick import TickInputs  # noqa: PLC0415
+
         with self._map_lock:
             grid = self.grid
         new_goal = goal is not None
-        goal_arr = jnp.asarray(goal if new_goal else np.zeros(3), jnp.float32)
-        out = self._tick_fn(self.fsm_state, self.bridge_state, jnp.asarray(position, jnp.float32),
-                            jnp.asarray(velocity, jnp.float32), goal_arr, jnp.asarray(new_goal),
-                            grid)  # fmt: skip
-        self.fsm_state, self.bridge_state, setpoint, report, mode, planned, status = out
-        sp = jax.device_get(setpoint)
+        inputs = TickInputs(
+            position=jnp.asarray(position, jnp.float32),
+            velocity=jnp.asarray(velocity, jnp.float32),
+            goal=jnp.asarray(goal if new_goal else np.zeros(3), jnp.float32),
+            new_goal=jnp.asarray(new_goal),
+            grid=grid,
+        )
+        self.state, out = self._tick_fn(self.state, inputs)
+        sp, report, mode, planned, status = jax.device_get(
+            (out.setpoint, out.report, out.mode, out.planned, out.status)
+        )
         return TickOutput(
             np.asarray(sp.position, np.float64),
             np.asarray(sp.velocity, np.float64),
             float(sp.yaw),
-            int(report),
+            Report(int(report)),
             int(mode),
             bool(planned),
             int(status),
