@@ -52,9 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--l2f-threads",
-        default="1,2",
-        help="comma list of OpenMP thread counts for l2f (0: its default, all cores); every "
-        "count gets a row and vs_l2f compares with the fastest of them",
+        default="0",
+        help="comma list of OpenMP thread counts for l2f (0: its default, all cores), e.g. 1,2: "
+        "every count gets a row and vs_l2f compares with the fastest of them",
     )
     parser.add_argument(
         "--no-check",

@@ -5,8 +5,13 @@ work in foundation-policy (NumPy) + l2f (C++, OpenMP) in the same run: same airf
 l2f-sampled initial states, same crash predicates and metrics. Reported: both wall times
 (jaxfly's compile time apart), their ratio (target <= 0.5) and both success rates.
 
+``--first-run`` adds the default ``jaxfly sweep`` of ``--airframes`` in fresh processes, cold (an
+empty compile cache) and warm (the cache the cold run left): targets <= 0.25x and <= 0.15x of the
+reference's time in the same run.
+
 Part 2 (``--scale``): closed-loop policy steps per second of the jaxfly sweep for growing airframe
-counts (one H100: up to >= 1M airframes, target >= 1e9 steps/s).
+counts (one H100: up to >= 1M airframes, target >= 1e9 steps/s); ``--variants`` times variants of
+the closed loop instead (network evaluation, unroll, layout, ablations: where the time goes).
 
 Part 3 (``--scaling-devices 1,2,4,8``, optional): weak scaling over the local devices with
 ``--per-device`` airframes on each (target: >= 90 % efficiency at >= 1M airframes per GPU);

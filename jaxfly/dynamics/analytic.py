@@ -79,10 +79,8 @@ class _Constants:
         self.inertia = [airframe.inertia[k] for k in range(3)]
         self.force = [state.disturbance_force[k] for k in range(3)]
         self.torque = [state.disturbance_torque[k] for k in range(3)]
-        # Reciprocals once per step: the four RK4 stages then multiply instead of dividing.
-        self.inv_inertia = [1.0 / airframe.inertia[k] for k in range(3)]
-        self.inv_tau_rise = [1.0 / airframe.motor_tau_rise[i] for i in range(4)]
-        self.inv_tau_fall = [1.0 / airframe.motor_tau_fall[i] for i in range(4)]
+        self.tau_rise = [airframe.motor_tau_rise[i] for i in range(4)]
+        self.tau_fall = [airframe.motor_tau_fall[i] for i in range(4)]
 
 
 def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
@@ -101,7 +99,7 @@ def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
         for a in range(3)
     ]
     gyro = _cross(omega, [k.inertia[a] * omega[a] for a in range(3)])
-    angular_accel = [(torque[a] - gyro[a] + k.torque[a]) * k.inv_inertia[a] for a in range(3)]
+    angular_accel = [(torque[a] - gyro[a] + k.torque[a]) / k.inertia[a] for a in range(3)]
     qw, qx, qy, qz = q
     wx, wy, wz = omega
     q_dot = [
@@ -111,7 +109,7 @@ def _derivative(k: _Constants, x: Scalars, command: Scalars) -> Scalars:
         0.5 * (qw * wz + qx * wy - qy * wx),
     ]
     u_dot = [
-        (command[i] - u[i]) * jnp.where(command[i] >= u[i], k.inv_tau_rise[i], k.inv_tau_fall[i])
+        (command[i] - u[i]) / jnp.where(command[i] >= u[i], k.tau_rise[i], k.tau_fall[i])
         for i in range(4)
     ]
     return v + q_dot + accel + angular_accel + u_dot
@@ -132,7 +130,8 @@ def _unpack(state: QuadState) -> Scalars:
     return [arr[i] for arr in arrays for i in range(arr.shape[0])]
 
 
-def _rk4_scalars(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> Scalars:
+def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> QuadState:
+    """One classical RK4 step with l2f's stage arithmetic (no renormalisation or clamping)."""
     constants = _Constants(airframe, state)
     cmd = [command[i] for i in range(4)]
     x = _unpack(state)
@@ -140,10 +139,7 @@ def _rk4_scalars(airframe: Airframe, state: QuadState, command: jax.Array, dt: f
     k2 = _derivative(constants, _axpy(dt / 2, k1, x), cmd)
     k3 = _derivative(constants, _axpy(dt / 2, k2, x), cmd)
     k4 = _derivative(constants, _axpy(dt, k3, x), cmd)
-    return _axpy(dt / 6, k4, _axpy(dt / 3, k3, _axpy(dt / 3, k2, _axpy(dt / 6, k1, x))))
-
-
-def _pack(state: QuadState, y: Scalars) -> QuadState:
+    y = _axpy(dt / 6, k4, _axpy(dt / 3, k3, _axpy(dt / 3, k2, _axpy(dt / 6, k1, x))))
     return state.replace(
         position=jnp.stack(y[0:3]),
         quaternion=jnp.stack(y[3:7]),
@@ -151,11 +147,6 @@ def _pack(state: QuadState, y: Scalars) -> QuadState:
         angular_velocity=jnp.stack(y[10:13]),
         rotor_state=jnp.stack(y[13:17]),
     )
-
-
-def rk4(airframe: Airframe, state: QuadState, command: jax.Array, dt: float) -> QuadState:
-    """One classical RK4 step with l2f's stage arithmetic (no renormalisation or clamping)."""
-    return _pack(state, _rk4_scalars(airframe, state, command, dt))
 
 
 def post_integration(airframe: Airframe, state: QuadState) -> QuadState:
@@ -180,10 +171,4 @@ def step(
         The next state.
     """
     command = action_to_command(airframe, action)
-    y = _rk4_scalars(airframe, state, command, dt)
-    # post_integration on the scalars (no small reductions between the fused elementwise loops).
-    q = y[3:7]
-    norm = jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    y[3:7] = [e / norm for e in q]
-    y[13:17] = [jnp.clip(u, airframe.action_min, airframe.action_max) for u in y[13:17]]
-    return _pack(state, y)
+    return post_integration(airframe, rk4(airframe, state, command, dt))

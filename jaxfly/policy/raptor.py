@@ -35,7 +35,7 @@ from jaxfly.policy.setpoint import Setpoint
 
 NATIVE_RATE_HZ = 100  # RAPTOR was trained at 100 Hz; its recurrent state must advance at 100 Hz.
 NETWORKS = ("auto", "dense", "fused", "unrolled")
-AUTO_GPU = "fused"  # what "auto" means on a GPU (docs/benchmarks.md: where the time goes)
+AUTO_GPU = "dense"  # what "auto" means on a GPU: the fastest measured there (docs/benchmarks.md)
 
 
 class RaptorNetwork(nn.Module):
