@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxfly.world import camera, geometry, layouts
+from jaxfly.world.mjcf import dynamics_geometry
 from jaxfly.world.scene import REFERENTS, class_id, make_scene
 
 STEP = 0.01  # surface sampling step [m]
@@ -176,3 +177,11 @@ def test_unknown_names_list_the_choices():
         camera.check_pose(camera.make_camera_pose(position=(0.0, np.nan, 1.0)))
     with pytest.raises(ValueError, match="aspect ratio"):
         camera.D435I_COLOUR_640X480.resized(424, 240)
+
+
+def test_a_batch_of_layouts_is_the_mjx_backends_per_world_geometry(lab_batch):
+    _, batch = lab_batch
+    geometry_ = dynamics_geometry(batch.scene)
+    assert geometry_.batch_shape == (batch.takeoff.shape[0],)
+    np.testing.assert_array_equal(geometry_.box_mask, np.asarray(batch.scene.box_mask))
+    np.testing.assert_allclose(geometry_.cylinders, np.asarray(batch.scene.cylinders))

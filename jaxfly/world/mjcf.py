@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from jaxfly.dynamics.geometry import Geometry, layout_from_rows
 from jaxfly.world.scene import CLASSES, Scene
 
 
@@ -139,3 +140,15 @@ def mujoco_camera_quat(r_world_optical: np.ndarray) -> np.ndarray:
     q[1 + j] = (r[j, i] + r[i, j]) / (4 * v)
     q[1 + k] = (r[k, i] + r[i, k]) / (4 * v)
     return q
+
+
+def dynamics_geometry(scene: Scene, floor_z: float | None = None) -> Geometry:
+    """The scene as the MJX backend's obstacle layout (one per world for a batched scene).
+
+    Every primitive row and mask carries over (the room's floor, walls and ceiling are boxes);
+    ``floor_z`` adds MuJoCo's floor plane as well.
+    """
+    s = jax.device_get(scene)
+    return layout_from_rows(
+        s.cylinders, s.cylinder_mask, s.boxes, s.box_mask, s.capsules, s.capsule_mask, floor_z
+    )
