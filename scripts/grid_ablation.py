@@ -7,7 +7,8 @@ defects (occlusion shadows, the left invalid band, low-texture patches, speckle,
 applied to every frame (``jaxfly.world.depth_model``). The selected cell is the one holding
 most referent pixels, either always (``--selection perfect``: isolates the depth readout) or
 through the oracle's Table IV commitment model (``--selection oracle``, the default: the true cell
-with probability ``--p-modal`` = 0.88, otherwise another cell uniformly; "not visible" answers are
+with probability ``--p-modal`` = 0.88, otherwise a wrong cell as the oracle draws it: a neighbour of
+the true cell with probability ``p_neighbour``, else another cell; "not visible" answers are
 left out, as the table counts goals). The single-pixel mode reads the pixel at the referent's
 visible centroid (or, on a wrong commitment, a uniformly random pixel). The same random draw
 decides "right or wrong" for every mode in a frame, so the modes are compared pairwise.
@@ -116,8 +117,8 @@ def _goal(
         return project_pixel(params, intrinsics, depth, pixel, pose)
     grid = GRID_MODES[mode]
     cell, _ = true_cell(label == 0, grid, min_pixels=1)
-    # The oracle's commitment model, told whether this commitment is right: wrong ones fall
-    # uniformly on the other cells. Not-visible answers are left out (p_not_visible = 0).
+    # The oracle's commitment model, told whether this commitment is right: wrong ones fall on a
+    # neighbour of the true cell or another cell. Not-visible answers are left out.
     noise = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0 if right else 0.0)
     cell = oracle_sample(noise, k_where, cell, True, grid.n_cells)[0]
     return project_cell(params, intrinsics, depth, cell, pose, grid=grid)
