@@ -32,7 +32,7 @@ def test_onboard_cli_flies_the_instruction_against_sitl(tmp_path: Path) -> None:
     port = _free_udp_port()
     sitl = subprocess.Popen(
         [sys.executable, "-m", "jaxfly", "sitl", "--udp", f"127.0.0.1:{port}",
-         "--bind", "127.0.0.1:0", "--duration", "240"],
+         "--bind", "127.0.0.1:0", "--duration", "540"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
@@ -40,7 +40,7 @@ def test_onboard_cli_flies_the_instruction_against_sitl(tmp_path: Path) -> None:
             [sys.executable, "-m", "jaxfly", "onboard", "--mavlink", f"udpin:127.0.0.1:{port}",
              "--camera", "sim", "--grounder", "oracle", "--grounding-hz", "5",
              "--timeout", "60", "--log-dir", str(tmp_path), "--seed", "0"],
-            capture_output=True, text=True, timeout=220,
+            capture_output=True, text=True, timeout=480,  # the planner compiles for minutes
         )  # fmt: skip
     finally:
         sitl.terminate()
