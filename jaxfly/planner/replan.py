@@ -23,7 +23,9 @@ goal whose plan reports GOAL_IN_OBSTACLE is rejected; after ``max_failures`` con
 plans the machine hovers and reports FAILED instead of retrying forever.
 
 Only one planner call per tick, inside ``lax.cond``, so a jitted single-drone loop pays for the
-optimiser only on ticks that plan.
+optimiser only on ticks that plan. Under ``vmap`` that ``cond`` becomes a select and every lane
+would plan on every tick: batched callers use the two halves, :func:`fsm_decide` (which plan a
+tick wants) and :func:`fsm_apply` (its outcome, or a deferral), and plan only the lanes they pick.
 """
 
 from __future__ import annotations
@@ -57,7 +59,13 @@ class Mode(enum.IntEnum):
 
 
 class Report(enum.IntEnum):
-    """What the planner tells the layer above about the active goal."""
+    """What the planner tells the layer above about the active goal.
+
+    One type from end to end: the FSM emits these codes (int32 in traced code), the tick passes
+    them through (:func:`jaxfly.stack.tick.tick`), and the supervisor takes them as they are
+    (``jaxfly.stack.supervisor_events.PlannerReport``, ``supervisor_jax``'s ``status``); logs write
+    the lower-case name.
+    """
 
     NONE = 0
     DONE = 1
@@ -243,10 +251,49 @@ def _request(
     )
 
 
-def fsm_step(
+class FsmDecision(NamedTuple):
+    """What a tick decided before planning (:func:`fsm_decide`), for :func:`fsm_apply`.
+
+    Attributes:
+        state: The machine with the tick's goal taken in (before the plan's outcome).
+        mode: The mode after the tick's bookkeeping (new goal, done, replan due).
+        need_plan: The tick wants a plan.
+        plan_gen: It is a first plan from odometry (GEN_NEW_TRAJ).
+        plan_replan: It is a replan from the trajectory's own state (or a safety hit).
+        danger: The safety check hit the trajectory this tick.
+        done: The trajectory ended at the goal this tick.
+        t_cur: Progress along the active trajectory [s].
+        t_hit: Time of the safety check's hit [s].
+        lt_goal: The local target is the goal.
+        lt_param: Its arc length along the reference [m].
+        key: The machine's next PRNG key.
+        request: The plan the tick wants (read only when ``need_plan``).
+    """
+
+    state: FsmState
+    mode: jax.Array
+    need_plan: jax.Array
+    plan_gen: jax.Array
+    plan_replan: jax.Array
+    danger: jax.Array
+    done: jax.Array
+    t_cur: jax.Array
+    t_hit: jax.Array
+    lt_goal: jax.Array
+    lt_param: jax.Array
+    key: jax.Array
+    request: PlanRequest
+
+
+def fsm_decide(
     cfg: FsmConfig, ego: EgoConfig, st: FsmState, obs: FsmInput, grid: OccupancyGrid
-) -> tuple[FsmState, FsmOutput]:
-    """Advances the machine by one tick (see the module docstring)."""
+) -> FsmDecision:
+    """The first half of a tick: bookkeeping, the safety check and the plan it wants, if any.
+
+    :func:`fsm_step` is ``fsm_decide``, the planner when ``need_plan``, then :func:`fsm_apply`;
+    a batched caller may plan only some of the lanes that want one (the others wait, flying
+    their current trajectory) and apply each lane's outcome.
+    """
     i32 = jnp.int32
     mode = jnp.where(st.mode == Mode.INIT, Mode.WAIT_TARGET, st.mode).astype(i32)
     # A new goal: (re)start the reference line from here.
@@ -297,24 +344,61 @@ def fsm_step(
     gen_mode = jnp.where(st.failures > 0, InitMode.RANDOM_POLYNOMIAL, InitMode.POLYNOMIAL)
     init_mode = jnp.where(plan_gen, gen_mode, replan_modes[st.tries % 3])
     req = _request(ego, st, start, (lt_pos, lt_vel), init_mode, sub, t_cur)
+    return FsmDecision(
+        state=st,
+        mode=mode,
+        need_plan=need_plan,
+        plan_gen=plan_gen,
+        plan_replan=plan_replan,
+        danger=danger,
+        done=done,
+        t_cur=t_cur,
+        t_hit=t_hit,
+        lt_goal=lt_goal,
+        lt_param=lt_param,
+        key=key,
+        request=req,
+    )
 
-    def run(r: PlanRequest) -> tuple[Spline, jax.Array]:
-        res = plan(ego, grid, r)
-        return res.spline, res.status
 
-    def idle(r: PlanRequest) -> tuple[Spline, jax.Array]:
-        return st.traj, jnp.asarray(Status.OK, i32)
+def fsm_apply(
+    cfg: FsmConfig,
+    ego: EgoConfig,
+    d: FsmDecision,
+    obs: FsmInput,
+    new_traj: Spline,
+    status: jax.Array,
+    ran: jax.Array,
+) -> tuple[FsmState, FsmOutput]:
+    """The second half of a tick: the plan's outcome (or its absence) applied.
 
-    new_traj, status = lax.cond(need_plan, run, idle, req)
-    ok = need_plan & (status == Status.OK)
-    failed = need_plan & ~ok
-    rejected = failed & (status == Status.GOAL_IN_OBSTACLE) & lt_goal
+    Args:
+        cfg: FSM parameters.
+        ego: Planner parameters.
+        d: The tick's :func:`fsm_decide`.
+        obs: The tick's inputs.
+        new_traj: The plan's trajectory (read only when ``ran``).
+        status: Its :class:`Status` (read only when ``ran``).
+        ran: Whether the planner ran on ``d.request``. ``need_plan & ~ran`` is a deferred plan:
+            nothing fails, the trajectory stays, and a safety hit leaves the machine in
+            REPLAN_TRAJ, so the next tick asks again.
+
+    Returns:
+        ``(state, output)`` as :func:`fsm_step`.
+    """
+    i32 = jnp.int32
+    st, mode, need_plan, danger = d.state, d.mode, d.need_plan, d.danger
+    ran = jnp.asarray(ran, bool) & need_plan
+    ok = ran & (status == Status.OK)
+    failed = ran & ~ok
+    deferred = need_plan & ~ran
+    rejected = failed & (status == Status.GOAL_IN_OBSTACLE) & d.lt_goal
     failures = jnp.where(ok, 0, st.failures + failed.astype(i32))
     give_up = (failed & ~rejected) & (failures >= cfg.max_failures)
-    emergency = failed & danger & ~rejected & (t_hit - t_cur < cfg.emergency_time)
+    emergency = failed & danger & ~rejected & (d.t_hit - d.t_cur < cfg.emergency_time)
     # Apply.
     mode_after = jnp.where(ok, Mode.EXEC_TRAJ, mode)
-    mode_after = jnp.where(failed & danger & ~emergency, Mode.REPLAN_TRAJ, mode_after)
+    mode_after = jnp.where((failed | deferred) & danger & ~emergency, Mode.REPLAN_TRAJ, mode_after)
     mode_after = jnp.where(emergency, Mode.EMERGENCY_STOP, mode_after)
     mode_after = jnp.where(rejected | give_up, Mode.WAIT_TARGET, mode_after)
     # Emergency stop: one hover trajectory at the odometry position, then wait to slow down.
@@ -327,28 +411,46 @@ def fsm_step(
     traj = jax.tree_util.tree_map(
         lambda h, n, o: jnp.where(hold, h, jnp.where(ok, n, o)), hover, new_traj, st.traj
     )
-    report = jnp.where(done, Report.DONE, Report.NONE)
+    report = jnp.where(d.done, Report.DONE, Report.NONE)
     report = jnp.where(rejected, Report.REJECTED, jnp.where(give_up, Report.FAILED, report))
+    start = d.request.start
     st_new = st.replace(
         mode=mode_after,
-        line_param=jnp.where(ok, lt_param, st.line_param),
+        line_param=jnp.where(ok, d.lt_param, st.line_param),
         traj=traj,
         traj_start=jnp.where(ok, start[0], jnp.where(hold, obs.position, st.traj_start)),
-        traj_to_goal=jnp.where(ok, lt_goal, jnp.where(hold, False, st.traj_to_goal)),
+        traj_to_goal=jnp.where(ok, d.lt_goal, jnp.where(hold, False, st.traj_to_goal)),
         failures=jnp.where(hold, 0, failures),
-        tries=jnp.where(ok | hold, 0, st.tries + (plan_replan & failed).astype(i32)),
+        tries=jnp.where(ok | hold, 0, st.tries + (d.plan_replan & failed).astype(i32)),
         tick=st.tick + 1,
-        key=key,
+        key=d.key,
         stop_sent=jnp.where(in_stop, st.stop_sent | send_stop, False),
     )
     out = FsmOutput(
         new_trajectory=ok | hold,
         trajectory=traj,
         report=report.astype(i32),
-        planned=need_plan,
-        status=jnp.where(need_plan, status, Status.OK).astype(i32),
+        planned=ran,
+        status=jnp.where(ran, status, Status.OK).astype(i32),
     )
     return st_new, out
+
+
+def fsm_step(
+    cfg: FsmConfig, ego: EgoConfig, st: FsmState, obs: FsmInput, grid: OccupancyGrid
+) -> tuple[FsmState, FsmOutput]:
+    """Advances the machine by one tick (see the module docstring)."""
+    d = fsm_decide(cfg, ego, st, obs, grid)
+
+    def run(r: PlanRequest) -> tuple[Spline, jax.Array]:
+        res = plan(ego, grid, r)
+        return res.spline, res.status
+
+    def idle(r: PlanRequest) -> tuple[Spline, jax.Array]:
+        return d.state.traj, jnp.asarray(Status.OK, jnp.int32)
+
+    new_traj, status = lax.cond(d.need_plan, run, idle, d.request)
+    return fsm_apply(cfg, ego, d, obs, new_traj, status, d.need_plan)
 
 
 def ticks_for(duration_s: float, cfg: FsmConfig) -> int:
