@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "plan": "jaxfly.bench.plan",
     "camera": "jaxfly.bench.camera",
     "faults": "jaxfly.bench.faults",
+    "vln": "jaxfly.bench.vln",
 }
 
 

@@ -32,7 +32,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jaxfly.dynamics import Airframe, get_preset, hover_state
@@ -43,7 +42,7 @@ from jaxfly.planner import LogOddsMap
 from jaxfly.policy import get_policy
 from jaxfly.sim import vln_metrics
 from jaxfly.sim.episode import LAB_MAP, TICK_HZ, referent_of
-from jaxfly.sim.episode_metrics import FAILURES
+from jaxfly.sim.vln_metrics import records
 from jaxfly.sim.vln_stages import (
     Answer,
     ground,
@@ -54,7 +53,6 @@ from jaxfly.sim.vln_stages import (
     without_instances,
 )
 from jaxfly.stack import flight, fusion, supervisor_jax
-from jaxfly.stack.supervisor_codes import Action, Reason
 from jaxfly.stack.supervisor_events import SupervisorConfig
 from jaxfly.world import camera, depth_model, layouts
 from jaxfly.world.scene import REFERENTS, class_id
@@ -439,54 +437,6 @@ def run_vln(cfg: VlnConfig, episodes: Episodes, oracle: OracleParams | None = No
     oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
     oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
     return jax.device_get(_program(cfg).run(episodes, oracle))
-
-
-def records(out: dict) -> list[dict]:
-    """One JSON-ready dict per episode, with the names and units of ``episode.json``."""
-    n = len(np.asarray(out["success"]))
-
-    def num(x: Any) -> float | None:
-        x = float(x)
-        return x if math.isfinite(x) else None
-
-    rows = []
-    for i in range(n):
-        decisions = np.asarray(out["decisions"][i])
-        planner = {
-            Reason(r).name.lower(): int(decisions[:, r].sum())
-            for r in (Reason.PLANNER_DONE, Reason.PLANNER_REJECTED, Reason.PLANNER_FAILED)
-            if decisions[:, r].sum()
-        }
-        failure = int(out["failure"][i])
-        rows.append(
-            {
-                "success": bool(out["success"][i]),
-                "goal_error_m": num(out["goal_error_m"][i]),
-                "tracking_error_mean_m": num(out["tracking_error_mean_m"][i]),
-                "tracking_error_p90_m": num(out["tracking_error_p90_m"][i]),
-                "goals_published": int(out["goals_published"][i]),
-                "goals_suppressed": int(out["goals_suppressed"][i]),
-                "rejections": vln_metrics.names(Reason, out["rejections"][i]),
-                "planner_reports": planner,
-                "collision": bool(out["collision"][i]),
-                "crash_tick": int(out["crash_tick"][i]),
-                "min_clearance_m": num(out["min_clearance_m"][i]),
-                "time_to_goal_s": num(out["time_to_goal_s"][i]),
-                "flight_time_s": num(out["flight_time_s"][i]),
-                "queries": int(out["queries"][i]),
-                "referent_visible_queries": int(out["referent_visible_queries"][i]),
-                "referent_present": bool(out["referent_present"][i]),
-                "final_position": [float(x) for x in out["final_position"][i]],
-                "last_goal": [float(x) for x in out["last_goal"][i]]
-                if np.all(np.isfinite(out["last_goal"][i]))
-                else None,
-                "plans": int(out["plans"][i]),
-                "plans_deferred_ticks": int(out["plans_deferred"][i]),
-                "failure": None if failure < 0 else FAILURES[failure],
-                "actions": vln_metrics.names(Action, decisions.sum(axis=1)),
-            }
-        )
-    return rows
 
 
 __all__ = ["Episodes", "VlnConfig", "make_episodes", "records", "run_vln"]

@@ -11,6 +11,9 @@ Written for one episode: ``jax.vmap`` it.
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -262,3 +265,51 @@ def finish(
 def names(codes: type, counts: np.ndarray) -> dict:
     """``{lower-case name: count}`` of the non-zero entries of a per-code count vector."""
     return {codes(i).name.lower(): int(c) for i, c in enumerate(np.asarray(counts)) if c}
+
+
+def records(out: dict) -> list[dict]:
+    """One JSON-ready dict per episode, with the names and units of ``episode.json``."""
+    n = len(np.asarray(out["success"]))
+
+    def num(x: Any) -> float | None:
+        x = float(x)
+        return x if math.isfinite(x) else None
+
+    rows = []
+    for i in range(n):
+        decisions = np.asarray(out["decisions"][i])
+        planner = {
+            Reason(r).name.lower(): int(decisions[:, r].sum())
+            for r in (Reason.PLANNER_DONE, Reason.PLANNER_REJECTED, Reason.PLANNER_FAILED)
+            if decisions[:, r].sum()
+        }
+        failure = int(out["failure"][i])
+        rows.append(
+            {
+                "success": bool(out["success"][i]),
+                "goal_error_m": num(out["goal_error_m"][i]),
+                "tracking_error_mean_m": num(out["tracking_error_mean_m"][i]),
+                "tracking_error_p90_m": num(out["tracking_error_p90_m"][i]),
+                "goals_published": int(out["goals_published"][i]),
+                "goals_suppressed": int(out["goals_suppressed"][i]),
+                "rejections": names(Reason, out["rejections"][i]),
+                "planner_reports": planner,
+                "collision": bool(out["collision"][i]),
+                "crash_tick": int(out["crash_tick"][i]),
+                "min_clearance_m": num(out["min_clearance_m"][i]),
+                "time_to_goal_s": num(out["time_to_goal_s"][i]),
+                "flight_time_s": num(out["flight_time_s"][i]),
+                "queries": int(out["queries"][i]),
+                "referent_visible_queries": int(out["referent_visible_queries"][i]),
+                "referent_present": bool(out["referent_present"][i]),
+                "final_position": [float(x) for x in out["final_position"][i]],
+                "last_goal": [float(x) for x in out["last_goal"][i]]
+                if np.all(np.isfinite(out["last_goal"][i]))
+                else None,
+                "plans": int(out["plans"][i]),
+                "plans_deferred_ticks": int(out["plans_deferred"][i]),
+                "failure": None if failure < 0 else FAILURES[failure],
+                "actions": names(Action, decisions.sum(axis=1)),
+            }
+        )
+    return rows
