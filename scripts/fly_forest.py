@@ -19,9 +19,11 @@ import numpy as np
 
 from jaxfly import compile_cache
 from jaxfly.dynamics import get_preset, hover_state
-from jaxfly.planner import Report, bspline, forest, occupancy, scene
+from jaxfly.planner import Report, bspline, forest, occupancy
 from jaxfly.policy import get_policy
 from jaxfly.stack import flight
+from jaxfly.world import geometry
+from jaxfly.world.forest import DENSITIES, random_forest
 
 CHUNK = 100  # ticks per jitted call (1 s)
 
@@ -43,8 +45,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def fly(args: argparse.Namespace) -> dict:
     """Runs the flight; returns numpy traces and the scene."""
     start, goal = jnp.array([0.0, 0.0, 1.0]), jnp.array([14.0, 0.5, 1.0])
-    spec = dataclasses.replace(forest.DENSITIES["mid"], n_cylinders=16, x_range=(1.5, 12.5))
-    sc = forest.random_forest(jax.random.PRNGKey(args.seed), spec, jnp.stack([start, goal]))
+    spec = dataclasses.replace(DENSITIES["mid"], n_cylinders=16, x_range=(1.5, 12.5))
+    sc = random_forest(jax.random.PRNGKey(args.seed), spec, jnp.stack([start, goal]))
     map_cfg = dataclasses.replace(forest.FOREST_MAP, shape=(180, 80, 30))
     grid = occupancy.grid_from_scene(map_cfg, sc, jnp.asarray(forest.FOREST_ORIGIN))
     airframe = get_preset(args.airframe)
@@ -71,7 +73,7 @@ def summarize(result: dict) -> dict:
     """Goal reached, time, clearance, tracking error, plans."""
     tr = result["trace"]
     done = np.flatnonzero(tr.report == Report.DONE)
-    clearance = np.asarray(scene.distances(result["scene"], jnp.asarray(tr.position)))
+    clearance = np.asarray(geometry.distances(result["scene"], jnp.asarray(tr.position)))
     tracking = np.linalg.norm(tr.position - tr.setpoint, axis=1)
     return {
         "report": Report(int(tr.report[tr.report != 0][0])).name if np.any(tr.report) else "NONE",

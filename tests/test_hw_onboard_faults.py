@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jaxfly.world.camera import camera_extrinsic
 
 from jaxfly.dynamics import get_preset
 from jaxfly.hw import failsafe
@@ -25,6 +24,7 @@ from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
 from jaxfly.hw.onboard.stages import TickOutput
 from jaxfly.hw.sitl.vehicle import SitlVehicle
 from jaxfly.stack.supervisor import SupervisorConfig
+from jaxfly.world.camera import camera_extrinsic
 from tests.onboard_fixtures import geometric_controller, make_pair
 
 DRIFT_TOL_M = 0.3  # how far the vehicle may wander from the hover point while it holds and lands

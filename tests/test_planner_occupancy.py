@@ -36,7 +36,9 @@ def _centres() -> np.ndarray:
 
 def test_rasterize_is_conservative_and_tight(primitives: scene.Scene) -> None:
     occ = np.asarray(
-        jax.jit(geometry.rasterize, static_argnums=(2, 3))(primitives, jnp.asarray(ORIGIN), SHAPE, RES)
+        jax.jit(geometry.rasterize, static_argnums=(2, 3))(
+            primitives, jnp.asarray(ORIGIN), SHAPE, RES
+        )
     )
     sdf = np.asarray(
         jax.jit(geometry.distances)(primitives, jnp.asarray(_centres().reshape(-1, 3)))
