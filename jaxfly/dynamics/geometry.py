@@ -14,7 +14,7 @@ into the batched ``geom_pos``, ``geom_quat``, ``geom_size`` and ``geom_rbound``)
 
 MuJoCo collides a vertical cylinder as the capsule that contains it (same axis and radius, its
 caps beyond the cylinder's ends): MJX has no box-cylinder collision and ``mjx.ray`` skips
-cylinder geoms (``shared/notes/peers_sim.md``). A masked slot, and the floor of a world whose
+cylinder geoms. A masked slot, and the floor of a world whose
 ``floor_z`` is NaN, is parked :data:`PARK_DEPTH` below the origin at a millimetre's size, out of
 reach of any vehicle, so it never touches one. This module imports nothing above dynamics.
 """
