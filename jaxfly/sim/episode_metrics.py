@@ -14,6 +14,8 @@ from __future__ import annotations
 import collections
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxfly.world import geometry
@@ -37,35 +39,10 @@ FAILURES = (
 WRONG_REFERENT_M = 0.5  # a committed goal farther than this from the referent is another object's
 
 
-def _segment_distance_2d(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    s = np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(p - (a + s * ab)))
-
-
 def footprint_distance(layout: Any, referent: str, position: np.ndarray) -> float:
     """Horizontal distance from ``position`` to the referent's footprint (0 inside, inf absent)."""
-    inst = int(np.asarray(layout.referent_instance)[REFERENTS.index(referent)])
-    if inst < 0:
-        return float("inf")
-    s = layout.scene
-    p = np.asarray(position, np.float64)[:2]
-    best = float("inf")
-    for k in np.flatnonzero(
-        np.asarray(s.cylinder_mask) & (np.asarray(s.cylinder_instance) == inst)
-    ):
-        x, y, r = np.asarray(s.cylinders[k][:3], np.float64)
-        best = min(best, max(float(np.hypot(p[0] - x, p[1] - y)) - r, 0.0))
-    for k in np.flatnonzero(np.asarray(s.box_mask) & (np.asarray(s.box_instance) == inst)):
-        cx, cy, _, hx, hy, _, yaw = np.asarray(s.boxes[k], np.float64)
-        c, sn = np.cos(yaw), np.sin(yaw)
-        d = p - [cx, cy]
-        local = np.abs([c * d[0] + sn * d[1], -sn * d[0] + c * d[1]]) - [hx, hy]
-        best = min(best, float(np.linalg.norm(np.maximum(local, 0.0))))
-    for k in np.flatnonzero(np.asarray(s.capsule_mask) & (np.asarray(s.capsule_instance) == inst)):
-        row = np.asarray(s.capsules[k], np.float64)
-        best = min(best, max(_segment_distance_2d(p, row[0:2], row[3:5]) - row[6], 0.0))
-    return best
+    instance = layout.referent_instance[REFERENTS.index(referent)]
+    return float(geometry.footprint_distance(layout.scene, instance, jnp.asarray(position)))
 
 
 def _tracking_window(
@@ -81,12 +58,12 @@ def _tracking_window(
     if not after.size:
         return slice(0, 0)
     start = int(after[0])
-    reach = [
-        i
-        for i in range(start, len(trace.position))
-        if footprint_distance(layout, referent, trace.position[i]) <= cfg.success_radius_m
-    ]
-    return slice(start, (reach[0] + 1) if reach else len(trace.position))
+    instance = layout.referent_instance[REFERENTS.index(referent)]
+    gaps = jax.vmap(lambda p: geometry.footprint_distance(layout.scene, instance, p))(
+        jnp.asarray(trace.position[start:])
+    )
+    reach = np.flatnonzero(np.asarray(gaps) <= cfg.success_radius_m)
+    return slice(start, start + int(reach[0]) + 1 if reach.size else len(trace.position))
 
 
 def summarize(

@@ -54,7 +54,7 @@ from jaxfly.sim.vln_stages import (
 )
 from jaxfly.stack import flight, fusion, supervisor_jax
 from jaxfly.stack.supervisor_events import SupervisorConfig
-from jaxfly.world import camera, depth_model, layouts
+from jaxfly.world import camera, depth_model, geometry, layouts
 from jaxfly.world.scene import REFERENTS, class_id
 
 GRID = GRID_MODES["3x3"]
@@ -386,7 +386,7 @@ class _Program:
         )
         lanes = jax.vmap(functools.partial(self._deliver, k))(spec, lanes)
         lanes = self._ticks(k, spec, lanes, grids)
-        near = jax.vmap(vln_metrics.footprint_distance)(
+        near = jax.vmap(geometry.footprint_distance)(
             spec.layout.scene, spec.referent, lanes.flight.quad.position
         )
         hold = jnp.where(lanes.committed & (near <= cfg.success_radius_m), lanes.hold + 1, 0)

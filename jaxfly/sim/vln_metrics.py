@@ -96,33 +96,6 @@ def init() -> VlnMetrics:
     )
 
 
-def footprint_distance(scene: Scene, instance: jax.Array, position: jax.Array) -> jax.Array:
-    """Horizontal distance from ``position`` to an instance's footprint (0 inside, inf if < 0).
-
-    The JAX form of :func:`jaxfly.sim.episode_metrics.footprint_distance`.
-    """
-    p = position[:2]
-    inf = jnp.asarray(jnp.inf, jnp.float32)
-    cyl = scene.cylinders
-    d_cyl = jnp.maximum(jnp.linalg.norm(p - cyl[:, :2], axis=1) - cyl[:, 2], 0.0)
-    d_cyl = jnp.where(scene.cylinder_mask & (scene.cylinder_instance == instance), d_cyl, inf)
-    box = scene.boxes
-    c, s = jnp.cos(box[:, 6]), jnp.sin(box[:, 6])
-    dx, dy = p[0] - box[:, 0], p[1] - box[:, 1]
-    local = jnp.abs(jnp.stack([c * dx + s * dy, -s * dx + c * dy], 1)) - box[:, 3:5]
-    d_box = jnp.linalg.norm(jnp.maximum(local, 0.0), axis=1)
-    d_box = jnp.where(scene.box_mask & (scene.box_instance == instance), d_box, inf)
-    cap = scene.capsules
-    a, b = cap[:, 0:2], cap[:, 3:5]
-    ab = b - a
-    t = jnp.sum((p - a) * ab, 1) / jnp.maximum(jnp.sum(ab * ab, 1), 1e-12)
-    closest = a + jnp.clip(t, 0.0, 1.0)[:, None] * ab
-    d_cap = jnp.maximum(jnp.linalg.norm(p - closest, axis=1) - cap[:, 6], 0.0)
-    d_cap = jnp.where(scene.capsule_mask & (scene.capsule_instance == instance), d_cap, inf)
-    best = jnp.min(jnp.concatenate([d_cyl, d_box, d_cap, inf[None]]))
-    return jnp.where(instance >= 0, best, inf)
-
-
 def on_tick(
     m: VlnMetrics,
     scene: Scene,
@@ -143,7 +116,7 @@ def on_tick(
     hit = geometry.collides(scene, position, body_radius_m)
     tracking = m.tracking | (published & new_trajectory)
     in_window = tracking & ~m.reached
-    near = footprint_distance(scene, referent, position) <= success_radius_m
+    near = geometry.footprint_distance(scene, referent, position) <= success_radius_m
     reach_now = in_window & near
     err = jnp.linalg.norm(position - setpoint)
     err_ok = in_window & jnp.isfinite(err)
@@ -197,13 +170,13 @@ def finish(
     ``failure`` is an index into :data:`jaxfly.sim.episode_metrics.FAILURES` (-1: success).
     """
     f32 = jnp.float32
-    goal_error = footprint_distance(scene, referent, final_position)
+    goal_error = geometry.footprint_distance(scene, referent, final_position)
     success = (goal_error <= success_radius_m) & ~m.collision
     d = m.decisions
     published = jnp.sum(d[Action.PUBLISH])
     reasons = d[Action.REJECT] + d[Action.SUPPRESS]
     by_reason = jnp.sum(d, axis=0)
-    gap = footprint_distance(scene, referent, jnp.nan_to_num(last_goal, nan=1e6))
+    gap = geometry.footprint_distance(scene, referent, jnp.nan_to_num(last_goal, nan=1e6))
     gap = jnp.where(jnp.all(jnp.isfinite(last_goal)), gap, jnp.inf)
     groups = jnp.stack(
         [

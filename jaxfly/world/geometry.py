@@ -297,3 +297,30 @@ def normal_at(scene: Scene, point: jax.Array, which: jax.Array) -> jax.Array:
     n_cap = point - _capsule_closest(cap[None], point)[0]
     n = jnp.where(which < n_c, n_cyl, jnp.where(which < n_c + n_b, n_box, n_cap))
     return n / jnp.maximum(jnp.linalg.norm(n), 1e-9)
+
+
+def footprint_distance(scene: Scene, instance: jax.Array, position: jax.Array) -> jax.Array:
+    """Horizontal distance from ``position`` to an instance's footprint (0 inside; inf for -1).
+
+    The goal error of a VLN episode: how far from above the referent the vehicle ends.
+    """
+    p = position[:2]
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    cyl = scene.cylinders
+    d_cyl = jnp.maximum(jnp.linalg.norm(p - cyl[:, :2], axis=1) - cyl[:, 2], 0.0)
+    d_cyl = jnp.where(scene.cylinder_mask & (scene.cylinder_instance == instance), d_cyl, inf)
+    box = scene.boxes
+    c, s = jnp.cos(box[:, 6]), jnp.sin(box[:, 6])
+    dx, dy = p[0] - box[:, 0], p[1] - box[:, 1]
+    local = jnp.abs(jnp.stack([c * dx + s * dy, -s * dx + c * dy], 1)) - box[:, 3:5]
+    d_box = jnp.linalg.norm(jnp.maximum(local, 0.0), axis=1)
+    d_box = jnp.where(scene.box_mask & (scene.box_instance == instance), d_box, inf)
+    cap = scene.capsules
+    a, b = cap[:, 0:2], cap[:, 3:5]
+    ab = b - a
+    t = jnp.sum((p - a) * ab, 1) / jnp.maximum(jnp.sum(ab * ab, 1), 1e-12)
+    closest = a + jnp.clip(t, 0.0, 1.0)[:, None] * ab
+    d_cap = jnp.maximum(jnp.linalg.norm(p - closest, axis=1) - cap[:, 6], 0.0)
+    d_cap = jnp.where(scene.capsule_mask & (scene.capsule_instance == instance), d_cap, inf)
+    best = jnp.min(jnp.concatenate([d_cyl, d_box, d_cap, inf[None]]))
+    return jnp.where(instance >= 0, best, inf)
