@@ -238,7 +238,7 @@ def run_episode(cfg: EpisodeConfig, backend: Any = None) -> dict:
     metrics = episode_metrics.summarize(cfg, layout, referent, trace, records, answers, visible)
     return {
         "metrics": metrics,
-        "records": records + [_answer_record(a) for a in answers],
+        "records": records + [{"kind": "grounding", **a.to_dict()} for a in answers],
         "trace": trace,
         "layout": layout,
         "frames": logged_frames,
@@ -267,17 +267,3 @@ def _ground(cfg, backend, referent, layout, frame, depth, quad, progs, proj, k, 
     depth_np = np.asarray(depth, np.float32)
     depth_np = np.where(depth_np > 0, depth_np, np.nan)
     return ground_once(backend, request, depth_np, progs.intr, pose, proj, t=t), bool(seg.any())
-
-
-def _answer_record(answer: GroundingResult) -> dict:
-    return {
-        "kind": "grounding",
-        "t": answer.t,
-        "region": answer.region,
-        "cell": answer.cell,
-        "confidence": None if not math.isfinite(answer.confidence) else answer.confidence,
-        "valid": answer.valid,
-        "stage": answer.stage,
-        "reason": answer.reason,
-        "goal": None if answer.goal is None else list(answer.goal),
-    }

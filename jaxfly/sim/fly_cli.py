@@ -34,6 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``jaxfly fly``."""
+    from jaxfly.ground_cli import json_ready
     from jaxfly.sim import fly_figures
     from jaxfly.sim.episode import EpisodeConfig, run_episode
 
@@ -54,7 +55,10 @@ def run(args: argparse.Namespace) -> int:
         "config": dataclasses.asdict(cfg),
         "records": episode["records"],
     }
-    (out / "episode.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
+    # JSON has no NaN or infinity: such values are written as null.
+    (out / "episode.json").write_text(
+        json.dumps(json_ready(record), indent=2, default=float) + "\n"
+    )
     fly_figures.trajectory_png(episode, out / "trajectory.png")
     fly_figures.frame_png(episode, out / "frame.png")
     m = episode["metrics"]
