@@ -16,13 +16,17 @@ from jaxfly.sim import vln
 from jaxfly.sim.episode import EpisodeConfig, run_episode
 
 PERFECT = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0)
-CFG = vln.VlnConfig(duration_s=10.0, plan_lanes=8)  # no lane waits for a plan
+CFG = vln.VlnConfig(duration_s=10.0, plan_lanes=8, log_queries=2)  # no lane waits for a plan
 SEEDS, ABSENT = [0, 0, 1], [(), ("trash bin",), ()]
+
+
+PROGRESS: list[tuple[int, int]] = []
 
 
 @pytest.fixture(scope="module")
 def batch() -> dict:
-    return vln.run_vln(CFG, vln.make_episodes(SEEDS, absent=ABSENT), PERFECT)
+    episodes = vln.make_episodes(SEEDS, absent=ABSENT)
+    return vln.run_vln(CFG, episodes, PERFECT, progress=lambda *a: PROGRESS.append(a))
 
 
 def test_a_lab_episode_reaches_the_bin_as_the_single_episode_runner_does(batch):
@@ -54,12 +58,34 @@ def test_the_batch_equals_its_episodes_flown_one_by_one(batch):
     for i in (2,):
         alone = vln.run_vln(CFG, vln.make_episodes([SEEDS[i]] * 3, absent=[ABSENT[i]] * 3), PERFECT)
         for name, value in batch.items():
-            if name in ("periods", "ended"):
+            if name in ("periods", "ended", "compile_s", "run_s", "frames"):
                 continue
             np.testing.assert_allclose(
                 np.asarray(alone[name][0], float), np.asarray(value[i], float), atol=1e-5,
                 err_msg=name,
             )  # fmt: skip
+
+
+def test_progress_segments_cover_the_run_and_a_second_call_compiles_nothing(batch):
+    total = CFG.periods
+    done = [k for k, n in PROGRESS if n == total]
+    assert done == sorted(done) and done[-1] == int(batch["periods"]) <= total
+    assert batch["compile_s"] > 0 and batch["run_s"] > 0
+    again = vln.run_vln(CFG, vln.make_episodes(SEEDS, absent=ABSENT), PERFECT)
+    assert again["compile_s"] == 0.0
+    np.testing.assert_array_equal(again["goal_error_m"], batch["goal_error_m"])
+
+
+def test_the_frame_log_holds_the_first_grounding_frames(batch):
+    f = batch["frames"]
+    n, slots, h, w = f["depth"].shape
+    assert (n, slots) == (3, 2) and f["instance"].shape == (n, slots, h, w)
+    assert f["logged"].all()  # queries at 0 s and 2 s, before any episode ended
+    referent = f["referent"]
+    bin_pixels = (f["instance"] == referent[:, None, None, None]).sum(axis=(2, 3))
+    assert (bin_pixels[[0, 2]] > 20).all()  # the bin in view from take-off
+    assert referent[1] == -1 and (f["depth"][f["depth"] > 0] < 10).all()
+    assert f["pose"].position.shape == (n, slots, 3)
 
 
 def test_the_fsm_halves_are_importable_for_other_batched_callers():
@@ -73,6 +99,7 @@ def test_the_fsm_halves_are_importable_for_other_batched_callers():
         ({"camera_hz": 7.0}, "camera_hz"),
         ({"scene": "moon"}, "unknown scene"),
         ({"plan_lanes": 0}, "plan_lanes"),
+        ({"log_queries": -1}, "log_queries"),
     ],
 )
 def test_bad_batch_settings_say_what_to_change(kwargs, match):

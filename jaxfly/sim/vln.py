@@ -24,24 +24,25 @@ state is frozen from then on), or at the timeout.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics import Airframe, get_preset, hover_state
+from jaxfly.dynamics import Airframe, hover_state
 from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.planner import LogOddsMap
 from jaxfly.policy import get_policy
-from jaxfly.sim import vln_metrics
-from jaxfly.sim.episode import LAB_MAP, TICK_HZ, referent_of
+from jaxfly.sim import vln_log, vln_metrics
+from jaxfly.sim.episode import LAB_MAP, TICK_HZ
+from jaxfly.sim.vln_config import Episodes, VlnConfig, make_episodes
 from jaxfly.sim.vln_metrics import records
 from jaxfly.sim.vln_stages import (
     Answer,
@@ -58,119 +59,6 @@ from jaxfly.world import camera, depth_model, geometry, layouts
 from jaxfly.world.scene import REFERENTS, class_id
 
 GRID = GRID_MODES["3x3"]
-
-
-@dataclasses.dataclass(frozen=True)
-class VlnConfig:
-    """Settings shared by a batch (static: one compiled program per config).
-
-    Attributes:
-        scene: Scene generator (``jaxfly.world.layouts.GENERATORS``).
-        policy: A ``jaxfly.policy`` registry name.
-        altitude_m: Flight altitude above the take-off point.
-        duration_s: Timeout [s].
-        camera_hz: Camera and map-fusion rate; 100 Hz ticks must divide into periods.
-        grounding_every: Camera periods between grounding queries (10: 0.5 Hz).
-        latency_periods: Camera periods from a query to its answer (4: 0.8 s, the paper's
-            0.79 s rounded to the period); fewer than ``grounding_every``.
-        image_scale: Colour image size as a share of the D435i's 640 x 480 (0.25: 160 x 120).
-        success_radius_m: Goal-error radius of a success (paper: 0.20 m).
-        hold_s: Time the vehicle must hold within the radius to end the episode.
-        body_radius_m: The airframe's collision sphere.
-        bounds_margin_m: Operating bounds beyond the layout's.
-        plan_lanes: Most plans per planning tick across the batch (capped at the batch size);
-            None: a quarter of the batch, so a burst of new goals (the batch's queries are in
-            step) is planned within four planning ticks (0.2 s).
-        plan_every_ticks: Ticks between planning ticks (5: the FSM's 20 Hz safety check).
-        oracle_min_pixels: Fewer referent pixels than this count as "not in view".
-    """
-
-    scene: str = "lab"
-    policy: str = "raptor"
-    altitude_m: float = 1.2
-    duration_s: float = 30.0
-    camera_hz: float = 5.0
-    grounding_every: int = 10
-    latency_periods: int = 4
-    image_scale: float = 0.25
-    success_radius_m: float = 0.20
-    hold_s: float = 1.0
-    body_radius_m: float = 0.10
-    bounds_margin_m: float = 0.0
-    plan_lanes: int | None = None
-    plan_every_ticks: int = 5
-    oracle_min_pixels: int = 20
-
-    def __post_init__(self) -> None:
-        layouts.generator(self.scene)  # unknown names fail here, listing the choices
-        ticks = TICK_HZ / self.camera_hz
-        if not (self.camera_hz > 0 and abs(ticks - round(ticks)) < 1e-9):
-            raise ValueError(f"camera_hz must divide {TICK_HZ} Hz, got {self.camera_hz}")
-        if not 0 <= self.latency_periods < self.grounding_every:
-            raise ValueError(
-                "latency_periods must be in [0, grounding_every): one answer in flight at a time"
-            )
-        if (self.plan_lanes is not None and self.plan_lanes < 1) or self.plan_every_ticks < 1:
-            raise ValueError("plan_lanes (or None) and plan_every_ticks must be >= 1")
-
-    @property
-    def ticks(self) -> int:
-        """Control ticks per camera period."""
-        return round(TICK_HZ / self.camera_hz)
-
-    @property
-    def periods(self) -> int:
-        """Camera periods of a timed-out episode."""
-        return int(math.ceil(self.duration_s * self.camera_hz))
-
-
-@struct.dataclass
-class Episodes:
-    """A batch of episodes (leading axis N on every field).
-
-    Attributes:
-        seed: Seeds the layout and the depth model (``split(key(seed))`` as ``run_episode``),
-            the oracle (``fold_in(PRNGKey(seed), frame)``) and the planner (``key(seed + 1)``).
-        referent: Index into :data:`jaxfly.world.scene.REFERENTS` of the instruction's referent.
-        absent: (N, len(REFERENTS)) referents removed from the generated layout.
-        airframe: One airframe per episode.
-    """
-
-    seed: jax.Array
-    referent: jax.Array
-    absent: jax.Array
-    airframe: Airframe
-
-
-def make_episodes(
-    seeds: Sequence[int],
-    instructions: str | Sequence[str] = "go to the trash bin",
-    airframes: str | Airframe = "crazyflie",
-    absent: Sequence[str] | Sequence[Sequence[str]] = (),
-) -> Episodes:
-    """A batch from host values; a single instruction, preset or absent list is broadcast.
-
-    Raises:
-        ValueError: For an instruction naming no referent, an unknown absent referent, or
-            per-episode lists whose length is not the number of seeds.
-    """
-    n = len(seeds)
-    texts = [instructions] * n if isinstance(instructions, str) else list(instructions)
-    gone = [absent] * n if not absent or isinstance(absent[0], str) else list(absent)
-    if len(texts) != n or len(gone) != n:
-        raise ValueError(f"{n} seeds need {n} instructions and absent lists (or one of each)")
-    unknown = sorted({a for g in gone for a in g} - set(REFERENTS))
-    if unknown:
-        raise ValueError(f"absent {unknown}: choose from {', '.join(REFERENTS)}")
-    if isinstance(airframes, str):
-        one = get_preset(airframes)
-        airframes = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
-    return Episodes(
-        seed=jnp.asarray(seeds, jnp.int32),
-        referent=jnp.asarray([REFERENTS.index(referent_of(t)) for t in texts], jnp.int32),
-        absent=jnp.asarray([[r in g for r in REFERENTS] for g in gone], bool).reshape(n, -1),
-        airframe=airframes,
-    )
 
 
 @struct.dataclass
@@ -207,6 +95,15 @@ class _Lane:
     metrics: vln_metrics.VlnMetrics
 
 
+@struct.dataclass
+class _State:
+    """The batch between compiled segments: the next camera period, the lanes, the frame log."""
+
+    k: jax.Array
+    lanes: _Lane
+    log: dict
+
+
 def _select(mask: jax.Array, new: Any, old: Any) -> Any:
     """Per-lane ``where`` over a batched pytree (PRNG keys included)."""
 
@@ -232,7 +129,7 @@ class _Program:
         self.sup_params = supervisor_jax.make_params(SupervisorConfig())
         self.generate = layouts.generator(cfg.scene)
         self.hold_periods = max(1, int(math.ceil(cfg.hold_s * cfg.camera_hz - 1e-9)))
-        self.run = jax.jit(self._run)
+        self._compiled: dict = {}
 
     def _init(self, ep: Episodes) -> tuple[_Spec, _Lane]:
         cfg, policy = self.cfg, self.policy
@@ -361,7 +258,9 @@ class _Program:
         lanes, _ = jax.lax.scan(body, lanes, jnp.arange(cfg.ticks))
         return lanes
 
-    def _period(self, oracle: OracleParams, spec: _Spec, k: jax.Array, lanes: _Lane) -> _Lane:
+    def _period(
+        self, oracle: OracleParams, spec: _Spec, k: jax.Array, lanes: _Lane, log: dict
+    ) -> tuple[_Lane, dict]:
         cfg = self.cfg
         before = lanes
         inst, depth, pose, log_map, grids = jax.vmap(functools.partial(self._perceive, k))(
@@ -391,20 +290,37 @@ class _Program:
         )
         hold = jnp.where(lanes.committed & (near <= cfg.success_radius_m), lanes.hold + 1, 0)
         lanes = lanes.replace(hold=hold, done=hold >= self.hold_periods)
-        return _select(before.done, before, lanes)
+        if cfg.log_queries:
+            log = vln_log.put(
+                log, k // cfg.grounding_every, query & ~before.done, inst, depth, pose
+            )
+        return _select(before.done, before, lanes), log
 
-    def _run(self, episodes: Episodes, oracle: OracleParams) -> dict:
+    def _start(self, episodes: Episodes) -> tuple[_Spec, _State]:
+        cfg = self.cfg
         spec, lanes = jax.vmap(self._init)(episodes)
+        return spec, _State(
+            k=jnp.asarray(0, jnp.int32),
+            lanes=lanes,
+            log=vln_log.empty(cfg.log_queries, cfg.log_episodes, self.intr, lanes.flight.quad),
+        )
 
-        def going(state: tuple) -> jax.Array:
-            k, ln = state
-            return (k < self.cfg.periods) & ~jnp.all(ln.done)
+    def _advance(
+        self, oracle: OracleParams, spec: _Spec, state: _State, k_end: jax.Array
+    ) -> _State:
+        """Flies camera periods until ``k_end``, the timeout, or every episode has ended."""
 
-        def period(state: tuple) -> tuple:
-            k, ln = state
-            return k + 1, self._period(oracle, spec, k, ln)
+        def going(st: _State) -> jax.Array:
+            return (st.k < jnp.minimum(k_end, self.cfg.periods)) & ~jnp.all(st.lanes.done)
 
-        k, lanes = jax.lax.while_loop(going, period, (jnp.asarray(0, jnp.int32), lanes))
+        def period(st: _State) -> _State:
+            lanes, log = self._period(oracle, spec, st.k, st.lanes, st.log)
+            return _State(k=st.k + 1, lanes=lanes, log=log)
+
+        return jax.lax.while_loop(going, period, state)
+
+    def _finish(self, spec: _Spec, state: _State) -> dict:
+        lanes = state.lanes
         out = jax.vmap(
             functools.partial(vln_metrics.finish, success_radius_m=self.cfg.success_radius_m)
         )(
@@ -414,7 +330,27 @@ class _Program:
             lanes.flight.quad.position,
             lanes.sup.last_goal,
         )
-        return {**out, "ended": lanes.done, "periods": k}
+        out = {**out, "ended": lanes.done, "periods": state.k}
+        if self.cfg.log_queries:
+            # The scene and referent go with the frames: goal checks need the footprint.
+            n = state.log["logged"].shape[0]
+            first = jax.tree.map(lambda x: x[:n], (spec.layout.scene, spec.referent))
+            out["frames"] = {**state.log, "scene": first[0], "referent": first[1]}
+        return out
+
+    def compiled(self, episodes: Episodes, oracle: OracleParams) -> tuple[Any, Any, Any, float]:
+        """The three programs for these shapes, compiled ahead of time once (and the time)."""
+        shapes = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (episodes, oracle))
+        key = (jax.tree.structure((episodes, oracle)), tuple(jax.tree.leaves(shapes)))
+        if key not in self._compiled:
+            t0 = time.perf_counter()
+            start = jax.jit(self._start).lower(episodes).compile()
+            spec, state = jax.eval_shape(self._start, episodes)
+            k = jax.ShapeDtypeStruct((), jnp.int32)
+            advance = jax.jit(self._advance, donate_argnums=2).lower(oracle, spec, state, k)
+            finish = jax.jit(self._finish).lower(spec, state).compile()
+            self._compiled[key] = (start, advance.compile(), finish, time.perf_counter() - t0)
+        return self._compiled[key]
 
 
 @functools.lru_cache(maxsize=8)
@@ -422,21 +358,58 @@ def _program(cfg: VlnConfig) -> _Program:
     return _Program(cfg)
 
 
-def run_vln(cfg: VlnConfig, episodes: Episodes, oracle: OracleParams | None = None) -> dict:
+def run_vln(
+    cfg: VlnConfig,
+    episodes: Episodes,
+    oracle: OracleParams | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    segment_periods: int = 10,
+) -> dict:
     """Flies a batch of episodes in one jitted program; returns per-episode metric arrays.
+
+    The program is compiled ahead of time once per config and batch shape, then runs in
+    segments of ``segment_periods`` camera periods (one compiled loop; the segment's end is an
+    argument), so a progress bar can follow; it stops early once every episode has ended.
 
     Args:
         cfg: The batch's settings.
         episodes: The episodes (:func:`make_episodes`).
         oracle: The oracle's noise model (default: the paper's Table IV rates).
+        progress: Called with (camera periods done, periods of a timed-out batch) after every
+            segment.
+        segment_periods: Camera periods per segment.
 
     Returns:
         numpy arrays with a leading axis N (names of :func:`jaxfly.sim.vln_metrics.finish`,
-        plus ``ended``), and ``periods``, the camera periods the batch ran.
+        plus ``ended``); ``periods``, the camera periods the batch ran; ``compile_s`` (0 when
+        the programs were compiled by an earlier call) and ``run_s``, wall times [s]; with
+        ``cfg.log_queries``, ``frames`` (see :class:`VlnConfig`).
+
+    Raises:
+        ValueError: If ``segment_periods`` < 1, or for a bad oracle model.
     """
+    if segment_periods < 1:
+        raise ValueError(f"segment_periods must be >= 1, got {segment_periods}")
     oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
     oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
-    return jax.device_get(_program(cfg).run(episodes, oracle))
+    program = _program(cfg)
+    fresh = len(program._compiled)  # noqa: SLF001 - the module's own cache
+    start, advance, finish, compile_s = program.compiled(episodes, oracle)
+    compile_s = compile_s if len(program._compiled) > fresh else 0.0  # noqa: SLF001
+    t0 = time.perf_counter()
+    spec, state = start(episodes)
+    total = cfg.periods
+    while True:
+        k_end = min(int(state.k) + segment_periods, total)
+        state = advance(oracle, spec, state, jnp.asarray(k_end, jnp.int32))
+        k = int(state.k)
+        if progress is not None:
+            progress(k, total)
+        if k < k_end or k >= total:  # every episode ended early, or the timeout
+            break
+    out = jax.device_get(finish(spec, state))
+    return {**out, "compile_s": compile_s, "run_s": time.perf_counter() - t0}
 
 
 __all__ = ["Episodes", "VlnConfig", "make_episodes", "records", "run_vln"]
