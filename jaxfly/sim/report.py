@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -226,13 +228,28 @@ def write_markdown(result: SweepResult, out: Path, plots: list[Path]) -> Path:
     return path
 
 
+def write_outputs(
+    result: Any,
+    out: Path,
+    summary: Callable[[Any, Path], Path],
+    table: Callable[[Any, Path], Path],
+    plots: Callable[[Any, Path], list[Path]],
+    markdown: Callable[[Any, Path, list[Path]], Path],
+) -> dict[str, Path | list[Path]]:
+    """Writes a sweep's outputs into ``out`` (created if missing) with the given writers.
+
+    The plots come first: the report links them.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    plot_paths = plots(result, out)
+    return {
+        "summary": summary(result, out),
+        "csv": table(result, out),
+        "plots": plot_paths,
+        "report": markdown(result, out, plot_paths),
+    }
+
+
 def write_all(result: SweepResult, out: Path) -> dict[str, Path | list[Path]]:
     """Writes every output into ``out`` (created if missing)."""
-    out.mkdir(parents=True, exist_ok=True)
-    plots = write_plots(result, out)
-    return {
-        "summary": write_summary(result, out),
-        "csv": write_csv(result, out),
-        "plots": plots,
-        "report": write_markdown(result, out, plots),
-    }
+    return write_outputs(result, out, write_summary, write_csv, write_plots, write_markdown)
