@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "ground": "jaxfly.ground_cli",
     "sweep": "jaxfly.sim.cli",
     "fly": "jaxfly.sim.fly_cli",
+    "eval": "jaxfly.eval.cli",
 }
 
 

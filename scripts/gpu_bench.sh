@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a device machine with NVIDIA cards (figures and their commands: docs/benchmarks.md).
-# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat]   (writes JSON under $OUT)
+# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat] [vln] [vln-sweep] [eval]   (writes JSON under $OUT)
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
@@ -50,6 +50,12 @@ else
   export PYTHONPATH=$PWD
 fi
 export PYTHONUNBUFFERED=1
+if [ -f .whl/raptor_checkpoint.h5 ] && ! python3 -c "import foundation_policy" 2>/dev/null; then
+  # The VLN jobs read the checkpoint where foundation-policy installs it: lay that package out.
+  mkdir -p /tmp/fp/foundation_policy/blob && touch /tmp/fp/foundation_policy/__init__.py
+  cp .whl/raptor_checkpoint.h5 /tmp/fp/foundation_policy/blob/checkpoint.h5
+  export PYTHONPATH=$PYTHONPATH:/tmp/fp
+fi
 nvidia-smi -L
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 limit="${JOB_TIMEOUT:-580}"
@@ -65,6 +71,20 @@ for job in "${@:-sim}"; do
         timeout "$limit" python3 -m jaxfly bench sim --backend mjx --batch "$b" --steps "${MJX_STEPS:-100}" \
           --min-seconds 0.5 --json "$out/sim_mjx_$b.json"
       done
+      ;;
+    vln)
+      # VLN_EPISODES: batch sizes of 30 s lab episodes (the per-stage table with --stages).
+      timeout "$limit" python3 -m jaxfly bench vln --episodes "${VLN_EPISODES:-256,4096}" --duration 30 \
+        --stages --json "$out/vln.json"
+      ;;
+    vln-sweep)
+      # The airframe stress test: VLN_AIRFRAMES sampled airframes on lab (one layout each).
+      timeout "$limit" python3 -m jaxfly sweep --scenario vln --scene "${VLN_SCENE:-lab}" \
+        --airframes "${VLN_AIRFRAMES:-4096}" --no-progress --out "$out/vln_sweep"
+      ;;
+    eval)
+      # The paper's tables with EVAL_EPISODES flights per referent and set.
+      timeout "$limit" python3 -m jaxfly eval paper --episodes "${EVAL_EPISODES:-1000}" --out "$out/eval"
       ;;
     sweep)
       # foundation-policy and l2f are not installed there: the checkpoint travels with the wheels.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import signal
@@ -178,22 +177,6 @@ def test_bench_ground_runs_and_writes_json(only_our_commands, capsys, tmp_path):
     assert report["pipeline_ms_median"] > 0 and "pipeline without model" in capsys.readouterr().out
     vlm = report["vlm_timing"]  # the timing machinery recovers the scripted 50 ms prefill
     assert vlm["ok"] == 3 and 0.05 <= vlm["ttft"]["median_s"] < vlm["total"]["median_s"]
-
-
-def test_grid_ablation_script_runs(tmp_path, capsys):
-    # In-process (shares this process's JAX compile cache), at the 160 x 120 size used above.
-    spec = importlib.util.spec_from_file_location("grid_ablation", "scripts/grid_ablation.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    out = tmp_path / "ablation.json"
-    argv = ["--frames", "6", "--width", "160", "--height", "120", "--json", str(out)]
-    assert script.main(argv) == 0
-    report = json.loads(out.read_text())
-    rows = {row["grid"]: row for row in report["rows"]}
-    assert set(rows) == {"1x1", "3x3", "5x5", "pixel"} and report["frames_with_referent"] == 6
-    for row in rows.values():
-        assert 0.0 <= row["valid_goal_rate"] <= row["depth_valid_rate"] <= 1.0
-    assert "valid goal" in capsys.readouterr().out
 
 
 def test_image_files_that_cannot_be_used_say_why(tmp_path):

@@ -51,7 +51,9 @@ def wilson_interval(
     denom = 1.0 + z**2 / m
     centre = (p + z**2 / (2 * m)) / denom
     half = z * np.sqrt(p * (1 - p) / m + z**2 / (4 * m**2)) / denom
-    return np.where(n > 0, centre - half, 0.0), np.where(n > 0, centre + half, 1.0)
+    # Exactly 0 (1) with no success (failure): the formula gives it only up to rounding.
+    lo, hi = np.where(k == 0, 0.0, centre - half), np.where(k == m, 1.0, centre + half)
+    return np.where(n > 0, lo, 0.0), np.where(n > 0, hi, 1.0)
 
 
 def binned_success(

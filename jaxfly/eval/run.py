@@ -1,0 +1,238 @@
+"""``jaxfly eval paper``'s work: fly the sets, replay the frames, build the tables and figures.
+
+With the oracle grounder every flight goes through the batched runner (:mod:`jaxfly.eval.
+flights`). With a real VLM server (``openai``, ``ollama``), the Table I and Table V flights go
+one by one through the single-episode runner (:func:`jaxfly.sim.episode.run_episode`: sim time
+advanced by each answer's measured latency), Table II is measured from those answers, and
+Table IV asks the server about the replay frames (rendered in colour from their logged poses);
+Table III stays a replay of the depth frames through the oracle's commitment model, since it
+measures the depth readout of each grid, not the VLM.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxfly.eval import flights, replay, tables
+from jaxfly.eval.flights import EvalConfig, FlightSet
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import make_backend
+from jaxfly.grounding.grid import GRID_MODES, cell_name
+from jaxfly.grounding.parse import parse_reply
+from jaxfly.sim import fly_figures, vln
+from jaxfly.sim.episode import EpisodeConfig, run_episode
+from jaxfly.sim.vln import VlnConfig
+from jaxfly.world import camera, rendering
+from jaxfly.world.scene import REFERENTS
+
+GROUNDERS = ("oracle", "openai", "ollama")
+Progress = Callable[[str], None]
+
+
+def _intrinsics() -> camera.Intrinsics:
+    return camera.D435I_COLOUR_640X480.scaled(VlnConfig().image_scale)
+
+
+def _episode_cfg(cfg: EvalConfig, grounder: str, url: str | None, **kw: object) -> EpisodeConfig:
+    return EpisodeConfig(
+        grounder=grounder, url=url, airframe=cfg.airframe, duration_s=cfg.duration_s, **kw
+    )
+
+
+def _fly_one_by_one(
+    cfg: EvalConfig, grounder: str, url: str, say: Progress
+) -> tuple[dict[str, FlightSet], dict]:
+    """Tables I and V through the single-episode runner with a real server; and its latencies."""
+    sets, latency = {}, {"time_to_first_token_s": [], "total_s": []}
+    plan = []
+    if cfg.needs_lab:
+        plan += [("lab", "lab", r, s) for r in REFERENTS for s in cfg.seeds()]
+    if cfg.needs_clutter:
+        plan += [("clutter", "lab_clutter", "trash bin", s) for s in cfg.seeds()]
+    for i, (name, scene, referent, seed) in enumerate(plan):
+        say(f"flight {i + 1}/{len(plan)}: {scene}, {referent}, seed {seed}")
+        t0 = time.perf_counter()
+        ep = run_episode(
+            _episode_cfg(cfg, grounder, url, scene=scene, instruction=f"go to the {referent}",
+                         seed=seed)
+        )  # fmt: skip
+        fs = sets.setdefault(name, FlightSet(name, scene, [], [], []))
+        fs.referents.append(referent)
+        fs.seeds.append(seed)
+        fs.rows.append(ep["metrics"])
+        fs.run_s += time.perf_counter() - t0
+        for r in ep["records"]:
+            if r.get("kind") == "grounding":
+                t = r.get("timings") or {}
+                if t.get("ttft") is not None:
+                    latency["time_to_first_token_s"].append(float(t["ttft"]))
+                if t.get("total"):
+                    latency["total_s"].append(float(t["total"]))
+    return sets, latency
+
+
+def _ask_server(frames: dict, grounder: str, url: str, say: Progress) -> dict:
+    """Table IV with a real VLM: every replay frame, rendered in colour, asked per referent."""
+    intr, grid = _intrinsics(), GRID_MODES["3x3"]
+    backend = make_backend(grounder, url=url)
+    logged = np.asarray(frames["logged"])
+    draw = jax.jit(lambda scene, pose: rendering.render(scene, pose, intr).rgb)
+    flight_ids, slots = np.nonzero(logged)
+    answers = {r: [] for r in REFERENTS}
+    for j, (f, s) in enumerate(zip(flight_ids, slots, strict=True)):
+        say(f"replay frame {j + 1}/{len(slots)}")
+        scene = jax.tree.map(lambda x, f=f: x[f], frames["scene"])
+        pose = jax.tree.map(lambda x, f=f, s=s: x[f, s], frames["pose"])
+        rgb = np.asarray(draw(scene, pose))
+        for referent in REFERENTS:
+            reply = backend.query(GroundingRequest(image=rgb, instruction=f"go to the {referent}"))
+            parsed = parse_reply(reply.text, grid) if reply.ok else None
+            # A failed query or a reply outside the contract commits to nothing, as in flight.
+            answers[referent].append(parsed.cell if parsed is not None and parsed.valid else -1)
+    rows = []
+    for referent in REFERENTS:
+        a = np.asarray(answers[referent], int)
+        committed = a[a >= 0]
+        modal, share = replay._modal(committed)  # noqa: SLF001 - the package's own helper
+        rows.append(
+            {
+                "referent": referent,
+                "frames": int(a.size),
+                "in_view_rate": None,
+                "true_region": None,
+                "not_visible": float(np.mean(a < 0)) if a.size else None,
+                "modal_region": None if modal is None else cell_name(grid, modal),
+                "share": share,
+            }
+        )
+    return {"frames": int(len(slots)), "rows": rows, "backend": grounder}
+
+
+def _figures(cfg: EvalConfig, out: Path, say: Progress) -> list[str]:
+    """Fig. 4 and Fig. 5 style figures for one oracle flight of each referent."""
+    paths = []
+    for referent in REFERENTS:
+        say(f"figures: {referent}")
+        slug = referent.replace(" ", "_")
+        ep = run_episode(
+            _episode_cfg(cfg, "oracle", None, instruction=f"go to the {referent}", seed=cfg.seed)
+        )
+        fig5, fig4 = out / f"fig5_trajectory_{slug}.png", out / f"fig4_frame_{slug}.png"
+        fly_figures.trajectory_png(ep, fig5)
+        fly_figures.frame_png(ep, fig4)
+        paths += [str(fig4), str(fig5)]
+    return paths
+
+
+def evaluate(
+    cfg: EvalConfig,
+    out: Path,
+    grounder: str = "oracle",
+    url: str | None = None,
+    say: Progress = print,
+    stage_ms: Callable[[VlnConfig, vln.Episodes], dict] | None = None,
+) -> dict:
+    """Flies, replays and tabulates; returns the report (see :mod:`jaxfly.eval.writer`).
+
+    Args:
+        cfg: What to fly.
+        out: Output folder (the figures go there).
+        grounder: ``oracle``, or a real server's backend (``openai``, ``ollama``).
+        url: The server of a real backend.
+        say: Progress lines.
+        stage_ms: Given the lab set's batch (config, episodes), returns the per-stage compute
+            table for Table I (None: not measured; nor for flights flown one by one).
+
+    Raises:
+        ValueError: For an unknown grounder, or a real one without ``url``.
+    """
+    if grounder not in GROUNDERS:
+        raise ValueError(f"unknown grounder {grounder!r}: choose from {', '.join(GROUNDERS)}")
+    if grounder != "oracle" and not url:
+        raise ValueError(f"--grounder {grounder} needs --url (the VLM server)")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    say_set = lambda k, n: say(f"  camera period {k}/{n}")  # noqa: E731
+    latency = None
+    if grounder == "oracle":
+        sets = flights.fly(cfg, say_set)
+    else:
+        sets, latency = _fly_one_by_one(cfg, grounder, url, say)
+        if cfg.needs_replay:
+            only_replay = dataclasses.replace(cfg, tables=("III",))
+            sets.update(flights.fly(only_replay, say_set))
+    report: dict = {"config": _config_dict(cfg, grounder, url)}
+    if "I" in cfg.tables:
+        lab = sets["lab"]
+        measure = stage_ms is not None and lab.batch is not None
+        report["table_I"] = tables.table_i(lab, stage_ms(*lab.batch) if measure else None)
+    if "II" in cfg.tables:
+        report["table_II"] = tables.table_ii(latency)
+    if "III" in cfg.tables:
+        ablation = replay.grid_ablation(sets["replay"].frames, _intrinsics(), cfg.oracle, cfg.seed)
+        report["table_III"] = tables.table_iii(ablation)
+    if "IV" in cfg.tables:
+        frames = sets["replay"].frames
+        selection = (
+            replay.region_selection(frames, cfg.oracle, cfg.seed)
+            if grounder == "oracle"
+            else _ask_server(frames, grounder, url, say)
+        )
+        report["table_IV"] = tables.table_iv(selection)
+    if "V" in cfg.tables:
+        report["table_V"] = tables.table_v(sets["clutter"])
+    if {"lab", "clutter"} & set(sets):
+        report["failure_attribution"] = tables.failure_attribution(sets)
+    report["figures"] = _figures(cfg, out, say) if cfg.figures else []
+    report["timing"] = {
+        "wall_s": time.perf_counter() - t0,
+        "sets": {n: {"compile_s": s.compile_s, "run_s": s.run_s} for n, s in sets.items()},
+    }
+    report["header"] = _header(cfg, grounder, report["timing"]["wall_s"])
+    return report
+
+
+def _config_dict(cfg: EvalConfig, grounder: str, url: str | None) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["oracle"] = {k: float(np.asarray(v)) for k, v in d["oracle"].items()}
+    return {**d, "grounder": grounder, "url": url}
+
+
+def _header(cfg: EvalConfig, grounder: str, wall_s: float) -> str:
+    circular = (
+        " With the oracle grounder the grounding rates (not-visible, modal region) are the "
+        "oracle's own Table IV rates, so Table IV and the grounding part of the failures are "
+        "circular; the flights, the depth readout, the map, the planner and the tracking are "
+        "simulated."
+        if grounder == "oracle"
+        else ""
+    )
+    return (
+        f"{cfg.episodes} flights per referent and set, airframe {cfg.airframe}, seeds "
+        f"{cfg.seed}-{cfg.seed + cfg.episodes - 1}, timeout {cfg.duration_s:g} s, grounder "
+        f"{grounder}; {wall_s:.0f} s wall time, compile included.{circular} Definitions: "
+        "docs/eval.md."
+    )
+
+
+def stage_table(cfg: VlnConfig, episodes: vln.Episodes) -> dict:
+    """Per-stage compute of the lab program on its own batch (Table I's last column).
+
+    Returns:
+        Per stage: ``ms_per_sim_s``, compute per simulated second of one episode [ms] (the
+        batch's, divided by its episodes), and ``share`` of the stages' sum.
+    """
+    from jaxfly.sim import vln_profile  # noqa: PLC0415 - measured only when asked for
+
+    n = int(np.shape(episodes.seed)[0])
+    stages = vln_profile.stage_times(cfg, episodes)["stages"]
+    return {
+        name: {"ms_per_sim_s": 1e3 * row["s_per_sim_s"] / n, "share": row["share"]}
+        for name, row in stages.items()
+    }
