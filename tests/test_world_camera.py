@@ -172,3 +172,20 @@ def test_without_opengl_the_message_says_what_to_install(monkeypatch):
     with pytest.warns(UserWarning, match="libegl1"):
         image, which = mj_render.vlm_rgb(layout.scene, pose, INTR)
     assert which == "jax" and image.shape == (INTR.height, INTR.width, 3)
+
+
+def test_a_strided_camera_sees_the_same_rays_as_the_pixels_it_keeps():
+    full = camera.D435I_COLOUR_640X480.scaled(0.25)
+    sub = full.strided(2, 1)
+    assert (sub.width, sub.height) == (len(range(1, 159, 2)), len(range(1, 119, 2)))
+    kept = np.asarray(camera.pixel_rays(full, jnp.float32))[1:119:2, 1:159:2]
+    np.testing.assert_allclose(np.asarray(camera.pixel_rays(sub, jnp.float32)), kept, atol=1e-6)
+    scene = layouts.generate("lab", jax.random.key(0), count=1).scene
+    scene = jax.tree.map(lambda x: x[0], scene)
+    pose = mounted_pose(jnp.asarray([0.0, 0.0, 1.2]), jnp.asarray([1.0, 0, 0, 0]), VLN_MOUNT)
+    whole = rendering.render_depth(scene, *camera.camera_frame(pose), full)
+    part = rendering.render_depth(scene, *camera.camera_frame(pose), sub)
+    # float32 rays built two ways: depths agree to 1e-4 (relative).
+    np.testing.assert_allclose(np.asarray(part), np.asarray(whole)[1:119:2, 1:159:2], rtol=1e-4)
+    with pytest.raises(ValueError, match="no pixel"):
+        full.strided(0)

@@ -47,6 +47,23 @@ PAPER_VLM_LATENCY_S = 0.79  # Table II, total inference, median
 LAB_MAP = MapConfig(
     resolution=0.1, shape=(80, 70, 30), inflation=0.2, ground_height=0.0, ceiling_height=2.6
 )
+# The map reads every second pixel inside a one-pixel margin (EGO's skip_pixel). Frames taken
+# only for the map are rendered at just those pixels (the camera of ``fusion_intrinsics``), a
+# quarter of the rays; grounding frames are rendered whole and the map reads them the same way
+# (``fused_pixels``), so every frame reaches the map through the same rays.
+FUSION_MAP = dataclasses.replace(LAB_MAP, pixel_skip=1, image_margin=0)
+
+
+def fusion_intrinsics(intr: camera.Intrinsics) -> camera.Intrinsics:
+    """The camera of the pixels the lab map reads from frames of ``intr``."""
+    return intr.strided(LAB_MAP.pixel_skip, LAB_MAP.image_margin)
+
+
+def fused_pixels(depth: jax.Array) -> jax.Array:
+    """The pixels of a whole frame that the lab map reads (a frame of ``fusion_intrinsics``)."""
+    skip, margin = LAB_MAP.pixel_skip, LAB_MAP.image_margin
+    h, w = depth.shape[-2:]
+    return depth[..., margin : h - margin : skip, margin : w - margin : skip]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,13 +156,22 @@ class _Programs:
         self.ticks = max(1, round(TICK_HZ / camera_hz))
         mount, intr, fc = camera.VLN_MOUNT, self.intr, self.flight_cfg
 
+        fusion_intr = fusion_intrinsics(intr)
+
         def sense(key: jax.Array, scene: Any, quad: Any) -> tuple:
             pose = camera.mounted_pose(quad.position, quad.quaternion, mount)
             frame, depth = depth_model.sensed_frame(key, scene, pose, intr)
             return frame, depth
 
+        def sense_for_map(key: jax.Array, scene: Any, quad: Any) -> jax.Array:
+            pose = camera.mounted_pose(quad.position, quad.quaternion, mount)
+            return depth_model.sensed_frame(key, scene, pose, fusion_intr, rgb=False)[1]
+
         self.sense = jax.jit(sense)
-        self.fuse = jax.jit(lambda m, q, d: flight.fuse_view(LAB_MAP, m, q, d, mount, intr))
+        self.sense_for_map = jax.jit(sense_for_map)
+        self.fuse = jax.jit(
+            lambda m, q, d: flight.fuse_view(FUSION_MAP, m, q, d, mount, fusion_intr)
+        )
         self.advance = jax.jit(
             lambda c, g, goal, new: flight.advance(
                 fc, policy, params, airframe, c, g, goal, new, self.ticks
@@ -200,8 +226,13 @@ def run_episode(cfg: EpisodeConfig, backend: Any = None) -> dict:
     tick_s = 1.0 / TICK_HZ
     for k in range(frames):
         t = k / cfg.camera_hz
-        frame, depth = progs.sense(jax.random.fold_in(k_sense, k), layout.scene, carry.quad)
-        log_map, grid = progs.fuse(log_map, carry.quad, depth)
+        k_frame = jax.random.fold_in(k_sense, k)
+        if k % query_every == 0:
+            frame, depth = progs.sense(k_frame, layout.scene, carry.quad)
+            map_depth = fused_pixels(depth)
+        else:
+            map_depth = progs.sense_for_map(k_frame, layout.scene, carry.quad)
+        log_map, grid = progs.fuse(log_map, carry.quad, map_depth)
         if k % query_every == 0:
             answer, seen = _ground(
                 cfg, backend, referent, layout, frame, depth, carry.quad, progs, proj, k, t

@@ -41,7 +41,7 @@ from jaxfly.grounding.project import make_projection_params
 from jaxfly.planner import LogOddsMap
 from jaxfly.policy import get_policy
 from jaxfly.sim import vln_log, vln_metrics
-from jaxfly.sim.episode import LAB_MAP, TICK_HZ
+from jaxfly.sim.episode import FUSION_MAP, LAB_MAP, TICK_HZ, fused_pixels, fusion_intrinsics
 from jaxfly.sim.vln_config import Episodes, VlnConfig, make_episodes
 from jaxfly.sim.vln_metrics import records
 from jaxfly.sim.vln_stages import (
@@ -125,6 +125,7 @@ class _Program:
         self.policy, self.shared = get_policy(cfg.policy)
         self.fc = flight.FlightConfig()
         self.intr = camera.D435I_COLOUR_640X480.scaled(cfg.image_scale)
+        self.fusion_intr = fusion_intrinsics(self.intr)
         self.proj = make_projection_params(altitude_band_m=0.0)
         self.sup_params = supervisor_jax.make_params(SupervisorConfig())
         self.generate = layouts.generator(cfg.scene)
@@ -174,14 +175,43 @@ class _Program:
         )
         return spec, lane
 
-    def _perceive(self, k: jax.Array, spec: _Spec, lane: _Lane) -> tuple:
-        quad, mount = lane.flight.quad, camera.VLN_MOUNT
-        pose = camera.mounted_pose(quad.position, quad.quaternion, mount)
-        frame, depth = depth_model.sensed_frame(
-            jax.random.fold_in(spec.k_sense, k), spec.layout.scene, pose, self.intr, rgb=False
+    def _sense(self, k: jax.Array, spec: _Spec, lane: _Lane, whole: bool) -> tuple:
+        """This period's frame: whole (a grounding frame) or only the pixels the map reads.
+
+        Returns:
+            ``(instance, depth, map_depth, pose)``; a map-only frame has no instance image or
+            whole depth (zeros of their shape: the program's branches agree on shapes).
+        """
+        quad = lane.flight.quad
+        pose = camera.mounted_pose(quad.position, quad.quaternion, camera.VLN_MOUNT)
+        key = jax.random.fold_in(spec.k_sense, k)
+        if whole:
+            frame, depth = depth_model.sensed_frame(
+                key, spec.layout.scene, pose, self.intr, rgb=False
+            )
+            return frame.instance, depth, fused_pixels(depth), pose
+        _, map_depth = depth_model.sensed_frame(
+            key, spec.layout.scene, pose, self.fusion_intr, rgb=False
         )
-        log_map, grid = flight.fuse_view(LAB_MAP, lane.log_map, quad, depth, mount, self.intr)
-        return frame.instance, depth, pose, log_map, grid
+        shape = (self.intr.height, self.intr.width)
+        return jnp.zeros(shape, jnp.int32), jnp.zeros(shape, map_depth.dtype), map_depth, pose
+
+    def _perceive(self, k: jax.Array, query: jax.Array, spec: _Spec, lanes: _Lane) -> tuple:
+        """Every lane's frame (whole on grounding periods) fused into its map."""
+
+        def sense(whole: bool) -> tuple:
+            return jax.vmap(functools.partial(self._sense, k, whole=whole))(spec, lanes)
+
+        inst, depth, map_depth, pose = jax.lax.cond(
+            query, lambda: sense(True), lambda: sense(False)
+        )
+        fuse = functools.partial(
+            flight.fuse_view, FUSION_MAP, mount=camera.VLN_MOUNT, intrinsics=self.fusion_intr
+        )
+        log_map, grids = jax.vmap(
+            lambda m, q, d: fuse(log_map=m, quad=q, depth=d)
+        )(lanes.log_map, lanes.flight.quad, map_depth)  # fmt: skip
+        return inst, depth, pose, log_map, grids
 
     def _ask(self, oracle: OracleParams, k: jax.Array, spec: _Spec, inst, depth, pose) -> Any:  # noqa: ANN001
         t_arrival = (k + self.cfg.latency_periods) / self.cfg.camera_hz
@@ -263,11 +293,9 @@ class _Program:
     ) -> tuple[_Lane, dict]:
         cfg = self.cfg
         before = lanes
-        inst, depth, pose, log_map, grids = jax.vmap(functools.partial(self._perceive, k))(
-            spec, lanes
-        )
-        lanes = lanes.replace(log_map=log_map)
         query = (k % cfg.grounding_every) == 0
+        inst, depth, pose, log_map, grids = self._perceive(k, query, spec, lanes)
+        lanes = lanes.replace(log_map=log_map)
         ask = jax.vmap(functools.partial(self._ask, oracle, k))
         answer = jax.lax.cond(
             query,

@@ -94,6 +94,27 @@ class Intrinsics:
             cy=(self.cy + 0.5) * factor - 0.5,
         )
 
+    def strided(self, step: int, margin: int = 0) -> Intrinsics:
+        """The camera of every ``step``-th pixel from ``margin`` on: ``u = margin + step * u'``.
+
+        A consumer that reads only those pixels of a frame (EGO's depth fusion reads every
+        second one inside a one-pixel margin) sees the same rays in a frame of this camera.
+
+        Raises:
+            ValueError: If ``step`` < 1, ``margin`` < 0, or no pixel is left.
+        """
+        width = len(range(margin, self.width - margin, step)) if step >= 1 else 0
+        height = len(range(margin, self.height - margin, step)) if step >= 1 else 0
+        if step < 1 or margin < 0 or not (width and height):
+            raise ValueError(f"step {step} and margin {margin} leave no pixel of {self}")
+        return Intrinsics(
+            width=width,
+            height=height,
+            focal=self.focal / step,
+            cx=(self.cx - margin) / step,
+            cy=(self.cy - margin) / step,
+        )
+
     def resized(self, width: int, height: int) -> Intrinsics:
         """This camera resized to ``width`` x ``height``; the aspect ratio must be kept.
 
