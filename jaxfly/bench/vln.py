@@ -5,8 +5,12 @@ Each row flies ``episodes`` lab episodes ("go to the trash bin", seeds ``seed`` 
 batched planning, RAPTOR, l2f dynamics): the first call (trace, compile and run) and a second
 call (run only) are timed. ``sim_s_per_wall_s`` counts the simulated seconds of every episode
 (an episode stops when it has held at the goal for 1 s) over the second call's wall time.
+``--stages`` adds each stage's compute time per simulated second of the batch and its share
+(:func:`jaxfly.sim.vln_profile.stage_times`: the stages timed one by one on a mid-flight batch,
+so their sum differs from the whole program's time, which the row also gives).
 
     jaxfly bench vln --episodes 1,256 --duration 10 --json out/vln.json
+    jaxfly bench vln --episodes 16 --duration 10 --stages
 """
 
 from __future__ import annotations
@@ -29,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--oracle", default="paper", choices=ORACLES, help="oracle noise model")
     parser.add_argument("--plan-lanes", type=int, default=None, help="plans per planning tick")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--stages", action="store_true", help="add per-stage compute time (vln_profile) per row"
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per stage (--stages)")
     parser.add_argument("--json", default=None, help="write the report here")
 
 
@@ -50,7 +58,7 @@ def _row(args: argparse.Namespace, n: int) -> dict:
     out = vln.run_vln(cfg, episodes, oracle)
     wall = time.perf_counter() - start
     simulated = float(np.sum(out["flight_time_s"]))
-    return {
+    row = {
         "episodes": n,
         "first_call_s": first,
         "run_s": wall,
@@ -60,22 +68,47 @@ def _row(args: argparse.Namespace, n: int) -> dict:
         "success_rate": float(np.mean(out["success"])),
         "plans": int(np.sum(out["plans"])),
     }
+    if args.stages:
+        from jaxfly.sim.vln_profile import stage_times
+
+        row["stages"] = stage_times(cfg, episodes, oracle, args.repeats)
+    return row
 
 
 def run(args: argparse.Namespace) -> int:
     """Runs the rows, prints a table, writes the JSON report."""
     if args.duration <= 0:
         raise ValueError(f"--duration must be > 0 s, got {args.duration}")
+    if args.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     rows = []
     for n in parse_list(args.episodes, int):
         if n < 1:
             raise ValueError(f"--episodes items must be >= 1, got {n}")
         rows.append(_row(args, n))
-        print_table(rows[-1:], list(rows[-1]))
+        print_table(rows[-1:], [c for c in rows[-1] if c != "stages"])
+        if "stages" in rows[-1]:
+            _print_stages(rows[-1]["stages"])
         write_report(args.json, _report(args, rows))  # kept if a later row fails
     print_table(rows, ["episodes", "first_call_s", "episodes_per_s", "sim_s_per_wall_s"])
     write_report(args.json, _report(args, rows))
     return 0
+
+
+def _print_stages(result: dict) -> None:
+    from jaxfly.sim.vln_profile import stage_rows
+
+    print(f"stages at camera period {result['period']} ({result['episodes']} episodes):")
+    print_table(
+        stage_rows(result), ["stage", "s_per_call", "calls_per_sim_s", "s_per_sim_s", "share"]
+    )
+    plan = result["planning"]
+    print(
+        f"sum {result['stages_s_per_sim_s']:.4g} s per simulated s; whole program "
+        f"{result['program_s_per_sim_s']:.4g}; planning: {plan['plan_lanes']} lanes per call, "
+        f"busy share {plan['busy_share'][0]:.3g}..{plan['busy_share'][1]:.3g} of "
+        f"{plan['planning_ticks_per_s']:.3g} planning ticks/s"
+    )
 
 
 def _report(args: argparse.Namespace, rows: list[dict]) -> dict:

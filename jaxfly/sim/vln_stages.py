@@ -151,6 +151,40 @@ class TickRecord(NamedTuple):
     planned: jax.Array
 
 
+def tick_track(
+    cfg: flight.FlightConfig,
+    policy: Policy,
+    policy_params: Any,
+    carry: flight.FlightCarry,
+    decision: FsmDecision,
+    goal: jax.Array,
+    new_goal: jax.Array,
+    trajectory: Spline,
+    status: jax.Array,
+    ran: jax.Array,
+) -> tuple[flight.FlightCarry, jax.Array, TickRecord]:
+    """:func:`tick_apply` up to the dynamics: the plan's outcome (or a wait), bridge, policy.
+
+    Returns:
+        ``(carry, action, record)``: the carry with the FSM, bridge and policy advanced (the
+        vehicle not yet), the policy's motor command, and the record (its position is the
+        vehicle's before the step).
+    """
+    quad = carry.quad
+    obs = _obs(carry, goal, new_goal)
+    fsm, out = fsm_apply(cfg.fsm, cfg.ego, decision, obs, trajectory, status, ran)
+    bridge, sp, report = bridge_step(cfg.bridge, carry.stack.bridge, out, quad.position)
+    target = Setpoint(
+        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
+    )
+    policy_carry, action = policy.step(policy.config, policy_params, carry.policy, quad, target)
+    new = flight.FlightCarry(
+        quad=quad, policy=policy_carry, stack=stack_tick.TickState(fsm=fsm, bridge=bridge)
+    )
+    record = TickRecord(quad.position, sp.position, report, out.new_trajectory, out.planned)
+    return new, action, record
+
+
 def tick_apply(
     cfg: flight.FlightConfig,
     policy: Policy,
@@ -166,21 +200,14 @@ def tick_apply(
 ) -> tuple[flight.FlightCarry, TickRecord]:
     """The second half of :func:`jaxfly.stack.flight.tick`.
 
-    The plan's outcome (or a wait), the bridge, the policy and 10 ms of dynamics.
+    The plan's outcome (or a wait), the bridge, the policy (:func:`tick_track`) and 10 ms of
+    dynamics.
     """
-    quad = carry.quad
-    obs = _obs(carry, goal, new_goal)
-    fsm, out = fsm_apply(cfg.fsm, cfg.ego, decision, obs, trajectory, status, ran)
-    bridge, sp, report = bridge_step(cfg.bridge, carry.stack.bridge, out, quad.position)
-    target = Setpoint(
-        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
+    carry, action, record = tick_track(
+        cfg, policy, policy_params, carry, decision, goal, new_goal, trajectory, status, ran
     )
-    policy_carry, action = policy.step(policy.config, policy_params, carry.policy, quad, target)
-    quad = step(airframe, quad, action, cfg.fsm.tick)
-    new = flight.FlightCarry(
-        quad=quad, policy=policy_carry, stack=stack_tick.TickState(fsm=fsm, bridge=bridge)
-    )
-    return new, TickRecord(quad.position, sp.position, report, out.new_trajectory, out.planned)
+    quad = step(airframe, carry.quad, action, cfg.fsm.tick)
+    return carry.replace(quad=quad), record._replace(position=quad.position)
 
 
 def plan_some(

@@ -1,0 +1,290 @@
+"""Per-stage compute time of the batched VLN program (:func:`jaxfly.sim.vln.run_vln`).
+
+The program is one ``lax.while_loop``, so a profiler sees one fused computation. Here each stage
+of a camera period runs as its own jitted, vmapped function on a batch flown mid-flight by the
+compiled program (goals published, trajectories flying), with the modules the program calls:
+
+============  =========================================================  ====================
+stage         function (per episode, ``vmap`` over the batch)            calls per sim s
+============  =========================================================  ====================
+camera        the program's frame of a map-only period: render and       camera rate less
+              depth model at the pixels the map reads                    camera_whole's
+              (``episode.fusion_intrinsics``)
+camera_whole  the program's whole frame of a grounding period            camera rate /
+              (160 x 120) and the map's pixels of it                     ``grounding_every``
+fusion        ``stack.flight.fuse_view`` (``episode.FUSION_MAP``)        camera rate (5 Hz)
+grounding     ``vln_stages.ground`` (oracle + projection)                as camera_whole
+supervisor    the program's delivery (``supervisor_jax.step``, twice)    camera rate
+decide        ``vln_stages.tick_decide`` (replan FSM decide)             100 Hz
+planning      ``vln_stages.plan_some`` on the batch, every lane          planning ticks
+              wanting a plan (``plan_lanes`` plans in one                that plan
+              ``vmap(plan)``)
+tracking      ``vln_stages.tick_track`` (FSM apply, bridge, RAPTOR)      100 Hz
+dynamics      ``jaxfly.dynamics.step`` (the l2f-exact step, 10 ms)       100 Hz
+metrics       ``vln_metrics.on_tick``                                    100 Hz
+============  =========================================================  ====================
+
+Planning does not run on every planning tick: the program skips the planner when no lane wants
+a plan. Its rate is measured on the whole flight (the batch flies on to the timeout, or until
+every episode has ended, after the timed state is kept): from each period's count of plans (per
+lane and in all), the planning ticks that ran lie between the fewest that could hold the plans
+(``plan_lanes`` per tick, a lane once per tick) and one plan per tick; the upper bound is the one
+charged. The sum over stages differs from the whole program's time (also given, timed on the
+same flight): separate calls pay dispatch and argument transfers the fused loop does not, and
+miss fusion across stages.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfly.dynamics import step
+from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
+from jaxfly.sim import vln, vln_metrics
+from jaxfly.sim.episode import FUSION_MAP, TICK_HZ
+from jaxfly.sim.vln_stages import plan_some, tick_decide, tick_track
+from jaxfly.stack import flight
+from jaxfly.world import camera
+
+STAGES = (
+    "camera",
+    "camera_whole",
+    "fusion",
+    "grounding",
+    "supervisor",
+    "decide",
+    "planning",
+    "tracking",
+    "dynamics",
+    "metrics",
+)
+
+
+def _timed(fn: Callable[..., Any], args: tuple, repeats: int) -> tuple[Any, float]:
+    """The output of a warm-up call (compile excluded from the time) and the median call [s]."""
+    out = jax.block_until_ready(fn(*args))
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        samples.append(time.perf_counter() - t0)
+    return out, statistics.median(samples)
+
+
+def _fly(
+    advance: Any, oracle: OracleParams, spec: Any, state: Any, periods: int, keep: int
+) -> tuple[Any, np.ndarray, float, int]:
+    """Flies ``periods`` camera periods one compiled call each, recording plans per period.
+
+    Returns:
+        ``(kept, plans, seconds, flown)``: a copy of the state after period ``keep`` (the last
+        one when the flight ends first), plans per period and lane (flown x N), the wall time of
+        the calls, and the periods flown (fewer when every episode ended first).
+    """
+    plans = [np.asarray(state.lanes.metrics.plans)]
+    seconds, kept = 0.0, None
+    for _ in range(periods):
+        k = int(state.k)
+        if k == keep:  # the call donates its state: time a copy
+            kept = jax.tree.map(jnp.copy, state)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(advance(oracle, spec, state, jnp.asarray(k + 1, jnp.int32)))
+        seconds += time.perf_counter() - t0
+        if int(state.k) == k:  # every episode ended
+            break
+        plans.append(np.asarray(state.lanes.metrics.plans))
+    kept = state if kept is None else kept
+    return kept, np.diff(np.stack(plans), axis=0), seconds, len(plans) - 1
+
+
+def _busy_ticks(plans: np.ndarray, lanes_n: int, per_period: int) -> tuple[int, int]:
+    """Bounds on the planning ticks that ran, from per-period, per-lane plan counts."""
+    total = plans.sum(axis=1)
+    most = plans.max(axis=1, initial=0)
+    low = np.minimum(per_period, np.maximum(np.ceil(total / lanes_n), most))
+    high = np.minimum(per_period, total)
+    return int(low.sum()), int(high.sum())
+
+
+def _check(
+    cfg: vln.VlnConfig, episodes: vln.Episodes, repeats: int, warm_periods: int | None
+) -> int:
+    """Raises ValueError for a bad argument; returns the periods to fly before timing."""
+    if not isinstance(cfg, vln.VlnConfig):
+        raise ValueError(f"cfg must be a VlnConfig, got {type(cfg).__name__}")
+    if not isinstance(episodes, vln.Episodes):
+        raise ValueError(
+            f"episodes must be an Episodes batch (vln.make_episodes), got {type(episodes).__name__}"
+        )
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1 (timed calls per stage), got {repeats}")
+    warm_periods = min(30, cfg.periods) if warm_periods is None else warm_periods
+    if not 1 <= warm_periods <= cfg.periods:
+        raise ValueError(
+            f"warm_periods must be in [1, {cfg.periods}] (the camera periods flown before the "
+            f"stages are timed; the config has {cfg.periods}), got {warm_periods}"
+        )
+    return warm_periods
+
+
+def stage_times(
+    cfg: vln.VlnConfig,
+    episodes: vln.Episodes,
+    oracle: OracleParams | None = None,
+    repeats: int = 3,
+    *,
+    warm_periods: int | None = None,
+) -> dict:
+    """Per-stage compute time of :func:`jaxfly.sim.vln.run_vln` on a mid-flight batch.
+
+    Flies the batch with the compiled program (the same cache as ``run_vln``), one period a
+    call, to the timeout or until every episode has ended, keeping the state after
+    ``warm_periods``; then times each stage alone (module docstring) on that state: one
+    warm-up call, then the median of ``repeats`` blocking calls.
+
+    Args:
+        cfg: The batch's settings.
+        episodes: The episodes (:func:`jaxfly.sim.vln.make_episodes`).
+        oracle: The oracle's noise model (default: the paper's Table IV rates).
+        repeats: Timed calls per stage.
+        warm_periods: Camera periods flown before the state is kept for timing (default: 30,
+            or the config's periods when fewer).
+
+    Returns:
+        ``stages``: per stage (:data:`STAGES` order) ``s_per_call``, ``calls_per_sim_s``,
+        ``s_per_sim_s`` (compute per simulated second of the whole batch) and ``share`` (of the
+        stages' sum; the shares sum to 1); ``stages_s_per_sim_s``, that sum;
+        ``program_s_per_sim_s``, the compiled program's wall time per simulated second of the
+        batch on that flight; ``period``, the camera period timed; ``episodes``; ``repeats``;
+        ``planning``: ``plan_lanes`` (plans per planning call), ``planning_ticks_per_s``,
+        ``plans_per_sim_s`` (batch), ``busy_share`` (bounds on the share of planning ticks that
+        planned, the upper one charged) and ``lanes_per_call`` (plans per planning call that
+        ran, at the charged rate).
+
+    Raises:
+        ValueError: For a non-config or non-batch argument, ``repeats`` < 1, ``warm_periods``
+            outside [1, the config's periods], or a bad oracle model.
+    """
+    warm_periods = _check(cfg, episodes, repeats, warm_periods)
+    # As run_vln normalises it, so the cached compiled program is found.
+    oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
+    oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
+    program = vln._program(cfg)  # noqa: SLF001 - the program run_vln flies, same cache
+    start, advance, _, _ = program.compiled(episodes, oracle)
+    spec, state = start(episodes)
+    state, plans, flown_s, flown = _fly(advance, oracle, spec, state, cfg.periods, warm_periods)
+    n = int(state.lanes.done.shape[0])
+    # The planner's batch size, as the program's tick loop sizes it.
+    lanes_n = min(cfg.plan_lanes or math.ceil(n / 4), n)
+    per_period = math.ceil(cfg.ticks / cfg.plan_every_ticks)
+    low, high = _busy_ticks(plans, lanes_n, per_period)
+
+    k, lanes, fc = state.k, state.lanes, program.fc
+    mount, times = camera.VLN_MOUNT, {}
+
+    # The program's own frame function: map-only frames on 9 periods in 10, whole ones to ground.
+    def v_sense(whole: bool) -> Callable[..., Any]:
+        sense = functools.partial(program._sense, whole=whole)  # noqa: SLF001
+        return jax.jit(jax.vmap(sense, in_axes=(None, 0, 0)))
+
+    _, times["camera"] = _timed(v_sense(False), (k, spec, lanes), repeats)
+    (inst, depth, map_depth, pose), times["camera_whole"] = _timed(
+        v_sense(True), (k, spec, lanes), repeats
+    )
+    fuse = functools.partial(
+        flight.fuse_view, FUSION_MAP, mount=mount, intrinsics=program.fusion_intr
+    )
+    v_fuse = jax.jit(jax.vmap(lambda m, q, d: fuse(log_map=m, quad=q, depth=d)))
+    fuse_args = (lanes.log_map, lanes.flight.quad, map_depth)
+    (log_map, grids), times["fusion"] = _timed(v_fuse, fuse_args, repeats)
+    v_ask = jax.jit(jax.vmap(program._ask, in_axes=(None, None, 0, 0, 0, 0)))  # noqa: SLF001
+    _, times["grounding"] = _timed(v_ask, (oracle, k, spec, inst, depth, pose), repeats)
+    v_deliver = jax.jit(jax.vmap(program._deliver, in_axes=(None, 0, 0)))  # noqa: SLF001
+    lanes, times["supervisor"] = _timed(
+        v_deliver, (k, spec, lanes.replace(log_map=log_map)), repeats
+    )
+
+    v_decide = jax.jit(jax.vmap(functools.partial(tick_decide, fc)))
+    fresh = lanes.new_goal
+    d, times["decide"] = _timed(v_decide, (lanes.flight, grids, lanes.goal, fresh), repeats)
+    # Every lane wants a plan: the cost of a planning tick that runs (``plan_lanes`` plans).
+    planning = jax.jit(functools.partial(plan_some, fc, lanes_n))
+    need = jnp.ones_like(lanes.done)
+    (traj, status, ran), times["planning"] = _timed(
+        planning, (d, grids, need, lanes.waited), repeats
+    )
+    v_track = jax.jit(jax.vmap(functools.partial(tick_track, fc, program.policy)))
+    track_args = (spec.policy_params, lanes.flight, d, lanes.goal, fresh, traj, status, ran)
+    (carry, action, rec), times["tracking"] = _timed(v_track, track_args, repeats)
+    v_step = jax.jit(jax.vmap(lambda a, q, u: step(a, q, u, fc.fsm.tick)))
+    moved, times["dynamics"] = _timed(v_step, (spec.airframe, carry.quad, action), repeats)
+    on_tick = functools.partial(
+        vln_metrics.on_tick,
+        success_radius_m=cfg.success_radius_m,
+        body_radius_m=cfg.body_radius_m,
+    )
+    v_metrics = jax.jit(jax.vmap(on_tick))
+    tick = jnp.broadcast_to(k * cfg.ticks, lanes.done.shape)
+    metric_args = (
+        lanes.metrics, spec.layout.scene, spec.referent, tick, moved.position, rec.setpoint,
+        rec.new_trajectory, rec.report, rec.planned, need & ~ran, lanes.committed,
+    )  # fmt: skip
+    _, times["metrics"] = _timed(v_metrics, metric_args, repeats)
+
+    planning_hz = TICK_HZ / cfg.plan_every_ticks
+    flown_sim_s = flown / cfg.camera_hz
+    busy = (low / (flown * per_period), high / (flown * per_period))
+    rates = {
+        "camera": cfg.camera_hz * (1 - 1 / cfg.grounding_every),
+        "camera_whole": cfg.camera_hz / cfg.grounding_every,
+        "fusion": cfg.camera_hz,
+        "grounding": cfg.camera_hz / cfg.grounding_every,
+        "supervisor": cfg.camera_hz,
+        "decide": TICK_HZ,
+        "planning": per_period * cfg.camera_hz * busy[1],
+        "tracking": TICK_HZ,
+        "dynamics": TICK_HZ,
+        "metrics": TICK_HZ,
+    }
+    cost = {s: times[s] * rates[s] for s in STAGES}
+    total = sum(cost.values())
+    return {
+        "episodes": n,
+        "period": int(k),
+        "repeats": repeats,
+        "stages": {
+            s: {
+                "s_per_call": times[s],
+                "calls_per_sim_s": rates[s],
+                "s_per_sim_s": cost[s],
+                "share": cost[s] / total,
+            }
+            for s in STAGES
+        },
+        "stages_s_per_sim_s": total,
+        "program_s_per_sim_s": flown_s / flown_sim_s,
+        "planning": {
+            "plan_lanes": lanes_n,
+            "planning_ticks_per_s": planning_hz,
+            "plans_per_sim_s": float(plans.sum()) / flown_sim_s,
+            "busy_share": busy,
+            "lanes_per_call": float(plans.sum()) / high if high else 0.0,
+        },
+    }
+
+
+def stage_rows(result: dict) -> list[dict]:
+    """The ``stages`` of a :func:`stage_times` result as table rows (one per stage)."""
+    return [{"stage": name, **row} for name, row in result["stages"].items()]
+
+
+__all__ = ["STAGES", "stage_rows", "stage_times"]
