@@ -55,6 +55,16 @@ def test_table_i_has_a_row_per_referent_with_the_columns(out):
     assert t["overall"]["flights"] == 2 * len(REFERENTS)
 
 
+def test_every_flight_is_in_the_report_and_waiting_lanes_still_fly(out):
+    flights = json.loads((out / "tables.json").read_text())["flights"]
+    assert len(flights["lab"]) == 2 * len(REFERENTS) and len(flights["replay"]) == 2
+    rows = flights["lab"] + flights["replay"]
+    # Eight lanes plan at most two at a time (plan_lanes: a quarter), and the queries are in
+    # step: some lanes wait for a plan, and they fly it once planned.
+    assert any(r["plans_deferred_ticks"] > 0 and r["plans"] > 0 for r in rows)
+    assert all(r["failure"] in FAILURES for r in rows if not r["success"])
+
+
 def test_replay_tables_use_the_logged_frames(out):
     report = json.loads((out / "tables.json").read_text())
     iii, iv = report["table_III"], report["table_IV"]

@@ -189,6 +189,13 @@ def evaluate(
         report["table_V"] = tables.table_v(sets["clutter"])
     if {"lab", "clutter"} & set(sets):
         report["failure_attribution"] = tables.failure_attribution(sets)
+    report["flights"] = {
+        name: [
+            {"referent": ref, "seed": seed, **row}
+            for ref, seed, row in zip(s.referents, s.seeds, s.rows, strict=True)
+        ]
+        for name, s in sets.items()
+    }
     report["figures"] = _figures(cfg, out, say) if cfg.figures else []
     report["timing"] = {
         "wall_s": time.perf_counter() - t0,
