@@ -15,6 +15,7 @@ BENCHMARKS: dict[str, str] = {
     "camera": "jaxfly.bench.camera",
     "faults": "jaxfly.bench.faults",
     "vln": "jaxfly.bench.vln",
+    "fusion": "jaxfly.bench.fusion",
 }
 
 

@@ -18,12 +18,14 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 from jax import lax
+from jax.custom_batching import custom_vmap
 
 from jaxfly.world.camera import Intrinsics
 from jaxfly.world.geometry import rasterize
 from jaxfly.world.scene import Scene
 
-_RAY_CHUNK = 4096  # rays per scan step in the fusion (bounds the (rays, samples) temporaries)
+_SCATTER_STEPS = 2  # scan steps of the fusion's miss scatter (>= 2: a loop of one is inlined)
+_INT32_LIMIT = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,8 +163,11 @@ def _flat_index(shape: tuple[int, int, int], idx: jax.Array) -> tuple[jax.Array,
     dims = jnp.asarray(shape, jnp.int32)
     inside = jnp.all((idx >= 0) & (idx < dims), axis=-1)
     safe = jnp.clip(idx, 0, dims - 1)
-    flat = (safe[..., 0] * shape[1] + safe[..., 1]) * shape[2] + safe[..., 2]
-    return flat, inside
+    # A sum over the axis (exact in int32) rather than elementwise: XLA keeps a reduction's
+    # result instead of recomputing it inside each consumer (the ray samples read their ray's
+    # end voxel once per sample).
+    strides = jnp.asarray([shape[1] * shape[2], shape[2], 1], jnp.int32)
+    return jnp.sum(safe * strides, axis=-1), inside
 
 
 def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
@@ -203,17 +208,24 @@ def _occupied(grid: OccupancyGrid, coords: tuple[jax.Array, jax.Array, jax.Array
 
 
 def dilate(occupied: jax.Array, radius: int) -> jax.Array:
-    """Cube dilation by ``radius`` voxels (EGO's inflation), separable along the three axes."""
+    """Cube dilation by ``radius`` voxels (EGO's inflation), separable along the three axes.
+
+    Each axis is an OR of ``2 * radius + 1`` shifted slices of the zero-padded grid: one
+    elementwise fusion, about twice as fast on XLA:CPU as ``lax.reduce_window`` (0.5 vs 1.0 ms a
+    80 x 70 x 30 grid at radius 2, vmapped over 16 grids; 2-core CPU, 2026-12-24).
+    """
     if radius <= 0:
         return occupied
-    window = 2 * radius + 1
     out = occupied
     for axis in range(3):
-        dims = [1, 1, 1]
-        dims[axis] = window
+        size = out.shape[axis]
         pad = [(0, 0)] * 3
         pad[axis] = (radius, radius)
-        out = lax.reduce_window(out, False, lax.bitwise_or, tuple(dims), (1, 1, 1), pad)
+        padded = jnp.pad(out, pad)
+        out = functools.reduce(
+            jnp.logical_or,
+            [lax.slice_in_dim(padded, d, d + size, axis=axis) for d in range(2 * radius + 1)],
+        )
     return out
 
 
@@ -303,7 +315,7 @@ def fuse_depth(
     n_vox = math.prod(cfg.shape)
     end_flat, end_in = _flat_index(cfg.shape, voxel_index(m.origin, cfg.resolution, end))
     hit_ok = is_hit & end_in
-    hits = jnp.zeros(n_vox, jnp.int32).at[jnp.where(hit_ok, end_flat, n_vox)].add(1, mode="drop")
+    hits = _voxel_counts(n_vox, jnp.where(hit_ok, end_flat, n_vox))
     misses = _count_misses(cfg, m.origin, cam_pos, unit, reach, valid, is_hit, end_flat)
     touched = (hits + misses) > 0
     delta = jnp.where(hits >= misses, cfg.hit, cfg.miss)
@@ -324,35 +336,100 @@ def _count_misses(
     is_hit: jax.Array,
     end_flat: jax.Array,
 ) -> jax.Array:
-    """Per-voxel count of rays crossing it (one per ray), in chunks of rays to bound memory."""
+    """Per-voxel count of rays crossing it (one per ray).
+
+    The samples' voxel indices are computed for all rays at once (one vectorised kernel) and
+    scattered in ``_SCATTER_STEPS`` steps of a ``lax.scan``. The loop is there to keep the two
+    apart: without it XLA:CPU fuses the index arithmetic into the scatter, where it runs on a
+    flattened index, element by element, about three times slower than index + scatter.
+    """
     n_vox = math.prod(cfg.shape)
     step = cfg.ray_step * cfg.resolution
     n_steps = int(math.ceil((cfg.max_ray_length + cfg.resolution) / step))
     s = (jnp.arange(n_steps, dtype=unit.dtype) + 0.5) * step
+    targets = _miss_targets(cfg, origin, cam_pos, s, unit, reach, valid, is_hit, end_flat)
     n_rays = unit.shape[0]
-    chunk = min(_RAY_CHUNK, n_rays)
-    n_chunks = -(-n_rays // chunk)
-    pad = n_chunks * chunk - n_rays
+    rows = -(-n_rays // _SCATTER_STEPS)
+    pad = rows * _SCATTER_STEPS - n_rays
+    targets = jnp.pad(targets, ((0, pad), (0, 0)), constant_values=n_vox)  # n_vox: no voxel
+    targets = targets.reshape(_SCATTER_STEPS, rows, n_steps)
 
-    def chunked(x: jax.Array) -> jax.Array:
-        x = jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)])
-        return x.reshape((n_chunks, chunk) + x.shape[1:])
+    def add(misses: jax.Array, part: jax.Array) -> tuple[jax.Array, None]:
+        return misses + _voxel_counts(n_vox, part), None
 
-    def add_chunk(misses: jax.Array, rays: tuple) -> tuple[jax.Array, None]:
-        u, r, ok, hit, ef = rays
-        pts = cam_pos + u[:, None, :] * s[None, :, None]  # (chunk, S, 3)
-        flat, inside = _flat_index(cfg.shape, voxel_index(origin, cfg.resolution, pts))
-        first = jnp.ones_like(flat[:, :1], bool)
-        new_voxel = jnp.concatenate([first, flat[:, 1:] != flat[:, :-1]], axis=1)
-        before_end = s[None, :] < r[:, None]
-        not_end_voxel = ~(hit[:, None] & (flat == ef[:, None]))
-        counted = ok[:, None] & inside & new_voxel & before_end & not_end_voxel
-        target = jnp.where(counted, flat, n_vox).reshape(-1)
-        return misses.at[target].add(1, mode="drop"), None
-
-    rays = tuple(chunked(x) for x in (unit, reach, valid, is_hit, end_flat))
-    misses, _ = lax.scan(add_chunk, jnp.zeros(n_vox, jnp.int32), rays)
+    misses, _ = lax.scan(add, jnp.zeros(n_vox, jnp.int32), targets)
     return misses
+
+
+def _miss_targets(
+    cfg: MapConfig,
+    origin: jax.Array,
+    cam_pos: jax.Array,
+    s: jax.Array,
+    unit: jax.Array,
+    reach: jax.Array,
+    valid: jax.Array,
+    is_hit: jax.Array,
+    end_flat: jax.Array,
+) -> jax.Array:
+    """Flat voxel index of every miss sample of rays (R,), as (R, S); ``prod(shape)`` where none.
+
+    Samples ``s`` (S,) along each ray, laid out (R, S); a sample counts if its voxel is inside the
+    map, differs from the previous sample's, lies before the ray's end and is not a hit ray's end
+    voxel. The coordinates are computed axis by axis: a trailing axis of 3 defeats XLA:CPU's
+    vectorisation. The arithmetic is :func:`voxel_index` of ``cam_pos + unit * s``.
+    """
+    idx, inside = [], True
+    for k in range(3):
+        i = voxel_index(origin[k], cfg.resolution, cam_pos[k] + unit[:, k, None] * s)
+        inside = inside & (i >= 0) & (i < cfg.shape[k])
+        idx.append(jnp.clip(i, 0, cfg.shape[k] - 1))
+    flat = (idx[0] * cfg.shape[1] + idx[1]) * cfg.shape[2] + idx[2]
+    # The previous sample's (clipped) voxel; -1 before the first sample, which always counts.
+    prev = jnp.pad(flat[:, :-1], ((0, 0), (1, 0)), constant_values=-1)
+    not_end_voxel = ~(is_hit[:, None] & (flat == end_flat[:, None]))
+    counted = valid[:, None] & inside & (flat != prev) & (s < reach[:, None]) & not_end_voxel
+    return jnp.where(counted, flat, math.prod(cfg.shape))
+
+
+def _voxel_counts(n: int, targets: jax.Array) -> jax.Array:
+    """How often each index in [0, n) occurs in ``targets``, int32 (n,); other values drop out.
+
+    A scatter-add of ones. Under ``jax.vmap`` the lanes' scatters become one scatter into the
+    flat (lanes * n) index space instead of vmap's batched scatter, whose two-component index
+    costs XLA:CPU about twice as much per update (measured on 16 lanes of 430k updates each).
+    """
+
+    @custom_vmap
+    def count(t: jax.Array) -> jax.Array:
+        # Index n collects what drops out; promised in bounds, so XLA adds no checks.
+        idx = jnp.where((t >= 0) & (t < n), t, n).reshape(-1, 1)
+        dnums = lax.ScatterDimensionNumbers(
+            update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
+        )
+        ones = jnp.ones(idx.shape[0], jnp.int32)
+        out = lax.scatter_add(
+            jnp.zeros(n + 1, jnp.int32),
+            idx,
+            ones,
+            dnums,
+            mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        )
+        return out[:n]
+
+    @count.def_vmap
+    def _batched(axis_size: int, in_batched: list[bool], t: jax.Array) -> tuple[jax.Array, bool]:
+        if not in_batched[0]:
+            return count(t), False
+        lane = lax.broadcasted_iota(jnp.int32, t.shape, 0)
+        if axis_size * n >= _INT32_LIMIT:  # the flat index would overflow: vmap's own scatter
+            inside = (t >= 0) & (t < n)
+            safe = jnp.where(inside, t, n)
+            return jnp.zeros((axis_size, n), jnp.int32).at[lane, safe].add(1, mode="drop"), True
+        flat = jnp.where((t >= 0) & (t < n), t + lane * n, axis_size * n)
+        return _voxel_counts(axis_size * n, flat).reshape(axis_size, n), True
+
+    return count(targets)
 
 
 def camera_pose(
