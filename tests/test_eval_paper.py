@@ -70,8 +70,10 @@ def test_replay_tables_use_the_logged_frames(out):
     iii, iv = report["table_III"], report["table_IV"]
     assert [r["grid"] for r in iii["rows"]] == ["1x1", "3x3", "5x5", "pixel"]
     assert iii["frames_with_referent"] > 0
-    for r in iii["rows"]:
+    for r, low in zip(iii["rows"], iii["rows_low_texture"], strict=True):
         assert 0.0 <= r["valid_goal_rate"] <= r["depth_valid_rate"] <= 1.0
+        # The same selections on fewer valid pixels: never more valid readouts.
+        assert low["grid"] == r["grid"] and low["depth_valid_rate"] <= r["depth_valid_rate"]
     rows = {r["referent"]: r for r in iv["rows"]}
     assert rows["fire extinguisher"]["in_view_rate"] == 0.0  # absent from the replay layouts
     assert rows["fire extinguisher"]["true_region"] is None

@@ -37,6 +37,10 @@ from jaxfly.world.scene import REFERENTS, class_id
 
 MODES = ("1x1", "3x3", "5x5", "pixel")
 TOLERANCE_M = 0.5
+HOVER_M = 0.1  # camera moved less than this between two frames: the vehicle held still
+# The paper's reading of its single-pixel result: the referent reads little depth (low texture,
+# reflective). The second Table III variant drops this share of the referent's pixels.
+LOW_TEXTURE_INVALID = 0.85
 MIN_PIXELS = 20  # the oracle's "in view" threshold (VlnConfig.oracle_min_pixels)
 
 
@@ -65,11 +69,17 @@ def _select_and_project(
     pose: camera.CameraPose,
     scene: object,
     referent: jax.Array,
+    referent_invalid: float = 0.0,
 ) -> dict:
-    """Every mode's goal on one frame (valid flag, goal, horizontal error to the footprint)."""
+    """Every mode's goal on one frame (valid flag, goal, horizontal error to the footprint).
+
+    ``referent_invalid`` of the referent's pixels lose their depth first (a low-texture one).
+    """
     proj = make_projection_params(altitude_band_m=0.0)
     mask = instance == referent
-    k_right, k_where = jax.random.split(key)
+    k_right, k_where, k_texture = jax.random.split(key, 3)
+    lost = mask & (jax.random.uniform(k_texture, mask.shape) < referent_invalid)
+    depth = jnp.where(lost, 0.0, depth)
     right = jax.random.uniform(k_right) < oracle.p_modal_region
     told = oracle.replace(p_not_visible_present=0.0, p_modal_region=jnp.where(right, 1.0, 0.0))
     out = {}
@@ -94,45 +104,57 @@ def _select_and_project(
     return out
 
 
+def _mode_row(mode: str, r: dict, f: dict, tolerance_m: float) -> dict:
+    """One Table III row from the goals of every frame in one mode."""
+    m = len(f["flight"])
+    good = np.asarray(r["valid"]) & (np.asarray(r["error"]) <= tolerance_m)
+    moved = np.linalg.norm(np.diff(np.asarray(f["pose"].position), axis=0), axis=1)
+    pairs = [
+        (float(np.linalg.norm(r["goal"][i] - r["goal"][i - 1])), moved[i - 1] < HOVER_M)
+        for i in range(1, m)
+        if f["flight"][i] == f["flight"][i - 1] and r["valid"][i] and r["valid"][i - 1]
+    ]
+    held = [d for d, still in pairs if still]
+    valid = np.asarray(r["valid"])
+    return {
+        "grid": mode,
+        "frames": m,
+        "depth_valid_rate": float(np.mean(valid)),
+        "valid_goal_rate": float(np.mean(good)),
+        "jitter_m": float(np.mean([d for d, _ in pairs])) if pairs else None,
+        "hover_jitter_m": float(np.mean(held)) if held else None,
+        "hover_pairs": len(held),
+        "median_error_m": float(np.median(r["error"][valid])) if np.any(valid) else None,
+    }
+
+
 def grid_ablation(
     frames: dict, intr: camera.Intrinsics, oracle: OracleParams, seed: int,
     tolerance_m: float = TOLERANCE_M,
 ) -> dict:  # fmt: skip
-    """Table III on the logged frames: per mode, valid-goal rate, depth-valid rate, jitter."""
+    """Table III on the logged frames: per mode, valid-goal rate, depth-valid rate, jitter.
+
+    Twice: on the frames as sensed, and with a low-texture referent (``LOW_TEXTURE_INVALID`` of
+    its pixels without depth, the same selection draws). ``jitter_m`` takes every pair of
+    consecutive valid frames of a flight (the vehicle's own motion included); ``hover_jitter_m``
+    only the pairs between which the camera moved less than ``HOVER_M`` (the selection's own).
+    """
     f = _flat_frames(frames)
     in_view = np.sum(f["instance"] == f["referent"][:, None, None], axis=(1, 2)) >= MIN_PIXELS
     f = {k: jax.tree.map(lambda x, m=in_view: x[m], v) for k, v in f.items()}
     m = len(f["flight"])
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(m))
-    run = jax.jit(jax.vmap(functools.partial(_select_and_project, oracle, intr)))
-    res = jax.device_get(
-        run(keys, f["depth"], f["instance"], f["pose"], f["scene"], f["referent"])
-    ) if m else {}  # fmt: skip
-    rows = []
-    for mode in MODES:
+    out = {"frames_with_referent": m, "tolerance_m": tolerance_m, "hover_m": HOVER_M}
+    for name, invalid in (("rows", 0.0), ("rows_low_texture", LOW_TEXTURE_INVALID)):
         if not m:
-            rows.append({"grid": mode, "frames": 0, "valid_goal_rate": None, "jitter_m": None})
+            out[name] = [{"grid": mode, "frames": 0} for mode in MODES]
             continue
-        r = res[mode]
-        good = np.asarray(r["valid"]) & (np.asarray(r["error"]) <= tolerance_m)
-        steps = [
-            float(np.linalg.norm(r["goal"][i] - r["goal"][i - 1]))
-            for i in range(1, m)
-            if f["flight"][i] == f["flight"][i - 1] and r["valid"][i] and r["valid"][i - 1]
-        ]
-        rows.append(
-            {
-                "grid": mode,
-                "frames": m,
-                "depth_valid_rate": float(np.mean(r["valid"])),
-                "valid_goal_rate": float(np.mean(good)),
-                "jitter_m": float(np.mean(steps)) if steps else None,
-                "median_error_m": float(np.median(r["error"][r["valid"]]))
-                if np.any(r["valid"])
-                else None,
-            }
-        )
-    return {"frames_with_referent": m, "tolerance_m": tolerance_m, "rows": rows}
+        one = functools.partial(_select_and_project, oracle, intr, referent_invalid=invalid)
+        args = (keys, f["depth"], f["instance"], f["pose"], f["scene"], f["referent"])
+        res = jax.device_get(jax.jit(jax.vmap(one))(*args))
+        out[name] = [_mode_row(mode, res[mode], f, tolerance_m) for mode in MODES]
+    out["low_texture_invalid"] = LOW_TEXTURE_INVALID
+    return out
 
 
 def _ask_all(oracle: OracleParams, key: jax.Array, instance: jax.Array, scene: object) -> tuple:

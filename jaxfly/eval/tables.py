@@ -100,8 +100,12 @@ def _quantiles(values: list[float]) -> dict:
 
 def table_iii(ablation: dict) -> dict:
     """Table III: the replay's grid ablation beside the paper's."""
-    rows = [{**r, "paper": paper.TABLE_III[r["grid"]]} for r in ablation["rows"]]
-    return {**ablation, "rows": rows}
+    beside = lambda rows: [{**r, "paper": paper.TABLE_III[r["grid"]]} for r in rows]  # noqa: E731
+    return {
+        **ablation,
+        "rows": beside(ablation["rows"]),
+        "rows_low_texture": beside(ablation["rows_low_texture"]),
+    }
 
 
 def table_iv(selection: dict) -> dict:

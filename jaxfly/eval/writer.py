@@ -95,18 +95,32 @@ def _table_iii(t: dict) -> list[str]:
         "## Table III: grounding resolution (replayed frames)",
         "",
         f"{t['frames_with_referent']} logged frames with the referent in view; a goal is valid "
-        f"within {t['tolerance_m']} m (horizontal) of the referent's footprint.",
-        "",
-        "| grid | valid-goal rate | paper | jitter m | paper | depth valid | median err. m |",
-        "|---|---|---|---|---|---|---|",
+        f"within {t['tolerance_m']} m (horizontal) of the referent's footprint. Jitter: between "
+        f"consecutive valid frames of a flight; hover jitter: only where the camera moved less "
+        f"than {t['hover_m']} m between them.",
     ]
-    for r in t["rows"]:
-        p = r["paper"]
-        lines.append(
-            f"| {r['grid']} | {_f(r['valid_goal_rate'])} | {p['valid_goal_rate']:.2f} "
-            f"| {_f(r['jitter_m'])} | {p['jitter_m']:.2f} | {_f(r.get('depth_valid_rate'))} "
-            f"| {_f(r.get('median_error_m'))} |"
-        )
+    variants = (
+        ("rows", "As sensed"),
+        ("rows_low_texture", f"Low-texture referent ({_pct(t['low_texture_invalid'])} of its "
+                             "pixels without depth, the paper's reading of its single pixel)"),
+    )  # fmt: skip
+    for key, title in variants:
+        lines += [
+            "",
+            f"{title}:",
+            "",
+            "| grid | valid-goal rate | paper | jitter m | hover jitter m | paper | depth valid "
+            "| median err. m |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in t[key]:
+            p = r["paper"]
+            lines.append(
+                f"| {r['grid']} | {_f(r.get('valid_goal_rate'))} | {p['valid_goal_rate']:.2f} "
+                f"| {_f(r.get('jitter_m'))} | {_f(r.get('hover_jitter_m'))} "
+                f"| {p['jitter_m']:.2f} | {_f(r.get('depth_valid_rate'))} "
+                f"| {_f(r.get('median_error_m'))} |"
+            )
     return lines
 
 
