@@ -2,7 +2,8 @@
 
 ``--scenario vln`` flies the whole VLN stack instead of one controller scenario
 (:mod:`jaxfly.sim.vln_sweep`, outputs by :mod:`jaxfly.sim.vln_report`); its own flags are
-``--scene``, ``--duration`` and ``--instruction``, and the controller-only flags are refused.
+``--scene``, ``--duration`` and ``--instruction``, and the controller-only
+flags are rejected with an error.
 """
 
 from __future__ import annotations
