@@ -174,7 +174,7 @@ def _ask_all(oracle: OracleParams, key: jax.Array, instance: jax.Array, scene: o
     )
 
 
-def _modal(cells: np.ndarray) -> tuple[int | None, float | None]:
+def modal_cell(cells: np.ndarray) -> tuple[int | None, float | None]:
     """The most common cell and its share (None, None for no cells)."""
     if not cells.size:
         return None, None
@@ -199,8 +199,8 @@ def region_selection(frames: dict, oracle: OracleParams, seed: int) -> dict:
     answered, truth, present = (np.asarray(x) for x in ask(keys, f["instance"], f["scene"]))
     rows = []
     for i, name in enumerate(REFERENTS):
-        modal, share = _modal(answered[:, i][answered[:, i] >= 0])
-        where, _ = _modal(truth[:, i][present[:, i]])
+        modal, share = modal_cell(answered[:, i][answered[:, i] >= 0])
+        where, _ = modal_cell(truth[:, i][present[:, i]])
         rows.append(
             {
                 "referent": name,

@@ -99,7 +99,7 @@ def _ask_server(frames: dict, grounder: str, url: str, say: Progress) -> dict:
     for referent in REFERENTS:
         a = np.asarray(answers[referent], int)
         committed = a[a >= 0]
-        modal, share = replay._modal(committed)  # noqa: SLF001 - the package's own helper
+        modal, share = replay.modal_cell(committed)
         rows.append(
             {
                 "referent": referent,

@@ -122,7 +122,7 @@ def table_v(clutter: FlightSet) -> dict:
             runs.append(
                 {
                     "seed": seed,
-                    "goal_error_cm": None if r["goal_error_m"] is None else 100 * r["goal_error_m"],
+                    "goal_error_cm": _cm(r["goal_error_m"]),
                     "tracking_mean_cm": _cm(r["tracking_error_mean_m"]),
                     "tracking_p90_cm": _cm(r["tracking_error_p90_m"]),
                     "success": r["success"],

@@ -3,24 +3,10 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
-from typing import Any
 
+from jaxfly.ground_cli import json_ready
 from jaxfly.sim.episode_metrics import FAILURES
-
-
-def _json_ready(x: Any) -> Any:  # noqa: ANN401 - any JSON-like tree
-    """NaN and infinity become null (JSON has neither); numpy scalars become Python ones."""
-    if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_ready(v) for v in x]
-    if hasattr(x, "item") and not isinstance(x, str):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def _f(x: float | None, digits: int = 2, scale: float = 1.0, unit: str = "") -> str:
@@ -210,7 +196,7 @@ def write(report: dict, out: Path) -> tuple[Path, Path]:
     """Writes ``tables.json`` (the report as is) and ``tables.md`` (every table it holds)."""
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / "tables.json", out / "tables.md"
-    json_path.write_text(json.dumps(_json_ready(report), indent=2) + "\n")
+    json_path.write_text(json.dumps(json_ready(report), indent=2) + "\n")
     lines = ["# The paper's tables in simulation", "", report["header"], ""]
     for key, section in SECTIONS.items():
         if key in report:

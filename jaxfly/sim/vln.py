@@ -367,7 +367,10 @@ class _Program:
         return out
 
     def compiled(self, episodes: Episodes, oracle: OracleParams) -> tuple[Any, Any, Any, float]:
-        """The three programs for these shapes, compiled ahead of time once (and the time)."""
+        """The three programs for these shapes, compiled ahead of time once.
+
+        The last item is the compile time of this call: 0 when an earlier call compiled them.
+        """
         shapes = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (episodes, oracle))
         key = (jax.tree.structure((episodes, oracle)), tuple(jax.tree.leaves(shapes)))
         if key not in self._compiled:
@@ -377,8 +380,9 @@ class _Program:
             k = jax.ShapeDtypeStruct((), jnp.int32)
             advance = jax.jit(self._advance, donate_argnums=2).lower(oracle, spec, state, k)
             finish = jax.jit(self._finish).lower(spec, state).compile()
-            self._compiled[key] = (start, advance.compile(), finish, time.perf_counter() - t0)
-        return self._compiled[key]
+            self._compiled[key] = (start, advance.compile(), finish)
+            return (*self._compiled[key], time.perf_counter() - t0)
+        return (*self._compiled[key], 0.0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -421,10 +425,7 @@ def run_vln(
         raise ValueError(f"segment_periods must be >= 1, got {segment_periods}")
     oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
     oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
-    program = _program(cfg)
-    fresh = len(program._compiled)  # noqa: SLF001 - the module's own cache
-    start, advance, finish, compile_s = program.compiled(episodes, oracle)
-    compile_s = compile_s if len(program._compiled) > fresh else 0.0  # noqa: SLF001
+    start, advance, finish, compile_s = _program(cfg).compiled(episodes, oracle)
     t0 = time.perf_counter()
     spec, state = start(episodes)
     total = cfg.periods
