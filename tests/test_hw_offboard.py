@@ -208,20 +208,34 @@ def test_garbage_wrong_ids_and_truncated_frames_are_ignored(
     assert bridge.endpoint.peers == [vehicle.local_address]
 
 
-def test_abort_holds_then_lands(pair: tuple[MavlinkBridge, SitlVehicle]) -> None:
-    bridge, vehicle = pair
-    take_off(bridge, 1.0)
-    bridge.set_setpoint(make_setpoint([2.0, 0.0, 1.0], velocity=[0.5, 0.0, 0.0]))
-    time.sleep(0.3)
-    bridge.abort("supervisor: goal rejected")
-    assert wait_until(lambda: bridge.failsafe_state.phase == failsafe.Phase.HOLD, 0.5)
-    hold = bridge.failsafe_state.hold_position
-    sp = bridge.current_setpoint()
-    np.testing.assert_allclose(sp.position, hold)
-    np.testing.assert_array_equal(sp.velocity, 0.0)
-    assert wait_until(lambda: vehicle.commander.mode == px4.MODES["AUTO.LAND"], 3.0)
-    assert wait_until(lambda: not vehicle.commander.armed, 10.0)
-    assert abs(vehicle.snapshot.position[0] - hold[0]) < 0.5  # braking from ~0.5-1 m/s overshoots
+def test_abort_holds_then_lands(controller: Controller) -> None:
+    # A longer hold than the fixture's, so that the vehicle is back at the hold point before the
+    # landing starts however late (on a loaded machine) the abort catches it mid-acceleration.
+    config = BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=3.0))
+    bridge, vehicle, _ = make_pair(controller, config)
+    try:
+        take_off(bridge, 1.0)
+        bridge.set_setpoint(make_setpoint([2.0, 0.0, 1.0], velocity=[0.5, 0.0, 0.0]))
+        time.sleep(0.3)
+        bridge.abort("supervisor: goal rejected")
+        assert wait_until(lambda: bridge.failsafe_state.phase == failsafe.Phase.HOLD, 0.5)
+        hold = bridge.failsafe_state.hold_position
+        sp = bridge.current_setpoint()
+        np.testing.assert_allclose(sp.position, hold)
+        np.testing.assert_array_equal(sp.velocity, 0.0)
+
+        def off_hold() -> float:
+            return float(np.linalg.norm(vehicle.snapshot.position[:2] - hold[:2]))
+
+        # It brakes (overshooting by the braking distance) and comes back while holding ...
+        assert wait_until(lambda: off_hold() < 0.15, 3.0)
+        # ... then lands straight down there and disarms.
+        assert wait_until(lambda: vehicle.commander.mode == px4.MODES["AUTO.LAND"], 4.0)
+        assert wait_until(lambda: not vehicle.commander.armed, 10.0)
+        assert off_hold() < 0.2
+    finally:
+        bridge.close()
+        vehicle.stop()
 
 
 def test_lost_odometry_holds(pair: tuple[MavlinkBridge, SitlVehicle]) -> None:
