@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.host import project_cell_host
+from jaxfly.grounding.median import masked_median
 from jaxfly.grounding.project import (
     BAD_POSE,
     NO_CELL,
@@ -26,7 +27,6 @@ from jaxfly.grounding.project import (
     back_project,
     camera_to_world,
     make_projection_params,
-    masked_median,
     project_cell,
     project_pixel,
 )

@@ -98,3 +98,18 @@ def test_the_bridge_must_run_at_the_fsm_rate() -> None:
     with pytest.raises(ValueError, match="rate_hz"):
         stack_tick.TickConfig(fsm=FsmConfig(tick=0.02), bridge=BridgeConfig(rate_hz=100.0))
     assert stack_tick.TickConfig(fsm=FsmConfig(tick=0.02), bridge=BridgeConfig(rate_hz=50.0))
+
+
+def test_the_simulator_and_the_onboard_stack_fly_the_same_indoor_limits():
+    from jaxfly.hw.onboard.stages import PlannerStage
+    from jaxfly.sim import vln
+    from jaxfly.sim.episode import _programs
+
+    indoor = stack_tick.indoor_config()
+    assert (indoor.ego.max_vel, indoor.ego.max_acc, indoor.ego.max_refines) == (1.0, 2.0, 12)
+    assert vln._Program(vln.VlnConfig()).fc == indoor
+    assert _programs("crazyflie", "raptor", 0.25, 5.0).flight_cfg == indoor
+    assert PlannerStage(np.zeros(3), 0.0).config == indoor
+    assert PlannerStage(np.zeros(3), 0.0, max_vel=0.5).config.ego.max_vel == 0.5
+    assert stack_tick.indoor_config(0.5).fsm == FsmConfig()
+    assert stack_tick.indoor_config(0.5).bridge == BridgeConfig(rate_hz=1.0 / FsmConfig().tick)

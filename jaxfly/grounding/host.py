@@ -18,6 +18,7 @@ from jaxfly.grounding.project import (
     Projection,
     ProjectionParams,
     cell_tables,
+    clear_projection,
     project_window,
     window_shape,
 )
@@ -54,6 +55,9 @@ def project_cell_host(
 ) -> Projection:
     """``project_cell`` for a host (numpy) depth image, transferring only the cell's window.
 
+    With a clearance (``params.clearance_m > 0``) and a valid goal, the whole frame follows for
+    the clearance check (:func:`jaxfly.grounding.project.clear_projection`).
+
     Args:
         params: depth range, altitude band, validity fraction.
         intrinsics: intrinsics of the colour image the depth is aligned to.
@@ -70,4 +74,8 @@ def project_cell_host(
     rows, cols = window_shape(grid, height, width)
     r0, c0 = int(where.start[0]), int(where.start[1])
     window = np.ascontiguousarray(depth[r0 : r0 + rows, c0 : c0 + cols], dtype=np.float32)
-    return project_window(params, intrinsics, jnp.asarray(window), where, pose)
+    projection = project_window(params, intrinsics, jnp.asarray(window), where, pose)
+    if float(params.clearance_m) > 0.0 and bool(projection.valid):
+        frame = jnp.asarray(np.asarray(depth, np.float32))
+        projection = clear_projection(params, intrinsics, frame, pose, projection)
+    return projection

@@ -37,6 +37,8 @@ class GroundingResult:
         depth_m: the cell's median valid depth [m] (None if there was none).
         pixel: the back-projected pixel (u, v), when a cell was selected.
         altitude_clamped: True when the altitude band moved the goal.
+        standoff_m: how far the clearance check moved the goal towards the camera [m] (None
+            unless valid).
         timings: seconds for ``encode``, ``ttft`` (None without streaming), ``total`` (request),
             ``parse``, ``project``.
         text: the backend's raw reply text.
@@ -54,6 +56,7 @@ class GroundingResult:
     depth_m: float | None = None
     pixel: tuple[float, float] | None = None
     altitude_clamped: bool = False
+    standoff_m: float | None = None
     timings: dict = dataclasses.field(default_factory=dict)
     text: str | None = None
     server_timings: dict = dataclasses.field(default_factory=dict)
@@ -99,6 +102,7 @@ def assemble_result(
         depth_m=_finite_or_none(float(projection.depth_m)),
         pixel=tuple(float(x) for x in np.asarray(projection.pixel)),
         altitude_clamped=bool(projection.altitude_clamped),
+        standoff_m=_finite_or_none(float(projection.standoff_m)) if valid else None,
         **common,
         **base,
     )

@@ -7,7 +7,9 @@ range) is assigned to the cell's centre pixel (u, v), which is back-projected wi
 
 then carried camera -> body (the extrinsic) -> world (the vehicle pose). The goal altitude is
 clamped to a band around the current altitude (or, with ``clamp_altitude=False``, rejected when
-outside it). Every rejection carries a reason code (``REASONS``).
+outside it). With ``clearance_m > 0`` the goal then backs off towards the camera until it is that
+far from every valid reading of the frame (:mod:`jaxfly.grounding.clearance`), or fails. Every
+rejection carries a reason code (``REASONS``).
 
 Everything is jittable with fixed shapes: the grid and the image shape are static, the cell index
 is traced, so one compiled function serves every cell. A cell is cut out with a fixed-size
@@ -24,7 +26,9 @@ import numpy as np
 from flax import struct
 
 from jaxfly.dynamics.state import rotation_matrix
+from jaxfly.grounding.clearance import back_off, window_points
 from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
+from jaxfly.grounding.median import masked_median
 from jaxfly.world.camera import (
     D435I_DEPTH_MAX_M,
     D435I_DEPTH_MIN_M,
@@ -33,7 +37,9 @@ from jaxfly.world.camera import (
 )
 
 # Reason codes (index into REASONS). Kept as integers so they survive jit and vmap.
-OK, NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE = range(6)
+OK, NO_CELL, NO_VALID_DEPTH, TOO_FEW_VALID_DEPTH, OUTSIDE_ALTITUDE_BAND, BAD_POSE, NO_CLEARANCE = (
+    range(7)
+)
 REASONS = (
     "ok",
     "no cell selected (not visible or invalid reply)",
@@ -41,6 +47,7 @@ REASONS = (
     "too few valid depth readings in the cell",
     "goal altitude outside the band around the current altitude",
     "camera pose is not finite or the quaternion is degenerate",
+    "no goal clear of the observed surfaces within the standoff",
 )
 
 
@@ -54,6 +61,9 @@ class ProjectionParams:
         altitude_band_m: half-width of the altitude band around the current altitude [m].
         min_valid_fraction: fraction of the cell's pixels that must be valid (0: one is enough,
             the paper's rule).
+        clearance_m: least distance of the goal from every valid reading of the frame [m] (0: no
+            check, the paper's rule); a goal closer backs off towards the camera.
+        max_standoff_m: farthest the goal may back off [m].
         clamp_altitude: static; True clamps the goal into the band (the paper's z-clamp), False
             rejects goals outside it.
     """
@@ -62,6 +72,8 @@ class ProjectionParams:
     depth_max_m: jnp.ndarray
     altitude_band_m: jnp.ndarray
     min_valid_fraction: jnp.ndarray
+    clearance_m: jnp.ndarray
+    max_standoff_m: jnp.ndarray
     clamp_altitude: bool = struct.field(pytree_node=False, default=True)
 
 
@@ -71,19 +83,27 @@ def make_projection_params(
     altitude_band_m: float = 0.3,
     min_valid_fraction: float = 0.0,
     clamp_altitude: bool = True,
+    clearance_m: float = 0.0,
+    max_standoff_m: float = 1.0,
 ) -> ProjectionParams:
-    """ProjectionParams with validation; defaults are the D435i range and a 0.3 m band."""
+    """ProjectionParams with validation; defaults: the D435i range, a 0.3 m band, no clearance."""
     if not 0.0 <= depth_min_m < depth_max_m:
         raise ValueError(f"need 0 <= depth_min < depth_max, got {depth_min_m}, {depth_max_m}")
     if not altitude_band_m >= 0.0:
         raise ValueError(f"altitude band must be >= 0 m, got {altitude_band_m}")
     if not 0.0 <= min_valid_fraction <= 1.0:
         raise ValueError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
+    if not (clearance_m >= 0.0 and max_standoff_m >= 0.0):
+        raise ValueError(
+            f"clearance and standoff must be >= 0 m, got {clearance_m}, {max_standoff_m}"
+        )
     return ProjectionParams(
         depth_min_m=jnp.float32(depth_min_m),
         depth_max_m=jnp.float32(depth_max_m),
         altitude_band_m=jnp.float32(altitude_band_m),
         min_valid_fraction=jnp.float32(min_valid_fraction),
+        clearance_m=jnp.float32(clearance_m),
+        max_standoff_m=jnp.float32(max_standoff_m),
         clamp_altitude=bool(clamp_altitude),
     )
 
@@ -101,6 +121,8 @@ class Projection:
         valid_fraction: fraction of the cell's pixels with valid depth.
         pixel: (2,) the pixel (u, v) that was back-projected.
         altitude_clamped: True when the clamp moved the goal's altitude.
+        standoff_m: how far the clearance check moved the goal towards the camera [m] (NaN
+            unless ``valid``).
     """
 
     valid: jnp.ndarray
@@ -111,52 +133,13 @@ class Projection:
     valid_fraction: jnp.ndarray
     pixel: jnp.ndarray
     altitude_clamped: jnp.ndarray
+    standoff_m: jnp.ndarray
 
 
 def valid_depth_mask(params: ProjectionParams, depth: jnp.ndarray) -> jnp.ndarray:
     """True where a depth reading is usable: finite, > 0 and inside the sensor range."""
     finite = jnp.isfinite(depth)
     return finite & (depth > 0) & (depth >= params.depth_min_m) & (depth <= params.depth_max_m)
-
-
-_INT32_MAX = 0x7FFFFFFF
-_INF_BITS = 0x7F800000  # bit pattern of +inf: every positive finite float32 lies below it
-_BISECTION_STEPS = 31  # ceil(log2(_INF_BITS)): pins one bit pattern exactly
-
-
-def masked_median(values: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Exact median of the *positive* ``values[mask]`` (mean of the two middle ones, as numpy).
-
-    Why not ``jnp.sort``: XLA's CPU sort of a 160 x 214 cell takes ~30 ms, 40x numpy. For positive
-    floats the int32 bit pattern is ordered like the value, so the k-th smallest value is found
-    exactly by bisection on the bit pattern, each step one vectorised count. A fixed-length
-    ``fori_loop`` compiles about 3x faster on CPU than a data-dependent ``while_loop``.
-
-    Args:
-        values: readings; only positive finite ones may be selected by ``mask``.
-        mask: which readings take part.
-
-    Returns:
-        (median, number of masked readings); the median is NaN when the mask is empty.
-    """
-    bits = jax.lax.bitcast_convert_type(values.astype(jnp.float32), jnp.int32).ravel()
-    bits = jnp.where(mask.ravel(), bits, _INT32_MAX)  # excluded readings rank last
-    count = jnp.sum(mask)
-    rank = (count - 1) // 2 + 1  # the lower middle is the rank-th smallest
-
-    def halve(_: int, bounds: tuple[jnp.ndarray, jnp.ndarray]) -> tuple[jnp.ndarray, jnp.ndarray]:
-        lo, hi = bounds
-        mid = lo + (hi - lo) // 2
-        enough = jnp.sum(bits <= mid) >= rank
-        return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
-
-    start = (jnp.int32(0), jnp.int32(_INF_BITS))
-    lower, _ = jax.lax.fori_loop(0, _BISECTION_STEPS, halve, start)
-    # The upper middle equals the lower one unless the count is even and the lower is unique.
-    next_up = jnp.min(jnp.where(bits > lower, bits, _INT32_MAX))
-    upper = jnp.where(jnp.sum(bits <= lower) >= count // 2 + 1, lower, next_up)
-    middle = jax.lax.bitcast_convert_type(jnp.stack([lower, upper]), jnp.float32)
-    return jnp.where(count > 0, 0.5 * (middle[0] + middle[1]), jnp.nan), count
 
 
 def camera_to_world(pose: CameraPose, point_camera: jnp.ndarray) -> jnp.ndarray:
@@ -225,6 +208,7 @@ def _finish(
         valid_fraction=fraction,
         pixel=pixel,
         altitude_clamped=cell_ok & (count > 0) & ~in_band & params.clamp_altitude,
+        standoff_m=jnp.where(valid, 0.0, jnp.nan),
     )
 
 
@@ -316,6 +300,57 @@ def _project_window(
     return _finish(params, intrinsics, pose, where.centre, depth_m, count, n_pixels, where.cell_ok)
 
 
+def _clear(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    pose: CameraPose,
+    p: Projection,
+) -> Projection:
+    """Applies the clearance check against every valid reading of the whole frame.
+
+    The whole frame, not the cell: the goal sits at the flight altitude, which the cell's rows
+    need not see (a tripod's mast above a cell that holds its legs).
+    """
+    rows = jnp.arange(depth.shape[0])[:, None]
+    cols = jnp.arange(depth.shape[1])[None, :]
+    points = window_points(intrinsics, pose, depth, rows, cols)
+    valid_points = valid_depth_mask(params, depth).ravel()
+    c = back_off(
+        points, valid_points, p.goal, pose.position, params.clearance_m, params.max_standoff_m
+    )
+    valid = p.valid & c.clear
+    return p.replace(
+        valid=valid,
+        reason=jnp.where(p.valid & ~c.clear, NO_CLEARANCE, p.reason).astype(jnp.int32),
+        goal=jnp.where(valid, c.goal, jnp.nan),
+        standoff_m=jnp.where(valid, c.standoff_m, jnp.nan),
+    )
+
+
+@jax.jit
+def clear_projection(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    pose: CameraPose,
+    projection: Projection,
+) -> Projection:
+    """The clearance check of ``project_cell`` on a projection made elsewhere (``host.py``).
+
+    Args:
+        params: its ``clearance_m`` and ``max_standoff_m`` are used.
+        intrinsics: intrinsics of the full image.
+        depth: (H, W) the whole depth frame.
+        pose: the camera pose at the time of the frame.
+        projection: the cell's projection (an invalid one passes through unchanged).
+
+    Returns:
+        The Projection with the goal backed off, or invalid with ``NO_CLEARANCE``.
+    """
+    return _clear(params, intrinsics, depth, pose, projection)
+
+
 @jax.jit
 def project_window(
     params: ProjectionParams,
@@ -364,7 +399,9 @@ def project_cell(
     height, width = depth.shape
     where = _traced_cell_window(grid, height, width, cell)
     window = jax.lax.dynamic_slice(depth, tuple(where.start), window_shape(grid, height, width))
-    return _project_window(params, intrinsics, window, where, pose)
+    return _clear(
+        params, intrinsics, depth, pose, _project_window(params, intrinsics, window, where, pose)
+    )
 
 
 @jax.jit
@@ -379,7 +416,9 @@ def project_pixel(
     height, width = depth.shape
     where = _traced_pixel_window(height, width, jnp.asarray(pixel, jnp.float32), True)
     window = jax.lax.dynamic_slice(depth, tuple(where.start), (1, 1))
-    return _project_window(params, intrinsics, window, where, pose)
+    return _clear(
+        params, intrinsics, depth, pose, _project_window(params, intrinsics, window, where, pose)
+    )
 
 
 def reason_text(code: int) -> str:

@@ -87,6 +87,9 @@ class EpisodeConfig:
         success_radius_m: Goal-error radius of a success (paper: 0.20 m).
         hold_s: Time the vehicle must hold within the radius to end the episode.
         body_radius_m: The airframe's collision sphere.
+        goal_clearance_m: Least distance of a goal from its cell's observed surfaces; a goal
+            closer backs off towards the camera, or is refused (0: the paper's rule, no check;
+            :mod:`jaxfly.grounding.clearance`).
         bounds_margin_m: Operating bounds beyond the layout's (none by default).
         absent: Referents left out of a ``lab`` or ``lab_clutter`` layout.
     """
@@ -107,6 +110,7 @@ class EpisodeConfig:
     success_radius_m: float = 0.20
     hold_s: float = 1.0
     body_radius_m: float = 0.10
+    goal_clearance_m: float = 0.25
     bounds_margin_m: float = 0.0
     absent: tuple[str, ...] = ()
 
@@ -122,6 +126,8 @@ class EpisodeConfig:
             raise ValueError(f"absent takes referents ({', '.join(REFERENTS)}) of a lab scene")
         if not (self.duration_s > 0 and self.camera_hz > 0 and self.grounding_hz > 0):
             raise ValueError("duration_s, camera_hz and grounding_hz must be > 0")
+        if not self.goal_clearance_m >= 0.0:
+            raise ValueError(f"goal_clearance_m must be >= 0 m, got {self.goal_clearance_m}")
 
 
 def referent_of(instruction: str) -> str:
@@ -151,7 +157,7 @@ class _Programs:
         policy, shared = get_policy(policy_name)
         params = policy.bind(policy.config, shared, airframe)
         self.airframe, self.policy, self.params = airframe, policy, params
-        self.flight_cfg = flight.FlightConfig()
+        self.flight_cfg = flight.indoor_config()
         self.intr = camera.D435I_COLOUR_640X480.scaled(image_scale)
         self.ticks = max(1, round(TICK_HZ / camera_hz))
         mount, intr, fc = camera.VLN_MOUNT, self.intr, self.flight_cfg
@@ -215,7 +221,7 @@ def run_episode(cfg: EpisodeConfig, backend: Any = None) -> dict:
     sup = init_supervisor(tuple(float(x) for x in start))
     # The goal at the current flight altitude (the paper's z-clamp with a zero band): the vehicle
     # ends above the referent, as in the paper's flights.
-    proj = make_projection_params(altitude_band_m=0.0)
+    proj = make_projection_params(altitude_band_m=0.0, clearance_m=cfg.goal_clearance_m)
     frames = int(math.ceil(cfg.duration_s * cfg.camera_hz))
     query_every = max(1, round(cfg.camera_hz / cfg.grounding_hz))
     goal, new_goal, committed = jnp.asarray(start, jnp.float32), False, False

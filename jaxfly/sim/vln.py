@@ -123,10 +123,10 @@ class _Program:
     def __init__(self, cfg: VlnConfig) -> None:
         self.cfg = cfg
         self.policy, self.shared = get_policy(cfg.policy)
-        self.fc = flight.FlightConfig()
+        self.fc = flight.indoor_config()
         self.intr = camera.D435I_COLOUR_640X480.scaled(cfg.image_scale)
         self.fusion_intr = fusion_intrinsics(self.intr)
-        self.proj = make_projection_params(altitude_band_m=0.0)
+        self.proj = make_projection_params(altitude_band_m=0.0, clearance_m=cfg.goal_clearance_m)
         self.sup_params = supervisor_jax.make_params(SupervisorConfig())
         self.generate = layouts.generator(cfg.scene)
         self.hold_periods = max(1, int(math.ceil(cfg.hold_s * cfg.camera_hz - 1e-9)))

@@ -37,6 +37,9 @@ class VlnConfig:
         success_radius_m: Goal-error radius of a success (paper: 0.20 m).
         hold_s: Time the vehicle must hold within the radius to end the episode.
         body_radius_m: The airframe's collision sphere.
+        goal_clearance_m: Least distance of a goal from its cell's observed surfaces; a goal
+            closer backs off towards the camera, or is refused (0: the paper's rule, no check;
+            :mod:`jaxfly.grounding.clearance`).
         bounds_margin_m: Operating bounds beyond the layout's.
         plan_lanes: Most plans per planning tick across the batch (capped at the batch size);
             None: a quarter of the batch, so a burst of new goals (the batch's queries are in
@@ -61,6 +64,7 @@ class VlnConfig:
     success_radius_m: float = 0.20
     hold_s: float = 1.0
     body_radius_m: float = 0.10
+    goal_clearance_m: float = 0.25
     bounds_margin_m: float = 0.0
     plan_lanes: int | None = None
     plan_every_ticks: int = 5
@@ -81,6 +85,8 @@ class VlnConfig:
             raise ValueError("plan_lanes (or None) and plan_every_ticks must be >= 1")
         if self.log_queries < 0 or (self.log_episodes is not None and self.log_episodes < 1):
             raise ValueError("log_queries must be >= 0 and log_episodes None or >= 1")
+        if not self.goal_clearance_m >= 0.0:
+            raise ValueError(f"goal_clearance_m must be >= 0 m, got {self.goal_clearance_m}")
 
     @property
     def ticks(self) -> int:

@@ -27,6 +27,7 @@ from jaxfly.world.camera import CameraMount, Intrinsics, mounted_pose
 
 # The loop's planner, FSM and bridge settings are the stack tick's (hashable: a static argument).
 FlightConfig = stack_tick.TickConfig
+indoor_config = stack_tick.indoor_config
 
 
 @struct.dataclass

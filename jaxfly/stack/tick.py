@@ -61,6 +61,34 @@ class TickConfig:
             )
 
 
+# Indoor limits of the plans RAPTOR tracks, on board and in simulation alike: RAPTOR was trained
+# from initial speeds up to 1 m/s and PX4's observation clips its velocity error at 1 m/s, so a
+# faster plan is tracked with a lag it then overshoots (0.25 m past a 1.5 m/s plan's end on a
+# Crazyflie, into what the goal stood off from).
+INDOOR_MAX_VEL_M_S = 1.0
+INDOOR_MAX_ACC_M_S2 = 2.0
+# Under these limits a 3 m plan through clutter can take more than EGO's default 4 time
+# reallocations to end feasible (EGO itself accepts the refined curve unchecked; jaxfly's
+# planner calls it INFEASIBLE after ``max_refines``).
+INDOOR_MAX_REFINES = 12
+
+
+def indoor_config(
+    max_vel: float = INDOOR_MAX_VEL_M_S, max_acc: float = INDOOR_MAX_ACC_M_S2
+) -> TickConfig:
+    """The tick's settings for indoor flight (the onboard stack's and the simulator's).
+
+    EGO plans within ``max_vel`` / ``max_acc`` per axis with ``INDOOR_MAX_REFINES`` reallocations;
+    the FSM keeps its defaults and the bridge runs at the FSM's rate.
+    """
+    fsm = FsmConfig()
+    return TickConfig(
+        ego=EgoConfig(max_vel=max_vel, max_acc=max_acc, max_refines=INDOOR_MAX_REFINES),
+        fsm=fsm,
+        bridge=BridgeConfig(rate_hz=1.0 / fsm.tick),
+    )
+
+
 @struct.dataclass
 class TickState:
     """What the tick remembers: the replan FSM's and the bridge's state."""

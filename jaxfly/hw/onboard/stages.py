@@ -48,7 +48,7 @@ class PlannerStage:
 
     def __init__(self, position: np.ndarray, yaw: float,
                  map_shape: tuple[int, int, int] = (64, 64, 30), seed: int = 0,
-                 max_vel: float = 1.0, max_acc: float = 2.0) -> None:  # fmt: skip
+                 max_vel: float | None = None, max_acc: float | None = None) -> None:  # fmt: skip
         """Starts hovering at ``position`` with an empty (unknown) map around it.
 
         Args:
@@ -57,20 +57,16 @@ class PlannerStage:
             map_shape: Voxels of the local map at 0.1 m (default +-3.2 x 3.2 x 3 m: the indoor
                 volume, small enough to fuse a frame in tens of ms on a CPU).
             seed: PRNG seed of the planner's random initialisation.
-            max_vel: Per-axis speed limit of the plans [m/s] (1 m/s: an indoor volume, and
-                RAPTOR's PX4 observation clips velocity errors at 1 m/s).
-            max_acc: Per-axis acceleration limit [m/s^2].
+            max_vel: Per-axis speed limit of the plans [m/s] (None: the indoor 1 m/s of
+                :func:`jaxfly.stack.tick.indoor_config`, which the simulator flies too).
+            max_acc: Per-axis acceleration limit [m/s^2] (None: the indoor 2 m/s^2).
         """
-        from jaxfly.planner import BridgeConfig, EgoConfig, FsmConfig, MapConfig  # noqa: PLC0415
+        from jaxfly.planner import MapConfig  # noqa: PLC0415
         from jaxfly.stack import fusion  # noqa: PLC0415
         from jaxfly.stack import tick as stack_tick  # noqa: PLC0415
 
-        fsm = FsmConfig()
-        self.config = stack_tick.TickConfig(
-            ego=EgoConfig(max_vel=max_vel, max_acc=max_acc),
-            fsm=fsm,
-            bridge=BridgeConfig(rate_hz=1.0 / fsm.tick),
-        )
+        limits = {"max_vel": max_vel, "max_acc": max_acc}
+        self.config = stack_tick.indoor_config(**{k: v for k, v in limits.items() if v is not None})
         # Every 4th pixel: at 320 x 240 that is 4800 rays, ~4 cm apart at 2 m, finer than a voxel.
         self.map_cfg = MapConfig(shape=map_shape, pixel_skip=4)
         self._seed = seed
