@@ -33,7 +33,10 @@ def test_a_lab_episode_reaches_the_trash_bin_with_a_perfect_oracle():
     m = out["metrics"]
     assert m["success"] and m["failure"] is None
     assert m["goal_error_m"] < SUCCESS_RADIUS_M and not m["collision"]
-    assert m["goals_published"] >= 1 and m["planner_reports"].get("planner_done", 0) >= 1
+    # The episode ends once the vehicle has held above the bin for 1 s, which at the indoor 1 m/s
+    # can come before the plan's last metres are flown: no verdict, or done, never a failure.
+    assert m["goals_published"] >= 1
+    assert set(m["planner_reports"]) <= {"planner_done"}
     assert 0.0 < m["tracking_error_mean_m"] < 0.5
     kinds = {r["kind"] for r in out["records"]}
     assert kinds == {"supervisor", "grounding"}
