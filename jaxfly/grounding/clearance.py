@@ -25,9 +25,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics.state import rotation_matrix
-from jaxfly.world.camera import CameraPose, Intrinsics
-
 CANDIDATES = 11  # the goal itself and 10 back-off points: 0.1 m apart at a 1 m standoff
 
 
@@ -39,34 +36,11 @@ class Clearance:
         goal: (3,) the first clear candidate (the unmoved goal when it was clear); NaN if none.
         clear: True when a candidate was clear of every reading.
         standoff_m: How far the goal backed off [m] (NaN if none was clear).
-        nearest_m: Distance from the *unmoved* goal to the nearest reading [m] (inf if none).
     """
 
     goal: jnp.ndarray
     clear: jnp.ndarray
     standoff_m: jnp.ndarray
-    nearest_m: jnp.ndarray
-
-
-def window_points(
-    intrinsics: Intrinsics,
-    pose: CameraPose,
-    depth: jnp.ndarray,
-    rows: jnp.ndarray,
-    cols: jnp.ndarray,
-) -> jnp.ndarray:
-    """World points of a depth window: (H * W, 3); rows and cols are the pixels' image indices.
-
-    The pixel centre convention is the one ``back_project`` uses for the goal (u = column index).
-    """
-    u = jnp.broadcast_to(cols, depth.shape).astype(jnp.float32).ravel()
-    v = jnp.broadcast_to(rows, depth.shape).astype(jnp.float32).ravel()
-    d = depth.astype(jnp.float32).ravel()
-    camera = jnp.stack([d * (u - intrinsics.cx) / intrinsics.fx,
-                        d * (v - intrinsics.cy) / intrinsics.fy, d], axis=1)  # fmt: skip
-    quaternion = pose.quaternion / jnp.linalg.norm(pose.quaternion)
-    body = camera @ pose.cam_rotation.T + pose.cam_translation
-    return body @ rotation_matrix(quaternion).T + pose.position
 
 
 def back_off(
@@ -106,5 +80,4 @@ def back_off(
         goal=jnp.where(clear, candidates[first], jnp.nan),
         clear=clear,
         standoff_m=jnp.where(clear, steps[first], jnp.nan),
-        nearest_m=nearest[0],
     )

@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 from jaxfly.dynamics.state import rotation_matrix
-from jaxfly.grounding.clearance import back_off, window_points
+from jaxfly.grounding.clearance import back_off
 from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
 from jaxfly.grounding.median import masked_median
 from jaxfly.world.camera import (
@@ -310,21 +310,35 @@ def _clear(
     """Applies the clearance check against every valid reading of the whole frame.
 
     The whole frame, not the cell: the goal sits at the flight altitude, which the cell's rows
-    need not see (a tripod's mast above a cell that holds its legs).
+    need not see (a tripod's mast above a cell that holds its legs). Skipped (a ``lax.cond``)
+    when the check is off or the goal already failed: a 640 x 480 frame is 3.4 million distances.
     """
-    rows = jnp.arange(depth.shape[0])[:, None]
-    cols = jnp.arange(depth.shape[1])[None, :]
-    points = window_points(intrinsics, pose, depth, rows, cols)
+    needed = p.valid & (params.clearance_m > 0)
+    return jax.lax.cond(needed, lambda: _clear_frame(params, intrinsics, depth, pose, p), lambda: p)
+
+
+def _clear_frame(
+    params: ProjectionParams,
+    intrinsics: Intrinsics,
+    depth: jnp.ndarray,
+    pose: CameraPose,
+    p: Projection,
+) -> Projection:
+    """The check on a valid projection: the frame's readings to the world, then the back-off."""
+    v, u = jnp.meshgrid(jnp.arange(depth.shape[0]), jnp.arange(depth.shape[1]), indexing="ij")
+    pixels = jnp.stack([u.ravel(), v.ravel()], axis=1).astype(jnp.float32)
+    to_world = lambda px, d: camera_to_world(pose, back_project(intrinsics, px, d))  # noqa: E731
+    points = jax.vmap(to_world)(pixels, depth.ravel().astype(jnp.float32))
     valid_points = valid_depth_mask(params, depth).ravel()
     c = back_off(
         points, valid_points, p.goal, pose.position, params.clearance_m, params.max_standoff_m
     )
-    valid = p.valid & c.clear
+    # Only reached for a valid goal: the clearance alone decides.
     return p.replace(
-        valid=valid,
-        reason=jnp.where(p.valid & ~c.clear, NO_CLEARANCE, p.reason).astype(jnp.int32),
-        goal=jnp.where(valid, c.goal, jnp.nan),
-        standoff_m=jnp.where(valid, c.standoff_m, jnp.nan),
+        valid=c.clear,
+        reason=jnp.where(c.clear, p.reason, NO_CLEARANCE).astype(jnp.int32),
+        goal=c.goal,
+        standoff_m=c.standoff_m,
     )
 
 

@@ -87,8 +87,8 @@ class EpisodeConfig:
         success_radius_m: Goal-error radius of a success (paper: 0.20 m).
         hold_s: Time the vehicle must hold within the radius to end the episode.
         body_radius_m: The airframe's collision sphere.
-        goal_clearance_m: Least distance of a goal from its cell's observed surfaces; a goal
-            closer backs off towards the camera, or is refused (0: the paper's rule, no check;
+        goal_clearance_m: Least distance of a goal from every depth reading of its frame; a goal
+            closer backs off towards the camera, or there is none (0: the paper's rule, no check;
             :mod:`jaxfly.grounding.clearance`).
         bounds_margin_m: Operating bounds beyond the layout's (none by default).
         absent: Referents left out of a ``lab`` or ``lab_clutter`` layout.
