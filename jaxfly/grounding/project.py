@@ -313,33 +313,20 @@ def _clear(
     need not see (a tripod's mast above a cell that holds its legs). Skipped (a ``lax.cond``)
     when the check is off or the goal already failed: a 640 x 480 frame is 3.4 million distances.
     """
-    needed = p.valid & (params.clearance_m > 0)
-    return jax.lax.cond(needed, lambda: _clear_frame(params, intrinsics, depth, pose, p), lambda: p)
 
+    def check() -> Projection:  # reached for a valid goal only: the clearance alone decides
+        v, u = jnp.meshgrid(jnp.arange(depth.shape[0]), jnp.arange(depth.shape[1]), indexing="ij")
+        pixels = jnp.stack([u.ravel(), v.ravel()], axis=1).astype(jnp.float32)
+        to_world = lambda px, d: camera_to_world(pose, back_project(intrinsics, px, d))  # noqa: E731
+        points = jax.vmap(to_world)(pixels, depth.ravel().astype(jnp.float32))
+        valid_points = valid_depth_mask(params, depth).ravel()
+        c = back_off(
+            points, valid_points, p.goal, pose.position, params.clearance_m, params.max_standoff_m
+        )
+        reason = jnp.where(c.clear, p.reason, NO_CLEARANCE).astype(jnp.int32)
+        return p.replace(valid=c.clear, reason=reason, goal=c.goal, standoff_m=c.standoff_m)
 
-def _clear_frame(
-    params: ProjectionParams,
-    intrinsics: Intrinsics,
-    depth: jnp.ndarray,
-    pose: CameraPose,
-    p: Projection,
-) -> Projection:
-    """The check on a valid projection: the frame's readings to the world, then the back-off."""
-    v, u = jnp.meshgrid(jnp.arange(depth.shape[0]), jnp.arange(depth.shape[1]), indexing="ij")
-    pixels = jnp.stack([u.ravel(), v.ravel()], axis=1).astype(jnp.float32)
-    to_world = lambda px, d: camera_to_world(pose, back_project(intrinsics, px, d))  # noqa: E731
-    points = jax.vmap(to_world)(pixels, depth.ravel().astype(jnp.float32))
-    valid_points = valid_depth_mask(params, depth).ravel()
-    c = back_off(
-        points, valid_points, p.goal, pose.position, params.clearance_m, params.max_standoff_m
-    )
-    # Only reached for a valid goal: the clearance alone decides.
-    return p.replace(
-        valid=c.clear,
-        reason=jnp.where(c.clear, p.reason, NO_CLEARANCE).astype(jnp.int32),
-        goal=c.goal,
-        standoff_m=c.standoff_m,
-    )
+    return jax.lax.cond(p.valid & (params.clearance_m > 0), check, lambda: p)
 
 
 @jax.jit
