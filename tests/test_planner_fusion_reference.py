@@ -3,19 +3,22 @@
 The reference below is the plain formulation: every ray sampled at once as (rays, samples, 3)
 points, one scatter-add each for hits and misses, inflation by ``lax.reduce_window``. The library
 computes the same counts another way (axis by axis, a flat scatter under ``vmap``, shifted-slice
-dilation); the fused log-odds and the inflated grids must be bit-identical.
+dilation); the fused log-odds and the inflated grids must be bit-identical, under either of
+``MapConfig.frame_rule``'s rules.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax import lax
 
-from jaxfly.planner import occupancy
+from jaxfly.planner import occupancy, raycast
 from jaxfly.planner.occupancy import LogOddsMap, MapConfig
 from jaxfly.stack import fusion
 from jaxfly.world import camera
@@ -25,7 +28,7 @@ INTR = camera.D435I_COLOUR_640X480.scaled(0.1)  # 64 x 48
 
 
 def _reference_fuse_depth(cfg, m, depth, cam_pos, cam_rot, intr):  # noqa: ANN001, ANN202
-    """EGO's ray casting, one scatter per count (see ``occupancy.fuse_depth``)."""
+    """EGO's ray casting, one scatter per count (see ``raycast.fuse_depth``)."""
     vs = jnp.arange(cfg.image_margin, intr.height - cfg.image_margin, cfg.pixel_skip)
     us = jnp.arange(cfg.image_margin, intr.width - cfg.image_margin, cfg.pixel_skip)
     v, u = jnp.meshgrid(vs, us, indexing="ij")
@@ -63,8 +66,9 @@ def _reference_fuse_depth(cfg, m, depth, cam_pos, cam_rot, intr):  # noqa: ANN00
     counted &= ~(is_hit[:, None] & (flat == end_flat[:, None]))
     misses = jnp.zeros(n, jnp.int32).at[jnp.where(counted, flat, n)].add(1, mode="drop")
     old = m.log_odds.reshape(-1)
+    hit_now = hits > 0 if cfg.frame_rule == "hit_wins" else hits >= misses
     new = jnp.clip(
-        jnp.maximum(old, cfg.clamp_min) + jnp.where(hits >= misses, cfg.hit, cfg.miss),
+        jnp.maximum(old, cfg.clamp_min) + jnp.where(hit_now, cfg.hit, cfg.miss),
         cfg.clamp_min,
         cfg.clamp_max,
     )
@@ -100,12 +104,14 @@ def _random_frames(rng: np.random.Generator, lanes: int) -> tuple:
     return jnp.asarray(depth), poses
 
 
-def test_fuse_equals_the_reference_on_random_frames_vmapped_and_alone() -> None:
+@pytest.mark.parametrize("frame_rule", occupancy.FRAME_RULES)
+def test_fuse_equals_the_reference_on_random_frames_vmapped_and_alone(frame_rule: str) -> None:
     rng = np.random.default_rng(7)
     lanes = 3
-    new = jax.jit(jax.vmap(lambda m, d, p: fusion.fuse(MAP, m, d, p, INTR)))
-    ref = jax.jit(jax.vmap(lambda m, d, p: _reference_fuse(MAP, m, d, p, INTR)))
-    maps = jax.vmap(lambda c: fusion.empty(MAP, c)[0])(jnp.zeros((lanes, 3)) + 0.05)
+    cfg = dataclasses.replace(MAP, frame_rule=frame_rule)
+    new = jax.jit(jax.vmap(lambda m, d, p: fusion.fuse(cfg, m, d, p, INTR)))
+    ref = jax.jit(jax.vmap(lambda m, d, p: _reference_fuse(cfg, m, d, p, INTR)))
+    maps = jax.vmap(lambda c: fusion.empty(cfg, c)[0])(jnp.zeros((lanes, 3)) + 0.05)
     want = maps
     occupied_seen = 0
     still = _random_frames(rng, lanes)
@@ -120,8 +126,8 @@ def test_fuse_equals_the_reference_on_random_frames_vmapped_and_alone() -> None:
         occupied_seen += int(want_occ.sum())
     assert occupied_seen > 0, "the frames must make some voxels occupied"
     one = jax.tree.map(lambda x: x[0], (maps, depth, poses))
-    alone, grid = jax.jit(lambda m, d, p: fusion.fuse(MAP, m, d, p, INTR))(*one)
-    want_alone, want_grid = jax.jit(lambda m, d, p: _reference_fuse(MAP, m, d, p, INTR))(*one)
+    alone, grid = jax.jit(lambda m, d, p: fusion.fuse(cfg, m, d, p, INTR))(*one)
+    want_alone, want_grid = jax.jit(lambda m, d, p: _reference_fuse(cfg, m, d, p, INTR))(*one)
     np.testing.assert_array_equal(alone.log_odds, want_alone.log_odds)
     np.testing.assert_array_equal(grid.occupied, want_grid)
 
@@ -130,12 +136,12 @@ def test_voxel_counts_under_nested_vmap_equal_bincount() -> None:
     rng = np.random.default_rng(3)
     n = 50
     targets = rng.integers(-5, n + 5, (2, 3, 40)).astype(np.int32)  # some outside [0, n)
-    counts = jax.jit(jax.vmap(jax.vmap(lambda t: occupancy._voxel_counts(n, t))))(targets)
+    counts = jax.jit(jax.vmap(jax.vmap(lambda t: raycast._voxel_counts(n, t))))(targets)
     for i in range(2):
         for j in range(3):
             t = targets[i, j]
             want = np.bincount(t[(t >= 0) & (t < n)], minlength=n)
             np.testing.assert_array_equal(counts[i, j], want)
     np.testing.assert_array_equal(
-        occupancy._voxel_counts(n, jnp.asarray(targets[0, 0])), counts[0, 0]
+        raycast._voxel_counts(n, jnp.asarray(targets[0, 0])), counts[0, 0]
     )

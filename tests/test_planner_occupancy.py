@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.ndimage
 
-from jaxfly.planner import occupancy
+from jaxfly.planner import occupancy, raycast
 from jaxfly.planner.occupancy import MapConfig
 from jaxfly.world import camera, geometry, rendering, scene
 
@@ -117,7 +117,7 @@ def fused() -> dict:
     cam_rot = jnp.asarray(camera.FORWARD_CAMERA_ROTATION)  # body = world: looking along +x
     depth = rendering.render_depth(wall, cam_pos, cam_rot, intr)
     m0 = occupancy.LogOddsMap(log_odds=jnp.full(SHAPE, cfg.unknown), origin=jnp.asarray(ORIGIN))
-    fuse = jax.jit(occupancy.fuse_depth, static_argnums=(0, 5))
+    fuse = jax.jit(raycast.fuse_depth, static_argnums=(0, 5))
     maps = [m0]
     for _ in range(6):
         maps.append(fuse(cfg, maps[-1], depth, cam_pos, cam_rot, intr))
@@ -176,6 +176,41 @@ def test_depth_fusion_clears_free_space_and_leaves_the_unseen(fused: dict) -> No
     grid = occupancy.inflate(dataclasses.replace(cfg, inflation=0.1), fused["maps"][6])
     assert bool(occupancy.is_occupied(grid, jnp.array([WALL_X - 0.1, 0.0, 1.0])))
     assert not bool(occupancy.is_occupied(grid, jnp.array([2.0, 0.0, 1.0])))
+
+
+MAST = (2.05, 0.05, 0.009)  # x, y, radius [m]: a tripod's 1.8 cm mast, inside one voxel column
+
+
+@pytest.mark.parametrize("frame_rule, enters", [("majority", False), ("hit_wins", True)])
+def test_a_thin_mast_enters_the_map_only_when_a_hit_wins(frame_rule: str, enters: bool) -> None:
+    # Most rays through the mast's voxels pass beside it to the wall behind: under EGO's
+    # majority rule those misses outvote the few hits every frame; under OctoMap's rule the
+    # hits win, and six frames make the mast occupied.
+    x, y, radius = MAST
+    mast_and_wall = scene.make_scene(
+        cylinders=[[x, y, radius, 0.0, 2.0]], boxes=[[3.6, 0.0, 1.0, 0.1, 1.6, 1.0, 0.0]]
+    )
+    intr = camera.D435I_COLOUR_640X480.strided(2, 1)  # the lab map's rays (319 x 239)
+    cfg = MapConfig(resolution=RES, shape=SHAPE, frame_rule=frame_rule, pixel_skip=1)
+    cam_pos = jnp.array([0.02, 0.03, 1.01], jnp.float32)
+    cam_rot = jnp.asarray(camera.FORWARD_CAMERA_ROTATION)
+    depth = rendering.render_depth(mast_and_wall, cam_pos, cam_rot, intr)
+    log_map = occupancy.LogOddsMap(jnp.full(SHAPE, cfg.unknown), jnp.asarray(ORIGIN))
+    fuse = jax.jit(raycast.fuse_depth, static_argnums=(0, 5))
+    for _ in range(6):
+        log_map = fuse(cfg, log_map, depth, cam_pos, cam_rot, intr)
+    occupied = np.asarray(log_map.log_odds > cfg.occupied)
+    column = tuple(np.floor((np.array([x, y]) - ORIGIN[:2]) / RES).astype(int))
+    heights = np.arange(0.8, 1.25, 0.1)  # in view, where the rays run nearly level
+    mast = [occupied[column + (int((z - ORIGIN[2]) / RES),)] for z in heights]
+    assert all(mast) if enters else not any(mast), (frame_rule, mast)
+    wall_slab = int(np.floor((3.5 - ORIGIN[0]) / RES))
+    assert occupied[wall_slab].sum() > 300, "the wall behind enters the map under either rule"
+
+
+def test_an_unknown_frame_rule_is_rejected() -> None:
+    with pytest.raises(ValueError, match="frame_rule must be one of"):
+        MapConfig(frame_rule="octomap")
 
 
 def test_a_layer_of_a_shared_stack_reads_like_its_own_map() -> None:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jaxfly.planner import occupancy
+from jaxfly.planner import occupancy, raycast
 from jaxfly.stack import fusion
 from jaxfly.world import camera, rendering, scene
 
@@ -60,7 +60,7 @@ def test_fusion_uses_the_mounted_camera_pose() -> None:
     # The reference: recentre on the body, fuse from scipy's camera pose, inflate.
     ref = occupancy.recenter(MAP, start, pose.position)
     origin, rot = jnp.asarray(origin, jnp.float32), jnp.asarray(rot, jnp.float32)
-    ref = jax.jit(occupancy.fuse_depth, static_argnums=0)(MAP, ref, depth, origin, rot, INTR)
+    ref = jax.jit(raycast.fuse_depth, static_argnums=0)(MAP, ref, depth, origin, rot, INTR)
     np.testing.assert_array_equal(log_map.origin, ref.origin)
     # A ray sample within float32 rounding of a voxel face may fall either side.
     assert np.mean(np.asarray(log_map.log_odds) != np.asarray(ref.log_odds)) < 1e-4

@@ -23,12 +23,12 @@ from jaxfly.planner.occupancy import (
     MapConfig,
     OccupancyGrid,
     empty_map,
-    fuse_depth,
     grid_from_scene,
     inflate,
     is_occupied,
     recenter,
 )
+from jaxfly.planner.raycast import fuse_depth
 from jaxfly.planner.replan import (
     FsmConfig,
     FsmInput,

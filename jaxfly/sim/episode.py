@@ -44,8 +44,16 @@ TICK_HZ = 100  # dynamics, RAPTOR and the bridge
 VERDICTS = (int(Report.DONE), int(Report.REJECTED), int(Report.FAILED))
 PAPER_VLM_LATENCY_S = 0.79  # Table II, total inference, median
 # The lab's local map: 8 x 7 x 3 m at 0.1 m around the vehicle, obstacles inflated by 0.2 m.
+# A frame's hit wins over its misses (OctoMap's rule): under EGO's majority rule a tripod's
+# 1.8 cm mast, which most rays through its voxel pass beside, never entered the map and a plan
+# flew into it.
 LAB_MAP = MapConfig(
-    resolution=0.1, shape=(80, 70, 30), inflation=0.2, ground_height=0.0, ceiling_height=2.6
+    resolution=0.1,
+    shape=(80, 70, 30),
+    inflation=0.2,
+    ground_height=0.0,
+    ceiling_height=2.6,
+    frame_rule="hit_wins",
 )
 # The map reads every second pixel inside a one-pixel margin (EGO's skip_pixel). Frames taken
 # only for the map are rendered at just those pixels (the camera of ``fusion_intrinsics``), a

@@ -3,7 +3,7 @@
 One step of the perception the stack flies with, shared by simulation and the onboard runtime:
 the camera's world pose from the body pose and the mount (:func:`jaxfly.world.camera.camera_frame`),
 the local map recentred on the body, the depth frame fused into its log-odds
-(:func:`jaxfly.planner.occupancy.fuse_depth`, EGO-Planner's ray casting), then thresholded and
+(:func:`jaxfly.planner.raycast.fuse_depth`, EGO-Planner's ray casting), then thresholded and
 inflated into the grid the planner reads. Pure and written for one map: ``jax.jit`` it with the
 map settings static, ``jax.vmap`` it over vehicles.
 
@@ -22,10 +22,10 @@ from jaxfly.planner.occupancy import (
     MapConfig,
     OccupancyGrid,
     empty_map,
-    fuse_depth,
     inflate,
     recenter,
 )
+from jaxfly.planner.raycast import fuse_depth
 from jaxfly.world.camera import CameraPose, Intrinsics, camera_frame
 
 
