@@ -73,9 +73,10 @@ for job in "${@:-sim}"; do
       done
       ;;
     vln)
-      # VLN_EPISODES: batch sizes of 30 s lab episodes (the per-stage table with --stages).
+      # VLN_EPISODES: batch sizes of 30 s lab episodes; VLN_STAGES=0 leaves out the per-stage table (--stages).
+      stages=$([ "${VLN_STAGES:-1}" = 0 ] || echo --stages)
       timeout "$limit" python3 -m jaxfly bench vln --episodes "${VLN_EPISODES:-256,4096}" --duration 30 \
-        --stages --json "$out/vln.json"
+        $stages --json "$out/vln${VLN_TAG:-}.json"
       ;;
     vln-sweep)
       # The airframe stress test: VLN_AIRFRAMES sampled airframes on lab (one layout each).

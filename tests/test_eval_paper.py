@@ -1,7 +1,7 @@
 """``jaxfly eval paper`` end to end: the files, their columns, and the tables' own logic.
 
 One run of the command (Tables I-IV, two flights per referent, short flights) flies the lab
-and replay sets in one compiled batch and the figure flights through the single-episode runner.
+and replay sets in one compiled batch, and draws the figures from the traces that batch kept.
 """
 
 from __future__ import annotations

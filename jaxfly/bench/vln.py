@@ -16,7 +16,9 @@ so their sum differs from the whole program's time, which the row also gives).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -52,15 +54,16 @@ def _row(args: argparse.Namespace, n: int) -> dict:
     )
     episodes = vln.make_episodes(list(range(args.seed, args.seed + n)))
     start = time.perf_counter()
-    vln.run_vln(cfg, episodes, oracle)
+    first_out = vln.run_vln(cfg, episodes, oracle, progress=_progress(n, "first call", start))
     first = time.perf_counter() - start
     start = time.perf_counter()
-    out = vln.run_vln(cfg, episodes, oracle)
+    out = vln.run_vln(cfg, episodes, oracle, progress=_progress(n, "second call", start))
     wall = time.perf_counter() - start
     simulated = float(np.sum(out["flight_time_s"]))
     row = {
         "episodes": n,
         "first_call_s": first,
+        "compile_s": float(first_out["compile_s"]),
         "run_s": wall,
         "episodes_per_s": n / wall,
         "sim_s_per_wall_s": simulated / wall,
@@ -73,6 +76,17 @@ def _row(args: argparse.Namespace, n: int) -> dict:
 
         row["stages"] = stage_times(cfg, episodes, oracle, args.repeats)
     return row
+
+
+def _progress(n: int, call: str, start: float) -> Callable[[int, int], None]:
+    """A line on stderr per segment, so a run cut off by a time limit still says how far it got."""
+
+    def report(done: int, total: int) -> None:
+        elapsed = time.perf_counter() - start
+        line = f"{n} episodes, {call}: period {done}/{total}, {elapsed:.1f} s"
+        print(line, file=sys.stderr, flush=True)
+
+    return report
 
 
 def run(args: argparse.Namespace) -> int:

@@ -49,9 +49,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         duration_s=args.duration,
         figures=not args.no_figures,
+        stages=not args.no_stages,
     )
-    stages = None if args.no_stages else runner.stage_table
-    report = runner.evaluate(cfg, args.out, args.grounder, args.url, stage_ms=stages)
+    report = runner.evaluate(cfg, args.out, args.grounder, args.url)
     md, js = writer.write(report, args.out)
     print(f"wrote {md}, {js} and {len(report['figures'])} figures")
     return 0

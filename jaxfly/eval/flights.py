@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxfly.dynamics import get_preset
 from jaxfly.grounding.oracle import OracleParams
-from jaxfly.sim import vln
+from jaxfly.sim import vln, vln_profile, vln_trace
 from jaxfly.world.scene import REFERENTS
 
 TABLES = ("I", "II", "III", "IV", "V")
@@ -45,8 +45,10 @@ class EvalConfig:
         duration_s: Timeout of every flight [s].
         oracle: The oracle's noise model (the paper's Table IV rates by default).
         frames_per_flight: Grounding frames logged per replay flight (0.5 Hz: 15 in 30 s).
-        figures: Fly one episode per referent through the single-episode runner for the
-            Fig. 4 and Fig. 5 style figures.
+        figures: Keep the full trace of the first lab flight of each referent (in the same
+            batch) for the Fig. 4 and Fig. 5 style figures.
+        stages: Profile the lab set's stages on its own flight (Table I's compute column;
+            :func:`jaxfly.sim.vln_profile.profiled_run`).
     """
 
     tables: tuple[str, ...] = TABLES
@@ -57,6 +59,7 @@ class EvalConfig:
     oracle: OracleParams = dataclasses.field(default_factory=OracleParams)
     frames_per_flight: int = 15
     figures: bool = True
+    stages: bool = True
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tables) - set(TABLES))
@@ -101,8 +104,11 @@ class FlightSet:
         frames: The logged grounding frames (replay set only; see ``VlnConfig.log_queries``).
         compile_s: Compile time of the set's program (0 when compiled for an earlier set).
         run_s: Wall time of the set's flights.
-        batch: The batched runner's config and episodes the set flew in (None: flown one by
-            one), for measurements on the same program.
+        stages: Per-stage compute of the set's flight (``EvalConfig.stages``): per stage
+            ``ms_per_sim_s`` (per simulated second of one episode: the batch's, divided by its
+            episodes) and ``share`` (of the stages' sum); None when not profiled.
+        traces: Per referent, the full trace (:func:`jaxfly.sim.vln_trace.episode`) and the
+            record of one flight (``EvalConfig.figures``); None when not kept.
     """
 
     name: str
@@ -113,7 +119,8 @@ class FlightSet:
     frames: dict | None = None
     compile_s: float = 0.0
     run_s: float = 0.0
-    batch: tuple[vln.VlnConfig, vln.Episodes] | None = None
+    stages: dict | None = None
+    traces: dict[str, tuple[dict, dict]] | None = None
 
 
 def _airframes(name: str, n: int) -> Any:
@@ -135,15 +142,29 @@ def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]
     all_seeds = [s for _, _, ss, _ in plan for s in ss]
     absent = [a for _, refs, _, a in plan for _ in refs]
     n_replay = len(seeds) if cfg.needs_replay else 0
+    # The first flight of each referent's block keeps its full trace for the figures.
+    traced = tuple(n_replay + r * len(seeds) for r in range(len(REFERENTS)))
     vcfg = vln.VlnConfig(
         scene="lab",
         duration_s=cfg.duration_s,
         log_queries=cfg.frames_per_flight if n_replay else 0,
         log_episodes=n_replay or None,
+        trace_episodes=traced if cfg.figures and cfg.needs_lab else (),
     )
     episodes = vln.make_episodes(all_seeds, texts, _airframes(cfg.airframe, len(texts)), absent)
-    out = vln.run_vln(vcfg, episodes, cfg.oracle, progress=progress)
+    stages = None
+    if cfg.stages and cfg.needs_lab:
+        out, profile = vln_profile.profiled_run(vcfg, episodes, cfg.oracle, progress=progress)
+        stages = _per_episode(profile)
+    else:
+        out = vln.run_vln(vcfg, episodes, cfg.oracle, progress=progress)
     rows = vln.records(out)
+    traces = None
+    if vcfg.trace_episodes:
+        traces = {
+            referent: (vln_trace.episode(out["traces"], j, out["flight_time_s"][b], vcfg), rows[b])
+            for j, (referent, b) in enumerate(zip(REFERENTS, traced, strict=True))
+        }
     start = 0
     for name, refs, ss, _ in plan:
         if name == "lab" and sets and sets[-1].name == "lab":
@@ -162,11 +183,21 @@ def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]
                     frames=out.get("frames") if name == "replay" else None,
                     compile_s=out["compile_s"],
                     run_s=out["run_s"],
-                    batch=(vcfg, episodes),
+                    stages=stages if name == "lab" else None,
+                    traces=traces if name == "lab" else None,
                 )
             )
         start += len(refs)
     return sets
+
+
+def _per_episode(profile: dict) -> dict:
+    """A batch's stage profile per simulated second of one episode (Table I's column)."""
+    n = profile["episodes"]
+    return {
+        name: {"ms_per_sim_s": 1e3 * row["s_per_sim_s"] / n, "share": row["share"]}
+        for name, row in profile["stages"].items()
+    }
 
 
 def fly_clutter(cfg: EvalConfig, progress: Any = None) -> FlightSet:
@@ -183,7 +214,6 @@ def fly_clutter(cfg: EvalConfig, progress: Any = None) -> FlightSet:
         rows=vln.records(out),
         compile_s=out["compile_s"],
         run_s=out["run_s"],
-        batch=(vcfg, episodes),
     )
 
 

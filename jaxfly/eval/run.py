@@ -25,9 +25,10 @@ from jaxfly.grounding.backend_types import GroundingRequest
 from jaxfly.grounding.backends import make_backend
 from jaxfly.grounding.grid import GRID_MODES, cell_name
 from jaxfly.grounding.parse import parse_reply
-from jaxfly.sim import fly_figures, vln
+from jaxfly.sim import fly_figures
 from jaxfly.sim.episode import EpisodeConfig, run_episode
 from jaxfly.sim.vln import VlnConfig
+from jaxfly.stack.supervisor_codes import Stage
 from jaxfly.world import camera, rendering
 from jaxfly.world.scene import REFERENTS
 
@@ -114,20 +115,57 @@ def _ask_server(frames: dict, grounder: str, url: str, say: Progress) -> dict:
     return {"frames": int(len(slots)), "rows": rows, "backend": grounder}
 
 
-def _figures(cfg: EvalConfig, out: Path, say: Progress) -> list[str]:
-    """Fig. 4 and Fig. 5 style figures for one oracle flight of each referent."""
+def _figures(cfg: EvalConfig, sets: dict[str, FlightSet], out: Path, say: Progress) -> list[str]:
+    """Fig. 4 and Fig. 5 style figures for one flight of each referent.
+
+    From the traces the lab batch kept; when the lab set was flown one by one (a real VLM
+    server), one oracle flight per referent through the single-episode runner instead.
+    """
+    traces = sets["lab"].traces if "lab" in sets else None
     paths = []
     for referent in REFERENTS:
         say(f"figures: {referent}")
         slug = referent.replace(" ", "_")
-        ep = run_episode(
-            _episode_cfg(cfg, "oracle", None, instruction=f"go to the {referent}", seed=cfg.seed)
-        )
         fig5, fig4 = out / f"fig5_trajectory_{slug}.png", out / f"fig4_frame_{slug}.png"
-        fly_figures.trajectory_png(ep, fig5)
-        fly_figures.frame_png(ep, fig4)
-        paths += [str(fig4), str(fig5)]
+        if traces is not None:
+            trace, row = traces[referent]
+            _trace_figures(trace, row, fig5, fig4)
+        else:
+            ep = run_episode(
+                _episode_cfg(cfg, "oracle", None, instruction=f"go to the {referent}",
+                             seed=cfg.seed)
+            )  # fmt: skip
+            fly_figures.trajectory_png(ep, fig5)
+            fly_figures.frame_png(ep, fig4)
+        paths += [str(p) for p in (fig4, fig5) if p.exists()]
     return paths
+
+
+def _trace_figures(trace: dict, row: dict, fig5: Path, fig4: Path) -> None:
+    """Fig. 5 (planned against flown) and Fig. 4 (the last valid grounding frame) of a trace."""
+    fly_figures.trajectory_figure(
+        trace["scene"], trace["position"], trace["setpoint"], trace["goals"],
+        fly_figures.outcome_title(row), fig5,
+    )  # fmt: skip
+    if not trace["queries"]:
+        return
+    q = next((q for q in reversed(trace["queries"]) if q["valid"]), trace["queries"][-1])
+    intr = _intrinsics()
+    draw = jax.jit(lambda scene, pose: rendering.render(scene, pose, intr).rgb)
+    rgb = np.asarray(draw(trace["scene"], q["pose"]))
+    pixel = _pixel_of(q["goal"], q["pose"], intr) if q["valid"] else None
+    region = cell_name(GRID_MODES["3x3"], q["cell"]) if q["cell"] >= 0 else "not visible"
+    label = f"t={q['t']:.1f}s {region} conf={q['confidence']:.2f} {Stage(q['stage']).name}"
+    fly_figures.frame_figure(rgb, q["cell"], pixel, label, fig4)
+
+
+def _pixel_of(point: np.ndarray, pose: camera.CameraPose, intr: camera.Intrinsics) -> tuple | None:
+    """Where a world point appears in the frame (u, v); None behind the camera."""
+    origin, rot = (np.asarray(a, np.float64) for a in camera.camera_frame(pose))
+    x, y, z = rot.T @ (np.asarray(point, np.float64) - origin)  # optical frame: z forward
+    if z <= 1e-6:
+        return None
+    return intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy
 
 
 def evaluate(
@@ -136,7 +174,6 @@ def evaluate(
     grounder: str = "oracle",
     url: str | None = None,
     say: Progress = print,
-    stage_ms: Callable[[VlnConfig, vln.Episodes], dict] | None = None,
 ) -> dict:
     """Flies, replays and tabulates; returns the report (see :mod:`jaxfly.eval.writer`).
 
@@ -146,8 +183,6 @@ def evaluate(
         grounder: ``oracle``, or a real server's backend (``openai``, ``ollama``).
         url: The server of a real backend.
         say: Progress lines.
-        stage_ms: Given the lab set's batch (config, episodes), returns the per-stage compute
-            table for Table I (None: not measured; nor for flights flown one by one).
 
     Raises:
         ValueError: For an unknown grounder, or a real one without ``url``.
@@ -167,13 +202,13 @@ def evaluate(
         if cfg.needs_replay:
             only_replay = dataclasses.replace(cfg, tables=("III",))
             sets.update(flights.fly(only_replay, say_set))
+    phases = {"flights_s": time.perf_counter() - t0}
     report: dict = {"config": _config_dict(cfg, grounder, url)}
     if "I" in cfg.tables:
-        lab = sets["lab"]
-        measure = stage_ms is not None and lab.batch is not None
-        report["table_I"] = tables.table_i(lab, stage_ms(*lab.batch) if measure else None)
+        report["table_I"] = tables.table_i(sets["lab"], sets["lab"].stages)
     if "II" in cfg.tables:
         report["table_II"] = tables.table_ii(latency)
+    t_replay = time.perf_counter()
     if "III" in cfg.tables:
         ablation = replay.grid_ablation(sets["replay"].frames, _intrinsics(), cfg.oracle, cfg.seed)
         report["table_III"] = tables.table_iii(ablation)
@@ -185,6 +220,7 @@ def evaluate(
             else _ask_server(frames, grounder, url, say)
         )
         report["table_IV"] = tables.table_iv(selection)
+    phases["replay_s"] = time.perf_counter() - t_replay
     if "V" in cfg.tables:
         report["table_V"] = tables.table_v(sets["clutter"])
     if {"lab", "clutter"} & set(sets):
@@ -196,9 +232,12 @@ def evaluate(
         ]
         for name, s in sets.items()
     }
-    report["figures"] = _figures(cfg, out, say) if cfg.figures else []
+    t_figures = time.perf_counter()
+    report["figures"] = _figures(cfg, sets, out, say) if cfg.figures else []
+    phases["figures_s"] = time.perf_counter() - t_figures
     report["timing"] = {
         "wall_s": time.perf_counter() - t0,
+        "phases": phases,
         "sets": {n: {"compile_s": s.compile_s, "run_s": s.run_s} for n, s in sets.items()},
     }
     report["header"] = _header(cfg, grounder, report["timing"]["wall_s"])
@@ -226,20 +265,3 @@ def _header(cfg: EvalConfig, grounder: str, wall_s: float) -> str:
         f"{grounder}; {wall_s:.0f} s wall time, compile included.{circular} Definitions: "
         "docs/eval.md."
     )
-
-
-def stage_table(cfg: VlnConfig, episodes: vln.Episodes) -> dict:
-    """Per-stage compute of the lab program on its own batch (Table I's last column).
-
-    Returns:
-        Per stage: ``ms_per_sim_s``, compute per simulated second of one episode [ms] (the
-        batch's, divided by its episodes), and ``share`` of the stages' sum.
-    """
-    from jaxfly.sim import vln_profile  # noqa: PLC0415 - measured only when asked for
-
-    n = int(np.shape(episodes.seed)[0])
-    stages = vln_profile.stage_times(cfg, episodes)["stages"]
-    return {
-        name: {"ms_per_sim_s": 1e3 * row["s_per_sim_s"] / n, "share": row["share"]}
-        for name, row in stages.items()
-    }

@@ -40,7 +40,7 @@ from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.planner import LogOddsMap
 from jaxfly.policy import get_policy
-from jaxfly.sim import vln_log, vln_metrics
+from jaxfly.sim import vln_log, vln_metrics, vln_trace
 from jaxfly.sim.episode import FUSION_MAP, LAB_MAP, TICK_HZ, fused_pixels, fusion_intrinsics
 from jaxfly.sim.vln_config import Episodes, VlnConfig, make_episodes
 from jaxfly.sim.vln_metrics import records
@@ -97,11 +97,12 @@ class _Lane:
 
 @struct.dataclass
 class _State:
-    """The batch between compiled segments: the next camera period, the lanes, the frame log."""
+    """The batch between compiled segments: the next camera period, the lanes, the logs."""
 
     k: jax.Array
     lanes: _Lane
-    log: dict
+    log: dict  # vln_log: grounding frames
+    trace: dict  # vln_trace: full traces of VlnConfig.trace_episodes
 
 
 def _select(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -260,7 +261,7 @@ class _Program:
             )
         )
 
-        def body(ln: _Lane, i: jax.Array) -> tuple[_Lane, None]:
+        def body(ln: _Lane, i: jax.Array) -> tuple[_Lane, tuple | None]:
             tick = k * cfg.ticks + i
             fresh = ln.new_goal & (i == 0)
             d = v_decide(ln.flight, grids, ln.goal, fresh)
@@ -283,15 +284,12 @@ class _Program:
                 verdict_t=jnp.where(first, (tick + 1) / TICK_HZ, ln.verdict_t).astype(jnp.float32),
                 metrics=m,
             )
-            return ln, None
+            return ln, (rec.position, rec.setpoint) if cfg.trace_episodes else None
 
-        lanes, _ = jax.lax.scan(body, lanes, jnp.arange(cfg.ticks))
-        return lanes
+        return jax.lax.scan(body, lanes, jnp.arange(cfg.ticks))
 
-    def _period(
-        self, oracle: OracleParams, spec: _Spec, k: jax.Array, lanes: _Lane, log: dict
-    ) -> tuple[_Lane, dict]:
-        cfg = self.cfg
+    def _period(self, oracle: OracleParams, spec: _Spec, st: _State) -> _State:
+        cfg, k, lanes, trace = self.cfg, st.k, st.lanes, st.trace
         before = lanes
         query = (k % cfg.grounding_every) == 0
         inst, depth, pose, log_map, grids = self._perceive(k, query, spec, lanes)
@@ -312,25 +310,41 @@ class _Program:
             ),
         )
         lanes = jax.vmap(functools.partial(self._deliver, k))(spec, lanes)
-        lanes = self._ticks(k, spec, lanes, grids)
+        lanes, ticks = self._ticks(k, spec, lanes, grids)
+        if cfg.trace_episodes:
+            lanes_kept = cfg.trace_episodes
+            slot = k // cfg.grounding_every
+            trace = vln_trace.put_query(trace, lanes_kept, slot, query, answer.event, pose)
+            trace = vln_trace.put_period(trace, lanes_kept, k, lanes.goal, lanes.new_goal)
+            trace = vln_trace.put_ticks(trace, lanes_kept, k, *ticks)
         near = jax.vmap(geometry.footprint_distance)(
             spec.layout.scene, spec.referent, lanes.flight.quad.position
         )
         hold = jnp.where(lanes.committed & (near <= cfg.success_radius_m), lanes.hold + 1, 0)
         lanes = lanes.replace(hold=hold, done=hold >= self.hold_periods)
+        log = st.log
         if cfg.log_queries:
             log = vln_log.put(
                 log, k // cfg.grounding_every, query & ~before.done, inst, depth, pose
             )
-        return _select(before.done, before, lanes), log
+        return _State(k=k + 1, lanes=_select(before.done, before, lanes), log=log, trace=trace)
 
     def _start(self, episodes: Episodes) -> tuple[_Spec, _State]:
         cfg = self.cfg
+        n = episodes.seed.shape[0]
+        if any(i >= n for i in cfg.trace_episodes):
+            raise ValueError(
+                f"trace_episodes {cfg.trace_episodes} must index the batch's {n} episodes"
+            )
         spec, lanes = jax.vmap(self._init)(episodes)
+        quads = lanes.flight.quad
         return spec, _State(
             k=jnp.asarray(0, jnp.int32),
             lanes=lanes,
-            log=vln_log.empty(cfg.log_queries, cfg.log_episodes, self.intr, lanes.flight.quad),
+            log=vln_log.empty(cfg.log_queries, cfg.log_episodes, self.intr, quads),
+            trace=vln_trace.empty(
+                cfg.trace_episodes, cfg.periods, cfg.ticks, cfg.grounding_every, quads
+            ),
         )
 
     def _advance(
@@ -341,11 +355,7 @@ class _Program:
         def going(st: _State) -> jax.Array:
             return (st.k < jnp.minimum(k_end, self.cfg.periods)) & ~jnp.all(st.lanes.done)
 
-        def period(st: _State) -> _State:
-            lanes, log = self._period(oracle, spec, st.k, st.lanes, st.log)
-            return _State(k=st.k + 1, lanes=lanes, log=log)
-
-        return jax.lax.while_loop(going, period, state)
+        return jax.lax.while_loop(going, functools.partial(self._period, oracle, spec), state)
 
     def _finish(self, spec: _Spec, state: _State) -> dict:
         lanes = state.lanes
@@ -364,6 +374,10 @@ class _Program:
             n = state.log["logged"].shape[0]
             first = jax.tree.map(lambda x: x[:n], (spec.layout.scene, spec.referent))
             out["frames"] = {**state.log, "scene": first[0], "referent": first[1]}
+        if self.cfg.trace_episodes:
+            idx = jnp.asarray(self.cfg.trace_episodes, jnp.int32)
+            kept = jax.tree.map(lambda x: x[idx], (spec.layout.scene, spec.referent))
+            out["traces"] = {**state.trace, "scene": kept[0], "referent": kept[1]}
         return out
 
     def compiled(self, episodes: Episodes, oracle: OracleParams) -> tuple[Any, Any, Any, float]:

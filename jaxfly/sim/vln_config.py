@@ -51,6 +51,9 @@ class VlnConfig:
             replays such as the grid ablation (the paper's Table III).
         log_episodes: How many episodes, the first of the batch, keep frames (None: all); the
             log costs (episodes x frames x pixels x 8) bytes.
+        trace_episodes: Batch indices of the episodes whose full traces come back under
+            ``traces`` (:mod:`jaxfly.sim.vln_trace`: position and setpoint every tick, goals,
+            grounding answers and their frames' poses), for figures of single flights.
     """
 
     scene: str = "lab"
@@ -71,6 +74,7 @@ class VlnConfig:
     oracle_min_pixels: int = 20
     log_queries: int = 0
     log_episodes: int | None = None
+    trace_episodes: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         layouts.generator(self.scene)  # unknown names fail here, listing the choices
@@ -85,6 +89,10 @@ class VlnConfig:
             raise ValueError("plan_lanes (or None) and plan_every_ticks must be >= 1")
         if self.log_queries < 0 or (self.log_episodes is not None and self.log_episodes < 1):
             raise ValueError("log_queries must be >= 0 and log_episodes None or >= 1")
+        if any(not isinstance(i, int) or i < 0 for i in self.trace_episodes):
+            raise ValueError(
+                f"trace_episodes must be a tuple of batch indices >= 0, got {self.trace_episodes}"
+            )
         if not self.goal_clearance_m >= 0.0:
             raise ValueError(f"goal_clearance_m must be >= 0 m, got {self.goal_clearance_m}")
 

@@ -81,14 +81,21 @@ def _timed(fn: Callable[..., Any], args: tuple, repeats: int) -> tuple[Any, floa
 
 
 def _fly(
-    advance: Any, oracle: OracleParams, spec: Any, state: Any, periods: int, keep: int
-) -> tuple[Any, np.ndarray, float, int]:
+    advance: Any,
+    oracle: OracleParams,
+    spec: Any,
+    state: Any,
+    periods: int,
+    keep: int,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[Any, Any, np.ndarray, float, int]:
     """Flies ``periods`` camera periods one compiled call each, recording plans per period.
 
     Returns:
-        ``(kept, plans, seconds, flown)``: a copy of the state after period ``keep`` (the last
-        one when the flight ends first), plans per period and lane (flown x N), the wall time of
-        the calls, and the periods flown (fewer when every episode ended first).
+        ``(kept, final, plans, seconds, flown)``: a copy of the state after period ``keep``
+        (the last one when the flight ends first), the state at the end, plans per period and
+        lane (flown x N), the wall time of the calls, and the periods flown (fewer when every
+        episode ended first).
     """
     plans = [np.asarray(state.lanes.metrics.plans)]
     seconds, kept = 0.0, None
@@ -102,8 +109,11 @@ def _fly(
         if int(state.k) == k:  # every episode ended
             break
         plans.append(np.asarray(state.lanes.metrics.plans))
-    kept = state if kept is None else kept
-    return kept, np.diff(np.stack(plans), axis=0), seconds, len(plans) - 1
+        if progress is not None:
+            progress(int(state.k), periods)
+    if kept is None:
+        kept = jax.tree.map(jnp.copy, state)
+    return kept, state, np.diff(np.stack(plans), axis=0), seconds, len(plans) - 1
 
 
 def _busy_ticks(plans: np.ndarray, lanes_n: int, per_period: int) -> tuple[int, int]:
@@ -174,14 +184,51 @@ def stage_times(
         ValueError: For a non-config or non-batch argument, ``repeats`` < 1, ``warm_periods``
             outside [1, the config's periods], or a bad oracle model.
     """
+    return profiled_run(cfg, episodes, oracle, repeats, warm_periods=warm_periods)[1]
+
+
+def profiled_run(
+    cfg: vln.VlnConfig,
+    episodes: vln.Episodes,
+    oracle: OracleParams | None = None,
+    repeats: int = 3,
+    *,
+    warm_periods: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[dict, dict]:
+    """One flight of the batch that gives both its outcomes and its per-stage profile.
+
+    The flight of :func:`stage_times` is the batch's whole flight: its end state holds the same
+    outcomes as :func:`jaxfly.sim.vln.run_vln` (same program, same inputs), so a caller that
+    wants both flies once.
+
+    Args:
+        cfg: The batch's settings.
+        episodes: The episodes (:func:`jaxfly.sim.vln.make_episodes`).
+        oracle: The oracle's noise model (default: the paper's Table IV rates).
+        repeats: Timed calls per stage.
+        warm_periods: As for :func:`stage_times`.
+        progress: Called with (camera periods done, periods of a timed-out batch) after each
+            period.
+
+    Returns:
+        ``(outputs, profile)``: ``run_vln``'s outputs (``compile_s``, and ``run_s``: the
+        flight's wall time, one blocking call per period) and :func:`stage_times`'s result.
+
+    Raises:
+        ValueError: As :func:`stage_times`.
+    """
     warm_periods = _check(cfg, episodes, repeats, warm_periods)
     # As run_vln normalises it, so the cached compiled program is found.
     oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
     oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
     program = vln._program(cfg)  # noqa: SLF001 - the program run_vln flies, same cache
-    start, advance, _, _ = program.compiled(episodes, oracle)
+    start, advance, finish, compile_s = program.compiled(episodes, oracle)
     spec, state = start(episodes)
-    state, plans, flown_s, flown = _fly(advance, oracle, spec, state, cfg.periods, warm_periods)
+    state, final, plans, flown_s, flown = _fly(
+        advance, oracle, spec, state, cfg.periods, warm_periods, progress
+    )
+    outputs = {**jax.device_get(finish(spec, final)), "compile_s": compile_s, "run_s": flown_s}
     n = int(state.lanes.done.shape[0])
     # The planner's batch size, as the program's tick loop sizes it.
     lanes_n = min(cfg.plan_lanes or math.ceil(n / 4), n)
@@ -257,7 +304,7 @@ def stage_times(
     }
     cost = {s: times[s] * rates[s] for s in STAGES}
     total = sum(cost.values())
-    return {
+    return outputs, {
         "episodes": n,
         "period": int(k),
         "repeats": repeats,
@@ -287,4 +334,4 @@ def stage_rows(result: dict) -> list[dict]:
     return [{"stage": name, **row} for name, row in result["stages"].items()]
 
 
-__all__ = ["STAGES", "stage_rows", "stage_times"]
+__all__ = ["STAGES", "profiled_run", "stage_rows", "stage_times"]
