@@ -183,8 +183,10 @@ def test_a_strided_camera_sees_the_same_rays_as_the_pixels_it_keeps():
     scene = layouts.generate("lab", jax.random.key(0), count=1).scene
     scene = jax.tree.map(lambda x: x[0], scene)
     pose = mounted_pose(jnp.asarray([0.0, 0.0, 1.2]), jnp.asarray([1.0, 0, 0, 0]), VLN_MOUNT)
-    whole = rendering.render_depth(scene, *camera.camera_frame(pose), full)
-    part = rendering.render_depth(scene, *camera.camera_frame(pose), sub)
+    # Jitted: op by op, the two image sizes compile every operation of the caster twice.
+    render_depth = jax.jit(rendering.render_depth, static_argnums=3)
+    whole = render_depth(scene, *camera.camera_frame(pose), full)
+    part = render_depth(scene, *camera.camera_frame(pose), sub)
     # float32 rays built two ways: depths agree to 1e-4 (relative).
     np.testing.assert_allclose(np.asarray(part), np.asarray(whole)[1:119:2, 1:159:2], rtol=1e-4)
     with pytest.raises(ValueError, match="no pixel"):
