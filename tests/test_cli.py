@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
 
+from jaxfly import compile_cache
 from jaxfly.cli import COMMANDS, main
 
 
@@ -44,7 +46,10 @@ def test_bench_sim_writes_the_report(tmp_path):
     assert main([*argv, "--min-seconds", "0.01", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert report["device"].startswith("cpu")
-    assert report["compile_cache"] is None  # tests run with JAXFLY_COMPILE_CACHE=off (conftest)
+    # JAXFLY_COMPILE_CACHE=off leaves the CLI's own cache off; the report names the one in use:
+    # the test run's (tests/conftest.py), or none.
+    run_cache = compile_cache.resolve(os.environ["JAXFLY_TEST_COMPILE_CACHE"])
+    assert report["compile_cache"] == (str(run_cache) if run_cache else None)
     rows = {row["backend"]: row for row in report["rows"]}
     assert set(rows) == {"analytic", "l2f"}
     for row in rows.values():
