@@ -46,6 +46,14 @@ def _mixed_set() -> tuple:
     return _join(grids, index(forest_grids, first)), _join(requests, index(forest_requests, first))
 
 
+# Every limit at its tightest, in one program: changes wait for every lane or 3 steps; one lane
+# per round change, so the other waiting lanes change at later steps; a guide search per pass, so
+# a change with several segments makes several passes. The mixed set's flat batch plans with it.
+TIGHTEST = batch.BatchConfig(
+    sync_fraction=1.0, max_wait=3, change_fraction=0.01, search_fraction=0.01
+)
+
+
 def test_batched_programs_equal_single_plans_and_each_other() -> None:
     # plan_batch and vmap(plan) run the same functions as plan in other programs: on the simple
     # scenes (an unambiguous route each) both equal the single plans within the float
@@ -57,8 +65,10 @@ def test_batched_programs_equal_single_plans_and_each_other() -> None:
     # Newton start goes straight to its minimiser, so a last-bit difference in whether a point
     # lies in an obstacle can send one plan round the other side of a tree: at most one may.
     grids, requests = _mixed_set()
-    # With an explicit grid_index (each request its own grid), the program of the next test.
-    got, counted = plan_flat()(EGO, grids, requests, batch.BatchConfig(), None, jnp.arange(16))
+    # With an explicit grid_index (each request its own grid) and the tightest settings: the
+    # program of test_requests_sharing_grids_plan_as_with_a_copy_each (test_flat_batch_equals_
+    # single_plans flies the default settings).
+    got, counted = plan_flat()(EGO, grids, requests, TIGHTEST, None, jnp.arange(16))
     want = plan_many()(EGO, grids, requests)
     np.testing.assert_array_equal(got.status, want.status)
     single = plan_one()
@@ -79,29 +89,14 @@ def test_batched_programs_equal_single_plans_and_each_other() -> None:
     assert evals.max() <= int(counted.steps) < evals.sum()
 
 
-@pytest.mark.parametrize(
-    "cfg, lanes",
-    [
-        (batch.BatchConfig(), 2),  # lanes take the next problem when done
-        # Every limit at its tightest, in one program: changes wait for every lane or 3 steps;
-        # one lane per round change, so the other waiting lanes change at later steps; a guide
-        # search per pass, so a change with several segments makes several passes.
-        (
-            batch.BatchConfig(
-                sync_fraction=1.0, max_wait=3, change_fraction=0.01, search_fraction=0.01
-            ),
-            None,
-        ),
-    ],
-    ids=["two-lanes", "tightest"],
-)
-def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | None) -> None:
-    # As test_batched_programs_equal_single_plans_and_each_other, with other batch settings.
+def test_flat_batch_equals_single_plans() -> None:
+    # As test_batched_programs_equal_single_plans_and_each_other, with the default settings and
+    # two lanes for four problems: lanes take the next problem when done.
+    cfg, lanes = batch.BatchConfig(), 2
     grids, requests = _with_rejected_lane()
-    if lanes is not None:
-        # The slower of the two one-pillar problems first: lane 0 plans it, lane 1 the faster.
-        order = np.array([1, 0, 2, 3])
-        grids, requests = index(grids, order), index(requests, order)
+    # The slower of the two one-pillar problems first: lane 0 plans it, lane 1 the faster.
+    order = np.array([1, 0, 2, 3])
+    grids, requests = index(grids, order), index(requests, order)
     got, counted = plan_flat()(EGO, grids, requests, cfg, lanes)
     steps = counted.steps
     single = plan_one()
@@ -112,13 +107,10 @@ def test_flat_batch_equals_single_plans(cfg: batch.BatchConfig, lanes: int | Non
         np.testing.assert_allclose(got.spline.dt[i], one.spline.dt, rtol=2e-2)
     assert int(got.status[-1]) == Status.GOAL_IN_OBSTACLE and int(got.evaluations[-1]) == 0
     evals = np.asarray(got.evaluations)
-    if lanes is None:
-        assert evals.max() <= int(steps) < evals.sum()
-    else:
-        # Two lanes and a work queue: lane 1 finishes first and takes the third problem, so
-        # the batch does not pay lanes' fixed shares (lane 0: problems 0 and 2) of the work.
-        assert evals[1] < evals[0], evals
-        assert evals[1] + evals[2] <= int(steps) < evals[0] + evals[2], (evals, int(steps))
+    # Two lanes and a work queue: lane 1 finishes first and takes the third problem, so the
+    # batch does not pay lanes' fixed shares (lane 0: problems 0 and 2) of the work.
+    assert evals[1] < evals[0], evals
+    assert evals[1] + evals[2] <= int(steps) < evals[0] + evals[2], (evals, int(steps))
 
 
 def test_flat_batch_with_fewer_lanes_plans_every_problem() -> None:
@@ -184,8 +176,7 @@ def test_requests_sharing_grids_plan_as_with_a_copy_each() -> None:
     grids, requests = _mixed_set()
 
     def plan_on(grid_index: np.ndarray, stack=grids):  # noqa: ANN001, ANN202 - a PlanResult
-        cfg = batch.BatchConfig()
-        return plan_flat()(EGO, stack, requests, cfg, None, jnp.asarray(grid_index))[0]
+        return plan_flat()(EGO, stack, requests, TIGHTEST, None, jnp.asarray(grid_index))[0]
 
     own = plan_on(np.arange(16, dtype=np.int32))
     shared = np.arange(16, dtype=np.int32)
