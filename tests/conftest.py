@@ -47,6 +47,7 @@ SLOW_FILES = (
     "test_eval_paper.py",
     "test_sim_vln_profile.py",
     "test_sim_vln.py",
+    "test_sim_vln_trace.py",
     "test_sim_episode.py",
     "test_dynamics_mjx.py",
     "test_sim_vln_sweep.py",

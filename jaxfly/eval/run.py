@@ -193,7 +193,11 @@ def evaluate(
         raise ValueError(f"--grounder {grounder} needs --url (the VLM server)")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    say_set = lambda k, n: say(f"  camera period {k}/{n}")  # noqa: E731
+
+    def say_set(k: int, n: int) -> None:
+        if k % 10 == 0 or k == n:  # the profiled flight reports every period
+            say(f"  camera period {k}/{n}")
+
     latency = None
     if grounder == "oracle":
         sets = flights.fly(cfg, say_set)

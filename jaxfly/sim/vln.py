@@ -32,13 +32,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
-from jaxfly.dynamics import Airframe, hover_state
+from jaxfly.dynamics import hover_state
 from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
 from jaxfly.grounding.project import make_projection_params
-from jaxfly.planner import LogOddsMap
 from jaxfly.policy import get_policy
 from jaxfly.sim import vln_log, vln_metrics, vln_trace
 from jaxfly.sim.episode import FUSION_MAP, LAB_MAP, TICK_HZ, fused_pixels, fusion_intrinsics
@@ -53,69 +51,13 @@ from jaxfly.sim.vln_stages import (
     tick_decide,
     without_instances,
 )
+from jaxfly.sim.vln_state import BatchState, Lane, Spec, select_lanes
 from jaxfly.stack import flight, fusion, supervisor_jax
 from jaxfly.stack.supervisor_events import SupervisorConfig
 from jaxfly.world import camera, depth_model, geometry, layouts
 from jaxfly.world.scene import REFERENTS, class_id
 
 GRID = GRID_MODES["3x3"]
-
-
-@struct.dataclass
-class _Spec:
-    """What an episode is (fixed while it flies)."""
-
-    layout: layouts.Layout
-    referent: jax.Array  # instance of the referent, -1 when absent
-    class_id: jax.Array
-    policy_params: Any
-    airframe: Airframe
-    sup_params: supervisor_jax.SupervisorParams
-    k_sense: jax.Array
-    oracle_root: jax.Array
-
-
-@struct.dataclass
-class _Lane:
-    """One episode's state between camera periods."""
-
-    flight: flight.FlightCarry
-    log_map: LogOddsMap
-    sup: supervisor_jax.SupervisorCarry
-    goal: jax.Array
-    new_goal: jax.Array
-    committed: jax.Array
-    answer: supervisor_jax.SupervisorEvent  # the grounding answer in flight
-    answer_due: jax.Array  # the period it arrives in, -1: none
-    verdict: jax.Array  # the last period's planner verdict (Report; 0: none)
-    verdict_t: jax.Array
-    waited: jax.Array  # planning ticks this lane has waited for a plan
-    hold: jax.Array
-    done: jax.Array
-    metrics: vln_metrics.VlnMetrics
-
-
-@struct.dataclass
-class _State:
-    """The batch between compiled segments: the next camera period, the lanes, the logs."""
-
-    k: jax.Array
-    lanes: _Lane
-    log: dict  # vln_log: grounding frames
-    trace: dict  # vln_trace: full traces of VlnConfig.trace_episodes
-
-
-def _select(mask: jax.Array, new: Any, old: Any) -> Any:
-    """Per-lane ``where`` over a batched pytree (PRNG keys included)."""
-
-    def one(a: jax.Array, b: jax.Array) -> jax.Array:
-        is_key = jnp.issubdtype(a.dtype, jax.dtypes.prng_key)
-        a_, b_ = (jax.random.key_data(a), jax.random.key_data(b)) if is_key else (a, b)
-        m = mask.reshape(mask.shape + (1,) * (a_.ndim - 1))
-        out = jnp.where(m, a_, b_)
-        return jax.random.wrap_key_data(out, impl=jax.random.key_impl(a)) if is_key else out
-
-    return jax.tree.map(one, new, old)
 
 
 class _Program:
@@ -133,7 +75,7 @@ class _Program:
         self.hold_periods = max(1, int(math.ceil(cfg.hold_s * cfg.camera_hz - 1e-9)))
         self._compiled: dict = {}
 
-    def _init(self, ep: Episodes) -> tuple[_Spec, _Lane]:
+    def _init(self, ep: Episodes) -> tuple[Spec, Lane]:
         cfg, policy = self.cfg, self.policy
         k_layout, k_sense = jax.random.split(jax.random.key(ep.seed))
         layout = self.generate(k_layout)
@@ -148,7 +90,7 @@ class _Program:
         params = policy.bind(policy.config, self.shared, ep.airframe)
         carry = flight.init(self.fc, policy, params, ep.airframe, quad, jax.random.key(ep.seed + 1))
         sup_params = self.sup_params.replace(bounds_m=layout.bounds_half + cfg.bounds_margin_m)
-        spec = _Spec(
+        spec = Spec(
             layout=layout,
             referent=inst[ep.referent],
             class_id=jnp.asarray([class_id(r) for r in REFERENTS], jnp.int32)[ep.referent],
@@ -158,7 +100,7 @@ class _Program:
             k_sense=k_sense,
             oracle_root=jax.random.PRNGKey(ep.seed),
         )
-        lane = _Lane(
+        lane = Lane(
             flight=carry,
             log_map=fusion.empty(LAB_MAP, start)[0],
             sup=supervisor_jax.init_carry(start),
@@ -176,7 +118,7 @@ class _Program:
         )
         return spec, lane
 
-    def _sense(self, k: jax.Array, spec: _Spec, lane: _Lane, whole: bool) -> tuple:
+    def _sense(self, k: jax.Array, spec: Spec, lane: Lane, whole: bool) -> tuple:
         """This period's frame: whole (a grounding frame) or only the pixels the map reads.
 
         Returns:
@@ -197,7 +139,7 @@ class _Program:
         shape = (self.intr.height, self.intr.width)
         return jnp.zeros(shape, jnp.int32), jnp.zeros(shape, map_depth.dtype), map_depth, pose
 
-    def _perceive(self, k: jax.Array, query: jax.Array, spec: _Spec, lanes: _Lane) -> tuple:
+    def _perceive(self, k: jax.Array, query: jax.Array, spec: Spec, lanes: Lane) -> tuple:
         """Every lane's frame (whole on grounding periods) fused into its map."""
 
         def sense(whole: bool) -> tuple:
@@ -214,7 +156,7 @@ class _Program:
         )(lanes.log_map, lanes.flight.quad, map_depth)  # fmt: skip
         return inst, depth, pose, log_map, grids
 
-    def _ask(self, oracle: OracleParams, k: jax.Array, spec: _Spec, inst, depth, pose) -> Any:  # noqa: ANN001
+    def _ask(self, oracle: OracleParams, k: jax.Array, spec: Spec, inst, depth, pose) -> Any:  # noqa: ANN001
         t_arrival = (k + self.cfg.latency_periods) / self.cfg.camera_hz
         key = jax.random.fold_in(spec.oracle_root, k)
         return ground(
@@ -223,7 +165,7 @@ class _Program:
         )  # fmt: skip
 
     @staticmethod
-    def _deliver(k: jax.Array, spec: _Spec, lane: _Lane) -> _Lane:
+    def _deliver(k: jax.Array, spec: Spec, lane: Lane) -> Lane:
         """Last period's planner verdict, then the answer due now, through the supervisor."""
         m, sup = lane.metrics, lane.sup
         goal, publish = lane.goal, jnp.asarray(False)
@@ -247,7 +189,7 @@ class _Program:
             metrics=m,
         )
 
-    def _ticks(self, k: jax.Array, spec: _Spec, lanes: _Lane, grids: Any) -> _Lane:
+    def _ticks(self, k: jax.Array, spec: Spec, lanes: Lane, grids: Any) -> Lane:
         cfg, fc, policy = self.cfg, self.fc, self.policy
         n = lanes.done.shape[0]
         lanes_n = min(cfg.plan_lanes or math.ceil(n / 4), n)
@@ -261,7 +203,7 @@ class _Program:
             )
         )
 
-        def body(ln: _Lane, i: jax.Array) -> tuple[_Lane, tuple | None]:
+        def body(ln: Lane, i: jax.Array) -> tuple[Lane, tuple | None]:
             tick = k * cfg.ticks + i
             fresh = ln.new_goal & (i == 0)
             d = v_decide(ln.flight, grids, ln.goal, fresh)
@@ -288,7 +230,7 @@ class _Program:
 
         return jax.lax.scan(body, lanes, jnp.arange(cfg.ticks))
 
-    def _period(self, oracle: OracleParams, spec: _Spec, st: _State) -> _State:
+    def _period(self, oracle: OracleParams, spec: Spec, st: BatchState) -> BatchState:
         cfg, k, lanes, trace = self.cfg, st.k, st.lanes, st.trace
         before = lanes
         query = (k % cfg.grounding_every) == 0
@@ -327,9 +269,11 @@ class _Program:
             log = vln_log.put(
                 log, k // cfg.grounding_every, query & ~before.done, inst, depth, pose
             )
-        return _State(k=k + 1, lanes=_select(before.done, before, lanes), log=log, trace=trace)
+        return BatchState(
+            k=k + 1, lanes=select_lanes(before.done, before, lanes), log=log, trace=trace
+        )
 
-    def _start(self, episodes: Episodes) -> tuple[_Spec, _State]:
+    def _start(self, episodes: Episodes) -> tuple[Spec, BatchState]:
         cfg = self.cfg
         n = episodes.seed.shape[0]
         if any(i >= n for i in cfg.trace_episodes):
@@ -338,7 +282,7 @@ class _Program:
             )
         spec, lanes = jax.vmap(self._init)(episodes)
         quads = lanes.flight.quad
-        return spec, _State(
+        return spec, BatchState(
             k=jnp.asarray(0, jnp.int32),
             lanes=lanes,
             log=vln_log.empty(cfg.log_queries, cfg.log_episodes, self.intr, quads),
@@ -348,16 +292,16 @@ class _Program:
         )
 
     def _advance(
-        self, oracle: OracleParams, spec: _Spec, state: _State, k_end: jax.Array
-    ) -> _State:
+        self, oracle: OracleParams, spec: Spec, state: BatchState, k_end: jax.Array
+    ) -> BatchState:
         """Flies camera periods until ``k_end``, the timeout, or every episode has ended."""
 
-        def going(st: _State) -> jax.Array:
+        def going(st: BatchState) -> jax.Array:
             return (st.k < jnp.minimum(k_end, self.cfg.periods)) & ~jnp.all(st.lanes.done)
 
         return jax.lax.while_loop(going, functools.partial(self._period, oracle, spec), state)
 
-    def _finish(self, spec: _Spec, state: _State) -> dict:
+    def _finish(self, spec: Spec, state: BatchState) -> dict:
         lanes = state.lanes
         out = jax.vmap(
             functools.partial(vln_metrics.finish, success_radius_m=self.cfg.success_radius_m)
