@@ -60,6 +60,11 @@ LAB_MAP = MapConfig(
 # quarter of the rays; grounding frames are rendered whole and the map reads them the same way
 # (``fused_pixels``), so every frame reaches the map through the same rays.
 FUSION_MAP = dataclasses.replace(LAB_MAP, pixel_skip=1, image_margin=0)
+# Goals keep this far from every depth reading of their frame: the lab map's inflation (0.2 m)
+# plus one voxel (0.1 m) and a margin, so a goal above a reading lies outside the inflated map
+# and the planner does not reject it as in an obstacle (at 0.25 m, goals above a chair's back
+# were, once the map kept the back's partly filled top voxels).
+GOAL_CLEARANCE_M = 0.35
 
 
 def fusion_intrinsics(intr: camera.Intrinsics) -> camera.Intrinsics:
@@ -118,7 +123,7 @@ class EpisodeConfig:
     success_radius_m: float = 0.20
     hold_s: float = 1.0
     body_radius_m: float = 0.10
-    goal_clearance_m: float = 0.25
+    goal_clearance_m: float = GOAL_CLEARANCE_M
     bounds_margin_m: float = 0.0
     absent: tuple[str, ...] = ()
 

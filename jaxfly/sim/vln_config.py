@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxfly.dynamics import Airframe, get_preset
-from jaxfly.sim.episode import TICK_HZ, referent_of
+from jaxfly.sim.episode import GOAL_CLEARANCE_M, TICK_HZ, referent_of
 from jaxfly.world import layouts
 from jaxfly.world.scene import REFERENTS
 
@@ -67,7 +67,7 @@ class VlnConfig:
     success_radius_m: float = 0.20
     hold_s: float = 1.0
     body_radius_m: float = 0.10
-    goal_clearance_m: float = 0.25
+    goal_clearance_m: float = GOAL_CLEARANCE_M
     bounds_margin_m: float = 0.0
     plan_lanes: int | None = None
     plan_every_ticks: int = 5
