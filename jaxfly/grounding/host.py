@@ -12,16 +12,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfly.grounding.cell_window import CellWindow, cell_tables, window_shape
 from jaxfly.grounding.grid import GridSpec
-from jaxfly.grounding.project import (
-    CellWindow,
-    Projection,
-    ProjectionParams,
-    cell_tables,
-    clear_projection,
-    project_window,
-    window_shape,
-)
+from jaxfly.grounding.project import Projection, ProjectionParams, clear_projection, project_window
 from jaxfly.world.camera import CameraPose, Intrinsics
 
 

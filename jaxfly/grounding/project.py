@@ -22,12 +22,17 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jaxfly.dynamics.state import rotation_matrix
+from jaxfly.grounding.cell_window import (
+    CellWindow,
+    traced_cell_window,
+    traced_pixel_window,
+    window_shape,
+)
 from jaxfly.grounding.clearance import back_off
-from jaxfly.grounding.grid import GridSpec, axis_centres, axis_starts
+from jaxfly.grounding.grid import GridSpec
 from jaxfly.grounding.median import masked_median
 from jaxfly.world.camera import (
     D435I_DEPTH_MAX_M,
@@ -212,76 +217,6 @@ def _finish(
     )
 
 
-@struct.dataclass
-class CellWindow:
-    """Where the selected pixels lie, for a window cut from the depth image.
-
-    Attributes:
-        start: (2,) int32 (row, col) of the window's top-left pixel in the image.
-        lo: (2,) int32 first (row, col) that belongs to the cell.
-        hi: (2,) int32 one past the last (row, col) that belongs to the cell.
-        centre: (2,) float32 pixel (u, v) that is back-projected.
-        cell_ok: bool, False when no cell was selected (the window then holds unused filler values).
-    """
-
-    start: jnp.ndarray
-    lo: jnp.ndarray
-    hi: jnp.ndarray
-    centre: jnp.ndarray
-    cell_ok: jnp.ndarray
-
-
-@functools.lru_cache(maxsize=64)  # pure in hashable arguments; the host path calls it per query
-def cell_tables(grid: GridSpec, height: int, width: int) -> tuple[np.ndarray, ...]:
-    """Static per-cell pixel ranges and centres, and the largest cell's size (window shape).
-
-    Returns:
-        (row starts (rows + 1,), col starts (cols + 1,), row centres, col centres, cell height,
-        cell width); the starts end with the image size.
-    """
-    v_starts, u_starts = axis_starts(height, grid.rows), axis_starts(width, grid.cols)
-    return (
-        np.asarray(v_starts, np.int32),
-        np.asarray(u_starts, np.int32),
-        np.asarray(axis_centres(height, grid.rows), np.float32),
-        np.asarray(axis_centres(width, grid.cols), np.float32),
-        int(np.max(np.diff(v_starts))),
-        int(np.max(np.diff(u_starts))),
-    )
-
-
-def window_shape(grid: GridSpec, height: int, width: int) -> tuple[int, int]:
-    """Shape of the window ``project_window`` expects for ``grid`` on an image of this size."""
-    return (1, 1) if grid.readout == "pixel" else cell_tables(grid, height, width)[4:]
-
-
-def _traced_cell_window(grid: GridSpec, height: int, width: int, cell: jnp.ndarray) -> CellWindow:
-    v_starts, u_starts, v_centres, u_centres, cell_h, cell_w = cell_tables(grid, height, width)
-    cell = jnp.asarray(cell, jnp.int32)
-    cell_ok = (cell >= 0) & (cell < grid.n_cells)
-    safe = jnp.clip(cell, 0, grid.n_cells - 1)
-    row, col = safe // grid.cols, safe % grid.cols
-    centre = jnp.stack([jnp.asarray(u_centres)[col], jnp.asarray(v_centres)[row]])
-    if grid.readout == "pixel":
-        return _traced_pixel_window(height, width, centre, cell_ok)
-    lo = jnp.stack([jnp.asarray(v_starts)[row], jnp.asarray(u_starts)[col]])
-    hi = jnp.stack([jnp.asarray(v_starts)[row + 1], jnp.asarray(u_starts)[col + 1]])
-    # A fixed-size window must stay inside the image: clamp its start, mask by true indices.
-    start = jnp.minimum(lo, jnp.array([height - cell_h, width - cell_w], jnp.int32))
-    return CellWindow(start=start, lo=lo, hi=hi, centre=centre, cell_ok=cell_ok)
-
-
-def _traced_pixel_window(
-    height: int, width: int, pixel: jnp.ndarray, cell_ok: jnp.ndarray
-) -> CellWindow:
-    """A 1 x 1 window on the pixel nearest to ``pixel`` (u, v), which is also back-projected."""
-    u = jnp.clip(jnp.round(pixel[0]), 0, width - 1).astype(jnp.int32)
-    v = jnp.clip(jnp.round(pixel[1]), 0, height - 1).astype(jnp.int32)
-    lo = jnp.stack([v, u])
-    centre = jnp.stack([u, v]).astype(jnp.float32)
-    return CellWindow(start=lo, lo=lo, hi=lo + 1, centre=centre, cell_ok=jnp.asarray(cell_ok))
-
-
 def _project_window(
     params: ProjectionParams,
     intrinsics: Intrinsics,
@@ -398,7 +333,7 @@ def project_cell(
         A Projection.
     """
     height, width = depth.shape
-    where = _traced_cell_window(grid, height, width, cell)
+    where = traced_cell_window(grid, height, width, cell)
     window = jax.lax.dynamic_slice(depth, tuple(where.start), window_shape(grid, height, width))
     return _clear(
         params, intrinsics, depth, pose, _project_window(params, intrinsics, window, where, pose)
@@ -415,7 +350,7 @@ def project_pixel(
 ) -> Projection:
     """The 3D goal behind one pixel (u, v): the "single pixel" readout of a pixel grounder."""
     height, width = depth.shape
-    where = _traced_pixel_window(height, width, jnp.asarray(pixel, jnp.float32), True)
+    where = traced_pixel_window(height, width, jnp.asarray(pixel, jnp.float32), True)
     window = jax.lax.dynamic_slice(depth, tuple(where.start), (1, 1))
     return _clear(
         params, intrinsics, depth, pose, _project_window(params, intrinsics, window, where, pose)
