@@ -12,6 +12,7 @@ measures the depth readout of each grid, not the VLM.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +39,13 @@ Progress = Callable[[str], None]
 
 def _intrinsics() -> camera.Intrinsics:
     return camera.D435I_COLOUR_640X480.scaled(VlnConfig().image_scale)
+
+
+@functools.cache
+def _colour_renderer() -> Callable:
+    """The jitted colour render of a logged frame (scene, pose) -> RGB, built and compiled once."""
+    intr = _intrinsics()
+    return jax.jit(lambda scene, pose: rendering.render(scene, pose, intr).rgb)
 
 
 def _episode_cfg(cfg: EvalConfig, grounder: str, url: str | None, **kw: object) -> EpisodeConfig:
@@ -80,10 +88,10 @@ def _fly_one_by_one(
 
 def _ask_server(frames: dict, grounder: str, url: str, say: Progress) -> dict:
     """Table IV with a real VLM: every replay frame, rendered in colour, asked per referent."""
-    intr, grid = _intrinsics(), GRID_MODES["3x3"]
+    grid = GRID_MODES["3x3"]
     backend = make_backend(grounder, url=url)
     logged = np.asarray(frames["logged"])
-    draw = jax.jit(lambda scene, pose: rendering.render(scene, pose, intr).rgb)
+    draw = _colour_renderer()
     flight_ids, slots = np.nonzero(logged)
     answers = {r: [] for r in REFERENTS}
     for j, (f, s) in enumerate(zip(flight_ids, slots, strict=True)):
@@ -151,7 +159,7 @@ def _trace_figures(trace: dict, row: dict, fig5: Path, fig4: Path) -> None:
         return
     q = next((q for q in reversed(trace["queries"]) if q["valid"]), trace["queries"][-1])
     intr = _intrinsics()
-    draw = jax.jit(lambda scene, pose: rendering.render(scene, pose, intr).rgb)
+    draw = _colour_renderer()
     rgb = np.asarray(draw(trace["scene"], q["pose"]))
     pixel = _pixel_of(q["goal"], q["pose"], intr) if q["valid"] else None
     region = cell_name(GRID_MODES["3x3"], q["cell"]) if q["cell"] >= 0 else "not visible"

@@ -226,7 +226,8 @@ class _Program:
                 verdict_t=jnp.where(first, (tick + 1) / TICK_HZ, ln.verdict_t).astype(jnp.float32),
                 metrics=m,
             )
-            return ln, (rec.position, rec.setpoint) if cfg.trace_episodes else None
+            traced = cfg.trace_episodes
+            return ln, vln_trace.rows(traced, (rec.position, rec.setpoint)) if traced else None
 
         return jax.lax.scan(body, lanes, jnp.arange(cfg.ticks))
 
@@ -258,7 +259,7 @@ class _Program:
             slot = k // cfg.grounding_every
             trace = vln_trace.put_query(trace, lanes_kept, slot, query, answer.event, pose)
             trace = vln_trace.put_period(trace, lanes_kept, k, lanes.goal, lanes.new_goal)
-            trace = vln_trace.put_ticks(trace, lanes_kept, k, *ticks)
+            trace = vln_trace.put_ticks(trace, k, *ticks)
         near = jax.vmap(geometry.footprint_distance)(
             spec.layout.scene, spec.referent, lanes.flight.quad.position
         )

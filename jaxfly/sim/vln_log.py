@@ -25,16 +25,21 @@ def empty(slots: int, lanes: int | None, intr: camera.Intrinsics, quads: QuadSta
     if not slots:
         return {}
     n = quads.position.shape[0] if lanes is None else min(lanes, quads.position.shape[0])
-    pose = jax.eval_shape(
-        lambda q: camera.mounted_pose(q.position, q.quaternion, camera.VLN_MOUNT),
-        jax.tree.map(lambda x: x[0], quads),
-    )
+    pose = frame_pose_shape(quads)
     return {
         "depth": jnp.zeros((n, slots, intr.height, intr.width), jnp.float32),
         "instance": jnp.full((n, slots, intr.height, intr.width), -1, jnp.int32),
         "pose": jax.tree.map(lambda x: jnp.zeros((n, slots, *x.shape), x.dtype), pose),
         "logged": jnp.zeros((n, slots), bool),
     }
+
+
+def frame_pose_shape(quads: QuadState) -> Any:
+    """Shapes of one episode's camera pose (the mounted camera of the batch's states ``quads``)."""
+    return jax.eval_shape(
+        lambda q: camera.mounted_pose(q.position, q.quaternion, camera.VLN_MOUNT),
+        jax.tree.map(lambda x: x[0], quads),
+    )
 
 
 def put(

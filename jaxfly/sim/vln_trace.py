@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfly.sim import vln_log
 from jaxfly.sim.episode import TICK_HZ
 from jaxfly.sim.vln_config import VlnConfig
 from jaxfly.stack.supervisor_jax import SupervisorEvent
@@ -36,10 +37,7 @@ def empty(
     if not lanes:
         return {}
     n, queries = len(lanes), math.ceil(periods / grounding_every)
-    pose = jax.eval_shape(
-        lambda q: camera.mounted_pose(q.position, q.quaternion, camera.VLN_MOUNT),
-        jax.tree.map(lambda x: x[0], quads),
-    )
+    pose = vln_log.frame_pose_shape(quads)
     f = jnp.float32
     return {
         "position": jnp.zeros((n, periods * ticks, 3), f),
@@ -56,20 +54,23 @@ def empty(
     }
 
 
-def _rows(lanes: tuple[int, ...], batched: Any) -> Any:
+def rows(lanes: tuple[int, ...], batched: Any) -> Any:
+    """The traced lanes' rows of a batched pytree."""
     idx = jnp.asarray(lanes, jnp.int32)
     return jax.tree.map(lambda x: x[idx], batched)
 
 
-def put_ticks(
-    trace: dict, lanes: tuple[int, ...], k: jax.Array, position: jax.Array, setpoint: jax.Array
-) -> dict:
-    """Writes one camera period's ticks: ``position``, ``setpoint`` (ticks, N, 3)."""
-    ticks, idx = position.shape[0], jnp.asarray(lanes, jnp.int32)
+def put_ticks(trace: dict, k: jax.Array, position: jax.Array, setpoint: jax.Array) -> dict:
+    """Writes one camera period's ticks of the traced lanes: ``position``, ``setpoint``.
+
+    The tick loop picks the traced lanes' rows (:func:`rows`) before stacking its ticks, so the
+    loop's output, and both arguments, are (ticks, n, 3) however large the batch.
+    """
+    ticks = position.shape[0]
 
     def write(buf: jax.Array, new: jax.Array) -> jax.Array:
-        rows = jnp.swapaxes(new[:, idx], 0, 1).astype(buf.dtype)  # (n, ticks, 3)
-        return jax.lax.dynamic_update_slice_in_dim(buf, rows, k * ticks, 1)
+        rows_ = jnp.swapaxes(new, 0, 1).astype(buf.dtype)  # (n, ticks, 3)
+        return jax.lax.dynamic_update_slice_in_dim(buf, rows_, k * ticks, 1)
 
     return {
         **trace,
@@ -88,8 +89,8 @@ def put_period(
     """Writes the goal held after period ``k`` (N, 3) and whether it was published in it (N,)."""
     return {
         **trace,
-        "goal": trace["goal"].at[:, k].set(_rows(lanes, goal).astype(jnp.float32)),
-        "published": trace["published"].at[:, k].set(_rows(lanes, published)),
+        "goal": trace["goal"].at[:, k].set(rows(lanes, goal).astype(jnp.float32)),
+        "published": trace["published"].at[:, k].set(rows(lanes, published)),
     }
 
 
@@ -102,7 +103,7 @@ def put_query(
     pose: camera.CameraPose,
 ) -> dict:
     """Writes grounding query ``slot``'s answers and frame poses where ``asked`` (a scalar)."""
-    e = _rows(lanes, event)
+    e = rows(lanes, event)
 
     def put(buf: jax.Array, new: jax.Array) -> jax.Array:
         return buf.at[:, slot].set(jnp.where(asked, new.astype(buf.dtype), buf[:, slot]))
@@ -115,7 +116,7 @@ def put_query(
         "answer_goal": put(trace["answer_goal"], e.goal),
         "valid": put(trace["valid"], e.valid),
         "stage": put(trace["stage"], e.stage),
-        "pose": jax.tree.map(put, trace["pose"], _rows(lanes, pose)),
+        "pose": jax.tree.map(put, trace["pose"], rows(lanes, pose)),
     }
 
 
