@@ -17,7 +17,9 @@ Three sets, as the paper flew them:
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import time
 from typing import Any
 
 import jax
@@ -128,16 +130,25 @@ def _airframes(name: str, n: int) -> Any:
     return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (n, *np.shape(x))), one)
 
 
-def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]:
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """One batch to fly: its config, episodes and, per set, (name, referents, seeds)."""
+
+    vcfg: vln.VlnConfig
+    episodes: vln.Episodes
+    plan: tuple[tuple[str, tuple[str, ...], tuple[int, ...]], ...]
+    profile: bool = False
+
+
+def lab_batch(cfg: EvalConfig) -> Batch:
     """The lab set and the replay set, in one batch (replay flights first: they log frames)."""
-    seeds = cfg.seeds()
-    sets = []
+    seeds = tuple(cfg.seeds())
     plan = []
     if cfg.needs_replay:
-        plan.append(("replay", [REPLAY_REFERENT] * len(seeds), seeds, REPLAY_ABSENT))
+        plan.append(("replay", (REPLAY_REFERENT,) * len(seeds), seeds, REPLAY_ABSENT))
     if cfg.needs_lab:
         for referent in REFERENTS:
-            plan.append(("lab", [referent] * len(seeds), seeds, ()))
+            plan.append(("lab", (referent,) * len(seeds), seeds, ()))
     texts = [f"go to the {r}" for _, refs, _, _ in plan for r in refs]
     all_seeds = [s for _, _, ss, _ in plan for s in ss]
     absent = [a for _, refs, _, a in plan for _ in refs]
@@ -152,9 +163,64 @@ def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]
         trace_episodes=traced if cfg.figures and cfg.needs_lab else (),
     )
     episodes = vln.make_episodes(all_seeds, texts, _airframes(cfg.airframe, len(texts)), absent)
+    return Batch(vcfg, episodes, tuple(p[:3] for p in plan), cfg.stages and cfg.needs_lab)
+
+
+def clutter_batch(cfg: EvalConfig) -> Batch:
+    """The clutter set: N trash-bin flights on ``lab_clutter``."""
+    seeds = tuple(cfg.seeds())
+    vcfg = vln.VlnConfig(scene="lab_clutter", duration_s=cfg.duration_s)
+    episodes = vln.make_episodes(seeds, "go to the trash bin", _airframes(cfg.airframe, len(seeds)))
+    return Batch(vcfg, episodes, (("clutter", ("trash bin",) * len(seeds), seeds),))
+
+
+def compile_batches(batches: list[Batch], oracle: OracleParams) -> dict:
+    """Compiles every batch's program (and the profiled batch's stages) side by side.
+
+    Each program compiles in its own thread (XLA compiles release the GIL, and the eval's
+    compile work is a few large, mostly single-threaded compiles: on a 2-core CPU the lab and
+    clutter programs took 141 s side by side against 209 s one after the other).
+
+    Returns:
+        ``wall_s``; ``stages``, ``{batch index: its stage programs}`` for the profiled batch;
+        ``compile_s``, each batch's own compile time (they overlap).
+    """
+    t0 = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(len(batches) + 1) as pool:
+        programs = [
+            pool.submit(_timed_call, vln.compile_program, b.vcfg, b.episodes, oracle)
+            for b in batches
+        ]
+        stages = {
+            i: pool.submit(vln_profile.compile_stages, b.vcfg, b.episodes, oracle)
+            for i, b in enumerate(batches)
+            if b.profile
+        }
+        compile_s = [f.result() for f in programs]
+        staged = {i: f.result() for i, f in stages.items()}
+    return {"wall_s": time.perf_counter() - t0, "stages": staged, "compile_s": compile_s}
+
+
+def _timed_call(fn: Any, *args: Any) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+def fly_batch(
+    cfg: EvalConfig,
+    batch: Batch,
+    progress: Any = None,
+    stage_programs: dict | None = None,
+    compile_s: float | None = None,
+) -> list[FlightSet]:
+    """Flies one batch; returns its sets (``lab`` merged over the three referents)."""
+    vcfg, episodes = batch.vcfg, batch.episodes
     stages = None
-    if cfg.stages and cfg.needs_lab:
-        out, profile = vln_profile.profiled_run(vcfg, episodes, cfg.oracle, progress=progress)
+    if batch.profile:
+        out, profile = vln_profile.profiled_run(
+            vcfg, episodes, cfg.oracle, progress=progress, stage_programs=stage_programs
+        )
         stages = _per_episode(profile)
     else:
         out = vln.run_vln(vcfg, episodes, cfg.oracle, progress=progress)
@@ -163,10 +229,11 @@ def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]
     if vcfg.trace_episodes:
         traces = {
             referent: (vln_trace.episode(out["traces"], j, out["flight_time_s"][b], vcfg), rows[b])
-            for j, (referent, b) in enumerate(zip(REFERENTS, traced, strict=True))
+            for j, (referent, b) in enumerate(zip(REFERENTS, vcfg.trace_episodes, strict=True))
         }
+    sets: list[FlightSet] = []
     start = 0
-    for name, refs, ss, _ in plan:
+    for name, refs, ss in batch.plan:
         if name == "lab" and sets and sets[-1].name == "lab":
             merged = sets[-1]
             merged.referents += refs
@@ -176,12 +243,12 @@ def fly_lab_and_replay(cfg: EvalConfig, progress: Any = None) -> list[FlightSet]
             sets.append(
                 FlightSet(
                     name=name,
-                    scene="lab",
+                    scene=vcfg.scene,
                     referents=list(refs),
                     seeds=list(ss),
                     rows=rows[start : start + len(refs)],
                     frames=out.get("frames") if name == "replay" else None,
-                    compile_s=out["compile_s"],
+                    compile_s=out["compile_s"] if compile_s is None else compile_s,
                     run_s=out["run_s"],
                     stages=stages if name == "lab" else None,
                     traces=traces if name == "lab" else None,
@@ -200,28 +267,20 @@ def _per_episode(profile: dict) -> dict:
     }
 
 
-def fly_clutter(cfg: EvalConfig, progress: Any = None) -> FlightSet:
-    """The clutter set: N trash-bin flights on ``lab_clutter``."""
-    seeds = cfg.seeds()
-    vcfg = vln.VlnConfig(scene="lab_clutter", duration_s=cfg.duration_s)
-    episodes = vln.make_episodes(seeds, "go to the trash bin", _airframes(cfg.airframe, len(seeds)))
-    out = vln.run_vln(vcfg, episodes, cfg.oracle, progress=progress)
-    return FlightSet(
-        name="clutter",
-        scene="lab_clutter",
-        referents=["trash bin"] * len(seeds),
-        seeds=seeds,
-        rows=vln.records(out),
-        compile_s=out["compile_s"],
-        run_s=out["run_s"],
-    )
+def fly(cfg: EvalConfig, progress: Any = None) -> tuple[dict[str, FlightSet], float]:
+    """Every set the config's tables need, by name, and the wall time of compiling them [s].
 
-
-def fly(cfg: EvalConfig, progress: Any = None) -> dict[str, FlightSet]:
-    """Every set the config's tables need, by name."""
-    sets: dict[str, FlightSet] = {}
+    The batches' programs compile side by side first (:func:`compile_batches`), then fly in
+    turn.
+    """
+    batches = []
     if cfg.needs_lab or cfg.needs_replay:
-        sets.update({s.name: s for s in fly_lab_and_replay(cfg, progress)})
+        batches.append(lab_batch(cfg))
     if cfg.needs_clutter:
-        sets["clutter"] = fly_clutter(cfg, progress)
-    return sets
+        batches.append(clutter_batch(cfg))
+    compiled = compile_batches(batches, cfg.oracle)
+    sets: dict[str, FlightSet] = {}
+    for i, batch in enumerate(batches):
+        flown = fly_batch(cfg, batch, progress, compiled["stages"].get(i), compiled["compile_s"][i])
+        sets.update({s.name: s for s in flown})
+    return sets, compiled["wall_s"]

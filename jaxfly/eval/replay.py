@@ -69,7 +69,7 @@ def _select_and_project(
     pose: camera.CameraPose,
     scene: object,
     referent: jax.Array,
-    referent_invalid: float = 0.0,
+    referent_invalid: jax.Array | float = 0.0,
 ) -> dict:
     """Every mode's goal on one frame (valid flag, goal, horizontal error to the footprint).
 
@@ -145,13 +145,15 @@ def grid_ablation(
     m = len(f["flight"])
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(m))
     out = {"frames_with_referent": m, "tolerance_m": tolerance_m, "hover_m": HOVER_M}
+    # One program for both variants: the invalid share is an argument, not a constant.
+    one = functools.partial(_select_and_project, oracle, intr)
+    ablate = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None)))
     for name, invalid in (("rows", 0.0), ("rows_low_texture", LOW_TEXTURE_INVALID)):
         if not m:
             out[name] = [{"grid": mode, "frames": 0} for mode in MODES]
             continue
-        one = functools.partial(_select_and_project, oracle, intr, referent_invalid=invalid)
         args = (keys, f["depth"], f["instance"], f["pose"], f["scene"], f["referent"])
-        res = jax.device_get(jax.jit(jax.vmap(one))(*args))
+        res = jax.device_get(ablate(*args, jnp.float32(invalid)))
         out[name] = [_mode_row(mode, res[mode], f, tolerance_m) for mode in MODES]
     out["low_texture_invalid"] = LOW_TEXTURE_INVALID
     return out

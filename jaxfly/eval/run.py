@@ -206,15 +206,17 @@ def evaluate(
         if k % 10 == 0 or k == n:  # the profiled flight reports every period
             say(f"  camera period {k}/{n}")
 
-    latency = None
+    latency, compile_s = None, 0.0
     if grounder == "oracle":
-        sets = flights.fly(cfg, say_set)
+        say("compiling the batch programs side by side")
+        sets, compile_s = flights.fly(cfg, say_set)
     else:
         sets, latency = _fly_one_by_one(cfg, grounder, url, say)
         if cfg.needs_replay:
             only_replay = dataclasses.replace(cfg, tables=("III",))
-            sets.update(flights.fly(only_replay, say_set))
-    phases = {"flights_s": time.perf_counter() - t0}
+            replayed, compile_s = flights.fly(only_replay, say_set)
+            sets.update(replayed)
+    phases = {"compile_s": compile_s, "flights_s": time.perf_counter() - t0 - compile_s}
     report: dict = {"config": _config_dict(cfg, grounder, url)}
     if "I" in cfg.tables:
         report["table_I"] = tables.table_i(sets["lab"], sets["lab"].stages)

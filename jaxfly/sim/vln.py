@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -345,8 +346,32 @@ class _Program:
 
 
 @functools.lru_cache(maxsize=8)
-def _program(cfg: VlnConfig) -> _Program:
+def _cached_program(cfg: VlnConfig) -> _Program:
     return _Program(cfg)
+
+
+_PROGRAM_LOCK = threading.Lock()  # threads compiling side by side share one program per config
+
+
+def _program(cfg: VlnConfig) -> _Program:
+    with _PROGRAM_LOCK:
+        return _cached_program(cfg)
+
+
+def _normalised(oracle: OracleParams | None) -> OracleParams:
+    oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
+
+
+def compile_program(
+    cfg: VlnConfig, episodes: Episodes, oracle: OracleParams | None = None
+) -> float:
+    """Compiles the batch program for these shapes ahead of time, for :func:`run_vln` to find.
+
+    Threads may compile the programs of different configs side by side (XLA releases the GIL
+    while it compiles). Returns the compile time [s]; 0 when compiled before.
+    """
+    return _program(cfg).compiled(episodes, _normalised(oracle))[3]
 
 
 def run_vln(
@@ -382,8 +407,7 @@ def run_vln(
     """
     if segment_periods < 1:
         raise ValueError(f"segment_periods must be >= 1, got {segment_periods}")
-    oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
-    oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
+    oracle = _normalised(oracle)
     start, advance, finish, compile_s = _program(cfg).compiled(episodes, oracle)
     t0 = time.perf_counter()
     spec, state = start(episodes)
@@ -400,4 +424,4 @@ def run_vln(
     return {**out, "compile_s": compile_s, "run_s": time.perf_counter() - t0}
 
 
-__all__ = ["Episodes", "VlnConfig", "make_episodes", "records", "run_vln"]
+__all__ = ["Episodes", "VlnConfig", "compile_program", "make_episodes", "records", "run_vln"]

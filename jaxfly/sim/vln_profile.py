@@ -36,6 +36,7 @@ miss fusion across stages.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
 import statistics
@@ -48,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfly.dynamics import step
-from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
+from jaxfly.grounding.oracle import OracleParams
 from jaxfly.sim import vln, vln_metrics
 from jaxfly.sim.episode import FUSION_MAP, TICK_HZ
 from jaxfly.sim.vln_stages import plan_some, tick_decide, tick_track
@@ -146,6 +147,117 @@ def _check(
     return warm_periods
 
 
+def _plan_lanes(cfg: vln.VlnConfig, n: int) -> int:
+    """The planner's batch size, as the program's tick loop sizes it."""
+    return min(cfg.plan_lanes or math.ceil(n / 4), n)
+
+
+def _stage_functions(cfg: vln.VlnConfig, n: int) -> dict[str, Callable[..., Any]]:
+    """Each stage as a jitted function over the batch of ``n`` lanes (module docstring)."""
+    program = vln._program(cfg)  # noqa: SLF001 - the program run_vln flies, same modules
+    fc = program.fc
+    lanes_n = _plan_lanes(cfg, n)
+
+    # The program's own frame function: map-only frames on 9 periods in 10, whole ones to ground.
+    def v_sense(whole: bool) -> Callable[..., Any]:
+        sense = functools.partial(program._sense, whole=whole)  # noqa: SLF001
+        return jax.jit(jax.vmap(sense, in_axes=(None, 0, 0)))
+
+    fuse = functools.partial(
+        flight.fuse_view, FUSION_MAP, mount=camera.VLN_MOUNT, intrinsics=program.fusion_intr
+    )
+
+    def planning(d: Any, grids: Any, waited: jax.Array) -> tuple:
+        # Every lane wants a plan: the cost of a planning tick that runs (plan_lanes plans).
+        return plan_some(fc, lanes_n, d, grids, jnp.ones_like(waited, bool), waited)
+
+    on_tick = functools.partial(
+        vln_metrics.on_tick,
+        success_radius_m=cfg.success_radius_m,
+        body_radius_m=cfg.body_radius_m,
+    )
+
+    def metrics(k: jax.Array, m: Any, scene: Any, referent: jax.Array, position: jax.Array,
+                rec: Any, ran: jax.Array, committed: jax.Array) -> Any:  # fmt: skip
+        tick = jnp.broadcast_to(k * cfg.ticks, ran.shape)
+        return jax.vmap(on_tick)(
+            m, scene, referent, tick, position, rec.setpoint, rec.new_trajectory, rec.report,
+            rec.planned, ~ran, committed,
+        )  # fmt: skip
+
+    return {
+        "camera": v_sense(False),
+        "camera_whole": v_sense(True),
+        "fusion": jax.jit(jax.vmap(lambda m, q, d: fuse(log_map=m, quad=q, depth=d))),
+        "grounding": jax.jit(jax.vmap(program._ask, in_axes=(None, None, 0, 0, 0, 0))),  # noqa: SLF001
+        "supervisor": jax.jit(jax.vmap(program._deliver, in_axes=(None, 0, 0))),  # noqa: SLF001
+        "decide": jax.jit(jax.vmap(functools.partial(tick_decide, fc))),
+        "planning": jax.jit(planning),
+        "tracking": jax.jit(jax.vmap(functools.partial(tick_track, fc, program.policy))),
+        "dynamics": jax.jit(jax.vmap(lambda a, q, u: step(a, q, u, fc.fsm.tick))),
+        "metrics": jax.jit(metrics),
+    }
+
+
+def _chain(k: Any, spec: Any, lanes: Any, oracle: Any, call: Callable[[str, tuple], Any]) -> None:
+    """The stages of one camera period in order, each stage's inputs from the ones before.
+
+    ``call(name, args)`` runs (or traces) stage ``name`` and returns its output; with
+    abstract inputs (``jax.eval_shape``'s) the chain gives every stage's argument shapes.
+    """
+    call("camera", (k, spec, lanes))
+    inst, depth, map_depth, pose = call("camera_whole", (k, spec, lanes))
+    log_map, grids = call("fusion", (lanes.log_map, lanes.flight.quad, map_depth))
+    call("grounding", (oracle, k, spec, inst, depth, pose))
+    lanes = call("supervisor", (k, spec, lanes.replace(log_map=log_map)))
+    fresh = lanes.new_goal
+    d = call("decide", (lanes.flight, grids, lanes.goal, fresh))
+    traj, status, ran = call("planning", (d, grids, lanes.waited))
+    track_args = (spec.policy_params, lanes.flight, d, lanes.goal, fresh, traj, status, ran)
+    carry, action, rec = call("tracking", track_args)
+    moved = call("dynamics", (spec.airframe, carry.quad, action))
+    call(
+        "metrics",
+        (k, lanes.metrics, spec.layout.scene, spec.referent, moved.position, rec, ran,
+         lanes.committed),
+    )  # fmt: skip
+
+
+def compile_stages(
+    cfg: vln.VlnConfig,
+    episodes: vln.Episodes,
+    oracle: OracleParams | None = None,
+    *,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Every stage's program compiled ahead of time for this config and batch (by name).
+
+    The argument shapes come from the batch program's own shapes (``jax.eval_shape``), so the
+    stages compile before anything flies, and ``workers`` threads compile them side by side
+    (XLA compiles release the GIL: on a 2-core CPU two workers take about 0.6x the time).
+    Pass the result to :func:`profiled_run`.
+
+    Raises:
+        ValueError: For a bad oracle model, or ``workers`` < 1.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    oracle = vln._normalised(oracle)  # noqa: SLF001 - as run_vln, so its cache is found
+    program = vln._program(cfg)  # noqa: SLF001
+    spec, state = jax.eval_shape(program._start, episodes)  # noqa: SLF001
+    fns = _stage_functions(cfg, int(state.lanes.done.shape[0]))
+    lowered: dict[str, Any] = {}
+
+    def lower(name: str, args: tuple) -> Any:
+        lowered[name] = fns[name].lower(*args)
+        return jax.eval_shape(fns[name], *args)
+
+    _chain(state.k, spec, state.lanes, oracle, lower)
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        compiled = pool.map(lambda low: low.compile(), lowered.values())
+        return dict(zip(lowered, compiled, strict=True))
+
+
 def stage_times(
     cfg: vln.VlnConfig,
     episodes: vln.Episodes,
@@ -195,6 +307,7 @@ def profiled_run(
     *,
     warm_periods: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    stage_programs: dict[str, Any] | None = None,
 ) -> tuple[dict, dict]:
     """One flight of the batch that gives both its outcomes and its per-stage profile.
 
@@ -210,6 +323,8 @@ def profiled_run(
         warm_periods: As for :func:`stage_times`.
         progress: Called with (camera periods done, periods of a timed-out batch) after each
             period.
+        stage_programs: The stages' programs from :func:`compile_stages` for this config and
+            batch (compiled here, two at a time, when None).
 
     Returns:
         ``(outputs, profile)``: ``run_vln``'s outputs (``compile_s``, and ``run_s``: the
@@ -219,9 +334,7 @@ def profiled_run(
         ValueError: As :func:`stage_times`.
     """
     warm_periods = _check(cfg, episodes, repeats, warm_periods)
-    # As run_vln normalises it, so the cached compiled program is found.
-    oracle = validate_oracle_params(OracleParams() if oracle is None else oracle)
-    oracle = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), oracle)
+    oracle = vln._normalised(oracle)  # noqa: SLF001 - as run_vln, so its cache is found
     program = vln._program(cfg)  # noqa: SLF001 - the program run_vln flies, same cache
     start, advance, finish, compile_s = program.compiled(episodes, oracle)
     spec, state = start(episodes)
@@ -230,63 +343,19 @@ def profiled_run(
     )
     outputs = {**jax.device_get(finish(spec, final)), "compile_s": compile_s, "run_s": flown_s}
     n = int(state.lanes.done.shape[0])
-    # The planner's batch size, as the program's tick loop sizes it.
-    lanes_n = min(cfg.plan_lanes or math.ceil(n / 4), n)
+    lanes_n = _plan_lanes(cfg, n)
     per_period = math.ceil(cfg.ticks / cfg.plan_every_ticks)
     low, high = _busy_ticks(plans, lanes_n, per_period)
 
-    k, lanes, fc = state.k, state.lanes, program.fc
-    mount, times = camera.VLN_MOUNT, {}
+    if stage_programs is None:
+        stage_programs = compile_stages(cfg, episodes, oracle, workers=2)
+    k, times = state.k, {}
 
-    # The program's own frame function: map-only frames on 9 periods in 10, whole ones to ground.
-    def v_sense(whole: bool) -> Callable[..., Any]:
-        sense = functools.partial(program._sense, whole=whole)  # noqa: SLF001
-        return jax.jit(jax.vmap(sense, in_axes=(None, 0, 0)))
+    def timed(name: str, args: tuple) -> Any:
+        out, times[name] = _timed(stage_programs[name], args, repeats)
+        return out
 
-    _, times["camera"] = _timed(v_sense(False), (k, spec, lanes), repeats)
-    (inst, depth, map_depth, pose), times["camera_whole"] = _timed(
-        v_sense(True), (k, spec, lanes), repeats
-    )
-    fuse = functools.partial(
-        flight.fuse_view, FUSION_MAP, mount=mount, intrinsics=program.fusion_intr
-    )
-    v_fuse = jax.jit(jax.vmap(lambda m, q, d: fuse(log_map=m, quad=q, depth=d)))
-    fuse_args = (lanes.log_map, lanes.flight.quad, map_depth)
-    (log_map, grids), times["fusion"] = _timed(v_fuse, fuse_args, repeats)
-    v_ask = jax.jit(jax.vmap(program._ask, in_axes=(None, None, 0, 0, 0, 0)))  # noqa: SLF001
-    _, times["grounding"] = _timed(v_ask, (oracle, k, spec, inst, depth, pose), repeats)
-    v_deliver = jax.jit(jax.vmap(program._deliver, in_axes=(None, 0, 0)))  # noqa: SLF001
-    lanes, times["supervisor"] = _timed(
-        v_deliver, (k, spec, lanes.replace(log_map=log_map)), repeats
-    )
-
-    v_decide = jax.jit(jax.vmap(functools.partial(tick_decide, fc)))
-    fresh = lanes.new_goal
-    d, times["decide"] = _timed(v_decide, (lanes.flight, grids, lanes.goal, fresh), repeats)
-    # Every lane wants a plan: the cost of a planning tick that runs (``plan_lanes`` plans).
-    planning = jax.jit(functools.partial(plan_some, fc, lanes_n))
-    need = jnp.ones_like(lanes.done)
-    (traj, status, ran), times["planning"] = _timed(
-        planning, (d, grids, need, lanes.waited), repeats
-    )
-    v_track = jax.jit(jax.vmap(functools.partial(tick_track, fc, program.policy)))
-    track_args = (spec.policy_params, lanes.flight, d, lanes.goal, fresh, traj, status, ran)
-    (carry, action, rec), times["tracking"] = _timed(v_track, track_args, repeats)
-    v_step = jax.jit(jax.vmap(lambda a, q, u: step(a, q, u, fc.fsm.tick)))
-    moved, times["dynamics"] = _timed(v_step, (spec.airframe, carry.quad, action), repeats)
-    on_tick = functools.partial(
-        vln_metrics.on_tick,
-        success_radius_m=cfg.success_radius_m,
-        body_radius_m=cfg.body_radius_m,
-    )
-    v_metrics = jax.jit(jax.vmap(on_tick))
-    tick = jnp.broadcast_to(k * cfg.ticks, lanes.done.shape)
-    metric_args = (
-        lanes.metrics, spec.layout.scene, spec.referent, tick, moved.position, rec.setpoint,
-        rec.new_trajectory, rec.report, rec.planned, need & ~ran, lanes.committed,
-    )  # fmt: skip
-    _, times["metrics"] = _timed(v_metrics, metric_args, repeats)
-
+    _chain(k, spec, state.lanes, oracle, timed)
     planning_hz = TICK_HZ / cfg.plan_every_ticks
     flown_sim_s = flown / cfg.camera_hz
     busy = (low / (flown * per_period), high / (flown * per_period))
@@ -334,4 +403,4 @@ def stage_rows(result: dict) -> list[dict]:
     return [{"stage": name, **row} for name, row in result["stages"].items()]
 
 
-__all__ = ["STAGES", "profiled_run", "stage_rows", "stage_times"]
+__all__ = ["STAGES", "compile_stages", "profiled_run", "stage_rows", "stage_times"]
