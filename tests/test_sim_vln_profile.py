@@ -68,6 +68,11 @@ def test_bad_arguments_raise_before_anything_compiles(kwargs, match):
         vln_profile.stage_times(CFG, EPISODES, **kwargs)
 
 
+def test_stage_programs_need_a_worker():
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        vln_profile.compile_stages(CFG, EPISODES, workers=0)
+
+
 def test_a_batch_and_a_config_are_required():
     with pytest.raises(ValueError, match="cfg must be a VlnConfig"):
         vln_profile.stage_times({"duration_s": 2.0}, EPISODES)

@@ -63,8 +63,12 @@ def test_the_trace_gives_the_batchs_least_clearance(batch):
 
 
 def test_the_profiled_flight_equals_run_vln(batch):
+    episodes = vln.make_episodes(SEEDS)
+    # The stage programs compiled ahead of time, from the program's shapes, as eval does.
+    programs = vln_profile.compile_stages(CFG, episodes, PERFECT, workers=2)
+    assert set(programs) == set(vln_profile.STAGES)
     outputs, profile = vln_profile.profiled_run(
-        CFG, vln.make_episodes(SEEDS), PERFECT, repeats=1, warm_periods=4
+        CFG, episodes, PERFECT, repeats=1, warm_periods=4, stage_programs=programs
     )
     assert outputs["compile_s"] == 0.0  # the program run_vln compiled
     for name, value in batch.items():
