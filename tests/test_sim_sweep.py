@@ -74,7 +74,7 @@ def test_unknown_names_list_the_choices(factory, name) -> None:
 
 def test_cli_errors_are_actionable(capsys, tmp_path) -> None:
     assert main(["sweep", "--policy", "pid", "--airframes", "2", "--out", str(tmp_path)]) == 2
-    assert "choose one of: raptor, cascade" in capsys.readouterr().err
+    assert "a registry name (raptor, cascade)" in capsys.readouterr().err
     assert main(["sweep", "--scenario", "loop", "--out", str(tmp_path)]) == 2
     assert "recover, step, figure8" in capsys.readouterr().err
     assert (

@@ -29,14 +29,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate a policy over thousands of sampled airframes",
         description=(
             "Sample airframes from RAPTOR's domain-randomisation distribution, fly one "
-            "scenario with one policy, write summary.json, airframes.csv, plots and "
+            "scenario with one or more policies, write summary.json, airframes.csv, plots and "
             "report.md into --out. --scenario vln flies the whole VLN stack (grounding, "
             "supervisor, planner, policy) in --scene's layouts instead and writes "
             "summary.json, episodes.csv, success plots and report.md."
         ),
     )
     p.add_argument("--airframes", type=int, default=4096, help="number of airframes (4096)")
-    p.add_argument("--policy", default="raptor", help=f"one of {', '.join(POLICY_NAMES)}")
+    p.add_argument(
+        "--policy",
+        default="raptor",
+        help=f"SPEC[,SPEC...]: {', '.join(POLICY_NAMES)}, a RAPTOR-format .h5 checkpoint or "
+        "module:function returning (Policy, params) (docs/policies.md); several fly the same "
+        "airframes side by side (raptor)",
+    )
     p.add_argument(
         "--scenario",
         default="recover",
@@ -235,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
     )
     progress, close = _progress_bar(
         not args.no_progress, f"sweep {args.policy}/{args.scenario}", "step"
-    )
+    )  # one bar over every policy's run, in turn
     result = run_sweep(config, progress)
     close()
     import jax
@@ -243,11 +249,12 @@ def run(args: argparse.Namespace) -> int:
     if jax.process_index() != 0:
         return 0  # every host computed; one writes
     paths = report.write_all(result, args.out)
-    s = result.summary
-    print(
-        f"{s['policy']} / {s['scenario']}: success {s['success_rate']:.1%}, crashes "
-        f"{s['crash_rate']:.1%}, {s['env_steps_per_s']:.3g} env steps/s "
-        f"({s['wall_s']:.2f} s + {result.compile_s:.1f} s compile)"
-    )
+    for name, policy_run in result.runs.items():
+        s = policy_run.summary
+        print(
+            f"{name} / {args.scenario}: success {s['success_rate']:.1%}, crashes "
+            f"{s['crash_rate']:.1%}, {s['env_steps_per_s']:.3g} env steps/s "
+            f"({s['wall_s']:.2f} s + {policy_run.compile_s:.1f} s compile)"
+        )
     _print_written(paths)
     return 0

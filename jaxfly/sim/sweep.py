@@ -1,9 +1,10 @@
-"""Robustness sweeps: one policy, thousands of sampled airframes, one scenario.
+"""Robustness sweeps: one or more policies, thousands of sampled airframes, one scenario.
 
 :func:`run_sweep` samples ``airframes`` quadrotors from RAPTOR's domain-randomisation distribution
 and ``initial_states`` initial states per airframe, then runs every episode in one vmapped
 ``lax.scan`` closed loop, in time segments so that a progress bar can follow. Compilation happens
-ahead of time and is timed separately from the rollout (``wall_s``).
+ahead of time and is timed separately from the rollout (``wall_s``). With several policies
+(:mod:`jaxfly.policy.spec`) each flies the same airframes from the same initial states.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxfly.dynamics import Airframe, crazyflie, sample_airframes, validate_airframe
 from jaxfly.dynamics.backends import Backend, get_backend
 from jaxfly.dynamics.geometry import EMPTY
-from jaxfly.policy.registry import Policy, get_policy
+from jaxfly.policy.registry import Policy
+from jaxfly.policy.spec import load_policies
 from jaxfly.sim import rollout, sharding
 from jaxfly.sim.metrics import success_mask, summarize
 from jaxfly.sim.scenarios import Scenario, get_scenario
@@ -38,7 +40,9 @@ class SweepConfig:
     """What to sweep (the CLI's arguments).
 
     Attributes:
-        policy: Policy registry key (``raptor``, ``cascade``).
+        policy: The policy or policies (:func:`jaxfly.policy.spec.load_policies`): a SPEC, a
+            comma-separated list of SPECs (``raptor,cascade``, a ``.h5`` checkpoint,
+            ``module:function``), a ``Policy`` or ``(Policy, params)``, or a list of these.
         scenario: Scenario registry key (``recover``, ``step``, ``figure8``).
         backend: Dynamics backend registry key (``analytic``, ``mjx``).
         airframes: Number of sampled airframes.
@@ -55,7 +59,7 @@ class SweepConfig:
             the analytic model's fastest layout on a CPU) or ``auto`` (the platform's best).
     """
 
-    policy: str = "raptor"
+    policy: Any = "raptor"
     scenario: str = "recover"
     backend: str = "analytic"
     airframes: int = 4096
@@ -83,19 +87,39 @@ class SweepConfig:
 
 
 @dataclasses.dataclass
+class PolicyRun:
+    """One policy's episodes in a sweep.
+
+    Attributes:
+        summary: Its metrics (:func:`jaxfly.sim.metrics.summarize`), ``wall_s`` and
+            ``env_steps_per_s``.
+        episodes: Episode metrics, each of shape (N, K).
+        success: Per-episode success, (N, K).
+        compile_s: Ahead-of-time compilation time [s].
+    """
+
+    summary: dict[str, Any]
+    episodes: dict[str, np.ndarray]
+    success: np.ndarray
+    compile_s: float
+
+
+@dataclasses.dataclass
 class SweepResult:
     """Everything a sweep produced, on the host.
 
     Attributes:
         config: The sweep's configuration.
         scenario: The resolved scenario.
-        summary: The ``summary.json`` dictionary.
+        summary: The ``summary.json`` dictionary: the first policy's metrics at the top level
+            and every policy's under ``policies`` (by label).
         airframes: Host copy of the sampled airframes (leading axis N).
-        episodes: Episode metrics, each of shape (N, K).
-        success: Per-episode success, (N, K).
+        episodes: The first policy's episode metrics, each of shape (N, K).
+        success: The first policy's per-episode success, (N, K).
         n_steps: Closed-loop steps per episode.
-        compile_s: Ahead-of-time compilation time [s].
+        compile_s: The first policy's ahead-of-time compilation time [s].
         n_devices: Devices the airframe axis was sharded over.
+        runs: Every policy's run, by label, in the order given.
     """
 
     config: SweepConfig
@@ -107,6 +131,7 @@ class SweepResult:
     n_steps: int
     compile_s: float
     n_devices: int
+    runs: dict[str, PolicyRun] = dataclasses.field(default_factory=dict)
 
 
 # The sampling program runs once per sweep: LLVM's optimisations would cost more time than they
@@ -350,12 +375,34 @@ def run_episodes(
     )
 
 
+def _offset(progress: Progress | None, i: int, count: int) -> Progress | None:
+    """The i-th of ``count`` runs' progress as a share of all of them (one bar for the sweep)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(i * total + done, count * total)
+
+
+def _with_network(policies: list, network: str) -> list:
+    """RAPTOR-style policies with their network evaluation set (``auto`` leaves them)."""
+    if network == "auto":
+        return policies
+    if not any(hasattr(p.config, "network") for _, p, _ in policies):
+        raise ValueError(f"--network applies to raptor only, not {[n for n, _, _ in policies]}")
+    return [
+        (label, dataclasses.replace(p, config=dataclasses.replace(p.config, network=network)), w)
+        if hasattr(p.config, "network")
+        else (label, p, w)
+        for label, p, w in policies
+    ]
+
+
 def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepResult:
     """Runs the sweep; see the module docstring.
 
     Args:
         config: What to sweep.
-        progress: Called with (steps done, steps total) after every segment.
+        progress: Called with (steps done, steps total) after every segment (of every policy's
+            run, in turn).
 
     Raises:
         ValueError: For unknown policy, scenario, backend or device names (actionable message).
@@ -363,47 +410,45 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
     scenario = get_scenario(config.scenario)
     backend = get_backend(config.backend)
     sharding.resolve_devices(config.devices)  # fail on a bad --devices before loading anything
-    policy, shared = get_policy(
+    policies = load_policies(
         config.policy, checkpoint=config.checkpoint, control_rate_hz=config.control_rate_hz
     )
-    if config.network != "auto":
-        if not hasattr(policy.config, "network"):
-            raise ValueError(f"--network applies to raptor only, not {config.policy!r}")
-        network_config = dataclasses.replace(policy.config, network=config.network)
-        policy = dataclasses.replace(policy, config=network_config)
+    policies = _with_network(policies, config.network)
     airframes, states = sample_problem(config, scenario)
-    run = run_episodes(
-        policy,
-        shared,
-        backend,
-        scenario,
-        airframes,
-        states,
-        config.devices,
-        config.segment_steps,
-        progress,
-        config.unroll,
-        config.layout,
-    )
-    n_episodes = config.airframes * config.initial_states
+    runs = {}
+    for i, (label, policy, shared) in enumerate(policies):
+        run = run_episodes(
+            policy, shared, backend, scenario, airframes, states, config.devices,
+            config.segment_steps, _offset(progress, i, len(policies)), config.unroll,
+            config.layout,
+        )  # fmt: skip
+        n_episodes = config.airframes * config.initial_states
+        summary = {
+            **summarize(run.episodes, scenario),
+            "wall_s": run.wall_s,
+            "env_steps_per_s": n_episodes * run.n_steps / run.wall_s,
+        }
+        success = success_mask(run.episodes, scenario)
+        runs[label] = PolicyRun(summary, run.episodes, success, run.compile_s)
+    first = runs[policies[0][0]]
     summary = {
-        "policy": config.policy,
+        "policy": ",".join(runs),
         "scenario": config.scenario,
         "backend": config.backend,
         "airframes": config.airframes,
         "seed": config.seed,
-        **summarize(run.episodes, scenario),
-        "wall_s": run.wall_s,
-        "env_steps_per_s": n_episodes * run.n_steps / run.wall_s,
+        **first.summary,
+        "policies": {label: r.summary for label, r in runs.items()},
     }
     return SweepResult(
         config=config,
         scenario=scenario,
         summary=summary,
         airframes=airframes,
-        episodes=run.episodes,
-        success=success_mask(run.episodes, scenario),
+        episodes=first.episodes,
+        success=first.success,
         n_steps=run.n_steps,
-        compile_s=run.compile_s,
+        compile_s=first.compile_s,
         n_devices=run.n_devices,
+        runs=runs,
     )
