@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "sweep": "jaxfly.sim.cli",
     "fly": "jaxfly.sim.fly_cli",
     "eval": "jaxfly.eval.cli",
+    "train": "jaxfly.sim.train_cli",
 }
 
 

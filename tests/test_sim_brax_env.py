@@ -60,3 +60,19 @@ def test_a_crash_ends_the_episode_with_a_finite_observation() -> None:
     )
     out = jax.jit(env.step)(nan, jnp.zeros(4))
     assert float(out.done) == 1.0 and np.all(np.isfinite(np.asarray(out.obs)))
+
+
+def test_a_step_keeps_the_metrics_a_wrapper_added() -> None:
+    # brax's evaluation wrapper adds keys at reset; a scan over steps needs them kept.
+    env = HoverEnv()
+    state = env.reset(jax.random.PRNGKey(3))
+    state = state.replace(metrics={**state.metrics, "reward": jnp.zeros(())})
+    out = jax.jit(env.step)(state, jnp.zeros(4))
+    assert set(out.metrics) == {"reward", "position_error"}
+
+
+def test_the_nominal_setting_flies_one_airframe() -> None:
+    env = HoverEnv(HoverConfig(randomize_airframe=False))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 4))
+    masses = np.asarray(state.pipeline_state.airframe.mass)
+    assert np.all(masses == float(env.nominal.mass))

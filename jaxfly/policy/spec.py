@@ -1,4 +1,4 @@
-"""Policies named by a SPEC: a registry name, a RAPTOR-format checkpoint, or ``module:function``.
+"""Policies named by a SPEC: a registry name, a checkpoint, a trained folder, ``module:function``.
 
 What ``jaxfly sweep --policy SPEC[,SPEC...]`` and :class:`jaxfly.sim.sweep.SweepConfig` accept
 (the contract a user's policy meets: docs/policies.md, a worked example in ``examples/``):
@@ -8,6 +8,7 @@ What ``jaxfly sweep --policy SPEC[,SPEC...]`` and :class:`jaxfly.sim.sweep.Sweep
   loads it), flown by jaxfly's RAPTOR network and observation;
 * ``module:function``: an importable module and a function of it that takes no arguments and
   returns ``(Policy, params)``;
+* a folder written by ``jaxfly train`` (:mod:`jaxfly.policy.trained`);
 * in Python, also a :class:`Policy` (no weights) or a ``(Policy, params)`` pair.
 """
 
@@ -18,11 +19,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from jaxfly.policy import trained
 from jaxfly.policy.registry import POLICIES, Policy, get_policy, make_raptor
 
 EXPECTED = (
-    f"a registry name ({', '.join(POLICIES)}), a RAPTOR-format .h5 checkpoint, or "
-    "module:function returning (Policy, params)"
+    f"a registry name ({', '.join(POLICIES)}), a RAPTOR-format .h5 checkpoint, a folder "
+    "written by jaxfly train, or module:function returning (Policy, params)"
 )
 
 
@@ -113,6 +115,8 @@ def load_policy(
         return (spec, *get_policy(spec, **options))
     if spec.endswith(".h5"):
         return (spec, *_checkpoint(spec, control_rate_hz))
+    if Path(spec).expanduser().is_dir():
+        return (spec, *trained.load(Path(spec).expanduser()))
     if ":" in spec:
         return (spec, *_from_function(spec))
     raise ValueError(f"unknown policy {spec!r}; expected {EXPECTED}")

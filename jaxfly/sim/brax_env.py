@@ -39,8 +39,10 @@ from jaxfly.dynamics import (
 )
 from jaxfly.dynamics.state import quaternion_from_axis_angle
 from jaxfly.dynamics.termination import CrashLimits, crashed
+from jaxfly.policy import trained
+from jaxfly.policy.setpoint import hold
 
-OBSERVATION_SIZE = 18  # position error (3), rotation matrix (9), velocity (3), body rates (3)
+OBSERVATION_SIZE = trained.OBSERVATION_SIZE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +56,8 @@ class HoverConfig:
         init_velocity: Half-width of the uniform initial velocity [m/s].
         init_tilt: Largest initial tilt angle [rad] (random axis).
         init_rates: Half-width of the uniform initial body rates [rad/s].
+        randomize_airframe: Draw each episode's airframe from ``ranges`` (False: always the
+            nominal one, as l2f's "Learning to Fly in Seconds" trains a Crazyflie).
         crash: Limits whose violation ends the episode.
         weights: Reward weights of (position^2, velocity^2, rates^2, tilt (1 - R_zz), action^2).
     """
@@ -64,6 +68,7 @@ class HoverConfig:
     init_velocity: float = 1.0
     init_tilt: float = 0.5
     init_rates: float = 1.0
+    randomize_airframe: bool = True
     crash: CrashLimits = CrashLimits(
         max_tilt=2.0, max_speed=10.0, bounds_half_extent=(3.0, 3.0, 3.0)
     )
@@ -78,9 +83,11 @@ class HoverPipeline(NamedTuple):
 
 
 def observe(quad: QuadState) -> jax.Array:
-    """The setpoint-relative observation (the setpoint is the origin, at rest)."""
-    rot = rotation_matrix(quad.quaternion).reshape(-1)
-    return jnp.concatenate([quad.position, rot, quad.velocity, quad.angular_velocity])
+    """The setpoint-relative observation (the setpoint is the origin, at rest).
+
+    As a trained policy sees it in flight (:func:`jaxfly.policy.trained.observation`).
+    """
+    return trained.observation(quad, hold(jnp.zeros(3, quad.position.dtype)))
 
 
 def reward(cfg: HoverConfig, quad: QuadState, action: jax.Array) -> jax.Array:
@@ -115,7 +122,10 @@ class HoverEnv(Env):
         """A new airframe and a random initial state."""
         cfg = self.config
         k_air, k_pos, k_vel, k_axis, k_tilt, k_rate = jax.random.split(rng, 6)
-        airframe = index_airframe(sample_airframes(k_air, 1, cfg.ranges, self.nominal), 0)
+        if cfg.randomize_airframe:
+            airframe = index_airframe(sample_airframes(k_air, 1, cfg.ranges, self.nominal), 0)
+        else:
+            airframe = self.nominal
         axis = jax.random.normal(k_axis, (3,))
         tilt = jax.random.uniform(k_tilt, (), maxval=cfg.init_tilt)
         quad = hover_state(airframe).replace(
@@ -147,7 +157,8 @@ class HoverEnv(Env):
             obs=obs,
             reward=jnp.where(done, -1.0, reward(cfg, quad, action)),
             done=done.astype(jnp.float32),
-            metrics={"position_error": jnp.linalg.norm(quad.position)},
+            # Keep the keys brax's wrappers added at reset (a scan carry keeps its structure).
+            metrics={**state.metrics, "position_error": jnp.linalg.norm(quad.position)},
         )
 
     @property

@@ -1,0 +1,221 @@
+"""``jaxfly train``: brax's PPO on :class:`jaxfly.sim.brax_env.HoverEnv`, saved as a jaxfly policy.
+
+The run trains brax's PPO (``brax.training.agents.ppo``) on the hover-recovery task, on one
+nominal Crazyflie (``airframes="nominal"``, l2f's "Learning to Fly in Seconds" setting) or on
+airframes drawn from RAPTOR's randomisation ranges (``"raptor"``; the network is a feed-forward
+MLP, so it cannot adapt to the airframe the way RAPTOR's GRU does). The folder it writes
+(:mod:`jaxfly.policy.trained`: ``policy.json``, ``params.msgpack``, ``curve.png``) is a policy
+SPEC: ``jaxfly sweep --policy DIR`` flies it over thousands of airframes, beside RAPTOR.
+Training is seeded: the same config on the same device gives the same parameters.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import train as ppo_train
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxfly.policy import trained
+from jaxfly.sim.brax_env import HoverConfig, HoverEnv
+
+AIRFRAMES = ("nominal", "raptor")
+Progress = Callable[[int, int], None]  # (environment steps done, steps asked for)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A PPO run (brax's argument names where they are brax's).
+
+    Attributes:
+        airframes: ``nominal`` (one Crazyflie) or ``raptor`` (RAPTOR's randomisation ranges).
+        timesteps: Environment steps to train for (brax rounds up to whole training steps).
+        seed: PRNG seed of the run.
+        num_envs: Environments stepped in parallel.
+        episode_length: Steps per episode (100 Hz: 5 s).
+        batch_size, num_minibatches, unroll_length, num_updates_per_batch: brax's PPO batch.
+        learning_rate, entropy_cost, discounting: PPO's optimiser and objective.
+        num_evals: Evaluations (points of the training curve), the first before training.
+        network: The policy network's shape.
+    """
+
+    airframes: str = "nominal"
+    timesteps: int = 2_000_000
+    seed: int = 0
+    num_envs: int = 256
+    episode_length: int = 500
+    batch_size: int = 256
+    num_minibatches: int = 8
+    unroll_length: int = 20
+    num_updates_per_batch: int = 4
+    learning_rate: float = 3e-4
+    entropy_cost: float = 1e-3
+    discounting: float = 0.99
+    num_evals: int = 10
+    network: trained.TrainedConfig = trained.TrainedConfig()
+
+    def __post_init__(self) -> None:
+        if self.airframes not in AIRFRAMES:
+            raise ValueError(
+                f"unknown --airframes {self.airframes!r}; choose from {', '.join(AIRFRAMES)}"
+            )
+        if self.timesteps < 1:
+            raise ValueError(f"--timesteps must be >= 1, got {self.timesteps}")
+        if self.num_envs < 1 or (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise ValueError(
+                f"batch_size x num_minibatches ({self.batch_size} x {self.num_minibatches}) must "
+                f"be a multiple of --num-envs ({self.num_envs})"
+            )
+        if self.num_evals < 2:
+            raise ValueError(f"num_evals must be >= 2 (a curve), got {self.num_evals}")
+
+    @property
+    def steps_per_update(self) -> int:
+        """Environment steps of one PPO training step."""
+        return self.batch_size * self.unroll_length * self.num_minibatches
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a run produced.
+
+    Attributes:
+        policy: The trained policy (:func:`jaxfly.policy.trained.make_policy`).
+        params: Its ``(normaliser, policy network)`` parameters.
+        curve: ``(environment steps, mean evaluation episode reward)`` at each evaluation.
+        wall_s: The run's wall time, compilation included [s].
+    """
+
+    policy: Any
+    params: tuple[Any, Any]
+    curve: list[tuple[int, float]]
+    wall_s: float
+
+
+@contextlib.contextmanager
+def _brax_on_this_jax() -> Iterator[None]:
+    """``jax.device_put_replicated`` while brax's PPO runs, on JAX versions that removed it.
+
+    brax 0.14's PPO replicates its training state with it (google/brax#671); the stand-in is
+    JAX's documented replacement (a stack over the devices, sharded along them). The module
+    attribute is set only for the call and removed after it.
+    """
+    if "device_put_replicated" in vars(jax) or _has_device_put_replicated():
+        yield
+        return
+
+    def device_put_replicated(x: Any, devices: Sequence[Any]) -> Any:
+        sharding = NamedSharding(Mesh(np.array(devices), ("d",)), PartitionSpec("d"))
+        return jax.tree.map(lambda y: jax.device_put(jnp.stack([y] * len(devices)), sharding), x)
+
+    jax.device_put_replicated = device_put_replicated
+    try:
+        yield
+    finally:
+        del jax.device_put_replicated
+
+
+def _has_device_put_replicated() -> bool:
+    try:
+        return callable(jax.device_put_replicated)
+    except AttributeError:
+        return False
+
+
+def environment(cfg: TrainConfig) -> HoverEnv:
+    """The task of the run (airframes per ``cfg.airframes``)."""
+    return HoverEnv(HoverConfig(randomize_airframe=cfg.airframes == "raptor"))
+
+
+def train(cfg: TrainConfig, progress: Progress | None = None) -> TrainResult:
+    """Runs PPO; returns the policy, its parameters and the training curve."""
+    net = cfg.network
+    curve: list[tuple[int, float]] = []
+
+    def on_eval(steps: int, metrics: dict) -> None:
+        curve.append((int(steps), float(metrics["eval/episode_reward"])))
+        if progress is not None:
+            progress(min(int(steps), cfg.timesteps), cfg.timesteps)
+
+    # brax builds the networks through this factory, trained.networks rebuilds them to fly.
+    factory = functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=net.policy_hidden,
+        value_hidden_layer_sizes=net.value_hidden,
+    )
+    t0 = time.perf_counter()
+    with _brax_on_this_jax():
+        _, params, _ = _ppo(cfg, factory, on_eval)
+    wall_s = time.perf_counter() - t0
+    return TrainResult(trained.make_policy(net), (params[0], params[1]), curve, wall_s)
+
+
+def _ppo(cfg: TrainConfig, factory: Any, on_eval: Callable[[int, dict], None]) -> tuple:
+    net = cfg.network
+    return ppo_train.train(
+        environment=environment(cfg),
+        num_timesteps=cfg.timesteps,
+        num_envs=cfg.num_envs,
+        episode_length=cfg.episode_length,
+        batch_size=cfg.batch_size,
+        num_minibatches=cfg.num_minibatches,
+        unroll_length=cfg.unroll_length,
+        num_updates_per_batch=cfg.num_updates_per_batch,
+        learning_rate=cfg.learning_rate,
+        entropy_cost=cfg.entropy_cost,
+        discounting=cfg.discounting,
+        normalize_observations=net.normalize_observations,
+        network_factory=factory,
+        num_evals=cfg.num_evals,
+        num_eval_envs=min(128, cfg.num_envs),
+        deterministic_eval=True,
+        seed=cfg.seed,
+        progress_fn=on_eval,
+    )
+
+
+def write(result: TrainResult, cfg: TrainConfig, out: Path) -> list[Path]:
+    """Writes the policy folder (``policy.json``, ``params.msgpack``) and ``curve.png``."""
+    meta = {
+        "trainer": "brax.training.agents.ppo",
+        "airframes": cfg.airframes,
+        "timesteps": cfg.timesteps,
+        "env_steps": result.curve[-1][0] if result.curve else 0,
+        "seed": cfg.seed,
+        "wall_s": result.wall_s,
+        "curve": result.curve,
+        "train_config": {
+            f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "network"
+        },
+    }
+    trained.save(out, cfg.network, result.params, meta)
+    return [out / trained.CONFIG_FILE, out / trained.PARAMS_FILE, _curve_png(result, cfg, out)]
+
+
+def _curve_png(result: TrainResult, cfg: TrainConfig, out: Path) -> Path:
+    import matplotlib  # noqa: PLC0415 - plotting only when a run is written
+
+    matplotlib.use("Agg")  # file output only; never open a window
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    steps, rewards = zip(*result.curve, strict=True) if result.curve else ((), ())
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, rewards, marker="o", ms=3)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation episode reward")
+    ax.set_title(f"PPO on HoverEnv ({cfg.airframes} airframes, seed {cfg.seed})")
+    fig.tight_layout()
+    path = out / "curve.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,85 @@
+"""``jaxfly train``: brax's PPO on HoverEnv, a folder that the sweep flies, seeded runs."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxfly.cli import main
+from jaxfly.policy import trained
+from jaxfly.policy.spec import load_policy
+from jaxfly.sim import train
+
+# A few thousand steps of a small batch: the command's whole path, not a useful policy.
+SMALL = {
+    "timesteps": 1000,
+    "num_envs": 16,
+    "batch_size": 16,
+    "num_minibatches": 4,
+    "unroll_length": 10,
+    "episode_length": 100,
+    "num_evals": 2,
+}
+FLAGS = [
+    "--timesteps", "1000", "--num-envs", "16", "--batch-size", "16", "--minibatches", "4",
+    "--unroll", "10", "--episode-length", "100", "--evals", "2",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    assert main(["train", *FLAGS, "--seed", "3", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_the_command_writes_a_policy_folder_and_its_curve(folder):
+    body = json.loads((folder / trained.CONFIG_FILE).read_text())
+    assert body["format"] == "jaxfly-trained-ppo" and body["airframes"] == "nominal"
+    assert body["env_steps"] >= 1000 and len(body["curve"]) == 2
+    assert all(np.isfinite(r) for _, r in body["curve"])
+    assert (folder / "curve.png").stat().st_size > 1000
+    policy, _ = trained.load(folder)
+    assert policy.control_rate_hz == 100
+
+
+def test_the_sweep_flies_the_folder_beside_another_policy(folder, tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--policy", f"cascade,{folder}", "--airframes", "4", "--no-progress"]
+    assert main([*args, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["policies"]) == {"cascade", str(folder)}
+    assert 0.0 <= summary["policies"][str(folder)]["success_rate"] <= 1.0
+
+
+def test_training_is_seeded(folder):
+    again = train.train(train.TrainConfig(seed=3, **SMALL))
+    _, saved = trained.load(folder)
+    for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(again.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_folder_without_a_trained_policy_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="not a folder written by jaxfly train"):
+        load_policy(str(tmp_path))
+    (tmp_path / trained.CONFIG_FILE).write_text('{"config": {}}')
+    (tmp_path / trained.PARAMS_FILE).write_bytes(b"")
+    with pytest.raises(ValueError, match="does not describe a trained policy"):
+        load_policy(str(tmp_path))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"airframes": "x500"}, "choose from nominal, raptor"),
+        ({"timesteps": 0}, "--timesteps must be >= 1"),
+        ({"num_envs": 3}, "must be a multiple of --num-envs"),
+        ({"num_evals": 1}, "num_evals must be >= 2"),
+    ],
+)
+def test_bad_settings_say_what_to_change(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        train.TrainConfig(**kwargs)
