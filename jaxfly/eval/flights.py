@@ -187,10 +187,7 @@ def compile_batches(batches: list[Batch], oracle: OracleParams) -> dict:
     """
     t0 = time.perf_counter()
     with concurrent.futures.ThreadPoolExecutor(len(batches) + 1) as pool:
-        programs = [
-            pool.submit(_timed_call, vln.compile_program, b.vcfg, b.episodes, oracle)
-            for b in batches
-        ]
+        programs = [pool.submit(vln.compile_program, b.vcfg, b.episodes, oracle) for b in batches]
         stages = {
             i: pool.submit(vln_profile.compile_stages, b.vcfg, b.episodes, oracle)
             for i, b in enumerate(batches)
@@ -199,12 +196,6 @@ def compile_batches(batches: list[Batch], oracle: OracleParams) -> dict:
         compile_s = [f.result() for f in programs]
         staged = {i: f.result() for i, f in stages.items()}
     return {"wall_s": time.perf_counter() - t0, "stages": staged, "compile_s": compile_s}
-
-
-def _timed_call(fn: Any, *args: Any) -> float:
-    t0 = time.perf_counter()
-    fn(*args)
-    return time.perf_counter() - t0
 
 
 def fly_batch(

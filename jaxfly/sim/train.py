@@ -110,7 +110,7 @@ def _brax_on_this_jax() -> Iterator[None]:
     JAX's documented replacement (a stack over the devices, sharded along them). The module
     attribute is set only for the call and removed after it.
     """
-    if "device_put_replicated" in vars(jax) or _has_device_put_replicated():
+    if _has_device_put_replicated():
         yield
         return
 
