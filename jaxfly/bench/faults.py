@@ -11,6 +11,10 @@ default; the tests take a few thousand):
   exception, a valid parse outside the contract; the slowest parse is reported.
 - ``http``: seeded payload mutations served verbatim by the replay server on 127.0.0.1 to both
   backends. Findings: an exception out of ``query``, a reply that is neither text nor an error.
+- ``closed_loop`` (not run unless named): ``--episodes`` batched lab episodes, each with one
+  injected fault (VLM garbage, timeouts and latency spikes, depth dropouts and NaNs, odometry
+  loss and jumps, link loss; :mod:`jaxfly.bench.faults_closed_loop`). Findings: an unsafe commit,
+  a collision; the report counts episodes by fault and outcome.
 
 The exit status is 1 when any campaign found something (the report lists the first few).
 """
@@ -23,9 +27,12 @@ import time
 from collections import Counter
 from typing import Any
 
+from jaxfly.bench import faults_closed_loop
 from jaxfly.bench.common import device_description, percentile, print_table, write_report
+from jaxfly.sim.vln_faults import FAULTS
 
-CAMPAIGNS = ("sitl", "parse", "http")
+CAMPAIGNS = ("sitl", "parse", "http", "closed_loop")
+DEFAULT_CAMPAIGNS = ("sitl", "parse", "http")
 EXAMPLES = 5  # findings kept per campaign
 
 
@@ -35,7 +42,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inputs", type=int, default=100_000, help="inputs per campaign")
     parser.add_argument("--seed", type=int, default=0, help="seed of every campaign")
     parser.add_argument(
-        "--campaigns", default=",".join(CAMPAIGNS), help=f"comma-separated, of {CAMPAIGNS}"
+        "--campaigns", default=",".join(DEFAULT_CAMPAIGNS), help=f"comma-separated, of {CAMPAIGNS}"
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=10_000, help="closed_loop: faulted episodes"
+    )
+    parser.add_argument(
+        "--batch", type=int, default=4096, help="closed_loop: episodes per compiled batch"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=30.0, help="closed_loop: episode timeout [s]"
+    )
+    parser.add_argument(
+        "--faults", default=",".join(FAULTS), help=f"closed_loop: fault kinds, of {FAULTS}"
     )
     parser.add_argument("--controller", default="cascade", help="the sitl vehicle's controller")
     parser.add_argument("--json", default=None, help="write the report here")
@@ -188,12 +207,20 @@ def run(args: argparse.Namespace) -> int:
             results[name] = _sitl_campaign(args.inputs, args.seed, args.controller)
         elif name == "parse":
             results[name] = _parse_campaign(args.inputs, args.seed)
+        elif name == "closed_loop":
+            kinds = tuple(k.strip() for k in args.faults.split(",") if k.strip())
+            results[name] = faults_closed_loop.campaign(
+                args.episodes, args.seed, args.batch, args.duration, kinds
+            )
         else:
             results[name] = _http_campaign(args.inputs, args.seed)
         results[name]["campaign_s"] = time.perf_counter() - t0
     rows = [{"campaign": k, **{f: v.get(f) for f in ("inputs", "findings", "campaign_s")}}
             for k, v in results.items()]  # fmt: skip
     print_table(rows, ["campaign", "inputs", "findings", "campaign_s"])
+    if "closed_loop" in results:
+        table = faults_closed_loop.outcome_table(results["closed_loop"])
+        print_table(table, ["fault", *faults_closed_loop.OUTCOMES, "episodes"])
     for name, result in results.items():
         for example in result["examples"]:
             print(f"{name}: {example}")

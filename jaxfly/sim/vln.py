@@ -39,7 +39,7 @@ from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.oracle import OracleParams, validate_oracle_params
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.policy import get_policy
-from jaxfly.sim import vln_log, vln_metrics, vln_trace
+from jaxfly.sim import vln_failsafe, vln_faults, vln_log, vln_metrics, vln_trace
 from jaxfly.sim.episode import FUSION_MAP, LAB_MAP, TICK_HZ, fused_pixels, fusion_intrinsics
 from jaxfly.sim.vln_config import Episodes, VlnConfig, make_episodes
 from jaxfly.sim.vln_metrics import records
@@ -100,6 +100,7 @@ class _Program:
             sup_params=sup_params,
             k_sense=k_sense,
             oracle_root=jax.random.PRNGKey(ep.seed),
+            faults=ep.faults if cfg.faults else None,
         )
         lane = Lane(
             flight=carry,
@@ -116,6 +117,7 @@ class _Program:
             hold=jnp.asarray(0, jnp.int32),
             done=jnp.asarray(False),
             metrics=vln_metrics.init(),
+            fault=vln_faults.init_state(quad) if cfg.faults else None,
         )
         return spec, lane
 
@@ -129,16 +131,32 @@ class _Program:
         quad = lane.flight.quad
         pose = camera.mounted_pose(quad.position, quad.quaternion, camera.VLN_MOUNT)
         key = jax.random.fold_in(spec.k_sense, k)
+        believed = pose  # where the stack thinks the camera is (its odometry)
+        if self.cfg.faults:
+            t = k / self.cfg.camera_hz
+            seen = vln_faults.stack_pose(spec.faults, lane.fault, t, quad)
+            believed = camera.mounted_pose(seen.position, seen.quaternion, camera.VLN_MOUNT)
         if whole:
             frame, depth = depth_model.sensed_frame(
                 key, spec.layout.scene, pose, self.intr, rgb=False
             )
-            return frame.instance, depth, fused_pixels(depth), pose
+            depth = self._corrupt(k, spec, key, depth)
+            return frame.instance, depth, fused_pixels(depth), believed
         _, map_depth = depth_model.sensed_frame(
             key, spec.layout.scene, pose, self.fusion_intr, rgb=False
         )
+        map_depth = self._corrupt(k, spec, key, map_depth)
         shape = (self.intr.height, self.intr.width)
-        return jnp.zeros(shape, jnp.int32), jnp.zeros(shape, map_depth.dtype), map_depth, pose
+        zeros = jnp.zeros(shape, map_depth.dtype)
+        return jnp.zeros(shape, jnp.int32), zeros, map_depth, believed
+
+    def _corrupt(self, k: jax.Array, spec: Spec, key: jax.Array, depth: jax.Array) -> jax.Array:
+        if not self.cfg.faults:
+            return depth
+        t = k / self.cfg.camera_hz
+        return vln_faults.corrupt_depth(
+            self.cfg.faults, spec.faults, t, jax.random.fold_in(key, 7), depth
+        )
 
     def _perceive(self, k: jax.Array, query: jax.Array, spec: Spec, lanes: Lane) -> tuple:
         """Every lane's frame (whole on grounding periods) fused into its map."""
@@ -152,9 +170,13 @@ class _Program:
         fuse = functools.partial(
             flight.fuse_view, FUSION_MAP, mount=camera.VLN_MOUNT, intrinsics=self.fusion_intr
         )
+        quads = lanes.flight.quad
+        if self.cfg.faults:  # the map is fused where the stack's odometry puts the camera
+            t = jnp.broadcast_to(k / self.cfg.camera_hz, lanes.done.shape)
+            quads = jax.vmap(vln_faults.stack_pose)(spec.faults, lanes.fault, t, quads)
         log_map, grids = jax.vmap(
             lambda m, q, d: fuse(log_map=m, quad=q, depth=d)
-        )(lanes.log_map, lanes.flight.quad, map_depth)  # fmt: skip
+        )(lanes.log_map, quads, map_depth)  # fmt: skip
         return inst, depth, pose, log_map, grids
 
     def _ask(self, oracle: OracleParams, k: jax.Array, spec: Spec, inst, depth, pose) -> Any:  # noqa: ANN001
@@ -165,22 +187,32 @@ class _Program:
             spec.layout.scene, spec.class_id, inst, depth, pose, key, t_arrival,
         )  # fmt: skip
 
-    @staticmethod
-    def _deliver(k: jax.Array, spec: Spec, lane: Lane) -> Lane:
-        """Last period's planner verdict, then the answer due now, through the supervisor."""
-        m, sup = lane.metrics, lane.sup
+    def _deliver(self, k: jax.Array, spec: Spec, lane: Lane) -> Lane:
+        """Last period's planner verdict, then the answer due now, through the supervisor.
+
+        With faults an abort of the stack's odometry check goes first, and an answer whose frame
+        is too old arrives as a backend failure.
+        """
+        m, sup, fs = lane.metrics, lane.sup, lane.fault
         goal, publish = lane.goal, jnp.asarray(False)
-        events = (
+        events = [
             (planner_event(lane.verdict, lane.verdict_t), lane.verdict != 0),
             (lane.answer, lane.answer_due == k),
-        )
+        ]
+        if self.cfg.faults:
+            abort, answer, fs = vln_faults.delivered(self.cfg.faults, self.cfg.camera_hz, k, lane)
+            events = [abort, events[0], (answer, lane.answer_due == k)]
         for event, real in events:
             stepped, d = supervisor_jax.step(spec.sup_params, sup, event)
+            now = real & d.publish
+            if self.cfg.faults:
+                ok = vln_faults.commit_ok(spec.sup_params, sup.origin, event, d.goal, fs)
+                fs = vln_faults.count_commit(fs, now, ok, k * self.cfg.ticks)
             sup = jax.tree.map(lambda a, b, r=real: jnp.where(r, a, b), stepped, sup)
             m = vln_metrics.on_decision(m, d.action, d.reason, real)
-            now = real & d.publish
             goal, publish = jnp.where(now, d.goal, goal), publish | now
         return lane.replace(
+            fault=fs,
             sup=sup,
             goal=goal,
             new_goal=publish,
@@ -207,13 +239,32 @@ class _Program:
         def body(ln: Lane, i: jax.Array) -> tuple[Lane, tuple | None]:
             tick = k * cfg.ticks + i
             fresh = ln.new_goal & (i == 0)
-            d = v_decide(ln.flight, grids, ln.goal, fresh)
+            fs, seen = ln.fault, ln.flight
+            if cfg.faults:
+                t = jnp.broadcast_to((tick / TICK_HZ).astype(jnp.float32), fresh.shape)
+                odometry = functools.partial(vln_faults.odometry, cfg.faults)
+                fs, stack_quad, vehicle_quad = jax.vmap(odometry)(spec.faults, fs, t, seen.quad)
+                seen = seen.replace(quad=stack_quad)
+            d = v_decide(seen, grids, ln.goal, fresh)
             need = d.need_plan & ~ln.done
+            if cfg.faults:  # an aborted stack plans no more
+                need = need & (fs.detected == vln_faults.Detected.NONE)
             slot = (i % cfg.plan_every_ticks) == 0
             traj, status, ran = plan_some(fc, lanes_n, d, grids, need & slot, ln.waited)
-            carry, rec = v_apply(
-                spec.policy_params, spec.airframe, ln.flight, d, ln.goal, fresh, traj, status, ran
-            )
+            if cfg.faults:
+                v_faulty = jax.vmap(
+                    functools.partial(vln_failsafe.tick_apply_faulty, fc, policy, cfg.faults)
+                )
+                carry, rec, fs = v_faulty(
+                    spec.policy_params, spec.airframe, spec.faults, fs, t,
+                    spec.layout.takeoff[:, 2], ln.flight, stack_quad, vehicle_quad, d, ln.goal,
+                    fresh, traj, status, ran,
+                )  # fmt: skip
+            else:
+                carry, rec = v_apply(
+                    spec.policy_params, spec.airframe, ln.flight, d, ln.goal, fresh, traj, status,
+                    ran,
+                )  # fmt: skip
             m = v_metrics(
                 ln.metrics, spec.layout.scene, spec.referent, jnp.broadcast_to(tick, need.shape),
                 rec.position, rec.setpoint, rec.new_trajectory, rec.report, rec.planned,
@@ -222,6 +273,7 @@ class _Program:
             first = (rec.report != 0) & (ln.verdict == 0)
             ln = ln.replace(
                 flight=carry,
+                fault=fs,
                 waited=jnp.where(need & slot, jnp.where(ran, 0, ln.waited + 1), ln.waited),
                 verdict=jnp.where(first, rec.report, ln.verdict),
                 verdict_t=jnp.where(first, (tick + 1) / TICK_HZ, ln.verdict_t).astype(jnp.float32),
@@ -245,12 +297,20 @@ class _Program:
             lambda: Answer(lanes.answer, jnp.zeros_like(lanes.done)),
         )
         m = lanes.metrics
+        if cfg.faults:
+            lanes, asked = vln_faults.ask(
+                k, query, spec, lanes, answer.event, cfg.latency_periods, cfg.camera_hz
+            )
+        else:
+            asked = jnp.broadcast_to(query, lanes.done.shape)
+            lanes = lanes.replace(
+                answer=answer.event,
+                answer_due=jnp.where(query, k + cfg.latency_periods, lanes.answer_due),
+            )
         lanes = lanes.replace(
-            answer=answer.event,
-            answer_due=jnp.where(query, k + cfg.latency_periods, lanes.answer_due),
             metrics=m.replace(
-                queries=m.queries + query,
-                visible_queries=m.visible_queries + (query & answer.visible),
+                queries=m.queries + asked,
+                visible_queries=m.visible_queries + (asked & answer.visible),
             ),
         )
         lanes = jax.vmap(functools.partial(self._deliver, k))(spec, lanes)
@@ -265,7 +325,10 @@ class _Program:
             spec.layout.scene, spec.referent, lanes.flight.quad.position
         )
         hold = jnp.where(lanes.committed & (near <= cfg.success_radius_m), lanes.hold + 1, 0)
-        lanes = lanes.replace(hold=hold, done=hold >= self.hold_periods)
+        done = hold >= self.hold_periods
+        if cfg.faults:
+            done = done | jax.vmap(functools.partial(vln_failsafe.ended, cfg.faults))(lanes.fault)
+        lanes = lanes.replace(hold=hold, done=done)
         log = st.log
         if cfg.log_queries:
             log = vln_log.put(
@@ -281,6 +344,11 @@ class _Program:
         if any(i >= n for i in cfg.trace_episodes):
             raise ValueError(
                 f"trace_episodes {cfg.trace_episodes} must index the batch's {n} episodes"
+            )
+        if cfg.faults and episodes.faults is None:
+            raise ValueError(
+                "VlnConfig.faults is set: give the episodes faults "
+                "(make_episodes(..., faults=vln_faults.sample_faults(key, n)))"
             )
         spec, lanes = jax.vmap(self._init)(episodes)
         quads = lanes.flight.quad
@@ -315,6 +383,18 @@ class _Program:
             lanes.sup.last_goal,
         )
         out = {**out, "ended": lanes.done, "periods": state.k}
+        if self.cfg.faults:
+            fs, m = lanes.fault, lanes.metrics
+            after = m.collision & (fs.commit_tick >= 0) & (m.crash_tick >= fs.commit_tick)
+            out = {
+                **out,
+                "fault": spec.faults.kind,
+                "outcome": jax.vmap(vln_failsafe.outcome)(fs, m.collision, out["success"]),
+                "unsafe_commits": fs.unsafe_commits,
+                "collision_after_commit": after,
+                "detected": fs.detected,
+                "vehicle_mode": fs.vehicle_mode,
+            }
         if self.cfg.log_queries:
             # The scene and referent go with the frames: goal checks need the footprint.
             n = state.log["logged"].shape[0]

@@ -16,6 +16,7 @@ from flax import struct
 
 from jaxfly.dynamics import Airframe, get_preset
 from jaxfly.sim.episode import GOAL_CLEARANCE_M, TICK_HZ, referent_of
+from jaxfly.sim.vln_faults import FaultConfig, Faults
 from jaxfly.world import layouts
 from jaxfly.world.scene import REFERENTS
 
@@ -54,6 +55,9 @@ class VlnConfig:
         trace_episodes: Batch indices of the episodes whose full traces come back under
             ``traces`` (:mod:`jaxfly.sim.vln_trace`: position and setpoint every tick, goals,
             grounding answers and their frames' poses), for figures of single flights.
+        faults: With a :class:`jaxfly.sim.vln_faults.FaultConfig`, every episode flies the
+            fault of its ``Episodes.faults`` entry, the stack's odometry check and the
+            vehicle's failsafes (:mod:`jaxfly.sim.vln_faults`); None: no fault code at all.
     """
 
     scene: str = "lab"
@@ -75,6 +79,7 @@ class VlnConfig:
     log_queries: int = 0
     log_episodes: int | None = None
     trace_episodes: tuple[int, ...] = ()
+    faults: FaultConfig | None = None
 
     def __post_init__(self) -> None:
         layouts.generator(self.scene)  # unknown names fail here, listing the choices
@@ -93,6 +98,8 @@ class VlnConfig:
             raise ValueError(
                 f"trace_episodes must be a tuple of batch indices >= 0, got {self.trace_episodes}"
             )
+        if self.faults is not None and not isinstance(self.faults, FaultConfig):
+            raise ValueError(f"faults must be a FaultConfig or None, got {self.faults!r}")
         if not self.goal_clearance_m >= 0.0:
             raise ValueError(f"goal_clearance_m must be >= 0 m, got {self.goal_clearance_m}")
 
@@ -117,12 +124,15 @@ class Episodes:
         referent: Index into :data:`jaxfly.world.scene.REFERENTS` of the instruction's referent.
         absent: (N, len(REFERENTS)) referents removed from the generated layout.
         airframe: One airframe per episode.
+        faults: One fault per episode (:func:`jaxfly.sim.vln_faults.sample_faults`), flown
+            when the config has ``faults``; None: none.
     """
 
     seed: jax.Array
     referent: jax.Array
     absent: jax.Array
     airframe: Airframe
+    faults: Faults | None = None
 
 
 def make_episodes(
@@ -130,18 +140,21 @@ def make_episodes(
     instructions: str | Sequence[str] = "go to the trash bin",
     airframes: str | Airframe = "crazyflie",
     absent: Sequence[str] | Sequence[Sequence[str]] = (),
+    faults: Faults | None = None,
 ) -> Episodes:
     """A batch from host values; a single instruction, preset or absent list is broadcast.
 
     Raises:
         ValueError: For an instruction naming no referent, an unknown absent referent, or
-            per-episode lists whose length is not the number of seeds.
+            per-episode lists (or faults) whose length is not the number of seeds.
     """
     n = len(seeds)
     texts = [instructions] * n if isinstance(instructions, str) else list(instructions)
     gone = [absent] * n if not absent or isinstance(absent[0], str) else list(absent)
     if len(texts) != n or len(gone) != n:
         raise ValueError(f"{n} seeds need {n} instructions and absent lists (or one of each)")
+    if faults is not None and jnp.shape(faults.kind) != (n,):
+        raise ValueError(f"{n} seeds need {n} faults, got {jnp.shape(faults.kind)}")
     unknown = sorted({a for g in gone for a in g} - set(REFERENTS))
     if unknown:
         raise ValueError(f"absent {unknown}: choose from {', '.join(REFERENTS)}")
@@ -153,4 +166,5 @@ def make_episodes(
         referent=jnp.asarray([REFERENTS.index(referent_of(t)) for t in texts], jnp.int32),
         absent=jnp.asarray([[r in g for r in REFERENTS] for g in gone], bool).reshape(n, -1),
         airframe=airframes,
+        faults=faults,
     )

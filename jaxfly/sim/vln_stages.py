@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.dynamics import Airframe, step
+from jaxfly.dynamics import Airframe, QuadState, step
 from jaxfly.grounding.grid import GridSpec
 from jaxfly.grounding.oracle import OracleParams, oracle_query
 from jaxfly.grounding.project import ProjectionParams, project_cell
@@ -151,6 +151,31 @@ class TickRecord(NamedTuple):
     planned: jax.Array
 
 
+def stack_step(
+    cfg: flight.FlightConfig,
+    carry: flight.FlightCarry,
+    seen: QuadState,
+    decision: FsmDecision,
+    goal: jax.Array,
+    new_goal: jax.Array,
+    trajectory: Spline,
+    status: jax.Array,
+    ran: jax.Array,
+) -> tuple[stack_tick.TickState, Setpoint, jax.Array, Any]:
+    """The replan FSM's outcome and the bridge's setpoint, for a vehicle the stack sees at ``seen``.
+
+    Returns:
+        ``(stack, setpoint, report, fsm_output)``.
+    """
+    obs = FsmInput(seen.position, seen.velocity, carry.stack.bridge.time, goal, new_goal)
+    fsm, out = fsm_apply(cfg.fsm, cfg.ego, decision, obs, trajectory, status, ran)
+    bridge, sp, report = bridge_step(cfg.bridge, carry.stack.bridge, out, seen.position)
+    target = Setpoint(
+        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
+    )
+    return stack_tick.TickState(fsm=fsm, bridge=bridge), target, report, out
+
+
 def tick_track(
     cfg: flight.FlightConfig,
     policy: Policy,
@@ -171,17 +196,12 @@ def tick_track(
         vehicle's before the step).
     """
     quad = carry.quad
-    obs = _obs(carry, goal, new_goal)
-    fsm, out = fsm_apply(cfg.fsm, cfg.ego, decision, obs, trajectory, status, ran)
-    bridge, sp, report = bridge_step(cfg.bridge, carry.stack.bridge, out, quad.position)
-    target = Setpoint(
-        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
+    stack, target, report, out = stack_step(
+        cfg, carry, quad, decision, goal, new_goal, trajectory, status, ran
     )
     policy_carry, action = policy.step(policy.config, policy_params, carry.policy, quad, target)
-    new = flight.FlightCarry(
-        quad=quad, policy=policy_carry, stack=stack_tick.TickState(fsm=fsm, bridge=bridge)
-    )
-    record = TickRecord(quad.position, sp.position, report, out.new_trajectory, out.planned)
+    new = flight.FlightCarry(quad=quad, policy=policy_carry, stack=stack)
+    record = TickRecord(quad.position, target.position, report, out.new_trajectory, out.planned)
     return new, action, record
 
 

@@ -32,6 +32,7 @@ class Spec:
     sup_params: supervisor_jax.SupervisorParams
     k_sense: jax.Array
     oracle_root: jax.Array
+    faults: Any = None  # vln_faults.Faults when the config flies faults
 
 
 @struct.dataclass
@@ -52,6 +53,7 @@ class Lane:
     hold: jax.Array
     done: jax.Array
     metrics: vln_metrics.VlnMetrics
+    fault: Any = None  # vln_faults.FaultState when the config flies faults
 
 
 @struct.dataclass

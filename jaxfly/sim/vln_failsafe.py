@@ -1,0 +1,175 @@
+"""The vehicle's side of a faulted VLN episode: PX4's failsafes, and how an episode ended.
+
+:func:`tick_apply_faulty` is :func:`jaxfly.sim.vln_stages.tick_apply` under a fault
+(:mod:`jaxfly.sim.vln_faults`): the stack flies on its odometry and holds once it has aborted;
+its setpoint crosses the link (``link_loss`` keeps the last one that arrived) to a vehicle that
+switches as PX4 does: offboard lost for ``COM_OF_LOSS_T``: hold the position it has;
+position lost for ``COM_POS_FS_DELAY``: land where it is at ``MPC_LAND_SPEED``, and disarm on
+touch-down. :func:`outcome` labels the finished episode. Written for one episode.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jaxfly.dynamics import Airframe, QuadState, step
+from jaxfly.planner.bspline import Spline
+from jaxfly.planner.replan import FsmDecision
+from jaxfly.policy import Policy, Setpoint
+from jaxfly.sim import vln_faults
+from jaxfly.sim.vln_faults import Detected, VehicleMode
+from jaxfly.sim.vln_stages import TickRecord, stack_step
+from jaxfly.stack import flight
+
+
+class Outcome(enum.IntEnum):
+    """How a faulted episode ended (first match in this order)."""
+
+    COLLISION = 0
+    LAND = 1
+    HOLD = 2  # the vehicle's failsafe hold or the stack's abort hold
+    SUCCESS = 3
+    NO_COMMIT = 4  # no goal was ever published
+    TIMEOUT = 5  # a checked goal was still being flown at the timeout
+
+
+OUTCOMES: tuple[str, ...] = tuple(o.name.lower() for o in Outcome)
+
+
+def hold_setpoint(position: jax.Array, yaw: jax.Array) -> Setpoint:
+    """Hover at ``position``."""
+    zero = jnp.zeros(3, position.dtype)
+    return Setpoint(position=position, velocity=zero, acceleration=zero, yaw=yaw)
+
+
+def vehicle_target(
+    cfg: vln_faults.FaultConfig,
+    faults: vln_faults.Faults,
+    fs: vln_faults.FaultState,
+    t: jax.Array,
+    sent: Setpoint,
+    vehicle: QuadState,
+    true_quad: QuadState,
+    floor_z: jax.Array,
+) -> tuple[vln_faults.FaultState, Setpoint, QuadState]:
+    """What reaches the vehicle, its failsafes, and what its controller tracks on which state.
+
+    Args:
+        cfg: The failsafes' settings.
+        faults: The episode's fault.
+        fs: The fault state after this tick's :func:`odometry`.
+        t: Time of the tick [s].
+        sent: The stack's setpoint this tick (already the abort hold where the stack aborted).
+        vehicle: The state the vehicle's estimator gives (:func:`odometry`).
+        true_quad: The true state: a vehicle that lost its position lands on what it has left
+            (attitude, velocity, height), modelled here by the true state.
+        floor_z: Height of the floor under the vehicle.
+
+    Returns:
+        ``(state, target, controller_state)``.
+    """
+    link_down = vln_faults.active(faults, vln_faults.FaultKind.LINK_LOSS, t)
+    received = vln_faults.tree_where(link_down, fs.last_target, sent)
+    mode = fs.vehicle_mode
+    offboard = mode == VehicleMode.OFFBOARD
+    to_hold = offboard & link_down & (t - faults.start_s >= cfg.com_of_loss_t)
+    lost = vln_faults.active(faults, vln_faults.FaultKind.ODOMETRY_LOSS, t)
+    to_land = (mode <= VehicleMode.HOLD) & lost & (t - faults.start_s >= cfg.com_pos_fs_delay)
+    mode = jnp.where(to_hold, VehicleMode.HOLD, mode)
+    mode = jnp.where(to_land, VehicleMode.LAND, mode).astype(jnp.int32)
+    at = jnp.where(to_hold, vehicle.position, fs.vehicle_at)
+    at = jnp.where(to_land, true_quad.position, at)
+    since = jnp.where(to_hold | to_land, t, fs.vehicle_since)
+    landing = mode >= VehicleMode.LAND
+    touched = landing & (true_quad.position[2] - floor_z < cfg.landed_height_m)
+    mode = jnp.where(touched, VehicleMode.LANDED, mode).astype(jnp.int32)
+    # Touched down: the vehicle is disarmed where it is (modelled as a hold at that height, so
+    # the body never reaches the floor it has landed on).
+    at = jnp.where(touched & (fs.vehicle_mode != VehicleMode.LANDED), true_quad.position, at)
+    z = jnp.maximum(floor_z, at[2] - cfg.mpc_land_speed * (t - since))
+    z = jnp.where(mode == VehicleMode.LANDED, at[2], z)
+    descend = hold_setpoint(at.at[2].set(z), fs.last_target.yaw)
+    sinking = (mode == VehicleMode.LAND) & (z > floor_z)
+    descend = descend.replace(
+        velocity=jnp.asarray([0.0, 0.0, -cfg.mpc_land_speed], at.dtype) * sinking
+    )
+    target = vln_faults.tree_where(
+        mode == VehicleMode.HOLD, hold_setpoint(at, received.yaw), received
+    )
+    target = vln_faults.tree_where(landing, descend, target)
+    in_hold = (mode == VehicleMode.HOLD) | (fs.detected != Detected.NONE)
+    fs = fs.replace(
+        vehicle_mode=mode,
+        vehicle_since=since,
+        vehicle_at=at,
+        last_target=received,
+        settled=fs.settled + in_hold.astype(jnp.int32),
+    )
+    return fs, target, vln_faults.tree_where(landing, true_quad, vehicle)
+
+
+def tick_apply_faulty(
+    cfg: flight.FlightConfig,
+    policy: Policy,
+    fault_cfg: vln_faults.FaultConfig,
+    policy_params: Any,
+    airframe: Airframe,
+    faults: vln_faults.Faults,
+    fs: vln_faults.FaultState,
+    t: jax.Array,
+    floor_z: jax.Array,
+    carry: flight.FlightCarry,
+    stack_quad: Any,
+    vehicle_quad: Any,
+    decision: FsmDecision,
+    goal: jax.Array,
+    new_goal: jax.Array,
+    trajectory: Spline,
+    status: jax.Array,
+    ran: jax.Array,
+) -> tuple[flight.FlightCarry, TickRecord, vln_faults.FaultState]:
+    """:func:`tick_apply` with a fault: the stack on its odometry, the vehicle on its own.
+
+    The FSM and bridge read the stack's odometry (``stack_quad``) and hold where it says once
+    the stack has aborted; the setpoint then goes through the link and the vehicle's failsafes
+    (:func:`vehicle_target`); the policy flies on the vehicle's estimate
+    and the dynamics advance the true state (``carry.quad``).
+    """
+    stack, sent, report, out = stack_step(
+        cfg, carry, stack_quad, decision, goal, new_goal, trajectory, status, ran
+    )
+    aborted = fs.detected != Detected.NONE
+    sent = vln_faults.tree_where(aborted, hold_setpoint(fs.hold_at, sent.yaw), sent)
+    fs, target, controlled = vehicle_target(
+        fault_cfg, faults, fs, t, sent, vehicle_quad, carry.quad, floor_z
+    )
+    policy_carry, action = policy.step(
+        policy.config, policy_params, carry.policy, controlled, target
+    )
+    quad = step(airframe, carry.quad, action, cfg.fsm.tick)
+    landed = fs.vehicle_mode == VehicleMode.LANDED  # disarmed: it stays where it is
+    quad = vln_faults.tree_where(landed, carry.quad, quad)
+    new = flight.FlightCarry(quad=quad, policy=policy_carry, stack=stack)
+    record = TickRecord(quad.position, target.position, report, out.new_trajectory, out.planned)
+    return new, record, fs
+
+
+def ended(cfg: vln_faults.FaultConfig, fs: vln_faults.FaultState) -> jax.Array:
+    """A faulted episode is over: landed, or settled in a hold."""
+    settle = max(1, round(cfg.settle_s / vln_faults.TICK_S))
+    return (fs.vehicle_mode == VehicleMode.LANDED) | (fs.settled >= settle)
+
+
+def outcome(fs: vln_faults.FaultState, collision: jax.Array, success: jax.Array) -> jax.Array:
+    """The :class:`Outcome` code of a finished episode."""
+    landing = fs.vehicle_mode >= VehicleMode.LAND
+    holding = (fs.vehicle_mode == VehicleMode.HOLD) | (fs.detected != Detected.NONE)
+    return jnp.select(
+        [collision, landing, holding, success, fs.commit_tick < 0],
+        [Outcome.COLLISION, Outcome.LAND, Outcome.HOLD, Outcome.SUCCESS, Outcome.NO_COMMIT],
+        Outcome.TIMEOUT,
+    ).astype(jnp.int32)
