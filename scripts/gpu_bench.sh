@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a device machine with NVIDIA cards (figures and their commands: docs/benchmarks.md).
-# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat] [vln] [vln-sweep] [eval]   (writes JSON under $OUT)
+# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat] [vln] [vln-sweep] [faults] [eval]   (writes JSON under $OUT)
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
@@ -82,6 +82,11 @@ for job in "${@:-sim}"; do
       # The airframe stress test: VLN_AIRFRAMES sampled airframes on lab (one layout each).
       timeout "$limit" python3 -m jaxfly sweep --scenario vln --scene "${VLN_SCENE:-lab}" \
         --airframes "${VLN_AIRFRAMES:-4096}" --no-progress --out "$out/vln_sweep"
+      ;;
+    faults)
+      # The closed-loop fault campaign: FAULT_EPISODES faulted lab episodes in batches of FAULT_BATCH.
+      timeout "$limit" python3 -m jaxfly bench faults --fuzz --campaigns closed_loop \
+        --episodes "${FAULT_EPISODES:-10000}" --batch "${FAULT_BATCH:-5000}" --json "$out/faults.json"
       ;;
     eval)
       # The paper's tables with EVAL_EPISODES flights per referent and set.

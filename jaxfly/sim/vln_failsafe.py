@@ -1,4 +1,9 @@
-"""The vehicle's side of a faulted VLN episode: PX4's failsafes, and how an episode ended.
+"""A faulted VLN episode in the program: answers in and out, PX4's failsafes, the outcome.
+
+:func:`ask` and :func:`delivered` put the VLM faults and the stack's abort into the grounding
+answers of a batch (the VLM client asks nothing while an answer is in flight; an answer whose
+frame is older than ``max_answer_age_s`` is not used); :func:`count_commit` counts the
+published goals that fail :func:`jaxfly.sim.vln_faults.commit_ok`.
 
 :func:`tick_apply_faulty` is :func:`jaxfly.sim.vln_stages.tick_apply` under a fault
 (:mod:`jaxfly.sim.vln_faults`): the stack flies on its odometry and holds once it has aborted;
@@ -11,6 +16,7 @@ touch-down. :func:`outcome` labels the finished episode. Written for one episode
 from __future__ import annotations
 
 import enum
+import functools
 from typing import Any
 
 import jax
@@ -24,6 +30,8 @@ from jaxfly.sim import vln_faults
 from jaxfly.sim.vln_faults import Detected, VehicleMode
 from jaxfly.sim.vln_stages import TickRecord, stack_step
 from jaxfly.stack import flight
+from jaxfly.stack.supervisor_codes import EventKind
+from jaxfly.stack.supervisor_jax import SupervisorEvent
 
 
 class Outcome(enum.IntEnum):
@@ -156,6 +164,73 @@ def tick_apply_faulty(
     new = flight.FlightCarry(quad=quad, policy=policy_carry, stack=stack)
     record = TickRecord(quad.position, target.position, report, out.new_trajectory, out.planned)
     return new, record, fs
+
+
+def ask(
+    k: jax.Array,
+    query: jax.Array,
+    spec: Any,
+    lanes: Any,
+    answer: SupervisorEvent,
+    latency_periods: int,
+    camera_hz: float,
+) -> tuple[Any, jax.Array]:
+    """The batch's answers of period ``k`` under the VLM faults (``Spec`` and ``Lane`` batches).
+
+    The VLM client is sequential: a lane with an answer in flight asks nothing. A latency spike
+    delays the answer (and its arrival stamp); the lane keeps the period of the frame asked about.
+
+    Returns:
+        ``(lanes, asked)``: the lanes with the answer in flight, and which lanes asked.
+    """
+    asked = query & (lanes.answer_due < 0) & ~lanes.done
+    t = jnp.broadcast_to(k / camera_hz, asked.shape).astype(jnp.float32)
+    keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(r, k), 11))(spec.oracle_root)
+    event = jax.vmap(vln_faults.corrupt_answer)(spec.faults, t, keys, answer)
+    late_by = functools.partial(vln_faults.extra_periods, camera_hz=camera_hz)
+    extra = jax.vmap(late_by)(spec.faults, t)
+    event = event.replace(t=event.t + extra / camera_hz)
+
+    def keep(a: jax.Array, b: jax.Array) -> jax.Array:
+        return jnp.where(asked.reshape(asked.shape + (1,) * (a.ndim - 1)), a, b)
+
+    fs = lanes.fault
+    lanes = lanes.replace(
+        answer=jax.tree.map(keep, event, lanes.answer),
+        answer_due=jnp.where(asked, k + latency_periods + extra, lanes.answer_due),
+        fault=fs.replace(answer_k=jnp.where(asked, k, fs.answer_k)),
+    )
+    return lanes, asked
+
+
+def delivered(
+    cfg: vln_faults.FaultConfig, camera_hz: float, k: jax.Array, lane: Any
+) -> tuple[tuple[SupervisorEvent, jax.Array], SupervisorEvent, vln_faults.FaultState]:
+    """What reaches one lane's supervisor in period ``k`` besides the planner's verdict.
+
+    Returns:
+        ``((abort, real), answer, state)``: the stack's abort (real once, after its odometry
+        check fired), the answer in flight (a backend failure when its frame is older than
+        ``max_answer_age_s``), and the state with the abort marked as sent.
+    """
+    fs = lane.fault
+    late = (k - fs.answer_k) / camera_hz > cfg.max_answer_age_s
+    answer = vln_faults.tree_where(late, vln_faults.stale_answer(lane.answer), lane.answer)
+    abort = lane.answer.replace(
+        kind=jnp.asarray(EventKind.ABORT, jnp.int32), t=(k / camera_hz).astype(lane.answer.t.dtype)
+    )
+    aborting = (fs.detected != Detected.NONE) & ~fs.abort_sent
+    return (abort, aborting), answer, fs.replace(abort_sent=fs.abort_sent | aborting)
+
+
+def count_commit(
+    fs: vln_faults.FaultState, published: jax.Array, ok: jax.Array, tick: jax.Array
+) -> vln_faults.FaultState:
+    """Counts a published goal that failed ``commit_ok``; keeps the first commit's tick."""
+    return fs.replace(
+        unsafe_commits=fs.unsafe_commits + (published & ~ok).astype(jnp.int32),
+        commit_tick=jnp.where(published & (fs.commit_tick < 0), tick, fs.commit_tick),
+    )
 
 
 def ended(cfg: vln_faults.FaultConfig, fs: vln_faults.FaultState) -> jax.Array:

@@ -26,16 +26,15 @@ supervisor's ``ABORT``: nothing is published again), stops planning and holds wh
 odometry says the vehicle is. Each published goal is checked again here, apart from the
 supervisor: finite, inside the take-off-centred bounds, a cell of the grid, a finite confidence
 at or above the threshold, a projected goal, fresh odometry. A goal that fails counts as an
-unsafe commit. The vehicle's side (PX4's failsafes) and the episode's outcome are in
-:mod:`jaxfly.sim.vln_failsafe`. Written for one episode (``jax.vmap`` at the edge), but
-:func:`ask`, which takes the batch.
+unsafe commit. How the program applies them, the vehicle's side (PX4's failsafes) and the
+episode's outcome are in :mod:`jaxfly.sim.vln_failsafe`. Written for one episode (``jax.vmap``
+at the edge).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -376,70 +375,4 @@ def commit_ok(
         & conf_ok
         & typed
         & (fs.detected == Detected.NONE)
-    )
-
-
-def ask(
-    k: jax.Array,
-    query: jax.Array,
-    spec: Any,
-    lanes: Any,
-    answer: SupervisorEvent,
-    latency_periods: int,
-    camera_hz: float,
-) -> tuple[Any, jax.Array]:
-    """The batch's answers of period ``k`` under the VLM faults (``Spec`` and ``Lane`` batches).
-
-    The VLM client is sequential: a lane with an answer in flight asks nothing. A latency spike
-    delays the answer (and its arrival stamp); the lane keeps the period of the frame asked about.
-
-    Returns:
-        ``(lanes, asked)``: the lanes with the answer in flight, and which lanes asked.
-    """
-    asked = query & (lanes.answer_due < 0) & ~lanes.done
-    t = jnp.broadcast_to(k / camera_hz, asked.shape).astype(jnp.float32)
-    keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(r, k), 11))(spec.oracle_root)
-    event = jax.vmap(corrupt_answer)(spec.faults, t, keys, answer)
-    extra = jax.vmap(functools.partial(extra_periods, camera_hz=camera_hz))(spec.faults, t)
-    event = event.replace(t=event.t + extra / camera_hz)
-
-    def keep(a: jax.Array, b: jax.Array) -> jax.Array:
-        return jnp.where(asked.reshape(asked.shape + (1,) * (a.ndim - 1)), a, b)
-
-    fs = lanes.fault
-    lanes = lanes.replace(
-        answer=jax.tree.map(keep, event, lanes.answer),
-        answer_due=jnp.where(asked, k + latency_periods + extra, lanes.answer_due),
-        fault=fs.replace(answer_k=jnp.where(asked, k, fs.answer_k)),
-    )
-    return lanes, asked
-
-
-def delivered(
-    cfg: FaultConfig, camera_hz: float, k: jax.Array, lane: Any
-) -> tuple[tuple[SupervisorEvent, jax.Array], SupervisorEvent, FaultState]:
-    """What reaches one lane's supervisor in period ``k`` besides the planner's verdict.
-
-    Returns:
-        ``((abort, real), answer, state)``: the stack's abort (real once, after its odometry
-        check fired), the answer in flight (a backend failure when its frame is older than
-        ``max_answer_age_s``), and the state with the abort marked as sent.
-    """
-    fs = lane.fault
-    late = (k - fs.answer_k) / camera_hz > cfg.max_answer_age_s
-    answer = tree_where(late, stale_answer(lane.answer), lane.answer)
-    abort = lane.answer.replace(
-        kind=jnp.asarray(EventKind.ABORT, jnp.int32), t=(k / camera_hz).astype(lane.answer.t.dtype)
-    )
-    aborting = (fs.detected != Detected.NONE) & ~fs.abort_sent
-    return (abort, aborting), answer, fs.replace(abort_sent=fs.abort_sent | aborting)
-
-
-def count_commit(
-    fs: FaultState, published: jax.Array, ok: jax.Array, tick: jax.Array
-) -> FaultState:
-    """Counts a published goal that failed :func:`commit_ok`; keeps the first commit's tick."""
-    return fs.replace(
-        unsafe_commits=fs.unsafe_commits + (published & ~ok).astype(jnp.int32),
-        commit_tick=jnp.where(published & (fs.commit_tick < 0), tick, fs.commit_tick),
     )
