@@ -51,6 +51,7 @@ SLOW_FILES = (
     "test_sim_episode.py",
     "test_dynamics_mjx.py",
     "test_sim_vln_sweep.py",
+    "test_sim_vln_faults.py",
     "test_bench_plan.py",
     "test_hw_onboard_mission.py",
     "test_world_camera.py",
