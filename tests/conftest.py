@@ -42,8 +42,11 @@ SHARED_DIR = REPO_ROOT.parent / "shared"
 # Files that take minutes on a 2-core CPU (mostly XLA compiling), longest first. They run first:
 # under xdist's --dist loadfile the short files then fill the end of the run, instead of a long
 # file handed out last running on alone (xdist would hand out the files with most tests first).
+# The faults file goes early although shorter: its two compiles then do not overlap the real-time
+# MAVLink tests (the SITL vehicle lets simulated time slip when the CPU is starved).
 SLOW_FILES = (
     "test_planner_batch.py",
+    "test_sim_vln_faults.py",
     "test_eval_paper.py",
     "test_sim_vln_profile.py",
     "test_sim_vln.py",
@@ -51,7 +54,6 @@ SLOW_FILES = (
     "test_sim_episode.py",
     "test_dynamics_mjx.py",
     "test_sim_vln_sweep.py",
-    "test_sim_vln_faults.py",
     "test_bench_plan.py",
     "test_hw_onboard_mission.py",
     "test_world_camera.py",

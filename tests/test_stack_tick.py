@@ -104,10 +104,11 @@ def test_the_simulator_and_the_onboard_stack_fly_the_same_indoor_limits():
     from jaxfly.hw.onboard.stages import PlannerStage
     from jaxfly.sim import vln
     from jaxfly.sim.episode import _programs
+    from jaxfly.sim.vln_program import VlnProgram
 
     indoor = stack_tick.indoor_config()
     assert (indoor.ego.max_vel, indoor.ego.max_acc, indoor.ego.max_refines) == (1.0, 2.0, 12)
-    assert vln._Program(vln.VlnConfig()).fc == indoor
+    assert VlnProgram(vln.VlnConfig()).fc == indoor
     assert _programs("crazyflie", "raptor", 0.25, 5.0).flight_cfg == indoor
     assert PlannerStage(np.zeros(3), 0.0).config == indoor
     assert PlannerStage(np.zeros(3), 0.0, max_vel=0.5).config.ego.max_vel == 0.5
