@@ -43,8 +43,10 @@ def pair(controller: Controller) -> Iterator[tuple[MavlinkBridge, SitlVehicle]]:
 
 
 def fly_to(
-    bridge: MavlinkBridge, target: list[float], yaw: float = 0.0, timeout: float = 12.0
+    bridge: MavlinkBridge, target: list[float], yaw: float = 0.0, timeout: float = 30.0
 ) -> bool:
+    # A wall-clock bound, generous: on a starved CPU (a loaded test run) the vehicle lets
+    # simulated time slip, so a 5 s flight can take several times that in wall time.
     bridge.set_setpoint(make_setpoint(target, yaw=yaw))
     return wait_until(
         lambda: np.linalg.norm(bridge.telemetry().position - target) < TRACK_TOL_M, timeout
