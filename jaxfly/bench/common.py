@@ -153,3 +153,12 @@ def write_report(path: str | None, report: dict[str, Any]) -> None:
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(json.dumps(report, indent=2) + "\n")
         print(f"wrote {target}")
+
+
+CAMPAIGN_EXAMPLES = 5  # findings a fault campaign's report keeps
+
+
+def campaign_result(inputs: int, findings: list[str], **figures: Any) -> dict[str, Any]:
+    """A fault campaign's report: how many inputs, how many findings, the first few, its figures."""
+    examples = findings[:CAMPAIGN_EXAMPLES]
+    return {"inputs": inputs, "findings": len(findings), "examples": examples, **figures}

@@ -28,12 +28,18 @@ from collections import Counter
 from typing import Any
 
 from jaxfly.bench import faults_closed_loop
-from jaxfly.bench.common import device_description, percentile, print_table, write_report
+from jaxfly.bench.common import (
+    CAMPAIGN_EXAMPLES,
+    campaign_result,
+    device_description,
+    percentile,
+    print_table,
+    write_report,
+)
 from jaxfly.sim.vln_faults import FAULTS
 
 CAMPAIGNS = ("sitl", "parse", "http", "closed_loop")
 DEFAULT_CAMPAIGNS = ("sitl", "parse", "http")
-EXAMPLES = 5  # findings kept per campaign
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,11 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, help="write the report here")
 
 
-def _result(inputs: int, findings: list[str], **figures: Any) -> dict[str, Any]:
-    """A campaign's report: how many inputs, how many findings, the first few, its figures."""
-    return {"inputs": inputs, "findings": len(findings), "examples": findings[:EXAMPLES], **figures}
-
-
 def _parse_campaign(n: int, seed: int) -> dict[str, Any]:
     from jaxfly.grounding.fuzz import contract_problem, random_reply  # noqa: PLC0415
     from jaxfly.grounding.grid import GRID_MODES  # noqa: PLC0415
@@ -86,7 +87,7 @@ def _parse_campaign(n: int, seed: int) -> dict[str, Any]:
         valid += parsed.valid
         if (problem := contract_problem(parsed, grid)) is not None:
             findings.append(f"{problem} on {text[:60]!r}")
-    return _result(
+    return campaign_result(
         n,
         findings,
         valid=valid,
@@ -130,7 +131,7 @@ def _http_campaign(n: int, seed: int) -> dict[str, Any]:
                             outcomes["text" if reply.ok else "error"] += 1
                             if reply.ok != (reply.error is None) or not (reply.ok or reply.error):
                                 findings.append(f"neither text nor error: {reply!r}")
-    return _result(
+    return campaign_result(
         len(cases),
         findings,
         **dict(outcomes),
@@ -174,15 +175,15 @@ def _sitl_campaign(n: int, seed: int, controller_name: str) -> dict[str, Any]:
             findings.append(f"streams missing after the campaign: {sorted(missing)}")
         if vehicle.streams.pack_failures:
             findings.append(f"{vehicle.streams.pack_failures} messages could not be packed")
-        return _result(
+        return campaign_result(
             sent,
             findings,
             wall_s=wall,
             real_time_factor=stepped * vehicle.config.dt / wall,  # sim time over wall time
             link=vehicle.endpoint.counters.as_dict(),
             rejected=vehicle.rejected,
-            top_rejections=vehicle.rejections.most_common(EXAMPLES),
-            crashes=vehicle.crashes[:EXAMPLES],
+            top_rejections=vehicle.rejections.most_common(CAMPAIGN_EXAMPLES),
+            crashes=vehicle.crashes[:CAMPAIGN_EXAMPLES],
             crash_count=len(vehicle.crashes),
         )
     finally:

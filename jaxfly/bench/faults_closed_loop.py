@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 
+from jaxfly.bench.common import campaign_result
 from jaxfly.sim import vln, vln_failsafe, vln_faults
 
 SAFE_ENDS = ("success", "hold", "land", "no_commit")
@@ -63,19 +64,18 @@ def campaign(
                 when = " after a commit" if after else ""
                 findings.append(f"seed {seeds[i]}: {fault}: {what}{when} (ended {ending})")
     unsafe_ends = sum(v for c in counts.values() for o, v in c.items() if o not in SAFE_ENDS)
-    return {
-        "inputs": episodes,
-        "findings": len(findings),
-        "examples": findings[:5],
-        "duration_s": duration_s,
-        "batch": size,
-        "by_fault": counts,
+    return campaign_result(
+        episodes,
+        findings,
+        duration_s=duration_s,
+        batch=size,
+        by_fault=counts,
         **totals,
-        "ends_outside_safe": unsafe_ends,
-        "compile_s": compile_s,
-        "run_s": run_s,
-        "episodes_per_s": episodes / run_s if run_s > 0 else None,
-    }
+        ends_outside_safe=unsafe_ends,
+        compile_s=compile_s,
+        run_s=run_s,
+        episodes_per_s=episodes / run_s if run_s > 0 else None,
+    )
 
 
 def outcome_table(result: dict[str, Any]) -> list[dict[str, Any]]:

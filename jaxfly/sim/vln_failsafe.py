@@ -28,6 +28,7 @@ from jaxfly.planner.replan import FsmDecision
 from jaxfly.policy import Policy, Setpoint
 from jaxfly.sim import vln_faults
 from jaxfly.sim.vln_faults import Detected, VehicleMode
+from jaxfly.sim.vln_metrics import TICK_S
 from jaxfly.sim.vln_stages import TickRecord, stack_step
 from jaxfly.stack import flight
 from jaxfly.stack.supervisor_codes import EventKind
@@ -109,7 +110,7 @@ def vehicle_target(
         mode == VehicleMode.HOLD, hold_setpoint(at, received.yaw), received
     )
     target = vln_faults.tree_where(landing, descend, target)
-    in_hold = (mode == VehicleMode.HOLD) | (fs.detected != Detected.NONE)
+    in_hold = _holding(mode, fs.detected)
     fs = fs.replace(
         vehicle_mode=mode,
         vehicle_since=since,
@@ -215,7 +216,7 @@ def delivered(
     """
     fs = lane.fault
     late = (k - fs.answer_k) / camera_hz > cfg.max_answer_age_s
-    answer = vln_faults.tree_where(late, vln_faults.stale_answer(lane.answer), lane.answer)
+    answer = vln_faults.tree_where(late, vln_faults.no_answer(lane.answer), lane.answer)
     abort = lane.answer.replace(
         kind=jnp.asarray(EventKind.ABORT, jnp.int32), t=(k / camera_hz).astype(lane.answer.t.dtype)
     )
@@ -233,18 +234,22 @@ def count_commit(
     )
 
 
+def _holding(mode: jax.Array, detected: jax.Array) -> jax.Array:
+    """In the vehicle's failsafe hold, or in the stack's hold after an abort."""
+    return (mode == VehicleMode.HOLD) | (detected != Detected.NONE)
+
+
 def ended(cfg: vln_faults.FaultConfig, fs: vln_faults.FaultState) -> jax.Array:
     """A faulted episode is over: landed, or settled in a hold."""
-    settle = max(1, round(cfg.settle_s / vln_faults.TICK_S))
+    settle = max(1, round(cfg.settle_s / TICK_S))
     return (fs.vehicle_mode == VehicleMode.LANDED) | (fs.settled >= settle)
 
 
 def outcome(fs: vln_faults.FaultState, collision: jax.Array, success: jax.Array) -> jax.Array:
     """The :class:`Outcome` code of a finished episode."""
     landing = fs.vehicle_mode >= VehicleMode.LAND
-    holding = (fs.vehicle_mode == VehicleMode.HOLD) | (fs.detected != Detected.NONE)
     return jnp.select(
-        [collision, landing, holding, success, fs.commit_tick < 0],
+        [collision, landing, _holding(fs.vehicle_mode, fs.detected), success, fs.commit_tick < 0],
         [Outcome.COLLISION, Outcome.LAND, Outcome.HOLD, Outcome.SUCCESS, Outcome.NO_COMMIT],
         Outcome.TIMEOUT,
     ).astype(jnp.int32)

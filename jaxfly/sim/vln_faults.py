@@ -44,10 +44,9 @@ from flax import struct
 
 from jaxfly.dynamics import QuadState
 from jaxfly.policy import Setpoint
+from jaxfly.sim.vln_metrics import TICK_S
 from jaxfly.stack.supervisor_codes import EventKind, Stage
 from jaxfly.stack.supervisor_jax import SupervisorEvent, SupervisorParams
-
-TICK_S = 0.01
 
 
 class FaultKind(enum.IntEnum):
@@ -258,16 +257,8 @@ def corrupt_answer(
         stage=jnp.where(shape == 4, Stage.PARSE, event.stage).astype(jnp.int32),
         valid=jnp.where(shape == 4, False, event.valid),
     )
-    timeout = event.replace(
-        cell=jnp.asarray(-1, jnp.int32),
-        confidence=jnp.asarray(jnp.nan, f),
-        goal=jnp.full(3, jnp.nan, f),
-        depth_m=jnp.asarray(jnp.nan, f),
-        stage=jnp.asarray(Stage.BACKEND, jnp.int32),
-        valid=jnp.asarray(False),
-    )
     out = tree_where(active(faults, FaultKind.VLM_GARBAGE, t), garbage, event)
-    return tree_where(active(faults, FaultKind.VLM_TIMEOUT, t), timeout, out)
+    return tree_where(active(faults, FaultKind.VLM_TIMEOUT, t), no_answer(event), out)
 
 
 def extra_periods(faults: Faults, t: jax.Array, camera_hz: float) -> jax.Array:
@@ -276,19 +267,16 @@ def extra_periods(faults: Faults, t: jax.Array, camera_hz: float) -> jax.Array:
     return jnp.where(active(faults, FaultKind.VLM_LATENCY, t), spike, 0)
 
 
-def stale_answer(event: SupervisorEvent) -> SupervisorEvent:
-    """An answer the stack will not use: its frame is too old (a backend failure)."""
-    return corrupt_answer(
-        Faults(
-            kind=jnp.asarray(FaultKind.VLM_TIMEOUT, jnp.int32),
-            start_s=jnp.asarray(-jnp.inf, jnp.float32),
-            end_s=jnp.asarray(jnp.inf, jnp.float32),
-            offset=jnp.zeros(3, jnp.float32),
-            extra_latency_s=jnp.zeros((), jnp.float32),
-        ),
-        jnp.zeros((), jnp.float32),
-        jax.random.key(0),
-        event,
+def no_answer(event: SupervisorEvent) -> SupervisorEvent:
+    """``event`` as a backend failure: a query that timed out, or an answer too old to use."""
+    f = event.confidence.dtype
+    return event.replace(
+        cell=jnp.asarray(-1, jnp.int32),
+        confidence=jnp.asarray(jnp.nan, f),
+        goal=jnp.full(3, jnp.nan, f),
+        depth_m=jnp.asarray(jnp.nan, f),
+        stage=jnp.asarray(Stage.BACKEND, jnp.int32),
+        valid=jnp.asarray(False),
     )
 
 
@@ -318,8 +306,7 @@ def odometry(
         sample aborts the mission and latches where to hold), the state the stack's FSM and
         bridge read, and the state the vehicle's controller reads.
     """
-    jumped = (faults.kind == FaultKind.ODOMETRY_JUMP) & (t >= faults.start_s)
-    vehicle = quad.replace(position=quad.position + jnp.where(jumped, faults.offset, 0.0))
+    vehicle = estimate(faults, t, quad)
     fresh = ~active(faults, FaultKind.ODOMETRY_LOSS, t)
     predicted = fs.odo_position + fs.odo_velocity * TICK_S
     step_error = jnp.linalg.norm(vehicle.position - predicted)
@@ -342,16 +329,20 @@ def odometry(
     return fs, stack, vehicle
 
 
+def estimate(faults: Faults, t: jax.Array, quad: QuadState) -> QuadState:
+    """The vehicle's estimate of ``quad`` at ``t``: shifted by ``offset`` after a jump."""
+    jumped = (faults.kind == FaultKind.ODOMETRY_JUMP) & (t >= faults.start_s)
+    return quad.replace(position=quad.position + jnp.where(jumped, faults.offset, 0.0))
+
+
 def stack_pose(faults: Faults, fs: FaultState, t: jax.Array, quad: QuadState) -> QuadState:
     """``quad`` where the stack's odometry puts it at ``t`` (between ticks: camera and map).
 
     The vehicle's estimate (shifted after a jump), or the last sample while odometry is lost.
     """
-    jumped = (faults.kind == FaultKind.ODOMETRY_JUMP) & (t >= faults.start_s)
     lost = active(faults, FaultKind.ODOMETRY_LOSS, t)
-    position = quad.position + jnp.where(jumped, faults.offset, 0.0)
     return quad.replace(
-        position=jnp.where(lost, fs.odo_position, position),
+        position=jnp.where(lost, fs.odo_position, estimate(faults, t, quad).position),
         quaternion=jnp.where(lost, fs.odo_quaternion, quad.quaternion),
     )
 

@@ -129,28 +129,27 @@ class VlnProgram:
         pose = camera.mounted_pose(quad.position, quad.quaternion, camera.VLN_MOUNT)
         key = jax.random.fold_in(spec.k_sense, k)
         believed = pose  # where the stack thinks the camera is (its odometry)
+        t = k / self.cfg.camera_hz
         if self.cfg.faults:
-            t = k / self.cfg.camera_hz
             seen = vln_faults.stack_pose(spec.faults, lane.fault, t, quad)
             believed = camera.mounted_pose(seen.position, seen.quaternion, camera.VLN_MOUNT)
         if whole:
             frame, depth = depth_model.sensed_frame(
                 key, spec.layout.scene, pose, self.intr, rgb=False
             )
-            depth = self._corrupt(k, spec, key, depth)
+            depth = self._corrupt(t, spec, key, depth)
             return frame.instance, depth, fused_pixels(depth), believed
         _, map_depth = depth_model.sensed_frame(
             key, spec.layout.scene, pose, self.fusion_intr, rgb=False
         )
-        map_depth = self._corrupt(k, spec, key, map_depth)
+        map_depth = self._corrupt(t, spec, key, map_depth)
         shape = (self.intr.height, self.intr.width)
         zeros = jnp.zeros(shape, map_depth.dtype)
         return jnp.zeros(shape, jnp.int32), zeros, map_depth, believed
 
-    def _corrupt(self, k: jax.Array, spec: Spec, key: jax.Array, depth: jax.Array) -> jax.Array:
+    def _corrupt(self, t: jax.Array, spec: Spec, key: jax.Array, depth: jax.Array) -> jax.Array:
         if not self.cfg.faults:
             return depth
-        t = k / self.cfg.camera_hz
         return vln_faults.corrupt_depth(
             self.cfg.faults, spec.faults, t, jax.random.fold_in(key, 7), depth
         )
