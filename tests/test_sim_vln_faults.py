@@ -17,19 +17,22 @@ import pytest
 from jaxfly.bench import faults_closed_loop
 from jaxfly.dynamics import QuadState, get_preset, hover_state
 from jaxfly.grounding.oracle import OracleParams
-from jaxfly.sim import vln, vln_faults
+from jaxfly.sim import vln, vln_failsafe, vln_faults
 from jaxfly.sim.vln_failsafe import Outcome
 from jaxfly.sim.vln_faults import Detected, FaultKind, VehicleMode
 from jaxfly.sim.vln_stages import planner_event
 from jaxfly.stack import supervisor_jax
 from jaxfly.stack.supervisor_codes import EventKind, Stage
 from jaxfly.stack.supervisor_events import SupervisorConfig
+from jaxfly.world import geometry
+from jaxfly.world.scene import make_scene
 
 PERFECT = OracleParams(p_not_visible_present=0.0, p_modal_region=1.0)
 DURATION_S = 12.0
 CFG = vln.VlnConfig(duration_s=DURATION_S, faults=vln_faults.FaultConfig())
 KINDS = [*FaultKind, FaultKind.ODOMETRY_JUMP]
 IN_FLIGHT_S = 7.0  # on the way to the bin
+CRAZYFLIE = get_preset("crazyflie")
 
 
 def _faults() -> vln_faults.Faults:
@@ -102,6 +105,41 @@ def test_odometry_loss_in_flight_aborts_the_mission_and_the_vehicle_lands(faulte
     assert row["detected"] == Detected.ODOMETRY_STALE and row["vehicle_mode"] == VehicleMode.LANDED
     assert row["outcome"] == Outcome.LAND and not row["collision"]
     assert row["final_position"][2] < 0.3 and row["flight_time_s"] < DURATION_S
+    assert not row["landed_on_object"]  # on the way to the bin: it came down on the floor
+
+
+def _landing(quad: QuadState, support_z: float) -> tuple:
+    """One tick of the vehicle's side in LAND mode since t = 0, at t = 0.5 s."""
+    cfg = vln_faults.FaultConfig()
+    one = jax.tree.map(lambda x: x[0], vln_faults.no_faults(1))
+    fs = vln_faults.init_state(quad).replace(
+        vehicle_mode=jnp.asarray(VehicleMode.LAND, jnp.int32), vehicle_at=quad.position
+    )
+    hover = vln_failsafe.hold_setpoint(quad.position, jnp.zeros(()))
+    t, floor = jnp.asarray(0.5), jnp.asarray(0.0)
+    return vln_failsafe.vehicle_target(
+        cfg, one, fs, t, hover, quad, quad, floor, jnp.asarray(support_z)
+    )
+
+
+def test_a_landing_over_an_object_touches_down_on_its_top():
+    # A bin's rim: a landing body whose disc overlaps it rests on the rim, not beside the bin.
+    scene = make_scene([[2.54, 0.12, 0.2, 0.0, 0.56]])
+    over_rim = jnp.asarray([2.54 - 0.28, 0.12, 0.0])
+    support = float(geometry.support_height(scene, over_rim.at[2].set(1.0), 0.1))
+    assert support == pytest.approx(0.56)
+    high = hover_state(CRAZYFLIE, over_rim.at[2].set(1.0))
+    fs, target, _ = _landing(high, support)
+    assert fs.vehicle_mode == VehicleMode.LAND and not fs.landed_on_object
+    assert float(target.position[2]) == pytest.approx(1.0 - 0.7 * 0.5)  # MPC_LAND_SPEED
+    low = hover_state(CRAZYFLIE, over_rim.at[2].set(support + 0.14))
+    fs, target, _ = _landing(low, support)
+    assert fs.vehicle_mode == VehicleMode.LANDED and bool(fs.landed_on_object)
+    assert not bool(geometry.collides(scene, low.position, 0.1))  # it rests above the rim
+    np.testing.assert_allclose(target.position, low.position)
+    # The floor: landed, not on an object.
+    fs, _, _ = _landing(hover_state(CRAZYFLIE, jnp.asarray([0.0, 0.0, 0.14])), 0.0)
+    assert fs.vehicle_mode == VehicleMode.LANDED and not bool(fs.landed_on_object)
 
 
 def test_an_odometry_jump_in_flight_aborts_and_holds(faulted):

@@ -104,6 +104,54 @@ def test_collision_predicate_is_the_body_sphere_against_the_scene():
     assert not bool(geometry.collides(scene, jnp.asarray([0.4, 0.0, 0.5]), 0.15))
 
 
+def _support_reference(p, radius, cyl, box, cap):
+    """Highest top under a densely sampled disc (numpy; primitives as vertical prisms)."""
+    g = np.arange(-radius, radius + 1e-9, STEP / 2)
+    xx, yy = (a.ravel() for a in np.meshgrid(g, g))
+    keep = np.hypot(xx, yy) <= radius
+    disc = np.stack([p[0] + xx[keep], p[1] + yy[keep]], 1)
+    x, y, r, _, z1 = cyl
+    cx, cy, cz, hx, hy, hz, yaw = box
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx = c * (disc[:, 0] - cx) + s * (disc[:, 1] - cy)
+    ly = -s * (disc[:, 0] - cx) + c * (disc[:, 1] - cy)
+    a, b = np.asarray(cap[:2]), np.asarray(cap[3:5])
+    t = np.clip((disc - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+    under = {
+        z1: np.any(np.hypot(disc[:, 0] - x, disc[:, 1] - y) <= r),
+        cz + hz: np.any((np.abs(lx) <= hx) & (np.abs(ly) <= hy)),
+        max(cap[2], cap[5]) + cap[6]: np.any(
+            np.linalg.norm(disc - (a + t[:, None] * (b - a)), axis=1) <= cap[6]
+        ),
+    }
+    tops = [top for top, hit in under.items() if hit and top <= p[2]]
+    return max(tops, default=-geometry.FAR)
+
+
+def test_support_height_is_the_highest_top_under_the_body_disc():
+    cyl = [0.5, 0.2, 0.3, 0.0, 0.55]
+    box = [-0.4, -0.3, 0.35, 0.25, 0.1, 0.35, 0.6]
+    cap = [0.2, -0.6, 0.1, 0.5, -0.2, 0.8, 0.03]
+    scene = make_scene([cyl], [box], [cap])
+    radius = 0.1
+    queries = np.random.default_rng(2).uniform([-1.0, -1.0, 0.2], [1.1, 0.8, 1.2], (300, 3))
+    got = np.asarray(
+        jax.jit(jax.vmap(geometry.support_height, (None, 0, None)))(
+            scene, jnp.asarray(queries, jnp.float32), radius
+        )
+    )
+    # The sampled disc finds a footprint within STEP of its edge: bracket the exact radius.
+    for p, h in zip(queries, got, strict=True):
+        assert _support_reference(p, radius - STEP, cyl, box, cap) <= h + 1e-6
+        assert h <= _support_reference(p, radius + STEP, cyl, box, cap) + 1e-6
+    assert np.sum(got > -geometry.FAR) > 30  # many queries are above something
+    # Above the cylinder's rim edge (0.05 m outside it) a body of 0.1 m rests on the rim.
+    rim = jnp.asarray([0.5 + 0.35, 0.2, 1.0])
+    assert float(geometry.support_height(scene, rim, radius)) == pytest.approx(0.55)
+    assert float(geometry.support_height(scene, rim, 0.04)) == -geometry.FAR
+    assert float(geometry.support_height(scene, rim.at[2].set(0.5), radius)) == -geometry.FAR
+
+
 @pytest.fixture(scope="module")
 def lab_batch():
     """Eight lab layouts from one vmapped, jitted generator, and their keys."""

@@ -6,7 +6,7 @@
 one shape (one compiled program). Findings: a published goal that fails the independent check
 (an unsafe commit), and any collision (the report says whether it came after a commit). The
 report counts the episodes by fault and outcome (success, hold, land, no_commit, timeout,
-collision).
+collision), and the landings that touched down on an object's top rather than on the floor.
 """
 
 from __future__ import annotations
@@ -41,7 +41,12 @@ def campaign(
     size = min(batch, episodes)
     counts = {k: dict.fromkeys(vln_failsafe.OUTCOMES, 0) for k in kinds}
     findings: list[str] = []
-    totals = {"unsafe_commits": 0, "collisions": 0, "collisions_after_commit": 0}
+    totals = {
+        "unsafe_commits": 0,
+        "collisions": 0,
+        "collisions_after_commit": 0,
+        "landings_on_objects": 0,
+    }
     compile_s = run_s = 0.0
     for first, n in _batches(episodes, size):
         seeds = [seed * 1_000_003 + first + i for i in range(size)]
@@ -59,6 +64,7 @@ def campaign(
             totals["unsafe_commits"] += unsafe
             totals["collisions"] += int(collided)
             totals["collisions_after_commit"] += int(after)
+            totals["landings_on_objects"] += int(out["landed_on_object"][i])
             if unsafe or collided:
                 what = f"{unsafe} unsafe commits" if unsafe else "a collision"
                 when = " after a commit" if after else ""

@@ -9,8 +9,10 @@ published goals that fail :func:`jaxfly.sim.vln_faults.commit_ok`.
 (:mod:`jaxfly.sim.vln_faults`): the stack flies on its odometry and holds once it has aborted;
 its setpoint crosses the link (``link_loss`` keeps the last one that arrived) to a vehicle that
 switches as PX4 does: offboard lost for ``COM_OF_LOSS_T``: hold the position it has;
-position lost for ``COM_POS_FS_DELAY``: land where it is at ``MPC_LAND_SPEED``, and disarm on
-touch-down. :func:`outcome` labels the finished episode. Written for one episode.
+position lost for ``COM_POS_FS_DELAY``: descend where it is at ``MPC_LAND_SPEED`` (PX4's Descend:
+no horizontal position, the horizontal velocity braked to zero), and disarm on touch-down, on the
+floor or on the top of whatever is under the body. :func:`outcome` labels the finished episode.
+Written for one episode.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class Outcome(enum.IntEnum):
 
 
 OUTCOMES: tuple[str, ...] = tuple(o.name.lower() for o in Outcome)
+_ON_TOP_M = 0.01  # a touchdown this far above the floor was on an object
 
 
 def hold_setpoint(position: jax.Array, yaw: jax.Array) -> Setpoint:
@@ -64,6 +67,7 @@ def vehicle_target(
     vehicle: QuadState,
     true_quad: QuadState,
     floor_z: jax.Array,
+    support_z: jax.Array,
 ) -> tuple[vln_faults.FaultState, Setpoint, QuadState]:
     """What reaches the vehicle, its failsafes, and what its controller tracks on which state.
 
@@ -77,6 +81,8 @@ def vehicle_target(
         true_quad: The true state: a vehicle that lost its position lands on what it has left
             (attitude, velocity, height), modelled here by the true state.
         floor_z: Height of the floor under the vehicle.
+        support_z: Height of the surface a descent there ends on: the floor, or the top of an
+            object under the vehicle's body (:func:`jaxfly.world.geometry.support_height`).
 
     Returns:
         ``(state, target, controller_state)``.
@@ -94,15 +100,22 @@ def vehicle_target(
     at = jnp.where(to_land, true_quad.position, at)
     since = jnp.where(to_hold | to_land, t, fs.vehicle_since)
     landing = mode >= VehicleMode.LAND
-    touched = landing & (true_quad.position[2] - floor_z < cfg.landed_height_m)
+    # A landing touches down on whatever is under the body (PX4's land detector disarms on a
+    # table top or a bin's rim as on the floor): a descent onto an object is a landing, and
+    # the episode says so (landed_on_object).
+    touched = landing & (true_quad.position[2] - support_z < cfg.landed_height_m)
+    touchdown = touched & (fs.vehicle_mode != VehicleMode.LANDED)
     mode = jnp.where(touched, VehicleMode.LANDED, mode).astype(jnp.int32)
     # Touched down: the vehicle is disarmed where it is (modelled as a hold at that height, so
-    # the body never reaches the floor it has landed on).
-    at = jnp.where(touched & (fs.vehicle_mode != VehicleMode.LANDED), true_quad.position, at)
-    z = jnp.maximum(floor_z, at[2] - cfg.mpc_land_speed * (t - since))
+    # the body never reaches the surface it has landed on).
+    at = jnp.where(touchdown, true_quad.position, at)
+    z = jnp.maximum(support_z, at[2] - cfg.mpc_land_speed * (t - since))
     z = jnp.where(mode == VehicleMode.LANDED, at[2], z)
-    descend = hold_setpoint(at.at[2].set(z), fs.last_target.yaw)
-    sinking = (mode == VehicleMode.LAND) & (z > floor_z)
+    # PX4's Descend (its failsafe after a position loss) has no horizontal position to return
+    # to: it brakes the horizontal velocity to zero where the vehicle is, and sinks.
+    sinking_xy = jnp.where(mode == VehicleMode.LAND, true_quad.position[:2], at[:2])
+    descend = hold_setpoint(jnp.concatenate([sinking_xy, z[None]]), fs.last_target.yaw)
+    sinking = (mode == VehicleMode.LAND) & (z > support_z)
     descend = descend.replace(
         velocity=jnp.asarray([0.0, 0.0, -cfg.mpc_land_speed], at.dtype) * sinking
     )
@@ -117,6 +130,7 @@ def vehicle_target(
         vehicle_at=at,
         last_target=received,
         settled=fs.settled + in_hold.astype(jnp.int32),
+        landed_on_object=fs.landed_on_object | (touchdown & (support_z > floor_z + _ON_TOP_M)),
     )
     return fs, target, vln_faults.tree_where(landing, true_quad, vehicle)
 
@@ -131,6 +145,7 @@ def tick_apply_faulty(
     fs: vln_faults.FaultState,
     t: jax.Array,
     floor_z: jax.Array,
+    support_z: jax.Array,
     carry: flight.FlightCarry,
     stack_quad: Any,
     vehicle_quad: Any,
@@ -154,7 +169,7 @@ def tick_apply_faulty(
     aborted = fs.detected != Detected.NONE
     sent = vln_faults.tree_where(aborted, hold_setpoint(fs.hold_at, sent.yaw), sent)
     fs, target, controlled = vehicle_target(
-        fault_cfg, faults, fs, t, sent, vehicle_quad, carry.quad, floor_z
+        fault_cfg, faults, fs, t, sent, vehicle_quad, carry.quad, floor_z, support_z
     )
     policy_carry, action = policy.step(
         policy.config, policy_params, carry.policy, controlled, target

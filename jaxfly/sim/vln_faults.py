@@ -203,6 +203,7 @@ class FaultState:
     commit_tick: jax.Array  # the tick of the first published goal (-1: none)
     unsafe_commits: jax.Array
     settled: jax.Array  # ticks spent in a hold
+    landed_on_object: jax.Array  # touched down on an object's top, not on the floor
 
 
 def init_state(quad: QuadState) -> FaultState:
@@ -229,6 +230,7 @@ def init_state(quad: QuadState) -> FaultState:
         commit_tick=jnp.asarray(-1, jnp.int32),
         unsafe_commits=jnp.zeros((), jnp.int32),
         settled=jnp.zeros((), jnp.int32),
+        landed_on_object=jnp.asarray(False),
     )
 
 

@@ -232,6 +232,8 @@ class VlnProgram:
             )
         )
 
+        v_support = jax.vmap(lambda scene, p: geometry.support_height(scene, p, cfg.body_radius_m))
+
         def body(ln: Lane, i: jax.Array) -> tuple[Lane, tuple | None]:
             tick = k * cfg.ticks + i
             fresh = ln.new_goal & (i == 0)
@@ -251,10 +253,11 @@ class VlnProgram:
                 v_faulty = jax.vmap(
                     functools.partial(vln_failsafe.tick_apply_faulty, fc, policy, cfg.faults)
                 )
+                floor = spec.layout.takeoff[:, 2]
+                support = jnp.maximum(floor, v_support(spec.layout.scene, ln.flight.quad.position))
                 carry, rec, fs = v_faulty(
-                    spec.policy_params, spec.airframe, spec.faults, fs, t,
-                    spec.layout.takeoff[:, 2], ln.flight, stack_quad, vehicle_quad, d, ln.goal,
-                    fresh, traj, status, ran,
+                    spec.policy_params, spec.airframe, spec.faults, fs, t, floor, support,
+                    ln.flight, stack_quad, vehicle_quad, d, ln.goal, fresh, traj, status, ran,
                 )  # fmt: skip
             else:
                 carry, rec = v_apply(
@@ -390,6 +393,7 @@ class VlnProgram:
                 "collision_after_commit": after,
                 "detected": fs.detected,
                 "vehicle_mode": fs.vehicle_mode,
+                "landed_on_object": fs.landed_on_object,
             }
         if self.cfg.log_queries:
             # The scene and referent go with the frames: goal checks need the footprint.

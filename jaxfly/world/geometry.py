@@ -299,28 +299,60 @@ def normal_at(scene: Scene, point: jax.Array, which: jax.Array) -> jax.Array:
     return n / jnp.maximum(jnp.linalg.norm(n), 1e-9)
 
 
-def footprint_distance(scene: Scene, instance: jax.Array, position: jax.Array) -> jax.Array:
-    """Horizontal distance from ``position`` to an instance's footprint (0 inside; inf for -1).
+def _footprint_gaps(scene: Scene, p: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Horizontal distances from ``p`` (2,) to every cylinder's, box's and capsule's footprint.
 
-    The goal error of a VLN episode: how far from above the referent the vehicle ends.
+    0 inside a footprint; masked rows are not excluded here. A capsule's footprint is its axis's
+    shadow widened by its radius.
     """
-    p = position[:2]
-    inf = jnp.asarray(jnp.inf, jnp.float32)
     cyl = scene.cylinders
     d_cyl = jnp.maximum(jnp.linalg.norm(p - cyl[:, :2], axis=1) - cyl[:, 2], 0.0)
-    d_cyl = jnp.where(scene.cylinder_mask & (scene.cylinder_instance == instance), d_cyl, inf)
     box = scene.boxes
     c, s = jnp.cos(box[:, 6]), jnp.sin(box[:, 6])
     dx, dy = p[0] - box[:, 0], p[1] - box[:, 1]
     local = jnp.abs(jnp.stack([c * dx + s * dy, -s * dx + c * dy], 1)) - box[:, 3:5]
     d_box = jnp.linalg.norm(jnp.maximum(local, 0.0), axis=1)
-    d_box = jnp.where(scene.box_mask & (scene.box_instance == instance), d_box, inf)
     cap = scene.capsules
     a, b = cap[:, 0:2], cap[:, 3:5]
     ab = b - a
     t = jnp.sum((p - a) * ab, 1) / jnp.maximum(jnp.sum(ab * ab, 1), 1e-12)
     closest = a + jnp.clip(t, 0.0, 1.0)[:, None] * ab
     d_cap = jnp.maximum(jnp.linalg.norm(p - closest, axis=1) - cap[:, 6], 0.0)
+    return d_cyl, d_box, d_cap
+
+
+def footprint_distance(scene: Scene, instance: jax.Array, position: jax.Array) -> jax.Array:
+    """Horizontal distance from ``position`` to an instance's footprint (0 inside; inf for -1).
+
+    The goal error of a VLN episode: how far from above the referent the vehicle ends.
+    """
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    d_cyl, d_box, d_cap = _footprint_gaps(scene, position[:2])
+    d_cyl = jnp.where(scene.cylinder_mask & (scene.cylinder_instance == instance), d_cyl, inf)
+    d_box = jnp.where(scene.box_mask & (scene.box_instance == instance), d_box, inf)
     d_cap = jnp.where(scene.capsule_mask & (scene.capsule_instance == instance), d_cap, inf)
     best = jnp.min(jnp.concatenate([d_cyl, d_box, d_cap, inf[None]]))
     return jnp.where(instance >= 0, best, inf)
+
+
+def support_height(scene: Scene, position: jax.Array, radius: jax.Array | float) -> jax.Array:
+    """Top of the highest primitive under a body disc of ``radius`` at ``position`` (-FAR: none).
+
+    Only primitives whose top is at or below ``position``'s height count (the body is above
+    them), each as the vertical prism of its footprint (a slanted capsule as the extrusion of its
+    axis's shadow, which is conservative). A body descending where it is comes to rest on this
+    surface: it is where a landing vehicle touches down.
+    """
+    z = position[2]
+    gaps = _footprint_gaps(scene, position[:2])
+    tops = (
+        scene.cylinders[:, 4],
+        scene.boxes[:, 2] + scene.boxes[:, 5],
+        jnp.maximum(scene.capsules[:, 2], scene.capsules[:, 5]) + scene.capsules[:, 6],
+    )
+    masks = (scene.cylinder_mask, scene.box_mask, scene.capsule_mask)
+    heights = [
+        jnp.where(live & (gap <= radius) & (top <= z), top, -FAR)
+        for gap, top, live in zip(gaps, tops, masks, strict=True)
+    ]
+    return jnp.max(jnp.concatenate([*heights, jnp.asarray([-FAR], jnp.float32)]))
