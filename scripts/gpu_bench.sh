@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a device machine with NVIDIA cards (figures and their commands: docs/benchmarks.md).
-# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat] [vln] [vln-sweep] [faults] [eval]   (writes JSON under $OUT)
+# Usage there: bash scripts/gpu_bench.sh [sim] [sweep] [plan] [plan-flat] [vln] [vln-sweep] [faults] [eval] [train]   (writes JSON under $OUT)
 # JOB_TIMEOUT (s) bounds each benchmark; PLAN_BATCH and PLAN_DENSITY override the planner's batch sizes and densities
 # (batch 1, the single-problem latency, is a CPU figure: see docs/benchmarks.md). The plan-flat job runs the same
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
@@ -22,7 +22,7 @@
 # read offline.
 # Copy .whl/ next to the tree (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and
 # raptor_checkpoint.h5 for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl,
-# pyyaml, etils, absl-py, treescope, opt-einsum for every job; the plan jobs need no mujoco). Only the missing ones
+# pyyaml, etils, absl-py, treescope, opt-einsum for every job; brax, jaxopt and ml_collections for train; the plan jobs need no mujoco). Only the missing ones
 # are installed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -84,9 +84,17 @@ for job in "${@:-sim}"; do
         --airframes "${VLN_AIRFRAMES:-4096}" --no-progress --out "$out/vln_sweep"
       ;;
     faults)
-      # The closed-loop fault campaign: FAULT_EPISODES faulted lab episodes in batches of FAULT_BATCH.
-      timeout "$limit" python3 -m jaxfly bench faults --fuzz --campaigns closed_loop \
+      # The closed-loop fault campaign: FAULT_EPISODES faulted lab episodes in batches of FAULT_BATCH;
+      # FAULT_KINDS (comma-separated) picks the kinds ("none" flies fault-free episodes beside them).
+      kinds=${FAULT_KINDS:+--faults $FAULT_KINDS}
+      timeout "$limit" python3 -m jaxfly bench faults --fuzz --campaigns closed_loop $kinds \
         --episodes "${FAULT_EPISODES:-10000}" --batch "${FAULT_BATCH:-5000}" --json "$out/faults.json"
+      ;;
+    train)
+      # brax's PPO to a hover policy, swept at each evaluation point (needs the brax, jaxopt and
+      # ml_collections wheels); TRAIN_ARGS adds jaxfly bench train options (e.g. --num-envs 2048).
+      timeout "$limit" python3 -m jaxfly bench train --airframes "${TRAIN_AIRFRAMES:-nominal}" \
+        --timesteps "${TRAIN_TIMESTEPS:-2000000}" ${TRAIN_ARGS:-} --json "$out/train${TRAIN_TAG:-}.json"
       ;;
     eval)
       # The paper's tables with EVAL_EPISODES flights per referent and set.

@@ -7,6 +7,8 @@ from brax.envs.wrappers import training
 
 from jaxfly.dynamics import step
 from jaxfly.sim.brax_env import OBSERVATION_SIZE, HoverConfig, HoverEnv, observe
+from jaxfly.sim.initial_state import InitialStateDistribution
+from jaxfly.sim.scenarios import get_scenario
 
 
 def test_brax_training_wrappers_run_a_batch_of_different_airframes() -> None:
@@ -40,11 +42,24 @@ def test_step_is_jaxflys_dynamics_and_the_reward_prefers_hover() -> None:
     from jaxfly.sim.brax_env import reward
 
     assert float(reward(env.config, at_rest, jnp.zeros(4))) == 1.0
-    assert float(reward(env.config, state.pipeline_state.quad, jnp.zeros(4))) < 1.0
+    off = at_rest.replace(position=jnp.array([0.3, 0.0, 0.0]))
+    assert 0.0 < float(reward(env.config, off, jnp.zeros(4))) < 1.0
+    # Far off and tumbling the reward is 0, never below: a crash must never pay.
+    lost = off.replace(position=jnp.full(3, 2.0), angular_velocity=jnp.full(3, 10.0))
+    assert float(reward(env.config, lost, jnp.ones(4))) == 0.0
+
+
+def test_episodes_start_from_the_recover_sweeps_states_and_the_offset_applies() -> None:
+    assert HoverConfig().initial == get_scenario("recover").initial
+    env = HoverEnv(HoverConfig(action_offset=0.6))
+    state = env.reset(jax.random.PRNGKey(3))
+    nxt = jax.jit(env.step)(state, jnp.full(4, 0.1))
+    want = step(state.pipeline_state.airframe, state.pipeline_state.quad, jnp.full(4, 0.7), 0.01)
+    np.testing.assert_allclose(nxt.obs, observe(want), rtol=1e-6, atol=1e-6)
 
 
 def test_a_crash_ends_the_episode_with_a_finite_observation() -> None:
-    env = HoverEnv(HoverConfig(init_tilt=0.0))
+    env = HoverEnv(HoverConfig(initial=InitialStateDistribution(max_angle=0.0)))
     state = env.reset(jax.random.PRNGKey(2))
     fall = state.replace(
         pipeline_state=state.pipeline_state._replace(

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 
+from jaxfly.bench import train as bench_train
 from jaxfly.cli import main
 from jaxfly.policy import trained
 from jaxfly.policy.spec import load_policy
@@ -83,3 +84,23 @@ def test_a_folder_without_a_trained_policy_is_refused(tmp_path):
 def test_bad_settings_say_what_to_change(kwargs, match):
     with pytest.raises(ValueError, match=match):
         train.TrainConfig(**kwargs)
+
+
+def test_the_benchmark_flies_the_policy_at_each_evaluation_point(tmp_path):
+    out = tmp_path / "train.json"
+    flags = [*FLAGS, "--eval-airframes", "8", "--target", "0.0", "--json", str(out)]
+    assert main(["bench", "train", *flags]) == 0
+    report = json.loads(out.read_text())
+    curve = report["curve"]
+    assert [p["env_steps"] for p in curve][0] == 0 and len(curve) == 2  # untrained, then trained
+    assert curve[1]["env_steps"] >= 1000 and curve[1]["train_wall_s"] > curve[0]["train_wall_s"]
+    assert all(0.0 <= p["train_compile_s"] <= p["train_wall_s"] for p in curve)
+    assert all(0.0 <= p["success_rate"] <= 1.0 for p in curve)
+    # A target of 0 is met at the first point; RAPTOR, the anchor, recovers nominal Crazyflies.
+    assert report["reached"] and report["steps_to_target"] == 0
+    assert report["raptor_success_rate"] >= 0.75 and report["eval_airframes"] == 8
+
+
+def test_the_benchmark_names_the_airframe_choices():
+    with pytest.raises(ValueError, match="nominal, raptor"):
+        bench_train.eval_problem("heavy", 8, 0)

@@ -16,6 +16,7 @@ BENCHMARKS: dict[str, str] = {
     "faults": "jaxfly.bench.faults",
     "vln": "jaxfly.bench.vln",
     "fusion": "jaxfly.bench.fusion",
+    "train": "jaxfly.bench.train",
 }
 
 

@@ -46,12 +46,16 @@ class TrainedConfig:
         value_hidden: Hidden layer sizes of the value MLP (training only; kept to rebuild
             brax's networks as they were built).
         normalize_observations: Whether observations pass brax's running-statistics normaliser.
+        action_offset: Added to the network's output before the clip to [-1, 1]: the hover
+            action of the airframe it trained on, so that the untrained network (zero mean)
+            already holds the vehicle up and learning starts from a hover, not a fall.
     """
 
     control_rate_hz: int = 100
     policy_hidden: tuple[int, ...] = (64, 64)
     value_hidden: tuple[int, ...] = (128, 128)
     normalize_observations: bool = True
+    action_offset: float = 0.0
 
 
 def observation(state: QuadState, setpoint: Setpoint) -> jax.Array:
@@ -99,7 +103,7 @@ def _step(
     infer = ppo_networks.make_inference_fn(networks(config))(params, deterministic=True)
     # The key is unused: the deterministic policy takes its distribution's mode.
     action, _ = infer(jnp.nan_to_num(observation(state, setpoint)), jax.random.PRNGKey(0))
-    return carry, jnp.clip(action, -1.0, 1.0)
+    return carry, jnp.clip(action + config.action_offset, -1.0, 1.0)
 
 
 def make_policy(config: TrainedConfig, name: str = "trained") -> Policy:
@@ -144,6 +148,7 @@ def load(folder: str | Path) -> tuple[Policy, tuple[Any, Any]]:
             policy_hidden=tuple(int(n) for n in fields["policy_hidden"]),
             value_hidden=tuple(int(n) for n in fields["value_hidden"]),
             normalize_observations=bool(fields["normalize_observations"]),
+            action_offset=float(fields.get("action_offset", 0.0)),
         )
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{config_path} does not describe a trained policy: {err!r}") from err

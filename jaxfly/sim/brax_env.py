@@ -31,16 +31,15 @@ from jaxfly.dynamics import (
     QuadState,
     RandomizationRanges,
     crazyflie,
-    hover_state,
     index_airframe,
     rotation_matrix,
     sample_airframes,
     step,
 )
-from jaxfly.dynamics.state import quaternion_from_axis_angle
 from jaxfly.dynamics.termination import CrashLimits, crashed
 from jaxfly.policy import trained
 from jaxfly.policy.setpoint import hold
+from jaxfly.sim.initial_state import L2F_INIT, InitialStateDistribution, sample_initial_state
 
 OBSERVATION_SIZE = trained.OBSERVATION_SIZE
 
@@ -52,23 +51,21 @@ class HoverConfig:
     Attributes:
         dt: Control and integration step [s] (RAPTOR: 10 ms).
         ranges: Airframe distribution of each episode.
-        init_position: Half-width of the uniform initial position offset [m].
-        init_velocity: Half-width of the uniform initial velocity [m/s].
-        init_tilt: Largest initial tilt angle [rad] (random axis).
-        init_rates: Half-width of the uniform initial body rates [rad/s].
+        initial: Initial states of an episode (default: l2f's, those the ``recover`` sweep
+            flies from, so a policy trains on the states it is judged from).
         randomize_airframe: Draw each episode's airframe from ``ranges`` (False: always the
             nominal one, as l2f's "Learning to Fly in Seconds" trains a Crazyflie).
+        action_offset: Added to the policy's action before the clip to [-1, 1] (a trained
+            policy's ``TrainedConfig.action_offset``: the hover action it starts from).
         crash: Limits whose violation ends the episode.
         weights: Reward weights of (position^2, velocity^2, rates^2, tilt (1 - R_zz), action^2).
     """
 
     dt: float = 0.01
     ranges: RandomizationRanges = RAPTOR_RANGES
-    init_position: float = 1.0
-    init_velocity: float = 1.0
-    init_tilt: float = 0.5
-    init_rates: float = 1.0
+    initial: InitialStateDistribution = L2F_INIT
     randomize_airframe: bool = True
+    action_offset: float = 0.0
     crash: CrashLimits = CrashLimits(
         max_tilt=2.0, max_speed=10.0, bounds_half_extent=(3.0, 3.0, 3.0)
     )
@@ -91,7 +88,11 @@ def observe(quad: QuadState) -> jax.Array:
 
 
 def reward(cfg: HoverConfig, quad: QuadState, action: jax.Array) -> jax.Array:
-    """A survival bonus of 1 minus weighted squared errors (bounded below by -1)."""
+    """A survival bonus of 1 minus weighted squared errors, in [0, 1].
+
+    Never negative: an episode ends at a crash, so a step's reward below zero would make an
+    early crash pay (PPO learns to crash at once).
+    """
     w_pos, w_vel, w_rate, w_tilt, w_act = cfg.weights
     up = rotation_matrix(quad.quaternion)[2, 2]
     cost = (
@@ -101,7 +102,7 @@ def reward(cfg: HoverConfig, quad: QuadState, action: jax.Array) -> jax.Array:
         + w_tilt * (1.0 - up)
         + w_act * jnp.sum(action**2)
     )
-    return 1.0 - jnp.minimum(cost, 2.0)
+    return 1.0 - jnp.minimum(cost, 1.0)
 
 
 class HoverEnv(Env):
@@ -121,20 +122,12 @@ class HoverEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         """A new airframe and a random initial state."""
         cfg = self.config
-        k_air, k_pos, k_vel, k_axis, k_tilt, k_rate = jax.random.split(rng, 6)
+        k_air, k_state = jax.random.split(rng)
         if cfg.randomize_airframe:
             airframe = index_airframe(sample_airframes(k_air, 1, cfg.ranges, self.nominal), 0)
         else:
             airframe = self.nominal
-        axis = jax.random.normal(k_axis, (3,))
-        tilt = jax.random.uniform(k_tilt, (), maxval=cfg.init_tilt)
-        quad = hover_state(airframe).replace(
-            position=jax.random.uniform(k_pos, (3,), minval=-1.0, maxval=1.0) * cfg.init_position,
-            velocity=jax.random.uniform(k_vel, (3,), minval=-1.0, maxval=1.0) * cfg.init_velocity,
-            quaternion=quaternion_from_axis_angle(axis / jnp.linalg.norm(axis), tilt),
-            angular_velocity=jax.random.uniform(k_rate, (3,), minval=-1.0, maxval=1.0)
-            * cfg.init_rates,
-        )
+        quad = sample_initial_state(k_state, airframe, cfg.initial)
         zero = jnp.zeros(())
         return State(
             pipeline_state=HoverPipeline(airframe, quad),
@@ -148,7 +141,7 @@ class HoverEnv(Env):
         """One ``dt`` of the dynamics under the raw action; done (1.0) once crashed."""
         cfg = self.config
         airframe, quad = state.pipeline_state
-        action = jnp.clip(action, -1.0, 1.0)
+        action = jnp.clip(action + cfg.action_offset, -1.0, 1.0)
         quad = step(airframe, quad, action, cfg.dt)
         done = crashed(quad, cfg.crash)
         obs = jnp.nan_to_num(observe(quad))  # a NaN state is a crash; keep the learner finite

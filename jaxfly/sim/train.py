@@ -26,11 +26,13 @@ from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import train as ppo_train
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxfly.dynamics import crazyflie
 from jaxfly.policy import trained
 from jaxfly.sim.brax_env import HoverConfig, HoverEnv
 
 AIRFRAMES = ("nominal", "raptor")
 Progress = Callable[[int, int], None]  # (environment steps done, steps asked for)
+OnParams = Callable[[int, tuple[Any, Any]], None]  # (environment steps, (normaliser, policy))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +49,8 @@ class TrainConfig:
         learning_rate, entropy_cost, discounting: PPO's optimiser and objective.
         num_evals: Evaluations (points of the training curve), the first before training.
         network: The policy network's shape.
+        action_offset: The network's action offset (``TrainedConfig.action_offset``; None:
+            the nominal Crazyflie's hover action, about 0.61).
     """
 
     airframes: str = "nominal"
@@ -63,6 +67,7 @@ class TrainConfig:
     discounting: float = 0.99
     num_evals: int = 10
     network: trained.TrainedConfig = trained.TrainedConfig()
+    action_offset: float | None = None
 
     def __post_init__(self) -> None:
         if self.airframes not in AIRFRAMES:
@@ -132,14 +137,37 @@ def _has_device_put_replicated() -> bool:
         return False
 
 
+def network(cfg: TrainConfig) -> trained.TrainedConfig:
+    """The network of the run, its action offset resolved."""
+    offset = cfg.action_offset
+    if offset is None:
+        offset = float(np.asarray(crazyflie().hover_action())[0])
+    return dataclasses.replace(cfg.network, action_offset=offset)
+
+
 def environment(cfg: TrainConfig) -> HoverEnv:
-    """The task of the run (airframes per ``cfg.airframes``)."""
-    return HoverEnv(HoverConfig(randomize_airframe=cfg.airframes == "raptor"))
+    """The task of the run (airframes per ``cfg.airframes``, the network's action offset)."""
+    return HoverEnv(
+        HoverConfig(
+            randomize_airframe=cfg.airframes == "raptor",
+            action_offset=network(cfg).action_offset,
+        )
+    )
 
 
-def train(cfg: TrainConfig, progress: Progress | None = None) -> TrainResult:
-    """Runs PPO; returns the policy, its parameters and the training curve."""
-    net = cfg.network
+def train(
+    cfg: TrainConfig, progress: Progress | None = None, on_params: OnParams | None = None
+) -> TrainResult:
+    """Runs PPO; returns the policy, its parameters and the training curve.
+
+    Args:
+        cfg: The run.
+        progress: Called with (steps done, steps asked for) at each evaluation.
+        on_params: Called with the environment steps and the ``(normaliser, policy)``
+            parameters at each evaluation point, the untrained ones first (brax's
+            ``policy_params_fn``): how ``jaxfly bench train`` flies the policy as it learns.
+    """
+    net = network(cfg)
     curve: list[tuple[int, float]] = []
 
     def on_eval(steps: int, metrics: dict) -> None:
@@ -154,14 +182,25 @@ def train(cfg: TrainConfig, progress: Progress | None = None) -> TrainResult:
         value_hidden_layer_sizes=net.value_hidden,
     )
     t0 = time.perf_counter()
+
+    def on_brax_params(steps: int, make_policy: Any, params: tuple) -> None:
+        del make_policy  # jaxfly flies the parameters with its own policy (trained.make_policy)
+        if on_params is not None:
+            on_params(int(steps), (params[0], params[1]))
+
     with _brax_on_this_jax():
-        _, params, _ = _ppo(cfg, factory, on_eval)
+        _, params, _ = _ppo(cfg, factory, on_eval, on_brax_params)
     wall_s = time.perf_counter() - t0
     return TrainResult(trained.make_policy(net), (params[0], params[1]), curve, wall_s)
 
 
-def _ppo(cfg: TrainConfig, factory: Any, on_eval: Callable[[int, dict], None]) -> tuple:
-    net = cfg.network
+def _ppo(
+    cfg: TrainConfig,
+    factory: Any,
+    on_eval: Callable[[int, dict], None],
+    on_params: Callable[[int, Any, tuple], None],
+) -> tuple:
+    net = network(cfg)
     return ppo_train.train(
         environment=environment(cfg),
         num_timesteps=cfg.timesteps,
@@ -181,6 +220,7 @@ def _ppo(cfg: TrainConfig, factory: Any, on_eval: Callable[[int, dict], None]) -
         deterministic_eval=True,
         seed=cfg.seed,
         progress_fn=on_eval,
+        policy_params_fn=on_params,
     )
 
 
@@ -198,7 +238,7 @@ def write(result: TrainResult, cfg: TrainConfig, out: Path) -> list[Path]:
             f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "network"
         },
     }
-    trained.save(out, cfg.network, result.params, meta)
+    trained.save(out, result.policy.config, result.params, meta)
     return [out / trained.CONFIG_FILE, out / trained.PARAMS_FILE, _curve_png(result, cfg, out)]
 
 

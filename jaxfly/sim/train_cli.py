@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 AIRFRAMES = ("nominal", "raptor")  # jaxfly.sim.train.AIRFRAMES, named without importing it
 
@@ -22,6 +23,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train a hover policy with brax's PPO (a folder jaxfly sweep --policy flies)",
         description=__doc__.splitlines()[0],
     )
+    add_training_arguments(p)
+    p.add_argument("--out", type=Path, default=Path("out/train"), help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def add_training_arguments(p: argparse.ArgumentParser) -> None:
+    """The PPO run's options (``jaxfly train`` and ``jaxfly bench train`` share them)."""
     p.add_argument(
         "--airframes",
         default="nominal",
@@ -35,18 +44,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--unroll", type=int, default=20, help="PPO unroll length (20)")
     p.add_argument("--episode-length", type=int, default=500, help="steps per episode (500)")
     p.add_argument("--evals", type=int, default=10, help="points of the training curve (10)")
-    p.add_argument("--out", type=Path, default=Path("out/train"), help="output folder")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Trains, writes the policy folder and prints where it went."""
-    from tqdm import tqdm
-
+def config_from(args: argparse.Namespace) -> Any:
+    """The :class:`jaxfly.sim.train.TrainConfig` of parsed training options."""
     from jaxfly.sim import train
 
-    cfg = train.TrainConfig(
+    return train.TrainConfig(
         airframes=args.airframes,
         timesteps=args.timesteps,
         seed=args.seed,
@@ -57,6 +61,15 @@ def run(args: argparse.Namespace) -> int:
         episode_length=args.episode_length,
         num_evals=args.evals,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Trains, writes the policy folder and prints where it went."""
+    from tqdm import tqdm
+
+    from jaxfly.sim import train
+
+    cfg = config_from(args)
     bar = None if args.no_progress else tqdm(total=cfg.timesteps, desc="train PPO", unit="step")
 
     def progress(done: int, total: int) -> None:
