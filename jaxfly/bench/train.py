@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import monitoring
 
+from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, print_table, write_report
 from jaxfly.dynamics import Airframe, crazyflie
 from jaxfly.dynamics.backends import get_backend
@@ -126,6 +127,7 @@ def measure(cfg: train.TrainConfig, eval_airframes: int, target: float) -> dict[
     return {
         "benchmark": "train",
         "device": device_description(),
+        "compile_cache": compile_cache.in_use(),
         "airframes": cfg.airframes,
         "timesteps": cfg.timesteps,
         "num_envs": cfg.num_envs,
