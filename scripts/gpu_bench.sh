@@ -22,8 +22,8 @@
 # read offline.
 # Copy .whl/ next to the tree (wheels for Python 3.12 of what the device image lacks: mujoco + mujoco-mjx and
 # raptor_checkpoint.h5 for sim and sweep; flax, optax and their imports msgpack, rich, pygments, markdown-it-py, mdurl,
-# pyyaml, etils, absl-py, treescope, opt-einsum for every job; brax, jaxopt and ml_collections for train; the plan jobs need no mujoco). Only the missing ones
-# are installed.
+# pyyaml, etils, absl-py, treescope, opt-einsum for every job; brax, jaxopt and ml_collections for train; the plan
+# jobs need no mujoco). Only the missing ones are installed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-out}"
@@ -92,9 +92,12 @@ for job in "${@:-sim}"; do
       ;;
     train)
       # brax's PPO to a hover policy, swept at each evaluation point (needs the brax, jaxopt and
-      # ml_collections wheels); TRAIN_ARGS adds jaxfly bench train options (e.g. --num-envs 2048).
+      # ml_collections wheels). TRAIN_ARGS: jaxfly bench train options; the default is the GPU's
+      # batch of docs/benchmarks.md's row (2,048 environments; run it twice with one
+      # JAXFLY_COMPILE_CACHE directory for the warm figure).
+      train_args=${TRAIN_ARGS:---evals 6 --num-envs 2048 --batch-size 1024 --minibatches 16}
       timeout "$limit" python3 -m jaxfly bench train --airframes "${TRAIN_AIRFRAMES:-nominal}" \
-        --timesteps "${TRAIN_TIMESTEPS:-2000000}" ${TRAIN_ARGS:-} --json "$out/train${TRAIN_TAG:-}.json"
+        --timesteps "${TRAIN_TIMESTEPS:-20000000}" $train_args --json "$out/train${TRAIN_TAG:-}.json"
       ;;
     eval)
       # The paper's tables with EVAL_EPISODES flights per referent and set.

@@ -54,7 +54,7 @@ class TrainConfig:
     """
 
     airframes: str = "nominal"
-    timesteps: int = 2_000_000
+    timesteps: int = 6_000_000
     seed: int = 0
     num_envs: int = 256
     episode_length: int = 500

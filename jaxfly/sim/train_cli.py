@@ -1,6 +1,6 @@
 """``jaxfly train``: train a hover policy with brax's PPO on jaxfly, then sweep it.
 
-    jaxfly train --airframes nominal --timesteps 2000000 --out out/train
+    jaxfly train --airframes nominal --timesteps 6000000 --out out/train
     jaxfly sweep --policy raptor,out/train --out out/trained_vs_raptor
 
 writes ``policy.json``, ``params.msgpack`` and ``curve.png`` into ``--out``
@@ -36,7 +36,7 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
         default="nominal",
         help=f"one of {', '.join(AIRFRAMES)}: one Crazyflie, or RAPTOR's randomisation ranges",
     )
-    p.add_argument("--timesteps", type=int, default=2_000_000, help="environment steps (2e6)")
+    p.add_argument("--timesteps", type=int, default=6_000_000, help="environment steps (6e6)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (0)")
     p.add_argument("--num-envs", type=int, default=256, help="parallel environments (256)")
     p.add_argument("--batch-size", type=int, default=256, help="PPO batch size (256)")
