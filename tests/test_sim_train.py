@@ -5,14 +5,18 @@ from __future__ import annotations
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from brax.training.agents.ppo import networks as ppo_networks
 
 from jaxfly.bench import train as bench_train
 from jaxfly.cli import main
 from jaxfly.policy import trained
+from jaxfly.policy.setpoint import hold
 from jaxfly.policy.spec import load_policy
 from jaxfly.sim import train
+from jaxfly.sim.brax_env import HoverConfig, HoverEnv
 
 # A few thousand steps of a small batch: the command's whole path, not a useful policy.
 SMALL = {
@@ -24,6 +28,7 @@ SMALL = {
     "episode_length": 100,
     "num_evals": 2,
 }
+ORIGIN = jnp.zeros(3)
 FLAGS = [
     "--timesteps", "1000", "--num-envs", "16", "--batch-size", "16", "--minibatches", "4",
     "--unroll", "10", "--episode-length", "100", "--evals", "2",
@@ -104,3 +109,25 @@ def test_the_benchmark_flies_the_policy_at_each_evaluation_point(tmp_path):
 def test_the_benchmark_names_the_airframe_choices():
     with pytest.raises(ValueError, match="nominal, raptor"):
         bench_train.eval_problem("heavy", 8, 0)
+
+
+def test_a_history_network_flies_as_it_was_trained():
+    # The environment's observation and history and the flown policy's carry and command agree.
+    cfg = trained.TrainedConfig(history=3, action_offset=0.5)
+    env = HoverEnv(HoverConfig(history=3, action_offset=0.5, randomize_airframe=False))
+    assert env.observation_size == cfg.input_size == 18 + 3 * 22
+    net = trained.networks(cfg)
+    params = (trained.template(cfg)[0], net.policy_network.init(jax.random.PRNGKey(1)))
+    infer = ppo_networks.make_inference_fn(net)(params, deterministic=True)
+    policy = trained.make_policy(cfg)
+    state = env.reset(jax.random.key(0))
+    carry = policy.init(cfg, params, env.nominal, state.pipeline_state.quad)
+    for _ in range(5):
+        action, _ = infer(state.obs, jax.random.PRNGKey(0))
+        carry, command = policy.step(cfg, params, carry, state.pipeline_state.quad, hold(ORIGIN))
+        state = env.step(state, action)
+        np.testing.assert_allclose(carry, state.pipeline_state.history, atol=1e-6)
+        np.testing.assert_allclose(command, np.clip(action + 0.5, -1.0, 1.0), atol=1e-6)
+    assert np.any(carry[-1] != 0.0)  # five steps filled the three slots
+    assert train.network(train.TrainConfig(airframes="raptor")).history == train.RAPTOR_HISTORY
+    assert train.network(train.TrainConfig()).history == 0

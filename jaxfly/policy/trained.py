@@ -3,7 +3,10 @@
 A trained policy is brax's PPO policy network (an MLP on the 18-element setpoint-relative
 observation, tanh-squashed Gaussian actions, observations normalised by running statistics)
 flown deterministically: the mode of its action distribution, four raw motor commands in
-[-1, 1]. A training run's folder holds
+[-1, 1]. With ``history`` H > 0 the network also sees the last H observations and the motor
+commands it answered them with (its carry, newest first; zeros at the start): from how the
+vehicle answered its commands it can tell an airframe it was not told about, as RAPTOR's GRU
+does from its hidden state. A training run's folder holds
 
 * ``policy.json``: the network's shape (:class:`TrainedConfig`) and what the run did;
 * ``params.msgpack``: the observation normaliser's and the policy network's parameters
@@ -32,6 +35,7 @@ from jaxfly.policy.setpoint import Setpoint
 
 OBSERVATION_SIZE = 18  # position error (3), rotation matrix (9), velocity error (3), rates (3)
 ACTION_SIZE = 4
+STEP_SIZE = OBSERVATION_SIZE + ACTION_SIZE  # one past (observation, motor command) pair
 CONFIG_FILE = "policy.json"
 PARAMS_FILE = "params.msgpack"
 
@@ -49,6 +53,8 @@ class TrainedConfig:
         action_offset: Added to the network's output before the clip to [-1, 1]: the hover
             action of the airframe it trained on, so that the untrained network (zero mean)
             already holds the vehicle up and learning starts from a hover, not a fall.
+        history: Past (observation, motor command) pairs the network sees besides the
+            current observation (0: feed-forward on the observation alone).
     """
 
     control_rate_hz: int = 100
@@ -56,6 +62,16 @@ class TrainedConfig:
     value_hidden: tuple[int, ...] = (128, 128)
     normalize_observations: bool = True
     action_offset: float = 0.0
+    history: int = 0
+
+    def __post_init__(self) -> None:
+        if self.history < 0:
+            raise ValueError(f"history must be >= 0 steps, got {self.history}")
+
+    @property
+    def input_size(self) -> int:
+        """Length of the network's input: the observation and ``history`` past pairs."""
+        return OBSERVATION_SIZE + self.history * STEP_SIZE
 
 
 def observation(state: QuadState, setpoint: Setpoint) -> jax.Array:
@@ -79,7 +95,7 @@ def networks(config: TrainedConfig) -> ppo_networks.PPONetworks:
         else types.identity_observation_preprocessor
     )
     return ppo_networks.make_ppo_networks(
-        OBSERVATION_SIZE,
+        config.input_size,
         ACTION_SIZE,
         preprocess_observations_fn=preprocess,
         policy_hidden_layer_sizes=config.policy_hidden,
@@ -92,18 +108,36 @@ def _bind(config: TrainedConfig, shared: Any, airframe: Airframe) -> Any:
     return shared
 
 
+def empty_history(config: TrainedConfig, dtype: Any = jnp.float32) -> jax.Array:
+    """The history at the start of an episode: (H, 22) zeros."""
+    return jnp.zeros((config.history, STEP_SIZE), dtype)
+
+
+def network_input(obs: jax.Array, history: jax.Array) -> jax.Array:
+    """What the network reads: the observation, then the past pairs (newest first)."""
+    return jnp.concatenate([obs, history.reshape(-1)])
+
+
+def remember(history: jax.Array, obs: jax.Array, command: jax.Array) -> jax.Array:
+    """The history after answering ``obs`` with ``command``: the pair in front, the oldest out."""
+    pair = jnp.concatenate([obs, command])[None]
+    return jnp.concatenate([pair, history[:-1]], axis=0)[: history.shape[0]]
+
+
 def _init(config: TrainedConfig, params: Any, airframe: Airframe, state: QuadState) -> jax.Array:
-    del config, params, airframe, state
-    return jnp.zeros(())  # a feed-forward network has no memory
+    del params, airframe
+    return empty_history(config, state.position.dtype)
 
 
 def _step(
     config: TrainedConfig, params: Any, carry: jax.Array, state: QuadState, setpoint: Setpoint
 ) -> tuple[jax.Array, jax.Array]:
     infer = ppo_networks.make_inference_fn(networks(config))(params, deterministic=True)
+    obs = jnp.nan_to_num(observation(state, setpoint))
     # The key is unused: the deterministic policy takes its distribution's mode.
-    action, _ = infer(jnp.nan_to_num(observation(state, setpoint)), jax.random.PRNGKey(0))
-    return carry, jnp.clip(action + config.action_offset, -1.0, 1.0)
+    action, _ = infer(network_input(obs, carry), jax.random.PRNGKey(0))
+    command = jnp.clip(action + config.action_offset, -1.0, 1.0)
+    return remember(carry, obs, command), command
 
 
 def make_policy(config: TrainedConfig, name: str = "trained") -> Policy:
@@ -113,7 +147,7 @@ def make_policy(config: TrainedConfig, name: str = "trained") -> Policy:
 
 def template(config: TrainedConfig) -> tuple[Any, Any]:
     """``(normaliser state, policy params)`` of this shape, to read saved parameters into."""
-    normaliser = running_statistics.init_state(specs.Array((OBSERVATION_SIZE,), jnp.float32))
+    normaliser = running_statistics.init_state(specs.Array((config.input_size,), jnp.float32))
     policy = networks(config).policy_network.init(jax.random.PRNGKey(0))
     return normaliser, policy
 
@@ -149,6 +183,7 @@ def load(folder: str | Path) -> tuple[Policy, tuple[Any, Any]]:
             value_hidden=tuple(int(n) for n in fields["value_hidden"]),
             normalize_observations=bool(fields["normalize_observations"]),
             action_offset=float(fields.get("action_offset", 0.0)),
+            history=int(fields.get("history", 0)),
         )
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{config_path} does not describe a trained policy: {err!r}") from err

@@ -57,6 +57,8 @@ class HoverConfig:
             nominal one, as l2f's "Learning to Fly in Seconds" trains a Crazyflie).
         action_offset: Added to the policy's action before the clip to [-1, 1] (a trained
             policy's ``TrainedConfig.action_offset``: the hover action it starts from).
+        history: Past (observation, motor command) pairs appended to the observation
+            (``TrainedConfig.history``: what a history-conditioned network reads).
         crash: Limits whose violation ends the episode.
         weights: Reward weights of (position^2, velocity^2, rates^2, tilt (1 - R_zz), action^2).
     """
@@ -66,6 +68,7 @@ class HoverConfig:
     initial: InitialStateDistribution = L2F_INIT
     randomize_airframe: bool = True
     action_offset: float = 0.0
+    history: int = 0
     crash: CrashLimits = CrashLimits(
         max_tilt=2.0, max_speed=10.0, bounds_half_extent=(3.0, 3.0, 3.0)
     )
@@ -73,10 +76,11 @@ class HoverConfig:
 
 
 class HoverPipeline(NamedTuple):
-    """The simulated world of one environment: the vehicle and its state."""
+    """The simulated world of one environment: the vehicle, its state, the policy's history."""
 
     airframe: Airframe
     quad: QuadState
+    history: jax.Array  # (H, 22) past (observation, motor command) pairs, newest first
 
 
 def observe(quad: QuadState) -> jax.Array:
@@ -118,6 +122,8 @@ class HoverEnv(Env):
         self.config = HoverConfig() if config is None else config
         # Built here, outside any trace: presets validate their values with NumPy.
         self.nominal = crazyflie() if nominal is None else nominal
+        # The input layout of the network that flies it (jaxfly.policy.trained).
+        self.network = trained.TrainedConfig(history=self.config.history)
 
     def reset(self, rng: jax.Array) -> State:
         """A new airframe and a random initial state."""
@@ -128,10 +134,11 @@ class HoverEnv(Env):
         else:
             airframe = self.nominal
         quad = sample_initial_state(k_state, airframe, cfg.initial)
+        history = trained.empty_history(self.network, quad.position.dtype)
         zero = jnp.zeros(())
         return State(
-            pipeline_state=HoverPipeline(airframe, quad),
-            obs=observe(quad),
+            pipeline_state=HoverPipeline(airframe, quad, history),
+            obs=trained.network_input(observe(quad), history),
             reward=zero,
             done=zero,
             metrics={"position_error": jnp.linalg.norm(quad.position)},
@@ -140,14 +147,15 @@ class HoverEnv(Env):
     def step(self, state: State, action: jax.Array) -> State:
         """One ``dt`` of the dynamics under the raw action; done (1.0) once crashed."""
         cfg = self.config
-        airframe, quad = state.pipeline_state
+        airframe, quad, history = state.pipeline_state
         action = jnp.clip(action + cfg.action_offset, -1.0, 1.0)
+        history = trained.remember(history, state.obs[:OBSERVATION_SIZE], action)
         quad = step(airframe, quad, action, cfg.dt)
         done = crashed(quad, cfg.crash)
         obs = jnp.nan_to_num(observe(quad))  # a NaN state is a crash; keep the learner finite
         return state.replace(
-            pipeline_state=HoverPipeline(airframe, quad),
-            obs=obs,
+            pipeline_state=HoverPipeline(airframe, quad, history),
+            obs=trained.network_input(obs, history),
             reward=jnp.where(done, -1.0, reward(cfg, quad, action)),
             done=done.astype(jnp.float32),
             # Keep the keys brax's wrappers added at reset (a scan carry keeps its structure).
@@ -156,8 +164,8 @@ class HoverEnv(Env):
 
     @property
     def observation_size(self) -> int:
-        """Length of the observation vector."""
-        return OBSERVATION_SIZE
+        """Length of the observation vector (the history's pairs included)."""
+        return self.network.input_size
 
     @property
     def action_size(self) -> int:

@@ -2,8 +2,9 @@
 
 The run trains brax's PPO (``brax.training.agents.ppo``) on the hover-recovery task, on one
 nominal Crazyflie (``airframes="nominal"``, l2f's "Learning to Fly in Seconds" setting) or on
-airframes drawn from RAPTOR's randomisation ranges (``"raptor"``; the network is a feed-forward
-MLP, so it cannot adapt to the airframe the way RAPTOR's GRU does). The folder it writes
+airframes drawn from RAPTOR's randomisation ranges (``"raptor"``; there the MLP also reads the
+last 8 observations and its own commands, the history that lets it tell the airframe, where
+RAPTOR keeps a GRU state). The folder it writes
 (:mod:`jaxfly.policy.trained`: ``policy.json``, ``params.msgpack``, ``curve.png``) is a policy
 SPEC: ``jaxfly sweep --policy DIR`` flies it over thousands of airframes, beside RAPTOR.
 Training is seeded: the same config on the same device gives the same parameters.
@@ -31,6 +32,9 @@ from jaxfly.policy import trained
 from jaxfly.sim.brax_env import HoverConfig, HoverEnv
 
 AIRFRAMES = ("nominal", "raptor")
+# Steps of (observation, command) history on RAPTOR's ranges: 80 ms, about the slowest motor's
+# time constant, so the response to its own commands shows the airframe within the window.
+RAPTOR_HISTORY = 8
 Progress = Callable[[int, int], None]  # (environment steps done, steps asked for)
 OnParams = Callable[[int, tuple[Any, Any]], None]  # (environment steps, (normaliser, policy))
 
@@ -51,6 +55,9 @@ class TrainConfig:
         network: The policy network's shape.
         action_offset: The network's action offset (``TrainedConfig.action_offset``; None:
             the nominal Crazyflie's hover action, about 0.61).
+        history: Past (observation, command) pairs the network reads
+            (``TrainedConfig.history``; None: 0 on the nominal airframe, where there is
+            nothing to adapt to, ``RAPTOR_HISTORY`` on RAPTOR's ranges).
     """
 
     airframes: str = "nominal"
@@ -68,6 +75,7 @@ class TrainConfig:
     num_evals: int = 10
     network: trained.TrainedConfig = trained.TrainedConfig()
     action_offset: float | None = None
+    history: int | None = None
 
     def __post_init__(self) -> None:
         if self.airframes not in AIRFRAMES:
@@ -142,7 +150,10 @@ def network(cfg: TrainConfig) -> trained.TrainedConfig:
     offset = cfg.action_offset
     if offset is None:
         offset = float(np.asarray(crazyflie().hover_action())[0])
-    return dataclasses.replace(cfg.network, action_offset=offset)
+    history = cfg.history
+    if history is None:
+        history = RAPTOR_HISTORY if cfg.airframes == "raptor" else 0
+    return dataclasses.replace(cfg.network, action_offset=offset, history=history)
 
 
 def environment(cfg: TrainConfig) -> HoverEnv:
@@ -151,6 +162,7 @@ def environment(cfg: TrainConfig) -> HoverEnv:
         HoverConfig(
             randomize_airframe=cfg.airframes == "raptor",
             action_offset=network(cfg).action_offset,
+            history=network(cfg).history,
         )
     )
 

@@ -44,6 +44,12 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unroll", type=int, default=20, help="PPO unroll length (20)")
     p.add_argument("--episode-length", type=int, default=500, help="steps per episode (500)")
     p.add_argument("--evals", type=int, default=10, help="points of the training curve (10)")
+    p.add_argument(
+        "--history",
+        type=int,
+        default=None,
+        help="past (observation, command) pairs the network reads (0 nominal, 8 raptor)",
+    )
 
 
 def config_from(args: argparse.Namespace) -> Any:
@@ -60,6 +66,7 @@ def config_from(args: argparse.Namespace) -> Any:
         unroll_length=args.unroll,
         episode_length=args.episode_length,
         num_evals=args.evals,
+        history=args.history,
     )
 
 
