@@ -126,6 +126,8 @@ def remember(history: jax.Array, obs: jax.Array, command: jax.Array) -> jax.Arra
 
 def _init(config: TrainedConfig, params: Any, airframe: Airframe, state: QuadState) -> jax.Array:
     del params, airframe
+    if not config.history:  # feed-forward: a placeholder carry (a zero-size one trips batching)
+        return jnp.zeros((), state.position.dtype)
     return empty_history(config, state.position.dtype)
 
 
@@ -135,6 +137,9 @@ def _step(
     infer = ppo_networks.make_inference_fn(networks(config))(params, deterministic=True)
     obs = jnp.nan_to_num(observation(state, setpoint))
     # The key is unused: the deterministic policy takes its distribution's mode.
+    if not config.history:
+        action, _ = infer(obs, jax.random.PRNGKey(0))
+        return carry, jnp.clip(action + config.action_offset, -1.0, 1.0)
     action, _ = infer(network_input(obs, carry), jax.random.PRNGKey(0))
     command = jnp.clip(action + config.action_offset, -1.0, 1.0)
     return remember(carry, obs, command), command
