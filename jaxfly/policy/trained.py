@@ -126,7 +126,8 @@ def remember(history: jax.Array, obs: jax.Array, command: jax.Array) -> jax.Arra
 
 def _init(config: TrainedConfig, params: Any, airframe: Airframe, state: QuadState) -> jax.Array:
     del params, airframe
-    if not config.history:  # feed-forward: a placeholder carry (a zero-size one trips batching)
+    # Feed-forward: no memory, a scalar carry (the sweep's batching takes no size-0 leaves).
+    if not config.history:
         return jnp.zeros((), state.position.dtype)
     return empty_history(config, state.position.dtype)
 

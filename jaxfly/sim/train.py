@@ -158,11 +158,12 @@ def network(cfg: TrainConfig) -> trained.TrainedConfig:
 
 def environment(cfg: TrainConfig) -> HoverEnv:
     """The task of the run (airframes per ``cfg.airframes``, the network's action offset)."""
+    net = network(cfg)
     return HoverEnv(
         HoverConfig(
             randomize_airframe=cfg.airframes == "raptor",
-            action_offset=network(cfg).action_offset,
-            history=network(cfg).history,
+            action_offset=net.action_offset,
+            history=net.history,
         )
     )
 
