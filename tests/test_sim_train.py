@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import jax
@@ -15,7 +16,7 @@ from jaxfly.cli import main
 from jaxfly.policy import trained
 from jaxfly.policy.setpoint import hold
 from jaxfly.policy.spec import load_policy
-from jaxfly.sim import train
+from jaxfly.sim import train, train_cli
 from jaxfly.sim.brax_env import HoverConfig, HoverEnv
 
 # A few thousand steps of a small batch: the command's whole path, not a useful policy.
@@ -91,9 +92,41 @@ def test_bad_settings_say_what_to_change(kwargs, match):
         train.TrainConfig(**kwargs)
 
 
+def test_raptor_ranges_start_from_their_preset_and_options_override_it():
+    parser = argparse.ArgumentParser()
+    train_cli.add_training_arguments(parser)
+    nominal = train_cli.config_from(parser.parse_args([]))
+    raptor = train_cli.config_from(parser.parse_args(["--airframes", "raptor"]))
+    assert nominal == train.TrainConfig()
+    assert raptor == train.config_for("raptor")
+    assert raptor.network.policy_hidden == (128, 128) and raptor.max_grad_norm == 1.0
+    assert train.environment(raptor).config.weights == (4.0, 0.2, 0.02, 0.5, 0.01)
+    flags = ["--airframes", "raptor", "--policy-hidden", "32,16", "--max-grad-norm", "2"]
+    mine = train_cli.config_from(parser.parse_args(flags))
+    assert mine.network.policy_hidden == (32, 16) and mine.max_grad_norm == 2.0
+    assert mine.reward_weights == raptor.reward_weights  # what was not given stays the preset's
+
+
+@pytest.mark.parametrize(
+    ("flags", "match"),
+    [
+        (["--policy-hidden", "64,x"], "--policy-hidden '64,x': give positive integers"),
+        (["--policy-hidden", "0"], "give positive integers"),
+        (["--reward-weights", "1,2"], "give five non-negative numbers"),
+        (["--reward-weights", "1,0.1,0.02,0.5,-1"], "give five non-negative numbers"),
+        (["--airframes", "x500"], "choose from nominal, raptor"),
+    ],
+)
+def test_bad_training_options_say_what_to_give(flags, match):
+    parser = argparse.ArgumentParser()
+    train_cli.add_training_arguments(parser)
+    with pytest.raises(ValueError, match=match):
+        train_cli.config_from(parser.parse_args(flags))
+
+
 def test_the_benchmark_flies_the_policy_at_each_evaluation_point(tmp_path):
     out = tmp_path / "train.json"
-    flags = [*FLAGS, "--eval-airframes", "8", "--target", "0.0", "--json", str(out)]
+    flags = [*FLAGS, "--eval-airframes", "8", "--target-of-raptor", "0.5", "--json", str(out)]
     assert main(["bench", "train", *flags]) == 0
     report = json.loads(out.read_text())
     curve = report["curve"]
@@ -101,9 +134,18 @@ def test_the_benchmark_flies_the_policy_at_each_evaluation_point(tmp_path):
     assert curve[1]["env_steps"] >= 1000 and curve[1]["train_wall_s"] > curve[0]["train_wall_s"]
     assert all(0.0 <= p["train_compile_s"] <= p["train_wall_s"] for p in curve)
     assert all(0.0 <= p["success_rate"] <= 1.0 for p in curve)
-    # A target of 0 is met at the first point; RAPTOR, the anchor, recovers nominal Crazyflies.
-    assert report["reached"] and report["steps_to_target"] == 0
+    # RAPTOR, the anchor, recovers nominal Crazyflies; the target is half its success, and the
+    # steps to it are those of the first point at or above it.
     assert report["raptor_success_rate"] >= 0.75 and report["eval_airframes"] == 8
+    assert report["target"] == pytest.approx(0.5 * report["raptor_success_rate"])
+    first = next((p for p in curve if p["success_rate"] >= report["target"]), None)
+    assert report["reached"] == (first is not None)
+    assert report["steps_to_target"] == (first["env_steps"] if first else None)
+
+
+def test_the_benchmark_refuses_a_share_of_raptor_that_is_not_positive():
+    with pytest.raises(ValueError, match="--target-of-raptor must be > 0"):
+        bench_train.measure(train.TrainConfig(), 8, 0.95, target_of_raptor=0.0)
 
 
 def test_the_benchmark_names_the_airframe_choices():

@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -49,7 +50,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--eval-airframes", type=int, default=1024, help="airframes of each sweep (1024)"
     )
     parser.add_argument("--target", type=float, default=0.95, help="success to reach (0.95)")
+    parser.add_argument(
+        "--target-of-raptor",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="success to reach as a share of RAPTOR's on the same episodes (e.g. 0.9); "
+        "replaces --target",
+    )
     parser.add_argument("--json", default=None, help="write the JSON report here")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="also write the trained policy's folder here"
+    )
 
 
 @contextlib.contextmanager
@@ -90,17 +102,44 @@ def eval_problem(airframes: str, n: int, seed: int) -> tuple[Airframe, Any]:
     return to_host(fleet), jax.tree.map(lambda x: x[:, None], to_host(states))
 
 
-def success_rate(policy: Any, shared: Any, problem: tuple[Airframe, Any]) -> float:
-    """Share of the problem's recover episodes the policy flies to success."""
+def sweep_summary(policy: Any, shared: Any, problem: tuple[Airframe, Any]) -> dict[str, Any]:
+    """The recover sweep's success and crash rates and error percentiles on the problem."""
     scenario = get_scenario("recover")
     run = run_episodes(policy, shared, get_backend("analytic"), scenario, *problem)
-    return float(summarize({k: v[:, 0] for k, v in run.episodes.items()}, scenario)["success_rate"])
+    return summarize({k: v[:, 0] for k, v in run.episodes.items()}, scenario)
 
 
-def measure(cfg: train.TrainConfig, eval_airframes: int, target: float) -> dict[str, Any]:
-    """Trains with a sweep at every evaluation point; the report (see the module docstring)."""
+def success_rate(policy: Any, shared: Any, problem: tuple[Airframe, Any]) -> float:
+    """Share of the problem's recover episodes the policy flies to success."""
+    return float(sweep_summary(policy, shared, problem)["success_rate"])
+
+
+def measure(
+    cfg: train.TrainConfig,
+    eval_airframes: int,
+    target: float,
+    target_of_raptor: float | None = None,
+    out: Path | None = None,
+) -> dict[str, Any]:
+    """Trains with a sweep at every evaluation point; the report (see the module docstring).
+
+    Args:
+        cfg: The training run.
+        eval_airframes: Airframes of each sweep.
+        target: Success rate to reach.
+        target_of_raptor: When given, the target is this share of RAPTOR's success on the
+            same episodes (``target`` is then ignored).
+        out: When given, the trained policy's folder is written there (``jaxfly train``'s).
+
+    Raises:
+        ValueError: For a ``target_of_raptor`` that is not positive.
+    """
+    if target_of_raptor is not None and target_of_raptor <= 0:
+        raise ValueError(f"--target-of-raptor must be > 0, got {target_of_raptor}")
     problem = eval_problem(cfg.airframes, eval_airframes, cfg.seed)
     raptor = success_rate(*get_policy("raptor"), problem)
+    if target_of_raptor is not None:
+        target = target_of_raptor * raptor
     policy = trained.make_policy(train.network(cfg))
     curve: list[dict[str, Any]] = []
     spent = {"eval_s": 0.0, "eval_compile_s": 0.0}
@@ -111,17 +150,30 @@ def measure(cfg: train.TrainConfig, eval_airframes: int, target: float) -> dict[
             # The sweeps' time is taken out: the curve shows the training's own wall time
             # (brax's run, its own evaluations included) and its own compile time.
             t_in, c_in = time.perf_counter(), compiled[0]
+            flown = sweep_summary(policy, params, problem)
             point = {
                 "env_steps": steps,
                 "train_wall_s": t_in - t0 - spent["eval_s"],
                 "train_compile_s": c_in - spent["eval_compile_s"],
-                "success_rate": success_rate(policy, params, problem),
+                "success_rate": flown["success_rate"],
+                "crash_rate": flown["crash_rate"],
+                "pos_err_median_m": flown["pos_err_median_m"],
+                "pos_err_p90_m": flown["pos_err_p90_m"],
             }
             spent["eval_s"] += time.perf_counter() - t_in
             spent["eval_compile_s"] += compiled[0] - c_in
             curve.append(point)
+            # One line per point as it comes, so a long run shows where it stands.
+            print(
+                f"{steps:>13,d} steps  {point['train_wall_s']:8.1f} s  "
+                f"success {point['success_rate']:.3f} (RAPTOR {raptor:.3f})  "
+                f"crash {point['crash_rate']:.3f}  median error {flown['pos_err_median_m']} m",
+                flush=True,
+            )
 
         result = train.train(cfg, on_params=on_params)
+    if out is not None:
+        train.write(result, cfg, out)
     first = next((p for p in curve if p["success_rate"] >= target), None)
     final = curve[-1]["success_rate"] if curve else None
     return {
@@ -134,6 +186,7 @@ def measure(cfg: train.TrainConfig, eval_airframes: int, target: float) -> dict[
         "seed": cfg.seed,
         "eval_airframes": eval_airframes,
         "target": target,
+        "target_of_raptor": target_of_raptor,
         "reached": first is not None,
         "steps_to_target": first["env_steps"] if first else None,
         "wall_to_target_s": first["train_wall_s"] if first else None,
@@ -148,7 +201,13 @@ def measure(cfg: train.TrainConfig, eval_airframes: int, target: float) -> dict[
 
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints the curve and the verdict, writes the JSON report."""
-    report = measure(train_cli.config_from(args), args.eval_airframes, args.target)
+    report = measure(
+        train_cli.config_from(args),
+        args.eval_airframes,
+        args.target,
+        args.target_of_raptor,
+        args.out,
+    )
     print_table(report["curve"], ["env_steps", "train_wall_s", "train_compile_s", "success_rate"])
     print_table(
         [report],

@@ -35,6 +35,18 @@ AIRFRAMES = ("nominal", "raptor")
 # Steps of (observation, command) history on RAPTOR's ranges: 80 ms, about the slowest motor's
 # time constant, so the response to its own commands shows the airframe within the window.
 RAPTOR_HISTORY = 8
+# Settings that differ from TrainConfig's defaults per airframe set (what `config_for` and the
+# CLI start from). On RAPTOR's ranges the default 64x64 network, unclipped gradients and a
+# position weight of 1 stall near 50 % success of the recover sweep (an H100, 4e8 steps);
+# a 128x128 network, a gradient clip of 1 and a position weight of 4 (velocity 0.2) reach 93 %.
+PRESETS: dict[str, dict[str, Any]] = {
+    "nominal": {},
+    "raptor": {
+        "max_grad_norm": 1.0,
+        "reward_weights": (4.0, 0.2, 0.02, 0.5, 0.01),
+        "network": trained.TrainedConfig(policy_hidden=(128, 128)),
+    },
+}
 Progress = Callable[[int, int], None]  # (environment steps done, steps asked for)
 OnParams = Callable[[int, tuple[Any, Any]], None]  # (environment steps, (normaliser, policy))
 
@@ -51,6 +63,8 @@ class TrainConfig:
         episode_length: Steps per episode (100 Hz: 5 s).
         batch_size, num_minibatches, unroll_length, num_updates_per_batch: brax's PPO batch.
         learning_rate, entropy_cost, discounting: PPO's optimiser and objective.
+        max_grad_norm: Clip of the gradient's global norm (None: no clip).
+        reward_weights: ``HoverConfig.weights`` of the task (None: its defaults).
         num_evals: Evaluations (points of the training curve), the first before training.
         network: The policy network's shape.
         action_offset: The network's action offset (``TrainedConfig.action_offset``; None:
@@ -72,6 +86,8 @@ class TrainConfig:
     learning_rate: float = 3e-4
     entropy_cost: float = 1e-3
     discounting: float = 0.99
+    max_grad_norm: float | None = None
+    reward_weights: tuple[float, float, float, float, float] | None = None
     num_evals: int = 10
     network: trained.TrainedConfig = trained.TrainedConfig()
     action_offset: float | None = None
@@ -145,6 +161,17 @@ def _has_device_put_replicated() -> bool:
         return False
 
 
+def config_for(airframes: str, **overrides: Any) -> TrainConfig:
+    """The run on ``airframes`` from its preset (:data:`PRESETS`), ``overrides`` on top.
+
+    Raises:
+        ValueError: For unknown ``airframes`` or settings (TrainConfig's checks).
+    """
+    if airframes not in PRESETS:
+        raise ValueError(f"unknown --airframes {airframes!r}; choose from {', '.join(AIRFRAMES)}")
+    return TrainConfig(airframes=airframes, **{**PRESETS[airframes], **overrides})
+
+
 def network(cfg: TrainConfig) -> trained.TrainedConfig:
     """The network of the run, its action offset resolved."""
     offset = cfg.action_offset
@@ -159,13 +186,14 @@ def network(cfg: TrainConfig) -> trained.TrainedConfig:
 def environment(cfg: TrainConfig) -> HoverEnv:
     """The task of the run (airframes per ``cfg.airframes``, the network's action offset)."""
     net = network(cfg)
-    return HoverEnv(
-        HoverConfig(
-            randomize_airframe=cfg.airframes == "raptor",
-            action_offset=net.action_offset,
-            history=net.history,
-        )
+    task = HoverConfig(
+        randomize_airframe=cfg.airframes == "raptor",
+        action_offset=net.action_offset,
+        history=net.history,
     )
+    if cfg.reward_weights is not None:
+        task = dataclasses.replace(task, weights=tuple(cfg.reward_weights))
+    return HoverEnv(task)
 
 
 def train(
@@ -226,6 +254,7 @@ def _ppo(
         learning_rate=cfg.learning_rate,
         entropy_cost=cfg.entropy_cost,
         discounting=cfg.discounting,
+        max_grad_norm=cfg.max_grad_norm,
         normalize_observations=net.normalize_observations,
         network_factory=factory,
         num_evals=cfg.num_evals,
