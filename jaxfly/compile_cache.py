@@ -16,6 +16,8 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
+import jax
+
 ENV = "JAXFLY_COMPILE_CACHE"
 DEFAULT_DIR = Path("~/.cache/jaxfly/xla")
 _OFF = frozenset({"off", "none", "0", "false", "no"})
@@ -96,8 +98,6 @@ def enable(directory: Path | None, min_compile_s: float = 1.0) -> Path | None:
             f"the compilation cache {directory} is not writable; "
             f"pass --compile-cache DIR or off, or set {ENV}"
         )
-    import jax
-
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
     return directory
@@ -108,6 +108,4 @@ def in_use() -> str | None:
 
     Benchmark reports record it: with a warm cache a first call's time is mostly loading.
     """
-    import jax
-
     return jax.config.jax_compilation_cache_dir or None

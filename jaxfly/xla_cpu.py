@@ -33,9 +33,13 @@ from __future__ import annotations
 
 import functools
 import os
-import sys
 from collections.abc import Callable, MutableMapping
 from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax._src import xla_bridge
 
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 DEFAULT_THRESHOLD_BYTES = 8 << 20  # one plan touches ~1 MiB; a batch of 16 plans already more
@@ -43,10 +47,7 @@ _EXTRA = "--xla_backend_extra_options="
 
 
 def _backends_started() -> bool:
-    if "jax" not in sys.modules:
-        return False
-    from jax._src import xla_bridge
-
+    # XLA reads its flags when a backend starts, not when JAX is imported.
     return bool(xla_bridge.backends_are_initialized())
 
 
@@ -100,8 +101,6 @@ def synchronous_dispatch() -> bool:
     if os.environ.get("JAXFLY_SYNC_DISPATCH", "1") == "0":
         return False
     started = _backends_started()
-    import jax
-
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     return not started
 
@@ -125,10 +124,6 @@ def as_one_loop(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     @functools.wraps(fn)
     def wrapped(*args: Any) -> Any:
-        import jax
-        import jax.numpy as jnp
-        from jax import lax
-
         shapes = jax.eval_shape(fn, *args)
         init = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from jaxfly.policy import raptor
+
 
 def shared_raptor_dir() -> Path:
     """``shared/raptor`` of the project, or skip with the reason.
@@ -30,6 +32,4 @@ def shared_raptor_dir() -> Path:
 @functools.cache
 def raptor_params() -> dict:
     """RAPTOR's flax variables from the shared checkpoint (loaded once per session)."""
-    from jaxfly.policy import raptor
-
     return raptor.load_params(shared_raptor_dir() / "raptor_checkpoint.h5")

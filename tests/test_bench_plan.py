@@ -1,17 +1,25 @@
 """``jaxfly bench plan``: its options, its report, and the figures it computes."""
 
+import argparse
+import json
+
 import numpy as np
 import pytest
 from planner_fixtures import EGO, forest_set
+
+from jaxfly.bench import plan as bench_plan
+from jaxfly.bench.common import parse_overrides
+from jaxfly.bench.plan import problem_key
+from jaxfly.bench.plan_figures import time_breakdown
+from jaxfly.bench.plan_optax import compare_optax
+from jaxfly.cli import main
+from jaxfly.planner.batch import BatchConfig
+from jaxfly.planner.config import EgoConfig
 
 COST_RTOL = 0.01  # final cost of our L-BFGS against optax.lbfgs (0.02 % seen on 8 forests)
 
 
 def test_bad_bench_settings_raise_value_error() -> None:
-    import argparse
-
-    from jaxfly.bench import plan as bench_plan
-    from jaxfly.planner.config import EgoConfig
 
     with pytest.raises(ValueError, match="--search-unroll"):
         bench_plan._parse(argparse.Namespace(batch="1", density="mid", problems=4, search_unroll=0))
@@ -59,8 +67,6 @@ def test_bad_bench_settings_raise_value_error() -> None:
 
 
 def test_batch_config_overrides_set_typed_fields() -> None:
-    from jaxfly.bench.common import parse_overrides
-    from jaxfly.planner.batch import BatchConfig
 
     got = parse_overrides(BatchConfig(), " max_wait=8, search_fraction=0.5,", "--batch-config")
     assert got == BatchConfig(max_wait=8, search_fraction=0.5)
@@ -69,7 +75,6 @@ def test_batch_config_overrides_set_typed_fields() -> None:
 
 
 def test_bench_plan_keys_each_problem_set_by_its_density_name() -> None:
-    from jaxfly.bench.plan import problem_key
 
     # A density's problems do not depend on which other densities the run times.
     assert [problem_key(0, d) for d in ("low", "mid", "high")] == [0, 1, 2]
@@ -79,9 +84,6 @@ def test_bench_plan_keys_each_problem_set_by_its_density_name() -> None:
 
 
 def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
-    import json
-
-    from jaxfly.cli import main
 
     out = tmp_path / "plan.json"
     # Batches of all 8 problems: the quality pass plans them in one call of the same shape, so
@@ -124,7 +126,6 @@ def test_bench_plan_writes_the_issue_schema(tmp_path) -> None:
 
 
 def test_time_breakdown_recovers_a_known_split() -> None:
-    from jaxfly.bench.plan_figures import time_breakdown
 
     rng = np.random.default_rng(0)
     work = np.column_stack([rng.integers(50, 700, 40), rng.integers(1, 9, 40)]).astype(float)
@@ -137,7 +138,6 @@ def test_time_breakdown_recovers_a_known_split() -> None:
 
 
 def test_bench_solver_comparison_reaches_optax_lbfgs_minimum() -> None:
-    from jaxfly.bench.plan_optax import compare_optax
 
     # optax.lbfgs is the independent reference: both solvers minimise the same smoothness +
     # feasibility cost from the same start with the same memory and tolerance.

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from jaxfly import compile_cache
+from jaxfly.cli import main
 
 # Counts JAX's cache events in a fresh process that runs the CLI (the cache is per process).
 _COUNTING_CLI = """
@@ -87,7 +88,6 @@ def test_a_second_cli_run_loads_its_programs_from_the_cache(tmp_path: Path) -> N
 
 
 def test_cli_reports_an_unusable_cache_directory(tmp_path: Path, capsys) -> None:
-    from jaxfly.cli import main
 
     blocker = tmp_path / "a_file"
     blocker.write_text("")

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from foundation_policy import QuadrotorPolicy
 
 from jaxfly.dynamics import (
     attitude_error,
@@ -27,6 +28,7 @@ from jaxfly.dynamics import (
     rotation_matrix,
     sample_airframes,
     step,
+    x500,
 )
 from jaxfly.dynamics.l2f_json import airframe_from_l2f, airframe_to_l2f, l2f_template
 from jaxfly.dynamics.l2f_reference import L2FBatch
@@ -67,8 +69,6 @@ def _terminated(position, velocity, angular_velocity):
 @pytest.fixture(scope="module")
 def closed_loop():
     """Flies both simulators; returns per-step position/attitude errors and the live mask."""
-    from foundation_policy import QuadrotorPolicy
-
     previous_x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     try:
@@ -196,7 +196,6 @@ def test_template_matches_l2f_defaults():
 
 
 def test_export_without_l2f_is_a_full_document():
-    from jaxfly.dynamics import x500
 
     doc = airframe_to_l2f(x500())
     assert set(doc) >= {"dynamics", "integration", "mdp", "disturbances"}

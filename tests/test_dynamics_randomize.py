@@ -17,6 +17,7 @@ from jaxfly.dynamics import (
     validate_airframe,
 )
 from jaxfly.dynamics.presets import PRESETS, preset_summary
+from jaxfly.dynamics.randomize import _sample_batch
 from jaxfly.dynamics.termination import CrashLimits, crashed, is_nan, tilt_angle
 
 N = 2048
@@ -86,7 +87,6 @@ def test_sampling_is_reproducible_and_key_dependent():
 
 
 def test_sampling_does_not_recompile():
-    from jaxfly.dynamics.randomize import _sample_batch
 
     sample_airframes(jax.random.key(0), 16)
     before = _sample_batch._cache_size()

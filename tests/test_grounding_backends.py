@@ -23,6 +23,7 @@ from jaxfly.grounding.pipeline import ground_once
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.grounding.prompt import gbnf_grammar, response_schema
 from jaxfly.grounding.replay_server import GOOD_REPLY, ReplayServer, ScriptedReply, closed_port
+from jaxfly.world.camera import d435i_colour, make_camera_pose
 from tests.grounding_fixtures import bin_frame
 
 G3 = GRID_MODES["3x3"]
@@ -75,7 +76,6 @@ def test_streaming_times_first_token_and_total(server, name):
 def test_malformed_reply_reaches_the_parser_and_fails_there(server, name):
     server.set_replies([ScriptedReply(content="I think it is on the left.")])
     depth = np.full(IMAGE.shape[:2], 2.0, np.float32)
-    from jaxfly.world.camera import d435i_colour, make_camera_pose
 
     with make_backend(name, url=server.openai_url if name == "openai" else server.url) as b:
         result = ground_once(

@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 import pytest
 
-import jaxfly.bench.cli as bench_cli
 import jaxfly.cli as cli
 from jaxfly.grounding.backend_types import GroundingRequest
 from jaxfly.grounding.backends import make_backend
@@ -22,15 +21,6 @@ from jaxfly.grounding.imageio import check_rgb, encode_jpeg, load_depth, load_rg
 from jaxfly.grounding.oracle import true_cell
 from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply, closed_port
 from tests.grounding_fixtures import bin_frame
-
-
-@pytest.fixture()
-def only_our_commands(monkeypatch):
-    # Other areas' registry entries may not exist on this branch; test ours in isolation.
-    monkeypatch.setattr(
-        cli, "COMMANDS", {"ground": "jaxfly.ground_cli", "bench": "jaxfly.bench.cli"}
-    )
-    monkeypatch.setattr(bench_cli, "BENCHMARKS", {"ground": "jaxfly.bench.ground"})
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +60,7 @@ def test_depth_png_round_trip_keeps_millimetres_and_invalid(tmp_path):
     assert np.isnan(back[0, 0]) and np.isnan(back[1, 0]) and back[1, 1] == pytest.approx(2.0)
 
 
-def test_ground_json_against_a_replay_server(only_our_commands, capsys, frame_files):
+def test_ground_json_against_a_replay_server(capsys, frame_files):
     root, cell, intrinsics = frame_files
     reply = json.dumps({"region": cell_names(GRID_MODES["3x3"])[cell], "confidence": 0.8})
     with ReplayServer([ScriptedReply(content=reply)]) as server:
@@ -95,7 +85,7 @@ def test_ground_json_against_a_replay_server(only_our_commands, capsys, frame_fi
     assert result["timings"]["ttft"] is not None
 
 
-def test_ground_text_output_and_default_pose(only_our_commands, capsys, frame_files):
+def test_ground_text_output_and_default_pose(capsys, frame_files):
     root, _, _ = frame_files
     with ReplayServer([ScriptedReply(content='{"region":"center","confidence":0.9}')]) as server:
         code, out = _ground(capsys, root, "--url", server.openai_url)
@@ -109,7 +99,7 @@ def test_ground_text_output_and_default_pose(only_our_commands, capsys, frame_fi
     assert goal[0] > 1.0 and abs(goal[1]) < 0.3 and abs(goal[2]) <= 0.3 + 1e-6
 
 
-def test_ground_reports_failures_with_exit_1(only_our_commands, capsys, frame_files):
+def test_ground_reports_failures_with_exit_1(capsys, frame_files):
     root, _, _ = frame_files
     code, out = _ground(capsys, root, "--url", f"http://127.0.0.1:{closed_port()}/v1", "--json")
     result = json.loads(out.out)
@@ -119,7 +109,7 @@ def test_ground_reports_failures_with_exit_1(only_our_commands, capsys, frame_fi
     assert code == 1 and json.loads(out.out)["stage"] == "not_visible"
 
 
-def test_ground_oracle_with_npy_depth(only_our_commands, capsys, frame_files):
+def test_ground_oracle_with_npy_depth(capsys, frame_files):
     root, cell, intrinsics = frame_files
     argv = [
         "ground",
@@ -152,20 +142,20 @@ def test_ground_oracle_with_npy_depth(only_our_commands, capsys, frame_files):
         (["--depth-min", "2", "--depth-max", "1"], "depth_min"),
     ],
 )
-def test_user_errors_exit_2_with_a_message(only_our_commands, capsys, frame_files, extra, message):
+def test_user_errors_exit_2_with_a_message(capsys, frame_files, extra, message):
     root, _, _ = frame_files
     code, out = _ground(capsys, root, *extra)
     assert code == 2 and message in out.err and "Traceback" not in out.err
 
 
-def test_missing_file_is_a_user_error(only_our_commands, capsys, tmp_path):
+def test_missing_file_is_a_user_error(capsys, tmp_path):
     code = cli.main(
         ["ground", "--image", str(tmp_path / "none.png"), "--depth", "x.png", "--instruction", "go"]
     )
     assert code == 2 and "no image" in capsys.readouterr().err
 
 
-def test_bench_ground_runs_and_writes_json(only_our_commands, capsys, tmp_path):
+def test_bench_ground_runs_and_writes_json(capsys, tmp_path):
     out = tmp_path / "bench.json"
     argv = "bench ground --queries 5 --width 160 --height 120 --vlm-queries 3"
     code = cli.main([*argv.split(), "--replay-ttft-ms", "50", "--json", str(out)])
@@ -226,9 +216,7 @@ def test_replay_server_command_serves_its_replies_in_turn() -> None:
     assert code == 0, server.stderr.read()
 
 
-def test_ground_json_prints_json_with_non_finite_numbers_as_null(
-    only_our_commands, capsys, frame_files
-):
+def test_ground_json_prints_json_with_non_finite_numbers_as_null(capsys, frame_files):
     # A reply whose confidence overflows to infinity, and server timings that are NaN.
     content = json.dumps('{"region": "center", "confidence": 1e999}')
     timings = '"timings": {"prompt_ms": NaN}'  # Python's json writes NaN, llama.cpp could too
@@ -243,7 +231,7 @@ def test_ground_json_prints_json_with_non_finite_numbers_as_null(
     assert sorted(result["nonfinite"]) == ["confidence was inf", "server_timings.prompt_ms was nan"]
 
 
-def test_ground_timeout_bounds_a_trickled_body(only_our_commands, capsys, frame_files):
+def test_ground_timeout_bounds_a_trickled_body(capsys, frame_files):
     # A plain JSON body a byte every 50 ms (~5 s in all): each wait is short, the whole is not.
     body = json.dumps({"choices": [{"message": {"content": '{"region": "center"}'}}]}).encode()
     trickle = ScriptedReply(raw_body=body, trickle_bytes=1, token_delay_s=0.05)

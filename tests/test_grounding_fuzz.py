@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from jaxfly import cli
 from jaxfly.grounding.backend_types import GroundingRequest
 from jaxfly.grounding.backends import make_backend
 from jaxfly.grounding.fuzz import (
@@ -248,12 +249,7 @@ def test_a_trickled_body_is_cut_at_the_whole_query_deadline(
     assert waited < 0.5 + 0.4, waited  # the deadline plus encoding and thread start-up
 
 
-def test_bench_faults_runs_the_campaigns_and_reports_findings(monkeypatch, tmp_path) -> None:  # noqa: ANN001
-    import jaxfly.bench.cli as bench_cli
-    import jaxfly.cli as cli
-
-    monkeypatch.setattr(cli, "COMMANDS", {"bench": "jaxfly.bench.cli"})
-    monkeypatch.setattr(bench_cli, "BENCHMARKS", {"faults": "jaxfly.bench.faults"})
+def test_bench_faults_runs_the_campaigns_and_reports_findings(tmp_path) -> None:
     out = tmp_path / "faults.json"
     argv = ["bench", "faults", "--fuzz", "--inputs", "60", "--campaigns", "parse,http"]
     assert cli.main([*argv, "--json", str(out)]) == 0

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import re
+import time
 
 import pytest
 from hypothesis import given, settings
@@ -21,7 +23,7 @@ from jaxfly.grounding.grid import (
     cell_of_pixel,
     get_grid_mode,
 )
-from jaxfly.grounding.parse import MAX_REPLY_CHARS, ParsedReply, parse_reply
+from jaxfly.grounding.parse import MAX_REPLY_CHARS, ParsedReply, _key_values, parse_reply
 from jaxfly.grounding.prompt import build_prompt, gbnf_grammar, region_choices, response_schema
 
 G3, G5, G1 = GRID_MODES["3x3"], GRID_MODES["5x5"], GRID_MODES["1x1"]
@@ -299,7 +301,6 @@ def test_contract_replies_round_trip(region, confidence):
 
 
 def test_adversarial_inputs_are_fast():
-    import time
 
     for text in [
         "{" * MAX_REPLY_CHARS,
@@ -324,9 +325,6 @@ _KV_PIECES = ["a", "c", "region", "confidence", ":", "=", " ", "  ", '"', ",", "
 
 
 def test_key_value_scan_finds_what_the_regex_it_replaced_found() -> None:
-    import random
-
-    from jaxfly.grounding.parse import _key_values
 
     rng = random.Random(5)
     differ = 0

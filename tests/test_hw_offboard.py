@@ -19,9 +19,11 @@ from jaxfly.dynamics import get_preset
 from jaxfly.hw import failsafe, frames, px4
 from jaxfly.hw.endpoint import new_parser
 from jaxfly.hw.mavlink import BridgeConfig, CommandError, MavlinkBridge
+from jaxfly.hw.sitl.controllers import controller_from_policy, controller_names, get_controller
 from jaxfly.hw.sitl.physics import Controller
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from jaxfly.hw.telemetry import make_setpoint
+from jaxfly.policy.registry import get_policy
 from tests.onboard_fixtures import geometric_controller, make_pair, wait_until
 
 TRACK_TOL_M = 0.1  # the acceptance radius
@@ -309,8 +311,6 @@ def test_plain_pymavlink_client_flies_offboard(controller: Controller) -> None:
 def test_registry_cascade_flies_the_vehicle_offboard() -> None:
     # `jaxfly sitl --controller cascade`: the registry's PX4-style cascade, adapted to the
     # vehicle by hw.sitl.controllers, through the same handshake as any controller.
-    from jaxfly.hw.sitl.controllers import controller_from_policy, controller_names, get_controller
-    from jaxfly.policy.registry import get_policy
 
     assert {"raptor", "cascade"} <= set(controller_names())
     cascade = get_controller("cascade", get_preset("x500"))

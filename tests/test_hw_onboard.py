@@ -1,18 +1,29 @@
 """The onboard runtime's own pieces: replayable recordings, the run log, the stand-off."""
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxfly.hw.onboard.camera import Frame, FrameRecorder, ReplayCamera, open_camera
+from jaxfly.grounding.backends import make_backend
+from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
+from jaxfly.hw.onboard.camera import (
+    Frame,
+    FrameRecorder,
+    ReplayCamera,
+    SimCamera,
+    default_scene,
+    open_camera,
+)
 from jaxfly.hw.onboard.runlog import RunLog, read_log
-from jaxfly.hw.onboard.stages import standoff
+from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage, PlannerStage, standoff
+from jaxfly.planner.occupancy import is_occupied
+from jaxfly.world.camera import camera_extrinsic, from_pinhole, make_camera_pose
 
 
 def _frame(rng: np.random.Generator, t: float) -> Frame:
-    from jaxfly.world.camera import from_pinhole
 
     rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
     depth = rng.uniform(0.3, 5.0, (24, 32)).astype(np.float32)
@@ -82,10 +93,6 @@ def test_standoff_pulls_back_horizontally_and_never_past_the_camera() -> None:
 
 
 def test_sim_camera_and_grounding_stage_find_the_referent() -> None:
-    from jaxfly.grounding.backends import make_backend
-    from jaxfly.hw.onboard.camera import SimCamera, default_scene
-    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
-    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
 
     position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
     camera = SimCamera(lambda: (position, quaternion), defects=False)
@@ -127,12 +134,6 @@ def test_rerun_recording_holds_the_logged_entities(tmp_path: Path) -> None:
 
 
 def test_an_answer_older_than_max_age_is_no_goal() -> None:
-    import time
-
-    from jaxfly.grounding.backends import make_backend
-    from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
-    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
-    from jaxfly.world.camera import make_camera_pose
 
     reply = ScriptedReply(content='{"region": "center", "confidence": 0.9}', delay_s=0.4)
     with ReplayServer([reply]) as server, make_backend("openai", url=server.openai_url) as vlm:
@@ -151,10 +152,6 @@ def test_an_answer_older_than_max_age_is_no_goal() -> None:
 
 
 def test_planner_stage_fuses_sim_frames_and_keeps_its_map_on_a_lost_pose() -> None:
-    from jaxfly.hw.onboard.camera import SimCamera, default_scene
-    from jaxfly.hw.onboard.stages import PlannerStage
-    from jaxfly.planner.occupancy import is_occupied
-    from jaxfly.world.camera import camera_extrinsic, make_camera_pose
 
     position, quaternion = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
     camera = SimCamera(lambda: (position, quaternion), defects=False)

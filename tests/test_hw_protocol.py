@@ -1,5 +1,6 @@
 """PX4 mode table, connection strings, the endpoint's garbage accounting, the failsafe FSM."""
 
+import os
 import select
 import socket
 import struct
@@ -13,6 +14,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from jaxfly.hw import failsafe, px4
 from jaxfly.hw.endpoint import MavEndpoint, new_parser
 from jaxfly.hw.link import UdpTransport, parse_host_port, parse_url
+from jaxfly.hw.mavlink import MavlinkBridge
+from jaxfly.hw.sitl import params
 
 # ---- PX4 modes: pymavlink's own table is the independent reference -----------------------------
 
@@ -212,7 +215,6 @@ def test_a_value_out_of_a_fields_range_is_a_clear_error_and_sends_nothing() -> N
 
 
 def test_bytewise_param_roundtrip() -> None:
-    from jaxfly.hw.sitl import params
 
     spec = params.PARAMS["MAV_SYS_ID"]
     wire = params.encode_value(spec, 7)
@@ -279,10 +281,6 @@ def test_failsafe_not_engaged_ignores_stale_inputs_but_not_abort() -> None:
 
 def test_serial_link_over_a_pty() -> None:
     pytest.importorskip("serial", reason="serial links need pyserial")
-    import os
-    import time
-
-    from jaxfly.hw.mavlink import MavlinkBridge
 
     master, slave = os.openpty()
     bridge = MavlinkBridge(f"serial:{os.ttyname(slave)}:921600").start()

@@ -9,7 +9,7 @@ import pytest
 from planner_fixtures import EGO, MAP, forest_set, index, plan_one
 
 from jaxfly.planner import bspline, ego, guide, occupancy, segments, wavefront
-from jaxfly.planner.config import Status
+from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.world import geometry, scene
 
 N_FOREST = 16
@@ -190,7 +190,6 @@ def test_unrolled_wavefront_equals_the_plain_loop(unroll: int) -> None:
     # search_unroll runs several guarded steps per loop iteration (for GPUs); the paths, their
     # lengths and the failures must be the plain loop's exactly, also for depths it does not
     # divide and for searches that never reach the start (vmapped, as plan_batch runs them).
-    import dataclasses
 
     problems, grids, _ = forest_set("high", 1, 5)
     grid = index(grids, 0)
@@ -237,7 +236,6 @@ def test_fused_solver_products_plan_the_same(pillar_grid, products: str) -> None
 
 
 def test_bad_planner_settings_raise_value_error() -> None:
-    from jaxfly.planner.config import EgoConfig
 
     with pytest.raises(ValueError, match="search_window z"):
         EgoConfig(search_window=(8, 8, 40)).validate()

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import scipy.ndimage
 
-from jaxfly.planner import occupancy, raycast
+from jaxfly.planner import occupancy, raycast, wavefront
+from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.occupancy import MapConfig
 from jaxfly.world import camera, geometry, rendering, scene
 
@@ -216,8 +217,6 @@ def test_an_unknown_frame_rule_is_rejected() -> None:
 def test_a_layer_of_a_shared_stack_reads_like_its_own_map() -> None:
     # plan_batch's lanes read one stack of maps by layer; every lookup and search window must
     # be the one of that map alone, also under vmap (lanes of different layers).
-    from jaxfly.planner import wavefront
-    from jaxfly.planner.config import EgoConfig
 
     rng = np.random.default_rng(5)
     stack = jnp.asarray(rng.random((3, 40, 36, 20)) < 0.1)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.dynamics import QuadState, crazyflie, rotation_matrix
+from jaxfly.dynamics import QuadState, crazyflie, quaternion_multiply, rotation_matrix
 from jaxfly.policy import raptor
 from jaxfly.policy.raptor_checkpoint import load_checkpoint
 from jaxfly.policy.setpoint import Setpoint, hold
@@ -165,7 +165,6 @@ def test_observation_is_invariant_to_a_common_yaw_rotation() -> None:
     psi = 0.7
     q_z = jnp.array([math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)])
     rot_z = rotation_matrix(q_z)
-    from jaxfly.dynamics import quaternion_multiply
 
     turned = state.replace(
         position=rot_z @ state.position,

@@ -64,7 +64,7 @@ def test_the_users_policy_flies_and_is_told_apart_from_raptor(side_by_side):
 
 
 def test_a_policy_object_is_a_spec_too():
-    from pd_hover import make_policy
+    from pd_hover import make_policy  # importable once a fixture puts examples/ on the path
 
     made = make_policy()
     ((label, policy, params),) = load_policies(made)
@@ -129,7 +129,7 @@ def test_a_checkpoint_needs_a_raptor_spec():
 
 
 def test_two_objects_with_one_name_are_refused():
-    from pd_hover import make_policy
+    from pd_hover import make_policy  # importable once a fixture puts examples/ on the path
 
     with pytest.raises(ValueError, match="share a label"):
         load_policies([make_policy(), make_policy()])

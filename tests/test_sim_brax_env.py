@@ -6,7 +6,7 @@ import numpy as np
 from brax.envs.wrappers import training
 
 from jaxfly.dynamics import step
-from jaxfly.sim.brax_env import OBSERVATION_SIZE, HoverConfig, HoverEnv, observe
+from jaxfly.sim.brax_env import OBSERVATION_SIZE, HoverConfig, HoverEnv, observe, reward
 from jaxfly.sim.initial_state import InitialStateDistribution
 from jaxfly.sim.scenarios import get_scenario
 
@@ -39,7 +39,6 @@ def test_step_is_jaxflys_dynamics_and_the_reward_prefers_hover() -> None:
         angular_velocity=jnp.zeros(3),
         quaternion=jnp.array([1.0, 0.0, 0.0, 0.0]),
     )
-    from jaxfly.sim.brax_env import reward
 
     assert float(reward(env.config, at_rest, jnp.zeros(4))) == 1.0
     off = at_rest.replace(position=jnp.array([0.3, 0.0, 0.0]))

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from jaxfly.bench.fidelity import compare, fidelity_airframes
 from jaxfly.bench.l2f_reference import run_reference
+from jaxfly.cli import main
 from jaxfly.sim.scenarios import RECOVER
 
 N = 128  # one outcome flip is 0.78 percentage points
@@ -46,9 +51,6 @@ def test_reference_refuses_what_l2f_cannot_represent() -> None:
 
 
 def test_bench_sweep_cli_writes_its_three_parts(tmp_path) -> None:
-    import json
-
-    from jaxfly.cli import main
 
     out = tmp_path / "sweep.json"
     argv = ["bench", "sweep", "--airframes", "8", "--scale", "8", "--scaling-devices", "1"]
@@ -68,9 +70,6 @@ def test_bench_sweep_cli_writes_its_three_parts(tmp_path) -> None:
 
 
 def test_fidelity_script_exits_zero_and_writes_the_comparison(tmp_path) -> None:
-    import json
-    import subprocess
-    import sys
 
     out = tmp_path / "fidelity.json"
     cmd = [sys.executable, "scripts/fidelity_l2f.py", "--airframes", "8", "--out", str(out)]

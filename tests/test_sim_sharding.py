@@ -15,9 +15,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
+import pytest
 
 from jaxfly.cli import main
+from jaxfly.sim.sharding import resolve_devices
 from tests.policy_fixtures import shared_raptor_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,10 +139,6 @@ def test_two_process_distributed_sweep_matches_one_process(tmp_path) -> None:
 
 
 def test_device_specs_resolve_or_say_what_exists() -> None:
-    import jax
-    import pytest
-
-    from jaxfly.sim.sharding import resolve_devices
 
     assert resolve_devices("all") == jax.devices()
     assert resolve_devices("1") == jax.devices()[:1]

@@ -16,7 +16,7 @@ from jaxfly.cli import main
 from jaxfly.policy import trained
 from jaxfly.policy.setpoint import hold
 from jaxfly.policy.spec import load_policy
-from jaxfly.sim import train, train_cli
+from jaxfly.sim import train, train_options
 from jaxfly.sim.brax_env import HoverConfig, HoverEnv
 
 # A few thousand steps of a small batch: the command's whole path, not a useful policy.
@@ -92,17 +92,22 @@ def test_bad_settings_say_what_to_change(kwargs, match):
         train.TrainConfig(**kwargs)
 
 
-def test_raptor_ranges_start_from_their_preset_and_options_override_it():
+def config_from(argv):
     parser = argparse.ArgumentParser()
-    train_cli.add_training_arguments(parser)
-    nominal = train_cli.config_from(parser.parse_args([]))
-    raptor = train_cli.config_from(parser.parse_args(["--airframes", "raptor"]))
+    train_options.add_training_arguments(parser)
+    args = parser.parse_args(argv)
+    return train.config_for(args.airframes, **train_options.overrides_from(args))
+
+
+def test_raptor_ranges_start_from_their_preset_and_options_override_it():
+    nominal = config_from([])
+    raptor = config_from(["--airframes", "raptor"])
     assert nominal == train.TrainConfig()
     assert raptor == train.config_for("raptor")
     assert raptor.network.policy_hidden == (128, 128) and raptor.max_grad_norm == 1.0
     assert train.environment(raptor).config.weights == (4.0, 0.2, 0.02, 0.5, 0.01)
     flags = ["--airframes", "raptor", "--policy-hidden", "32,16", "--max-grad-norm", "2"]
-    mine = train_cli.config_from(parser.parse_args(flags))
+    mine = config_from(flags)
     assert mine.network.policy_hidden == (32, 16) and mine.max_grad_norm == 2.0
     assert mine.reward_weights == raptor.reward_weights  # what was not given stays the preset's
 
@@ -118,10 +123,8 @@ def test_raptor_ranges_start_from_their_preset_and_options_override_it():
     ],
 )
 def test_bad_training_options_say_what_to_give(flags, match):
-    parser = argparse.ArgumentParser()
-    train_cli.add_training_arguments(parser)
     with pytest.raises(ValueError, match=match):
-        train_cli.config_from(parser.parse_args(flags))
+        config_from(flags)
 
 
 def test_the_benchmark_flies_the_policy_at_each_evaluation_point(tmp_path):

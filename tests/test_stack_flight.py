@@ -1,5 +1,7 @@
 """The planner -> bridge -> RAPTOR -> dynamics loop flies around an obstacle to the goal."""
 
+import importlib.util
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,7 +44,6 @@ def test_raptor_flies_planned_trajectory_around_a_pillar() -> None:
 
 def test_the_forest_demo_flies_to_the_goal_and_draws_it(tmp_path) -> None:
     # scripts/fly_forest.py whole (the forest demo): 16 cylinders and a wall over 14 m, replanned.
-    import importlib.util
 
     spec = importlib.util.spec_from_file_location("fly_forest", "scripts/fly_forest.py")
     script = importlib.util.module_from_spec(spec)

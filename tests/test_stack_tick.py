@@ -15,7 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxfly.hw.onboard.stages import PlannerStage
 from jaxfly.planner import BridgeConfig, FsmConfig, Mode, Report, Status, occupancy
+from jaxfly.sim import vln
+from jaxfly.sim.episode import _programs
+from jaxfly.sim.vln_program import VlnProgram
 from jaxfly.stack import tick as stack_tick
 from jaxfly.world import geometry, scene
 
@@ -101,10 +105,6 @@ def test_the_bridge_must_run_at_the_fsm_rate() -> None:
 
 
 def test_the_simulator_and_the_onboard_stack_fly_the_same_indoor_limits():
-    from jaxfly.hw.onboard.stages import PlannerStage
-    from jaxfly.sim import vln
-    from jaxfly.sim.episode import _programs
-    from jaxfly.sim.vln_program import VlnProgram
 
     indoor = stack_tick.indoor_config()
     assert (indoor.ego.max_vel, indoor.ego.max_acc, indoor.ego.max_refines) == (1.0, 2.0, 12)

@@ -17,6 +17,9 @@ import argparse
 import os
 import time
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from jaxfly.bench.common import (
@@ -27,6 +30,7 @@ from jaxfly.bench.common import (
     time_repeated,
     write_report,
 )
+from jaxfly.world import camera, layouts, mjcf, rendering
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,10 +62,6 @@ def _cores() -> int:
 
 def mj_multiray_rays_per_s(scene: object, pose: object, intrinsics: object, budget: int) -> float:
     """Rays/s of ``mujoco.mj_multiRay`` casting one camera's pixel rays on the scene's MJCF."""
-    import mujoco
-
-    from jaxfly.world import camera, mjcf
-
     model = mujoco.MjModel.from_xml_string(mjcf.scene_mjcf(scene).xml)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -77,11 +77,6 @@ def mj_multiray_rays_per_s(scene: object, pose: object, intrinsics: object, budg
 
 
 def _row(args: argparse.Namespace, batch: int, width: int, height: int) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from jaxfly.world import camera, layouts, rendering
-
     intr = camera.d435i_colour(width, height)
     cfg = rendering.RenderConfig(rgb=args.rgb)
     key = jax.random.key(args.seed)

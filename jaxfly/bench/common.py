@@ -12,6 +12,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
+
 
 def parse_list(text: str, cast: Callable[[str], Any] = str) -> list[Any]:
     """Parses ``"a,b,c"`` into a list, casting each item; raises ValueError on empty input."""
@@ -63,8 +65,6 @@ def parse_overrides(default: Any, text: str, flag: str) -> Any:
 
 def device_description() -> str:
     """The accelerator JAX runs on, e.g. ``"gpu: NVIDIA H100 80GB HBM3"`` or ``"cpu: 2 cores"``."""
-    import jax
-
     device = jax.devices()[0]
     if device.platform == "cpu":
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -74,8 +74,6 @@ def device_description() -> str:
 
 def block(tree: Any) -> Any:
     """Waits for every array of a pytree (so the clock measures the work, not the dispatch)."""
-    import jax
-
     return jax.block_until_ready(tree)
 
 

@@ -27,6 +27,9 @@ import time
 from collections import Counter
 from typing import Any
 
+import numpy as np
+
+from jaxfly import xla_cpu
 from jaxfly.bench import faults_closed_loop
 from jaxfly.bench.common import (
     CAMPAIGN_EXAMPLES,
@@ -36,6 +39,19 @@ from jaxfly.bench.common import (
     print_table,
     write_report,
 )
+from jaxfly.dynamics import get_preset
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import make_backend
+from jaxfly.grounding.fuzz import JSON, contract_problem, payload_mutations, random_reply
+from jaxfly.grounding.grid import GRID_MODES
+from jaxfly.grounding.parse import parse_reply
+from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
+from jaxfly.hw import px4
+from jaxfly.hw.sitl.client import SitlClient
+from jaxfly.hw.sitl.controllers import get_controller
+from jaxfly.hw.sitl.fuzz import campaign, telemetry_problems
+from jaxfly.hw.sitl.telemetry_out import DEFAULT_RATES
+from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 from jaxfly.sim.vln_faults import FAULTS
 
 CAMPAIGNS = ("sitl", "parse", "http", "closed_loop")
@@ -67,10 +83,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _parse_campaign(n: int, seed: int) -> dict[str, Any]:
-    from jaxfly.grounding.fuzz import contract_problem, random_reply  # noqa: PLC0415
-    from jaxfly.grounding.grid import GRID_MODES  # noqa: PLC0415
-    from jaxfly.grounding.parse import parse_reply  # noqa: PLC0415
-
     grid, rng = GRID_MODES["3x3"], random.Random(seed)
     findings, seconds, slowest, valid = [], [], (0.0, 0), 0
     for _ in range(n):
@@ -99,13 +111,6 @@ def _parse_campaign(n: int, seed: int) -> dict[str, Any]:
 
 
 def _http_campaign(n: int, seed: int) -> dict[str, Any]:
-    import numpy as np  # noqa: PLC0415
-
-    from jaxfly.grounding.backend_types import GroundingRequest  # noqa: PLC0415
-    from jaxfly.grounding.backends import make_backend  # noqa: PLC0415
-    from jaxfly.grounding.fuzz import JSON, payload_mutations  # noqa: PLC0415
-    from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply  # noqa: PLC0415
-
     image = np.random.default_rng(seed).integers(0, 255, size=(48, 64, 3), dtype=np.uint8)
     request = GroundingRequest(image=image, instruction="go to the trash bin")
     cases = payload_mutations(random.Random(seed), n)
@@ -141,16 +146,7 @@ def _http_campaign(n: int, seed: int) -> dict[str, Any]:
 
 
 def _sitl_campaign(n: int, seed: int, controller_name: str) -> dict[str, Any]:
-    from jaxfly import xla_cpu  # noqa: PLC0415
-
     xla_cpu.synchronous_dispatch()  # as `jaxfly sitl` runs
-    from jaxfly.dynamics import get_preset  # noqa: PLC0415
-    from jaxfly.hw import px4  # noqa: PLC0415
-    from jaxfly.hw.sitl.client import SitlClient  # noqa: PLC0415
-    from jaxfly.hw.sitl.controllers import get_controller  # noqa: PLC0415
-    from jaxfly.hw.sitl.fuzz import campaign, telemetry_problems  # noqa: PLC0415
-    from jaxfly.hw.sitl.telemetry_out import DEFAULT_RATES  # noqa: PLC0415
-    from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle  # noqa: PLC0415
 
     client = SitlClient()
     controller = get_controller(controller_name, get_preset("x500"))

@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import argparse
 
+import jax
+import jax.numpy as jnp
+
 from jaxfly.bench.common import (
     device_description,
     parse_list,
@@ -21,6 +24,9 @@ from jaxfly.bench.common import (
     time_repeated,
     write_report,
 )
+from jaxfly.sim.episode import LAB_MAP
+from jaxfly.stack import fusion
+from jaxfly.world import camera, depth_model, layouts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,13 +41,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _row(args: argparse.Namespace, lanes: int) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from jaxfly.sim.episode import LAB_MAP
-    from jaxfly.stack import fusion
-    from jaxfly.world import camera, depth_model, layouts
-
     intr = camera.D435I_COLOUR_640X480.scaled(args.image_scale)
     k_layout, k_pose, k_sense = jax.random.split(jax.random.key(args.seed), 3)
     scenes = layouts.generate(args.scene, k_layout, count=lanes).scene
@@ -99,8 +98,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _report(args: argparse.Namespace, rows: list[dict]) -> dict:
     """The JSON report of the rows so far."""
-    from jaxfly.sim.episode import LAB_MAP
-
     return {
         "benchmark": "fusion",
         "device": device_description(),

@@ -24,7 +24,23 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import make_backend
+from jaxfly.grounding.grid import axis_centres, axis_starts, get_grid_mode
+from jaxfly.grounding.host import project_cell_host
+from jaxfly.grounding.imageio import jpeg_base64
+from jaxfly.grounding.parse import parse_reply
+from jaxfly.grounding.pipeline import assemble_result
+from jaxfly.grounding.project import make_projection_params, project_cell
+from jaxfly.grounding.replay_server import GOOD_REPLY, ReplayServer, ScriptedReply
+from jaxfly.stack.supervisor import SupervisorConfig, init_supervisor, supervisor_step
+from jaxfly.world.camera import camera_extrinsic, d435i_colour, make_camera_pose
+from jaxfly.world.depth_model import sensed_numpy
+from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room
 
 if TYPE_CHECKING:  # annotations only: heavy imports stay inside run() so --help is instant
     from jaxfly.grounding.grid import GridSpec
@@ -77,8 +93,6 @@ def _latency(samples: list[float]) -> dict:
 
 def _vlm_timing(args: argparse.Namespace, request: object) -> dict:
     """TTFT and total time of ``--vlm-queries`` streamed queries (Table II)."""
-    from jaxfly.grounding.backends import make_backend
-    from jaxfly.grounding.replay_server import GOOD_REPLY, ReplayServer, ScriptedReply
 
     def measure(url: str, backend_name: str, model: str | None) -> list:
         options = {"url": url} | ({"model": model} if model else {})
@@ -116,8 +130,6 @@ def numpy_project(
     cell: int,
 ) -> np.ndarray:
     """Reference back-projection in numpy (median valid depth, eq. 1, camera -> world)."""
-    from jaxfly.grounding.grid import axis_centres, axis_starts
-
     h, w = depth.shape
     row, col = divmod(cell, grid.cols)
     v0, v1 = axis_starts(h, grid.rows)[row : row + 2]
@@ -144,12 +156,6 @@ def numpy_project(
 
 
 def _frame(width: int, height: int) -> tuple:
-    import jax
-
-    from jaxfly.world.camera import camera_extrinsic, d435i_colour, make_camera_pose
-    from jaxfly.world.depth_model import sensed_numpy
-    from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room
-
     intrinsics = d435i_colour(width, height)
     rotation, translation = camera_extrinsic((0.05, 0.0, 0.0), np.deg2rad(15.0))
     pose = make_camera_pose((0.0, 0.0, 1.0), (1, 0, 0, 0), rotation, translation)
@@ -185,20 +191,6 @@ def _print_vlm(vlm: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints a table and optionally writes JSON."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxfly.grounding.backend_types import GroundingRequest
-    from jaxfly.grounding.backends import make_backend
-    from jaxfly.grounding.grid import get_grid_mode
-    from jaxfly.grounding.host import project_cell_host
-    from jaxfly.grounding.imageio import jpeg_base64
-    from jaxfly.grounding.parse import parse_reply
-    from jaxfly.grounding.pipeline import assemble_result
-    from jaxfly.grounding.project import make_projection_params, project_cell
-    from jaxfly.grounding.replay_server import ReplayServer, ScriptedReply
-    from jaxfly.stack.supervisor import SupervisorConfig, init_supervisor, supervisor_step
-
     if args.queries < 1 or args.vlm_queries < 1:
         raise ValueError("--queries and --vlm-queries must be >= 1")
     grid = get_grid_mode(args.grid)

@@ -16,6 +16,7 @@ import json
 import sys
 import time
 
+import foundation_policy  # the reference policy (NumPy; it never starts JAX)
 import numpy as np
 
 from jaxfly.dynamics.l2f_reference import L2F_BATCH_SIZES, L2FBatch
@@ -41,8 +42,6 @@ def fly(documents: list[dict], seed: int, steps: int) -> dict[str, np.ndarray]:
         ``position, quaternion, velocity, angular_velocity, rotor_state`` (initial states, (N, .)),
         ``observations`` (steps, N, 18) and ``wall_s`` (the closed loop only, setup excluded).
     """
-    import foundation_policy  # the reference policy (NumPy)
-
     policy = foundation_policy.QuadrotorPolicy()
     initial, recorded, wall, offset = [], [], 0.0, 0
     for size in chunks(len(documents)):

@@ -32,10 +32,17 @@ import sys
 import time
 from typing import Any
 
+import jax
 import numpy as np
 
-from jaxfly import compile_cache
+from jaxfly import compile_cache, xla_cpu
 from jaxfly.bench.common import device_description, print_table, write_report
+from jaxfly.bench.onboard_load import ProcessLoads, start_loads
+from jaxfly.dynamics import get_preset, hover_state, step
+from jaxfly.hw.mavlink import MavlinkBridge
+from jaxfly.hw.telemetry import make_setpoint
+from jaxfly.policy.registry import get_policy
+from jaxfly.policy.setpoint import hold
 
 COLUMNS = (
     "phase", "ticks", "policy_p50_us", "policy_p99_us", "jitter_p99_us", "tick_p99_us",
@@ -100,11 +107,6 @@ class ClosedLoop:
 
     def __init__(self, policy_name: str, checkpoint: str | None, airframe: str, rate: int,
                  device: str = "cpu") -> None:  # fmt: skip
-        import jax  # noqa: PLC0415
-
-        from jaxfly.dynamics import get_preset, hover_state, step  # noqa: PLC0415
-        from jaxfly.policy.registry import get_policy  # noqa: PLC0415
-        from jaxfly.policy.setpoint import hold  # noqa: PLC0415
 
         options: dict[str, Any] = {"control_rate_hz": rate}
         if checkpoint is not None:
@@ -217,12 +219,9 @@ def _start_vehicle(bridge_port: int) -> subprocess.Popen:
 
 def run(args: argparse.Namespace) -> int:
     """Runs both phases and reports."""
-    from jaxfly import xla_cpu  # noqa: PLC0415
-
     xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
     # A fixed-rate loop: no worker-thread wake-up per call.
     args.synchronous_dispatch = xla_cpu.synchronous_dispatch()
-    from jaxfly.bench.onboard_load import ProcessLoads, start_loads  # noqa: PLC0415
 
     if args.rate not in (100, 400) or args.duration <= 0:
         raise ValueError("--rate must be 100 or 400 and --duration > 0")
@@ -238,9 +237,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, start_loads: Any) -> int:
     """Both phases with the load started by ``start_loads(planner_hz, grounding_hz)``."""
-    from jaxfly.hw.mavlink import MavlinkBridge  # noqa: PLC0415
-    from jaxfly.hw.telemetry import make_setpoint  # noqa: PLC0415
-
     loop = ClosedLoop(args.policy, args.checkpoint, args.airframe, args.rate, args.device)
     bridge = vehicle = None
     if not args.no_vehicle:

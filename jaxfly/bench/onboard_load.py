@@ -13,12 +13,28 @@ Each task records its latency per run and how often it fell behind its period.
 
 from __future__ import annotations
 
+import multiprocessing
+import queue
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import numpy as np
+
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import make_backend, oracle_key
+from jaxfly.grounding.pipeline import ground_once
+from jaxfly.grounding.project import make_projection_params
+from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.ego import make_request, plan
+from jaxfly.planner.forest import forest_problem
+from jaxfly.planner.occupancy import MapConfig, grid_from_scene
+from jaxfly.world.camera import d435i_colour, make_camera_pose
+from jaxfly.world.forest import DENSITIES
+from jaxfly.world.rendering import render_numpy
+from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room
 
 
 class PeriodicTask:
@@ -61,14 +77,6 @@ class PeriodicTask:
 
 def planner_task() -> Callable[[int], None]:
     """A jitted EGO-Planner replan on a fixed forest (compiled before it is returned)."""
-    import jax  # noqa: PLC0415
-
-    from jaxfly.planner.config import EgoConfig  # noqa: PLC0415
-    from jaxfly.planner.ego import make_request, plan  # noqa: PLC0415
-    from jaxfly.planner.forest import forest_problem
-    from jaxfly.planner.occupancy import MapConfig, grid_from_scene  # noqa: PLC0415
-    from jaxfly.world.forest import DENSITIES  # noqa: PLC0415
-
     cfg, map_cfg = EgoConfig(), MapConfig()
     problem = forest_problem(jax.random.PRNGKey(0), DENSITIES["mid"])
     start, goal = np.asarray(problem.start), np.asarray(problem.goal)
@@ -87,14 +95,6 @@ def planner_task() -> Callable[[int], None]:
 
 def grounding_task() -> Callable[[int], None]:
     """One grounding query per call: render, oracle, parse, back-project."""
-    from jaxfly.grounding.backend_types import GroundingRequest  # noqa: PLC0415
-    from jaxfly.grounding.backends import make_backend, oracle_key  # noqa: PLC0415
-    from jaxfly.grounding.pipeline import ground_once  # noqa: PLC0415
-    from jaxfly.grounding.project import make_projection_params  # noqa: PLC0415
-    from jaxfly.world.camera import d435i_colour, make_camera_pose  # noqa: PLC0415
-    from jaxfly.world.rendering import render_numpy  # noqa: PLC0415
-    from jaxfly.world.rooms import FIRST_OBJECT, Upright, cylinder_room  # noqa: PLC0415
-
     width, height = 640, 480
     intrinsics = d435i_colour(width, height)
     scene = cylinder_room([Upright(3.0, 0.3, 0.3, 0.8)])
@@ -173,9 +173,6 @@ class ProcessLoads:
             ValueError: If the child could not start its tasks (e.g. a package is missing).
             RuntimeError: If it did not report within ``timeout_s``.
         """
-        import multiprocessing  # noqa: PLC0415
-        import queue  # noqa: PLC0415
-
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs JAX threads
         status, self._stop, self._out = ctx.Queue(), ctx.Event(), ctx.Queue()
         self._proc = ctx.Process(

@@ -17,7 +17,19 @@ import dataclasses
 import json
 import time
 
-from jaxfly import compile_cache
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfly import compile_cache, xla_cpu
+from jaxfly.bench import plan_figures, plan_optax
+from jaxfly.bench.common import device_description, parse_overrides
+from jaxfly.bench.profile import kernel_profile
+from jaxfly.planner import batch as flat
+from jaxfly.planner import ego, forest
+from jaxfly.planner.batch import BatchConfig, take
+from jaxfly.planner.config import EgoConfig
+from jaxfly.world.forest import DENSITIES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -116,16 +128,12 @@ def problem_key(seed: int, density: str) -> int:
     by the name, not by its place in ``--density``, so ``--density mid`` and ``--density
     low,mid,high`` time the same mid problems.
     """
-    from jaxfly.world.forest import DENSITIES
-
     if density not in DENSITIES:
         raise ValueError(f"unknown density {density!r}: choose among {sorted(DENSITIES)}")
     return seed * 1000 + list(DENSITIES).index(density)
 
 
 def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
-    from jaxfly.world.forest import DENSITIES
-
     try:
         batches = [int(b) for b in args.batch.split(",") if b]
     except ValueError as err:
@@ -151,17 +159,11 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
 
 def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
     """``--batch-config`` applied to ``planner.batch.BatchConfig()``."""
-    from jaxfly.bench.common import parse_overrides
-    from jaxfly.planner.batch import BatchConfig
-
     return parse_overrides(BatchConfig(), getattr(args, "batch_config", ""), "--batch-config")
 
 
 def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
     """The bench's ``EgoConfig``: ``--planner-config``, then ``--solver-config`` on both stages."""
-    from jaxfly.bench.common import parse_overrides
-    from jaxfly.planner.config import EgoConfig
-
     cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
     cfg = parse_overrides(cfg, getattr(args, "planner_config", ""), "--planner-config")
     text = getattr(args, "solver_config", "")
@@ -179,8 +181,6 @@ def _lanes(args: argparse.Namespace, problems: int) -> int:
 
 def _chunks(count: int, batch: int) -> list:
     """Index chunks of ``batch`` problems covering the set (tiled when batch > count)."""
-    import numpy as np
-
     reps = -(-batch // count)
     idx = np.concatenate([np.arange(count)] * reps)
     return [idx[i : i + batch] for i in range(0, len(idx) - batch + 1, batch)]
@@ -188,7 +188,6 @@ def _chunks(count: int, batch: int) -> list:
 
 def _take(tree, idx):  # noqa: ANN001, ANN202
     # Imported here: jax must not load before run() has set the XLA:CPU flags.
-    from jaxfly.planner.batch import take
 
     return take(tree, idx)
 
@@ -199,7 +198,6 @@ def _inputs(grids, requests, shared: bool):  # noqa: ANN001, ANN202
     (Their grids, their requests), or with ``shared`` (every grid, their requests, which grid
     each request plans on: ``plan_batch``'s ``grid_index``).
     """
-    import jax.numpy as jnp
 
     def of(idx):  # noqa: ANN001, ANN202
         if shared:
@@ -211,9 +209,6 @@ def _inputs(grids, requests, shared: bool):  # noqa: ANN001, ANN202
 
 def _solve_all(batched, inputs, count: int):  # noqa: ANN001, ANN202
     """Plans every problem once (chunks of up to 256) for the quality figures."""
-    import jax
-    import numpy as np
-
     size = min(count, 256)
     outs = []
     for start in range(0, count, size):
@@ -231,9 +226,6 @@ def _timings(fn, inputs, chunks, repeats: int):  # noqa: ANN001, ANN202
     Also returns each call's (cost evaluations, optimiser rounds), summed over its problems, and
     its batch steps when ``fn`` returns ``(result, steps)`` (``plan_batch_with_steps``).
     """
-    import jax
-    import numpy as np
-
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*inputs(chunks[0])))
     compile_s = time.perf_counter() - t0
@@ -254,18 +246,10 @@ def _timings(fn, inputs, chunks, repeats: int):  # noqa: ANN001, ANN202
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints a table, writes the JSON report."""
     batches, densities = _parse(args)
-    from jaxfly import xla_cpu
 
     small_loops = args.small_loops == "on" and xla_cpu.hoist_small_loops()
     # Before the first computation, like the small-loop setting (no effect once JAX has started).
     synchronous = args.dispatch == "sync" and xla_cpu.synchronous_dispatch()
-    import jax
-    import numpy as np
-
-    from jaxfly.bench import plan_figures, plan_optax
-    from jaxfly.bench.common import device_description
-    from jaxfly.planner import ego, forest
-    from jaxfly.world.forest import DENSITIES
 
     cfg = planner_config(args)
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
@@ -273,8 +257,6 @@ def run(args: argparse.Namespace) -> int:
     many = dataclasses.replace(cfg, search_unroll=args.search_unroll)  # same plans, any value
     batch_cfg = batch_config(args) if args.batched == "flat" else None  # the one recorded, too
     if args.batched == "flat":
-        from jaxfly.planner import batch as flat
-
         # Also returns the batch steps (the timed rows report them; _solve_all drops them).
         batched = jax.jit(
             lambda g, r, i=None: flat.plan_batch_with_steps(
@@ -318,8 +300,6 @@ def run(args: argparse.Namespace) -> int:
             if len(steps):
                 row["steps"] = plan_figures.step_figures(times, work, steps, _lanes(args, batch))
             if args.profile:
-                from jaxfly.bench.profile import kernel_profile
-
                 c = chunks[0]
                 row["profile"] = kernel_profile(fn, *inputs(c), top=args.profile_top or None)
             rows.append(row)

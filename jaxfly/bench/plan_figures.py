@@ -6,16 +6,17 @@ that each can be checked on its own (``time_breakdown`` on a known split, say).
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfly.planner import bspline
+from jaxfly.planner.config import Status
+from jaxfly.world import geometry
+
 
 def quality(problems, result) -> dict:  # noqa: ANN001
     """Success rate, worst clearance and median path ratio over the successful plans."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxfly.planner import bspline
-    from jaxfly.planner.config import Status
-    from jaxfly.world import geometry
 
     def one(sc, sp, start, goal):  # noqa: ANN001, ANN202
         t = jnp.linspace(0.0, 1.0, 800) * sp.duration
@@ -50,8 +51,6 @@ def step_figures(times_s, work, steps, lanes: int) -> dict:  # noqa: ANN001
     waits, low when a long tail of busy lanes keeps the batch stepping (the tail's own smaller
     batch, ``BatchConfig.tail_fraction``, counts its lanes only).
     """
-    import numpy as np
-
     steps = np.asarray(steps, float).reshape(-1, 3)
     return {
         "steps_median": float(np.median(steps[:, 0])),
@@ -68,8 +67,6 @@ def time_breakdown(times_s, work) -> dict:  # noqa: ANN001
     ``time = fixed + per_round * rounds + per_evaluation * evaluations`` over the problems, with
     the medians of both counts: where a plan's time goes, measured from the same calls.
     """
-    import numpy as np
-
     design = np.column_stack([np.ones(len(times_s)), work[:, 1], work[:, 0]])
     fixed, per_round, per_eval = np.linalg.lstsq(design, np.asarray(times_s) * 1e6, rcond=None)[0]
     return {

@@ -9,6 +9,15 @@ from __future__ import annotations
 
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optax.tree_utils as otu
+
+from jaxfly.planner import costs, ego, lbfgs, round_state
+from jaxfly.planner.batch import take
+
 
 def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     """Our L-BFGS against ``optax.lbfgs`` (zoom line search) on EGO's first run.
@@ -18,15 +27,6 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     and gradient tolerance; both get the objective through ``jax.value_and_grad``, so only the
     solvers differ. Returns median single-problem times, iterations and the final-cost ratio.
     """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    import optax
-    import optax.tree_utils as otu
-
-    from jaxfly.planner import costs, ego, lbfgs, round_state
-    from jaxfly.planner.batch import take
-
     tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
 
     def setup(req):  # noqa: ANN001, ANN202

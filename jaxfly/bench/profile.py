@@ -16,6 +16,8 @@ import tempfile
 from collections.abc import Callable
 from typing import Any
 
+import jax
+
 
 def _leaves(events: list) -> list:
     """The events of one trace line that contain no other.
@@ -64,8 +66,6 @@ def kernel_profile(fn: Callable[..., Any], *args: Any, top: int | None = 25) -> 
     Raises:
         RuntimeError: If the profiler wrote no trace.
     """
-    import jax
-
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
             jax.block_until_ready(fn(*args))

@@ -9,8 +9,16 @@ compiled ``vectorN`` batch from Python, one call per step. ``compile_s`` is the 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 from collections.abc import Callable
 from typing import Any
+
+import jax
+import numpy as np
 
 from jaxfly import compile_cache
 from jaxfly.bench.common import (
@@ -23,6 +31,10 @@ from jaxfly.bench.common import (
     time_repeated,
     write_report,
 )
+from jaxfly.dynamics import hover_state, index_airframe, sample_airframes
+from jaxfly.dynamics.backends import build, from_layout, to_layout, vmap_init, vmap_step_in_layout
+from jaxfly.dynamics.l2f_json import airframe_to_l2f, l2f_template
+from jaxfly.dynamics.l2f_reference import L2F_BATCH_SIZES
 
 BACKENDS = ("analytic", "mjx", "l2f")
 # vmapped mjx.step on XLA:CPU can hang at >= ~3072 worlds.
@@ -67,10 +79,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _problem(batch: int, seed: int) -> tuple[Any, Any, Any]:
     """Sampled airframes, hover states and fixed actions (hover plus a per-rotor offset)."""
-    import jax
-
-    from jaxfly.dynamics import hover_state, sample_airframes
-
     airframes = sample_airframes(jax.random.key(seed), batch)
     offset = jax.random.uniform(jax.random.key(seed + 1), (batch, 4), minval=-0.02, maxval=0.02)
 
@@ -84,10 +92,6 @@ def _problem(batch: int, seed: int) -> tuple[Any, Any, Any]:
 
 def _rollout_fn(name: str, airframes: Any, steps: int) -> tuple[Callable, tuple]:
     """A jitted ``steps``-step scan of the backend's batched step and its arguments (in layout)."""
-    import jax
-
-    from jaxfly.dynamics.backends import build, to_layout, vmap_init, vmap_step_in_layout
-
     backend, params_first = build(name, airframes)
     batched_step = vmap_step_in_layout(backend, params_first)
 
@@ -108,10 +112,6 @@ def _rollout_fn(name: str, airframes: Any, steps: int) -> tuple[Callable, tuple]
 def _jaxfly_row(
     name: str, batch: int, steps: int, seed: int, min_seconds: float, check: bool
 ) -> dict[str, Any]:
-    import jax
-    import numpy as np
-
-    from jaxfly.dynamics.backends import from_layout, to_layout
 
     airframes, states0, actions0 = _problem(batch, seed)
     backend, batched_step, rollout, init, params = _rollout_fn(name, airframes, steps)
@@ -146,18 +146,6 @@ def _jaxfly_row(
 
 def _l2f_row(batch: int, steps: int, seed: int, min_seconds: float, threads: int) -> dict[str, Any]:
     """Times l2f on the same sampled airframes, in a clean child process (see l2f_worker)."""
-    import json
-    import os
-    import subprocess
-    import sys
-    import tempfile
-
-    import numpy as np
-
-    from jaxfly.dynamics import index_airframe
-    from jaxfly.dynamics.l2f_json import airframe_to_l2f, l2f_template
-    from jaxfly.dynamics.l2f_reference import L2F_BATCH_SIZES
-
     if batch not in L2F_BATCH_SIZES:
         raise ValueError(f"l2f is compiled for batch sizes {L2F_BATCH_SIZES}; {batch} is not one")
     airframes, _, actions = _problem(batch, seed)
@@ -181,8 +169,6 @@ def _columns(rows: list[dict[str, Any]]) -> tuple[str, ...]:
 
 
 def _on_cpu() -> bool:
-    import jax
-
     return jax.devices()[0].platform == "cpu"
 
 

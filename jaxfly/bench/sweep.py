@@ -21,14 +21,22 @@ efficiency = steps/s on d devices / (d x steps/s on 1 device).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
 import tempfile
 import time
 
+import jax.numpy as jnp
+
 from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, parse_list, print_table, write_report
+from jaxfly.bench.fidelity import compare
+from jaxfly.dynamics.backends import get_backend
+from jaxfly.policy.registry import get_policy
+from jaxfly.sim.scenarios import get_scenario
+from jaxfly.sim.sweep import SweepConfig, run_episodes, run_sweep, sample_problem
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -82,8 +90,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -> dict:
-    from jaxfly.sim.sweep import SweepConfig, run_sweep
-
     result = run_sweep(
         SweepConfig(
             airframes=n, seed=args.seed, devices=devices or args.devices, checkpoint=args.checkpoint
@@ -117,15 +123,6 @@ def _variant(text: str) -> dict:
 
 def _variant_row(n: int, args: argparse.Namespace, variant: dict) -> dict:
     """One closed-loop variant (see ``--variants``) on the default sweep's problem."""
-    import dataclasses
-
-    import jax.numpy as jnp
-
-    from jaxfly.dynamics.backends import get_backend
-    from jaxfly.policy.registry import get_policy
-    from jaxfly.sim.scenarios import get_scenario
-    from jaxfly.sim.sweep import SweepConfig, run_episodes, sample_problem
-
     config = SweepConfig(airframes=n, seed=args.seed, checkpoint=args.checkpoint)
     scenario = get_scenario(config.scenario)
     policy, shared = get_policy("raptor", checkpoint=args.checkpoint)
@@ -168,7 +165,6 @@ def _first_run_child(argv: list[str]) -> int:
     start = time.perf_counter()
     n, cache = int(argv[0]), argv[1]
     compile_cache.configure(cache, min_compile_s=0.0)
-    from jaxfly.sim.sweep import SweepConfig, run_sweep
 
     imported = time.perf_counter()
     result = run_sweep(SweepConfig(airframes=n, checkpoint=argv[2] if len(argv) > 2 else None))
@@ -212,8 +208,6 @@ def run(args: argparse.Namespace) -> int:
         "compile_cache": compile_cache.in_use(),
     }
     if not args.skip_reference:
-        from jaxfly.bench.fidelity import compare
-
         head = compare(
             args.airframes, seed=args.seed, checkpoint=args.checkpoint, devices=args.devices
         )

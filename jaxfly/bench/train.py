@@ -30,7 +30,7 @@ from jaxfly.dynamics import Airframe, crazyflie
 from jaxfly.dynamics.backends import get_backend
 from jaxfly.policy import trained
 from jaxfly.policy.registry import get_policy
-from jaxfly.sim import rollout, train, train_cli
+from jaxfly.sim import rollout, train, train_options
 from jaxfly.sim.metrics import summarize
 from jaxfly.sim.scenarios import get_scenario
 from jaxfly.sim.sweep import SweepConfig, run_episodes, sample_problem
@@ -45,7 +45,7 @@ COMPILE_EVENTS = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options."""
-    train_cli.add_training_arguments(parser)
+    train_options.add_training_arguments(parser)
     parser.add_argument(
         "--eval-airframes", type=int, default=1024, help="airframes of each sweep (1024)"
     )
@@ -202,7 +202,7 @@ def measure(
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark, prints the curve and the verdict, writes the JSON report."""
     report = measure(
-        train_cli.config_from(args),
+        train.config_for(args.airframes, **train_options.overrides_from(args)),
         args.eval_airframes,
         args.target,
         args.target_of_raptor,

@@ -23,6 +23,9 @@ from collections.abc import Callable
 import numpy as np
 
 from jaxfly.bench.common import device_description, parse_list, print_table, write_report
+from jaxfly.grounding.oracle import OracleParams
+from jaxfly.sim import vln
+from jaxfly.sim.vln_profile import stage_rows, stage_times
 
 ORACLES = ("paper", "perfect")
 
@@ -43,9 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _row(args: argparse.Namespace, n: int) -> dict:
-    from jaxfly.grounding.oracle import OracleParams
-    from jaxfly.sim import vln
-
     cfg = vln.VlnConfig(scene=args.scene, duration_s=args.duration, plan_lanes=args.plan_lanes)
     oracle = (
         OracleParams(p_not_visible_present=0.0, p_modal_region=1.0)
@@ -72,8 +72,6 @@ def _row(args: argparse.Namespace, n: int) -> dict:
         "plans": int(np.sum(out["plans"])),
     }
     if args.stages:
-        from jaxfly.sim.vln_profile import stage_times
-
         row["stages"] = stage_times(cfg, episodes, oracle, args.repeats)
     return row
 
@@ -110,8 +108,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_stages(result: dict) -> None:
-    from jaxfly.sim.vln_profile import stage_rows
-
     print(f"stages at camera period {result['period']} ({result['episodes']} episodes):")
     print_table(
         stage_rows(result), ["stage", "s_per_call", "calls_per_sim_s", "s_per_sim_s", "share"]

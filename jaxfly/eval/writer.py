@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from jaxfly.ground_cli import json_ready
+from jaxfly.jsonsafe import json_ready
 from jaxfly.sim.episode_metrics import FAILURES
 
 

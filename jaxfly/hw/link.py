@@ -168,7 +168,7 @@ class SerialTransport:
 
     def __init__(self, device: str, baud: int) -> None:
         try:
-            import serial  # noqa: PLC0415
+            import serial  # pyserial: optional, only for a serial link
         except ImportError as err:
             raise ValueError("serial MAVLink links need pyserial: `pip install pyserial`") from err
         try:

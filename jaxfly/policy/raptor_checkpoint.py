@@ -16,6 +16,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 OBSERVATION_DIM = 22
@@ -128,8 +129,6 @@ def load_checkpoint(path: str | Path | None = None) -> RaptorCheckpoint:
         FileNotFoundError: If the file does not exist (the message says what to do).
         ValueError: If the file is not a RAPTOR Dense-GRU-Dense checkpoint of the expected sizes.
     """
-    import h5py  # heavy; only needed here
-
     path = default_checkpoint_path() if path is None else Path(path)
     if not path.is_file():
         raise FileNotFoundError(

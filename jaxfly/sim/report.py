@@ -153,7 +153,7 @@ def write_csv(result: SweepResult, out: Path) -> Path:
 
 
 def _pyplot() -> Any:
-    import matplotlib
+    import matplotlib  # the file backend is chosen only when a figure is written
 
     matplotlib.use("Agg")  # file output only; never open a window
     import matplotlib.pyplot as plt

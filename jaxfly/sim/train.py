@@ -161,15 +161,26 @@ def _has_device_put_replicated() -> bool:
         return False
 
 
-def config_for(airframes: str, **overrides: Any) -> TrainConfig:
+def config_for(
+    airframes: str, policy_hidden: tuple[int, ...] | None = None, **overrides: Any
+) -> TrainConfig:
     """The run on ``airframes`` from its preset (:data:`PRESETS`), ``overrides`` on top.
+
+    Args:
+        airframes: One of :data:`AIRFRAMES`.
+        policy_hidden: The policy MLP's hidden sizes (None: the preset's network).
+        **overrides: Other :class:`TrainConfig` fields.
 
     Raises:
         ValueError: For unknown ``airframes`` or settings (TrainConfig's checks).
     """
     if airframes not in PRESETS:
         raise ValueError(f"unknown --airframes {airframes!r}; choose from {', '.join(AIRFRAMES)}")
-    return TrainConfig(airframes=airframes, **{**PRESETS[airframes], **overrides})
+    settings = {**PRESETS[airframes], **overrides}
+    if policy_hidden is not None:
+        network = settings.get("network", trained.TrainedConfig())
+        settings["network"] = dataclasses.replace(network, policy_hidden=tuple(policy_hidden))
+    return TrainConfig(airframes=airframes, **settings)
 
 
 def network(cfg: TrainConfig) -> trained.TrainedConfig:
@@ -285,10 +296,10 @@ def write(result: TrainResult, cfg: TrainConfig, out: Path) -> list[Path]:
 
 
 def _curve_png(result: TrainResult, cfg: TrainConfig, out: Path) -> Path:
-    import matplotlib  # noqa: PLC0415 - plotting only when a run is written
+    import matplotlib  # the file backend is chosen only when a curve is written
 
     matplotlib.use("Agg")  # file output only; never open a window
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     steps, rewards = zip(*result.curve, strict=True) if result.curve else ((), ())
     fig, ax = plt.subplots(figsize=(6, 4))

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxfly.ground_cli import json_ready
+from jaxfly.jsonsafe import json_ready
 from jaxfly.sim.episode_metrics import FAILURES
 from jaxfly.sim.report import airframe_table, write_outputs
 from jaxfly.sim.vln_sweep import VlnSweepResult
@@ -162,7 +162,7 @@ def write_csv(result: VlnSweepResult, out: Path) -> Path:
 
 def write_plots(result: VlnSweepResult, out: Path) -> list[Path]:
     """Binned success with Wilson intervals against each of :data:`PLOTTED_PARAMETERS`."""
-    import matplotlib
+    import matplotlib  # the file backend is chosen only when a figure is written
 
     matplotlib.use("Agg")  # file output only; never open a window
     import matplotlib.pyplot as plt

@@ -24,9 +24,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import jax
 import numpy as np
 
+from jaxfly.grounding.imageio import load_depth, load_rgb, save_depth_png
 from jaxfly.world.camera import camera_extrinsic, d435i_colour, from_pinhole, make_camera_pose
 from jaxfly.world.depth_model import IDEAL, DepthModel, sensed_numpy
 from jaxfly.world.rooms import Upright, cylinder_room
@@ -148,8 +150,6 @@ class ReplayCamera:
 
     def read(self) -> Frame | None:
         """The next frame, or None at the end of the recording."""
-        from jaxfly.grounding.imageio import load_depth, load_rgb  # noqa: PLC0415
-
         if self._next >= len(self._entries):
             return None
         entry = self._entries[self._next]
@@ -202,10 +202,6 @@ class FrameRecorder:
 
     def write(self, frame: Frame) -> None:
         """Appends one frame."""
-        import cv2  # noqa: PLC0415
-
-        from jaxfly.grounding.imageio import save_depth_png  # noqa: PLC0415
-
         with self._lock:
             n = self._count
             self._count += 1
@@ -241,7 +237,7 @@ class RealSenseCamera:
             ValueError: If pyrealsense2 is missing or no device starts.
         """
         try:
-            import pyrealsense2 as rs  # noqa: PLC0415
+            import pyrealsense2 as rs  # optional: only with a RealSense attached
         except ImportError as err:
             raise ValueError(
                 "--camera realsense needs pyrealsense2: `pip install pyrealsense2` (x86/arm64), "

@@ -51,7 +51,7 @@ class RunLog:
         self._rr = None
         if rerun_path is not None:
             try:
-                import rerun as rr  # noqa: PLC0415
+                import rerun as rr  # optional: only when a recording is asked for
             except ImportError as err:
                 raise ValueError("--rerun needs rerun-sdk: `pip install rerun-sdk`") from err
             rr.init("jaxfly_onboard")

@@ -39,6 +39,10 @@ from jaxfly.hw.onboard.camera import Frame, FrameRecorder
 from jaxfly.hw.onboard.runlog import RunLog
 from jaxfly.hw.onboard.stages import GroundingStage, PlannerStage
 from jaxfly.hw.telemetry import make_setpoint
+from jaxfly.planner import Report
+from jaxfly.stack.supervisor import PUBLISH, Abort, PlannerReport, init_supervisor, supervisor_step
+from jaxfly.stack.supervisor_codes import code_name
+from jaxfly.world.camera import make_camera_pose
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,8 +107,6 @@ class OnboardRuntime:
         return tele.position.copy(), tele.quaternion.copy()
 
     def _supervise(self, event: Any) -> Any:
-        from jaxfly.stack.supervisor import PUBLISH, supervisor_step  # noqa: PLC0415
-
         with self._lock:
             self._supervisor, record = supervisor_step(self.supervisor_config, self._supervisor,
                                                        event)  # fmt: skip
@@ -136,8 +138,6 @@ class OnboardRuntime:
 
     def abort(self, reason: str) -> None:
         """Ends the mission: supervisor abort, then the bridge holds and lands."""
-        from jaxfly.stack.supervisor import Abort  # noqa: PLC0415
-
         if self.outcome.status == "running":
             self.outcome.status, self.outcome.reason = "aborted", reason
         if self._supervisor is not None:
@@ -149,8 +149,6 @@ class OnboardRuntime:
     # ---- threads ---------------------------------------------------------------------------
 
     def _perception_loop(self) -> None:
-        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
-
         period = 1.0 / self.config.camera_hz
         while not self._stop.is_set():
             t0 = time.monotonic()
@@ -172,8 +170,6 @@ class OnboardRuntime:
             self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
     def _grounding_loop(self) -> None:
-        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
-
         period = 1.0 / self.config.grounding_hz
         while not self._stop.is_set():
             t0 = time.monotonic()
@@ -192,8 +188,6 @@ class OnboardRuntime:
 
     def _prepare(self) -> None:
         """Waits for the vehicle, then compiles every jitted stage on the ground (see warm_up)."""
-        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
-
         self.bridge.wait_vehicle(timeout=10.0)
         position, quaternion = self._pose()
         self.planner = PlannerStage(
@@ -250,8 +244,6 @@ class OnboardRuntime:
         return self._finish()
 
     def _start_mission(self, hover: np.ndarray, threads: list[threading.Thread]) -> None:
-        from jaxfly.stack.supervisor import init_supervisor  # noqa: PLC0415
-
         self._supervisor = init_supervisor(tuple(float(x) for x in hover))
         self.planner.reset(hover, self.bridge.telemetry().yaw)
         self._frame_time = time.monotonic()
@@ -264,10 +256,6 @@ class OnboardRuntime:
         self._control_loop()
 
     def _control_loop(self) -> None:
-        from jaxfly.planner import Report  # noqa: PLC0415
-        from jaxfly.stack.supervisor import PlannerReport  # noqa: PLC0415
-        from jaxfly.stack.supervisor_codes import code_name  # noqa: PLC0415
-
         cfg, planner = self.config, self.planner
         period = 1.0 / planner.rate_hz
         deadline = time.monotonic() + cfg.mission_timeout_s

@@ -25,7 +25,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfly.grounding.backend_types import GroundingRequest
+from jaxfly.grounding.backends import oracle_key
+from jaxfly.grounding.pipeline import ground_once
+from jaxfly.grounding.project import make_projection_params
 from jaxfly.hw.onboard.camera import Frame
+from jaxfly.planner import MapConfig
+from jaxfly.planner.replan import Report
+from jaxfly.stack import fusion
+from jaxfly.stack import tick as stack_tick
+from jaxfly.stack.tick import TickInputs
+from jaxfly.world.camera import make_camera_pose
 
 if TYPE_CHECKING:
     from jaxfly.planner.replan import Report
@@ -61,10 +71,6 @@ class PlannerStage:
                 :func:`jaxfly.stack.tick.indoor_config`, which the simulator flies too).
             max_acc: Per-axis acceleration limit [m/s^2] (None: the indoor 2 m/s^2).
         """
-        from jaxfly.planner import MapConfig  # noqa: PLC0415
-        from jaxfly.stack import fusion  # noqa: PLC0415
-        from jaxfly.stack import tick as stack_tick  # noqa: PLC0415
-
         limits = {"max_vel": max_vel, "max_acc": max_acc}
         self.config = stack_tick.indoor_config(**{k: v for k, v in limits.items() if v is not None})
         # Every 4th pixel: at 320 x 240 that is 4800 rays, ~4 cm apart at 2 m, finer than a voxel.
@@ -78,9 +84,6 @@ class PlannerStage:
 
     def reset(self, position: np.ndarray, yaw: float) -> None:
         """Hovering at ``position`` with an empty map around it (no recompilation)."""
-        from jaxfly.stack import fusion  # noqa: PLC0415
-        from jaxfly.stack import tick as stack_tick  # noqa: PLC0415
-
         position = jnp.asarray(position, jnp.float32)
         key = jax.random.PRNGKey(self._seed)
         self.state = stack_tick.init(self.config, position, key, yaw)
@@ -95,8 +98,6 @@ class PlannerStage:
         Tracing the planner holds the GIL for seconds; done in flight it would starve the
         bridge's threads into a lost-link failsafe. The state is reset afterwards.
         """
-        from jaxfly.world.camera import make_camera_pose  # noqa: PLC0415
-
         t0 = time.perf_counter()
         position = np.asarray(jax.device_get(self.state.fsm.goal), np.float64)
         yaw = float(jax.device_get(self.state.bridge.yaw))
@@ -120,9 +121,6 @@ class PlannerStage:
         self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray | None
     ) -> TickOutput:
         """One 100 Hz tick: the FSM (planning when it must), then the tracking bridge."""
-        from jaxfly.planner.replan import Report  # noqa: PLC0415
-        from jaxfly.stack.tick import TickInputs  # noqa: PLC0415
-
         with self._map_lock:
             grid = self.grid
         new_goal = goal is not None
@@ -170,8 +168,6 @@ class GroundingStage:
     """One grounding query per call (see the module docstring)."""
 
     def __init__(self, backend: Any, config: GroundingConfig) -> None:
-        from jaxfly.grounding.project import make_projection_params  # noqa: PLC0415
-
         self.backend, self.config = backend, config
         self.params = make_projection_params()
         self.queries = 0
@@ -183,10 +179,6 @@ class GroundingStage:
             ``(result, raw)``: the result with the stand-off applied to its goal, and the
             pipeline's own result.
         """
-        from jaxfly.grounding.backend_types import GroundingRequest  # noqa: PLC0415
-        from jaxfly.grounding.backends import oracle_key  # noqa: PLC0415
-        from jaxfly.grounding.pipeline import ground_once  # noqa: PLC0415
-
         request = GroundingRequest(
             image=frame.rgb, instruction=self.config.instruction,
             segmentation=frame.segmentation, key=oracle_key(self.config.seed, self.queries),

@@ -18,12 +18,12 @@ import jax.numpy as jnp
 
 from jaxfly.dynamics import Airframe, QuadState
 from jaxfly.hw.sitl.physics import Controller, Reference
+from jaxfly.policy.registry import POLICIES, get_policy
+from jaxfly.policy.setpoint import Setpoint
 
 
 @functools.lru_cache(maxsize=16)
 def _adapters(policy: Any) -> tuple[Callable[..., Any], Callable[..., Any]]:
-    from jaxfly.policy.setpoint import Setpoint  # noqa: PLC0415 - policy is imported lazily
-
     def init_carry(params: Any, airframe: Airframe, state: QuadState) -> Any:
         return policy.init(policy.config, params, airframe, state)
 
@@ -50,11 +50,7 @@ def controller_from_policy(policy: Any, shared_params: Any, airframe: Airframe) 
 
 
 def controller_names() -> list[str]:
-    """Names the registry offers (empty if the policy package is missing)."""
-    try:
-        from jaxfly.policy.registry import POLICIES  # noqa: PLC0415
-    except ImportError:
-        return []
+    """Names the registry offers."""
     return list(POLICIES)
 
 
@@ -67,12 +63,8 @@ def get_controller(name: str, airframe: Airframe, checkpoint: str | None = None)
         checkpoint: RAPTOR checkpoint path (None: foundation-policy's).
 
     Raises:
-        ValueError: For an unknown name, or if the policy package is not available.
+        ValueError: For an unknown name.
     """
-    try:
-        from jaxfly.policy.registry import get_policy  # noqa: PLC0415
-    except ImportError as err:
-        raise ValueError(f"no policy registry available ({err})") from err
     options: dict[str, Any] = {"control_rate_hz": 100}
     if checkpoint is not None:
         options["checkpoint"] = checkpoint

@@ -52,13 +52,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the vehicle until Ctrl-C or ``--duration``."""
-    from jaxfly import xla_cpu  # noqa: PLC0415
+    from jaxfly import xla_cpu
 
     xla_cpu.synchronous_dispatch()  # a fixed-rate loop (see jaxfly.xla_cpu)
-    from jaxfly.dynamics import get_preset  # noqa: PLC0415 - heavy imports inside the handler
-    from jaxfly.hw.link import parse_host_port  # noqa: PLC0415
-    from jaxfly.hw.sitl.controllers import get_controller  # noqa: PLC0415
-    from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle  # noqa: PLC0415
+    from jaxfly.dynamics import get_preset
+    from jaxfly.hw.link import parse_host_port
+    from jaxfly.hw.sitl.controllers import get_controller
+    from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
 
     if not 1 <= args.system_id <= 250:
         raise ValueError(f"--system-id must be in 1..250, got {args.system_id}")

@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``jaxfly fly``."""
-    from jaxfly.ground_cli import json_ready
+    from jaxfly.jsonsafe import json_ready
     from jaxfly.sim import fly_figures
     from jaxfly.sim.episode import EpisodeConfig, run_episode
 

@@ -1,30 +1,31 @@
-"""The ``jaxfly`` command line: one entry point, one subcommand per module.
+"""The ``jaxfly`` command line: one entry point, one module of this package per subcommand.
 
-Each subcommand lives in its own module exposing ``register(subparsers)``; that function adds its
-parser and sets ``func`` (called with the parsed namespace, returning an exit code). Modules are
-kept light at import time: heavy imports (jax, mujoco) happen inside ``func`` so that
-``jaxfly --help`` is instant.
+Each subcommand's module exposes ``register(subparsers)``, which adds its parser and sets
+``func`` (called with the parsed namespace, returning an exit code). The modules are light at
+import time: heavy imports (jax, mujoco, brax) happen inside ``func``, so that ``jaxfly --help``
+is instant. This package is the one place where imports are deferred for that reason.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
-from jaxfly import compile_cache
+from jaxfly.cli import bench, fly, ground, onboard, sitl, sweep, train
+from jaxfly.cli import eval as eval_command
 
-# One plain registry: subcommand name -> module that registers it.
-COMMANDS: dict[str, str] = {
-    "bench": "jaxfly.bench.cli",
-    "sitl": "jaxfly.hw.sitl.cli",
-    "onboard": "jaxfly.hw.onboard.cli",
-    "ground": "jaxfly.ground_cli",
-    "sweep": "jaxfly.sim.cli",
-    "fly": "jaxfly.sim.fly_cli",
-    "eval": "jaxfly.eval.cli",
-    "train": "jaxfly.sim.train_cli",
+# The subcommands, in the order ``jaxfly --help`` lists them: name -> the module that registers it.
+COMMANDS: dict[str, ModuleType] = {
+    "bench": bench,
+    "sitl": sitl,
+    "onboard": onboard,
+    "ground": ground,
+    "sweep": sweep,
+    "fly": fly,
+    "eval": eval_command,
+    "train": train,
 }
 
 
@@ -54,8 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module_name in COMMANDS.values():
-        importlib.import_module(module_name).register(sub)
+    for module in COMMANDS.values():
+        module.register(sub)
     return parser
 
 
@@ -63,6 +64,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Runs the CLI and returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from jaxfly import compile_cache  # imports JAX: only once a command runs
+
     try:
         compile_cache.configure(args.compile_cache, args.compile_cache_min_s)
         return int(args.func(args) or 0)

@@ -1,32 +1,16 @@
-"""``jaxfly train``: train a hover policy with brax's PPO on jaxfly, then sweep it.
+"""The options of a PPO run on the command line (``jaxfly train`` and ``jaxfly bench train``).
 
-    jaxfly train --airframes nominal --timesteps 6000000 --out out/train
-    jaxfly sweep --policy raptor,out/train --out out/trained_vs_raptor
-
-writes ``policy.json``, ``params.msgpack`` and ``curve.png`` into ``--out``
-(:mod:`jaxfly.sim.train`, docs/policies.md).
+Plain argparse and parsing, no JAX: the ``train`` command registers them for ``jaxfly --help``
+without importing brax. :func:`overrides_from` gives the settings that were given, for
+``jaxfly.sim.train.config_for(args.airframes, **overrides)``.
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-AIRFRAMES = ("nominal", "raptor")  # jaxfly.sim.train.AIRFRAMES, named without importing it
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Adds the ``train`` subcommand."""
-    p = subparsers.add_parser(
-        "train",
-        help="train a hover policy with brax's PPO (a folder jaxfly sweep --policy flies)",
-        description=__doc__.splitlines()[0],
-    )
-    add_training_arguments(p)
-    p.add_argument("--out", type=Path, default=Path("out/train"), help="output folder")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+AIRFRAMES = ("nominal", "raptor")  # jaxfly.sim.train.AIRFRAMES, named without importing brax
 
 
 def add_training_arguments(p: argparse.ArgumentParser) -> None:
@@ -75,11 +59,14 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def config_from(args: argparse.Namespace) -> Any:
-    """The :class:`jaxfly.sim.train.TrainConfig` of parsed training options."""
-    from jaxfly.policy import trained
-    from jaxfly.sim import train
+def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings given on the command line, as ``jaxfly.sim.train.config_for`` takes them.
 
+    Options left out are not in the dict, so the airframe set's preset fills them.
+
+    Raises:
+        ValueError: For a malformed ``--reward-weights`` or ``--policy-hidden``.
+    """
     given = {
         "timesteps": args.timesteps,
         "seed": args.seed,
@@ -96,10 +83,9 @@ def config_from(args: argparse.Namespace) -> Any:
         "max_grad_norm": args.max_grad_norm,
         "reward_weights": reward_weights(args.reward_weights),
         "history": args.history,
+        "policy_hidden": None if args.policy_hidden is None else hidden_sizes(args.policy_hidden),
     }
-    if args.policy_hidden is not None:
-        given["network"] = trained.TrainedConfig(policy_hidden=hidden_sizes(args.policy_hidden))
-    return train.config_for(args.airframes, **{k: v for k, v in given.items() if v is not None})
+    return {k: v for k, v in given.items() if v is not None}
 
 
 def reward_weights(text: str | None) -> tuple[float, ...] | None:
@@ -135,30 +121,3 @@ def hidden_sizes(text: str) -> tuple[int, ...]:
     if not sizes or min(sizes) < 1:
         raise ValueError(f"--policy-hidden {text!r}: give positive integers, e.g. 64,64")
     return sizes
-
-
-def run(args: argparse.Namespace) -> int:
-    """Trains, writes the policy folder and prints where it went."""
-    from tqdm import tqdm
-
-    from jaxfly.sim import train
-
-    cfg = config_from(args)
-    bar = None if args.no_progress else tqdm(total=cfg.timesteps, desc="train PPO", unit="step")
-
-    def progress(done: int, total: int) -> None:
-        if bar is not None:
-            bar.update(done - bar.n)
-
-    try:
-        result = train.train(cfg, progress)
-    finally:
-        if bar is not None:
-            bar.close()
-    paths = train.write(result, cfg, args.out)
-    steps, reward = result.curve[-1]
-    print(
-        f"trained {steps} environment steps in {result.wall_s:.1f} s (compile included), "
-        f"last evaluation reward {reward:.3g}; wrote {', '.join(str(p) for p in paths)}"
-    )
-    return 0

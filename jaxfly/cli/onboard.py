@@ -70,18 +70,18 @@ def _parse_bounds(text: str) -> tuple[float, float, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Runs one mission and prints its outcome as JSON."""
-    from jaxfly import xla_cpu  # noqa: PLC0415
+    from jaxfly import xla_cpu
 
     xla_cpu.hoist_small_loops()  # before JAX starts: one plan per call (see jaxfly.xla_cpu)
     xla_cpu.synchronous_dispatch()  # fixed-rate loop: no worker-thread wake-up per call
-    from jaxfly.grounding.backends import make_backend  # noqa: PLC0415 - heavy imports here
-    from jaxfly.hw.mavlink import MavlinkBridge  # noqa: PLC0415
-    from jaxfly.hw.onboard.camera import FrameRecorder, open_camera  # noqa: PLC0415
-    from jaxfly.hw.onboard.runlog import RunLog  # noqa: PLC0415
-    from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig  # noqa: PLC0415
-    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage  # noqa: PLC0415
-    from jaxfly.stack.supervisor import SupervisorConfig  # noqa: PLC0415
-    from jaxfly.world.camera import camera_extrinsic  # noqa: PLC0415
+    from jaxfly.grounding.backends import make_backend
+    from jaxfly.hw.mavlink import MavlinkBridge
+    from jaxfly.hw.onboard.camera import FrameRecorder, open_camera
+    from jaxfly.hw.onboard.runlog import RunLog
+    from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
+    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
+    from jaxfly.stack.supervisor import SupervisorConfig
+    from jaxfly.world.camera import camera_extrinsic
 
     options = {k: v for k, v in (("url", args.url), ("model", args.model)) if v is not None}
     if args.grounder == "oracle" and options:
