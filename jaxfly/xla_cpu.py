@@ -12,8 +12,8 @@ and none of the batched workloads, which stay on the parallel thunk runtime.
 sort (``argsort``), and any matrix product XLA hands to XNNPACK/YNNPACK, which a vmapped
 ``vector @ matrix`` becomes, as can a broadcast multiply followed by a sum. One of them anywhere
 in a loop keeps that loop and every loop around it on the thunk runtime, so the planner avoids
-them (``planner/givens.py`` for its least squares, Horner and explicit weighted sums for curve
-evaluation); ``tests/test_xla_cpu.py`` checks that every loop of one plan compiles whole.
+them (``planner/numerics/givens.py`` for its least squares, Horner and explicit weighted sums
+for curve evaluation); ``tests/test_xla_cpu.py`` checks that every loop of one plan compiles whole.
 Code between loops still runs as thunks; :func:`as_one_loop` puts a whole program (the
 planner's ``plan``) inside one loop trip so that it, too, is compiled whole.
 

@@ -1,4 +1,4 @@
-"""jaxfly.planner.branches: a cond that vmap does not turn into copies of shared values."""
+"""jaxfly.planner.numerics.branches: a cond that vmap does not turn into copies of shared values."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from jaxfly.planner import branches
+from jaxfly.planner.numerics import branches
 
 SHARED = jnp.arange(4 * 50, dtype=jnp.float32).reshape(4, 50)  # stands in for a stack of maps
 

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.planner import bspline, givens
+from jaxfly.planner import bspline
+from jaxfly.planner.numerics import givens
 
 # float32 backward-stable QR: error <~ cond(A) * eps; these systems reach cond ~1e3.
 REL_TOL_VS_FLOAT64 = 2e-4

@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.planner import banded, costs, lbfgs, newton, stages
+from jaxfly.planner import costs, lbfgs, newton, stage_objectives
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import banded
 
 CAP, N = 32, 27
 EGO = EgoConfig()
@@ -57,12 +58,12 @@ def _smooth_curve(speed: float = 2.1) -> tuple[jax.Array, jax.Array, jax.Array]:
     return jnp.asarray(q, jnp.float32), jnp.asarray(ref, jnp.float32), jnp.asarray(dt, jnp.float32)
 
 
-def _terms(ref: jax.Array, dt: jax.Array) -> stages.RefineTerms:
-    return stages.RefineTerms(N, dt, ref, EGO.lambda_fitness, WEIGHTS, LIMITS)
+def _terms(ref: jax.Array, dt: jax.Array) -> stage_objectives.RefineTerms:
+    return stage_objectives.RefineTerms(N, dt, ref, EGO.lambda_fitness, WEIGHTS, LIMITS)
 
 
 def _objective(q: jax.Array, ref: jax.Array, dt: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return stages.refine_value_and_grad(q, _terms(ref, dt))
+    return stage_objectives.refine_value_and_grad(q, _terms(ref, dt))
 
 
 def _identity_past(blocks: np.ndarray, points: int) -> np.ndarray:
@@ -169,8 +170,8 @@ def _pairs(q: jax.Array, seed: int = 2) -> tuple[jax.Array, jax.Array, jax.Array
     return jnp.asarray(p, jnp.float32), jnp.asarray(v, jnp.float32), jnp.asarray(valid)
 
 
-def _rebound_terms(pairs: tuple, dt: jax.Array, lam: float = 2.0) -> stages.ReboundTerms:
-    return stages.ReboundTerms(N, dt, pairs, lam, WEIGHTS, EGO.clearance, LIMITS)
+def _rebound_terms(pairs: tuple, dt: jax.Array, lam: float = 2.0) -> stage_objectives.ReboundTerms:
+    return stage_objectives.ReboundTerms(N, dt, pairs, lam, WEIGHTS, EGO.clearance, LIMITS)
 
 
 def test_rebound_value_and_grad_is_the_combined_rebound_stage() -> None:
@@ -180,7 +181,7 @@ def test_rebound_value_and_grad_is_the_combined_rebound_stage() -> None:
         q, N, dt, pairs, ref, 2.0, EGO.lambda_fitness, WEIGHTS, EGO.clearance, LIMITS,
         jnp.asarray(True), layout_axis_major=True,
     )  # fmt: skip
-    value, grad_r = stages.rebound_value_and_grad(q, _rebound_terms(pairs, dt))
+    value, grad_r = stage_objectives.rebound_value_and_grad(q, _rebound_terms(pairs, dt))
     np.testing.assert_allclose(value, total, rtol=1e-6)
     np.testing.assert_allclose(grad_r, grad, rtol=1e-6, atol=1e-5)
 
@@ -193,7 +194,9 @@ def test_rebound_hessian_matches_autodiff_with_both_hinge_pieces() -> None:
     assert int(jnp.sum(active & (e < EGO.clearance))) > 5
     assert int(jnp.sum(active & (e > EGO.clearance))) > 5
     terms = _rebound_terms(pairs, dt)
-    hessian = jax.jit(jax.hessian(lambda x: stages.rebound_value_and_grad(x, terms)[0]))(q)
+    hessian = jax.jit(jax.hessian(lambda x: stage_objectives.rebound_value_and_grad(x, terms)[0]))(
+        q
+    )
     expected = np.asarray(hessian).transpose(1, 0, 3, 2).reshape(CAP * 3, CAP * 3)
     got = _band_to_dense(np.asarray(newton.rebound_hessian(q, terms), np.float64))
     np.testing.assert_allclose(got, expected, atol=1e-5 * np.abs(expected).max())
@@ -204,8 +207,8 @@ def test_rebound_newton_steps_converge_to_egos_tolerance() -> None:
     terms = _rebound_terms(_pairs(q, seed=3), dt)
     free = costs.free_mask(N, CAP)
     x = jax.jit(lambda y: newton.stage_start(y, terms, free, 5))(q)
-    value, grad = stages.rebound_value_and_grad(x, terms)
-    assert float(value) < float(stages.rebound_value_and_grad(q, terms)[0])
+    value, grad = stage_objectives.rebound_value_and_grad(x, terms)
+    assert float(value) < float(stage_objectives.rebound_value_and_grad(q, terms)[0])
     g_free = np.asarray(grad)[:, np.asarray(free)]
     assert np.linalg.norm(g_free) < EGO.rebound.g_epsilon * EGO.gradient_scale  # EGO's test
     np.testing.assert_array_equal(

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.planner import bridge, bspline, forest, occupancy, replan
+from jaxfly.planner import bspline, forest, occupancy, replan, tracking
 from jaxfly.planner.config import EgoConfig
 from jaxfly.planner.replan import FsmConfig, FsmInput, Mode, Report
 from jaxfly.world import geometry, scene
@@ -21,7 +21,7 @@ from jaxfly.world.forest import DENSITIES, random_forest
 
 EGO = EgoConfig()  # EGO's defaults: 2/3 of each trajectory checked, replanning does the rest
 FSM = FsmConfig(max_failures=10)
-BRIDGE = bridge.BridgeConfig()
+BRIDGE = tracking.BridgeConfig()
 LONG_MAP = dataclasses.replace(forest.FOREST_MAP, shape=(180, 80, 30))
 ORIGIN = jnp.asarray(forest.FOREST_ORIGIN, jnp.float32)
 CHUNK = 100  # ticks per jitted call (1 s)
@@ -41,7 +41,7 @@ def _chunk():  # noqa: ANN201
                 new_goal=new_goal & (k == 0),
             )
             fs, out = replan.fsm_step(FSM, EGO, fs, obs, grid)
-            bs, sp, report = bridge.bridge_step(BRIDGE, bs, out, pos)
+            bs, sp, report = tracking.bridge_step(BRIDGE, bs, out, pos)
             return (fs, bs, sp.position, sp.velocity), (sp.position, report, out.planned, fs.mode)
 
         (fs, bs, pos, vel), trace = jax.lax.scan(tick, (fs, bs, pos, vel), jnp.arange(CHUNK))
@@ -54,7 +54,7 @@ def _fly(start, goal, grids, seconds: int) -> dict:
     """Runs the loop; ``grids`` is one grid or a list giving the grid for each second."""
     start = jnp.asarray(start, jnp.float32)
     fs = replan.fsm_init(EGO, start, jax.random.PRNGKey(0))
-    bs = bridge.bridge_init(fs.traj)
+    bs = tracking.bridge_init(fs.traj)
     pos, vel = start, jnp.zeros(3)
     traces = []
     for sec in range(seconds):
@@ -126,7 +126,7 @@ def test_wall_ahead_triggers_emergency_stop() -> None:
 def test_bridge_resumes_from_nearest_point_and_streams_at_100hz() -> None:
     ctrl = np.stack([np.linspace(0.0, 4.0, 12), np.zeros(12), np.ones(12)], 1).astype(np.float32)
     traj = bspline.make_spline(ctrl, 12, 0.25)
-    st = bridge.bridge_init(bspline.hover_spline(jnp.zeros(3), 12))
+    st = tracking.bridge_init(bspline.hover_spline(jnp.zeros(3), 12))
     out = replan.FsmOutput(
         new_trajectory=jnp.asarray(True),
         trajectory=traj,
@@ -135,9 +135,9 @@ def test_bridge_resumes_from_nearest_point_and_streams_at_100hz() -> None:
         status=jnp.asarray(0),
     )
     vehicle = jnp.array([1.3, 0.2, 1.0])  # beside the path, 1.3 m along it
-    step = jax.jit(bridge.bridge_step, static_argnums=0)
+    step = jax.jit(tracking.bridge_step, static_argnums=0)
     st, sp, _ = step(BRIDGE, st, out, vehicle)
-    t0 = float(jax.jit(bridge.nearest_time, static_argnums=0)(BRIDGE, traj, vehicle))
+    t0 = float(jax.jit(tracking.nearest_time, static_argnums=0)(BRIDGE, traj, vehicle))
     np.testing.assert_allclose(sp.position[0], 1.3, atol=0.03)
     np.testing.assert_allclose(sp.position, _EVAL(traj, t0, 0), atol=1e-6)
     keep = out._replace(new_trajectory=jnp.asarray(False))
@@ -155,7 +155,7 @@ def test_bridge_yaw_turns_at_most_pi_per_second() -> None:
     # A path heading -x while the vehicle faces +x: the yaw must turn at the rate limit.
     ctrl = np.stack([np.linspace(0.0, -4.0, 12), np.zeros(12), np.ones(12)], 1).astype(np.float32)
     traj = bspline.make_spline(ctrl, 12, 0.25)
-    st = bridge.bridge_init(traj, yaw=0.0)
+    st = tracking.bridge_init(traj, yaw=0.0)
     out = replan.FsmOutput(
         new_trajectory=jnp.asarray(False),
         trajectory=traj,
@@ -163,7 +163,7 @@ def test_bridge_yaw_turns_at_most_pi_per_second() -> None:
         planned=jnp.asarray(False),
         status=jnp.asarray(0),
     )
-    step = jax.jit(bridge.bridge_step, static_argnums=0)
+    step = jax.jit(tracking.bridge_step, static_argnums=0)
     yaws = []
     for _ in range(150):
         st, sp, _ = step(BRIDGE, st, out, jnp.zeros(3))

@@ -1,4 +1,4 @@
-"""Guide searches of many lanes run only for their real segments (``jaxfly.planner.searches``)."""
+"""Guide searches of many lanes run only for their real segments (``planner.batch.searches``)."""
 
 import dataclasses
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from planner_fixtures import EGO, forest_set, index
 
-from jaxfly.planner import ego, rounds, searches
+from jaxfly.planner import ego, rounds
+from jaxfly.planner.batch import searches
 from jaxfly.planner.occupancy import OccupancyGrid
 
 

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 from planner_fixtures import forest_set, index
 
-from jaxfly.planner import costs, ego, guide, masks, occupancy, segments, wavefront
+from jaxfly.planner import costs, ego, guide, occupancy, segments, wavefront
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import masks
 
 CASES = 24  # forest problems; each is checked on its initial polygon and two perturbed ones
 

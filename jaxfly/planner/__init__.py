@@ -12,7 +12,6 @@ Typical use::
 """
 
 from jaxfly.planner.batch import BatchConfig, plan_batch
-from jaxfly.planner.bridge import BridgeConfig, BridgeState, Setpoint, bridge_init, bridge_step
 from jaxfly.planner.bspline import Spline, hover_spline, make_spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.ego import PlanRequest, PlanResult, make_request, plan
@@ -39,6 +38,7 @@ from jaxfly.planner.replan import (
     fsm_init,
     fsm_step,
 )
+from jaxfly.planner.tracking import BridgeConfig, BridgeState, Setpoint, bridge_init, bridge_step
 
 __all__ = [
     "BridgeConfig",

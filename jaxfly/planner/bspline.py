@@ -17,7 +17,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
-from jaxfly.planner import givens, masks
+from jaxfly.planner.numerics import givens, masks
 
 ORDER = 3  # cubic; the first and last ORDER control points pin the boundary states
 

@@ -98,7 +98,7 @@ class EgoConfig:
             still describe it (200 mid forests: mean evaluations per plan 343 -> 323, statuses
             within noise, 179 vs 176 OK; False is EGO's rule).
         select_branches: The rounds' conditionals compute both branches and select
-            (:mod:`jaxfly.planner.branches`): what ``vmap`` makes of a ``lax.cond`` anyway,
+            (:mod:`jaxfly.planner.numerics.branches`): what ``vmap`` makes of a ``lax.cond`` anyway,
             without broadcasting the maps that the lanes of ``plan_batch`` share. ``plan_batch``
             turns it on; a single plan leaves it off and runs only the branch taken.
     """
@@ -168,7 +168,7 @@ class EgoConfig:
                 f"{self.rebound_newton_steps} and {self.refine_newton_steps}"
             )
         # Imported here: banded is a leaf, but planner modules import this one first.
-        from jaxfly.planner import banded
+        from jaxfly.planner.numerics import banded
 
         banded.solve_for(self.newton_solve, "cpu")  # raises for an unknown name
         if self.search_unroll < 1:

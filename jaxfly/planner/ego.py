@@ -3,7 +3,7 @@
 :func:`plan` takes one request (start state, local target, how to initialise) and one inflated
 occupancy grid and returns a B-spline and a :class:`~jaxfly.planner.config.Status`:
 
-1. initial path (``init.py``) and its B-spline fit, control points about ``ctrl_pt_dist`` apart;
+1. initial path (``initial_path.py``), its B-spline fit, control points ``ctrl_pt_dist`` apart;
 2. colliding segments of the control polygon, a wavefront guide path around each and the {p, v}
    pairs it yields (``segments.py``, ``guide.py``);
 3. rounds of L-BFGS (``rounds.py``) on ``ls Js + lc Jc + ld Jd`` (``costs.py``, ``lbfgs.py``);
@@ -28,7 +28,7 @@ from flax import struct
 from jax import lax
 
 from jaxfly import xla_cpu
-from jaxfly.planner import bspline, init, rounds, wavefront
+from jaxfly.planner import bspline, initial_path, rounds, wavefront
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
@@ -138,13 +138,13 @@ def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]
     Two conditionals after an unconditional polynomial cost a single CPU plan ~20 us less than
     one three-way ``lax.switch``.
     """
-    path = init.polynomial(cfg, req.start, req.target)
+    path = initial_path.polynomial(cfg, req.start, req.target)
 
-    def random_polynomial() -> init.InitialPath:
-        return init.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
+    def random_polynomial() -> initial_path.InitialPath:
+        return initial_path.random_polynomial(cfg, req.start, req.target, req.key, req.failures)
 
-    def previous() -> init.InitialPath:
-        prev = init.from_previous(
+    def previous() -> initial_path.InitialPath:
+        prev = initial_path.from_previous(
             cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
         )
         # EGO's fallback when the previous path is too long: the polynomial.
@@ -185,7 +185,7 @@ def prepare(
     """Validity, the initial path and its fit: everything before the optimiser rounds.
 
     ``coarse``: the grid's search cells when they are built elsewhere (a layer of a shared
-    stack, :mod:`jaxfly.planner.shared_maps`); built here by default.
+    stack, :mod:`jaxfly.planner.batch.shared_maps`); built here by default.
     """
     pre = _validity(cfg, grid, req)
     # Rejected requests still flow through the (vmapped) optimiser; keep them finite and

@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import masks, wavefront
+from jaxfly.planner import wavefront
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
 
 

@@ -10,7 +10,7 @@ the compact representation (Byrd, Nocedal & Schnabel 1994) with incrementally up
 matrices, a fixed handful of operations, where optax applies the memory with two sequential
 16-step ``scan``s: on a GPU every sequential step is a kernel launch inside a loop that runs
 thousands of times per plan (the memory, and the ways to update and apply it, are in
-:mod:`jaxfly.planner.lbfgs_memory`). The line search is the weak-Wolfe bisection of Lewis &
+:mod:`jaxfly.planner.numerics.lbfgs_memory`). The line search is the weak-Wolfe bisection of Lewis &
 Overton (the one LBFGS-Lite ships), which nearly always accepts the first trial.
 
 Stopping follows LBFGS-Lite: ``|g| / max(1, |x|) < g_epsilon`` (|x| over the free variables), an
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner.lbfgs_memory import (
+from jaxfly.planner.numerics.lbfgs_memory import (
     PRODUCTS,
     Memory,
     empty_memory,
@@ -70,7 +70,7 @@ class LbfgsConfig:
         armijo: Sufficient-decrease coefficient c1.
         wolfe: Curvature coefficient c2 (weak Wolfe).
         products: How a trial updates the memory and takes ``H g`` (one of
-            :data:`jaxfly.planner.lbfgs_memory.PRODUCTS`): ``"separate"`` products (the
+            :data:`jaxfly.planner.numerics.lbfgs_memory.PRODUCTS`): ``"separate"`` products (the
             fastest on a CPU) or ``"fused"`` / ``"fused_reduce"`` passes over the stored pairs
             (fewer reads of them; meant for batches on a GPU). Same results up to rounding.
     """

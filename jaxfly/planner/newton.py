@@ -6,8 +6,8 @@ refinement's fitness term quadratic (its tangents come from the fixed reference 
 rebound's collision term a sum of hinges, cubic then quadratic, of the linear ``clearance -
 (Q - p) . v``. So a round's minimiser is a few damped Newton steps away (on the hinges' active
 set, as the finite Newton method for squared hinges does), each one solve of a block-banded
-system (:mod:`jaxfly.planner.banded`): a point couples to three neighbours on each side (the
-jerk stencil), its three axes through the fitness term's tangent or a pair's direction.
+system (:mod:`jaxfly.planner.numerics.banded`): a point couples to three neighbours on each
+side (the jerk stencil), its three axes through the fitness term's tangent or a pair's direction.
 
 EGO runs L-BFGS from the round's start point: ~95 evaluations a refinement and ~70 a rebound
 round (300 mid forests), 98 % of them in the rebound stage once the refinement starts at its
@@ -25,8 +25,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import banded, branches, costs, masks, stages
+from jaxfly.planner import costs, stage_objectives
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import banded, branches, masks
 
 _ARMIJO = 1e-4
 _STEPS = (1.0, 0.5, 0.25, 0.125)  # trial step lengths, all evaluated at once
@@ -89,7 +90,7 @@ def fitness_band(n: jax.Array, ref: jax.Array, lambda_fitness: jax.Array | float
     """Lower band of ``lf Jf``'s Hessian (constant: the tangents come from ``ref``, (3, N - 2))."""
     cap = ref.shape[1] + 2
     idx = jnp.arange(cap)
-    metric = stages.fitness_metrics(ref)  # knots 2 .. cap - 2
+    metric = stage_objectives.fitness_metrics(ref)  # knots 2 .. cap - 2
     fit_on = (idx[2 : cap - 1] <= n - 3)[:, None, None]
     fit_w = (2.0 * lambda_fitness) * jnp.where(fit_on, metric, 0.0)
     return _stencil_band(fit_w, (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0), 1, cap)
@@ -115,17 +116,17 @@ def collision_band(
     return jnp.zeros((banded.BAND + 1, *blocks.shape), q.dtype).at[0].set(blocks)
 
 
-def refine_hessian(q: jax.Array, terms: stages.RefineTerms) -> jax.Array:
+def refine_hessian(q: jax.Array, terms: stage_objectives.RefineTerms) -> jax.Array:
     """Lower band of the refinement objective's Hessian at ``q`` (the hinges active there).
 
-    ``q`` (3, N) axis-major, as :func:`stages.refine_value_and_grad`. Returns (BAND + 1, N, 3, 3)
-    blocks over all N points (the fixed ones included).
+    ``q`` (3, N) axis-major, as :func:`stage_objectives.refine_value_and_grad`. Returns
+    (BAND + 1, N, 3, 3) blocks over all N points (the fixed ones included).
     """
     n, dt, ref, lambda_fitness, weights, limits = terms
     return smooth_feasible_band(q, n, dt, weights, limits) + fitness_band(n, ref, lambda_fitness)
 
 
-def rebound_hessian(q: jax.Array, terms: stages.ReboundTerms) -> jax.Array:
+def rebound_hessian(q: jax.Array, terms: stage_objectives.ReboundTerms) -> jax.Array:
     """Lower band of the rebound objective's Hessian at ``q``, as :func:`refine_hessian`."""
     n, dt, pairs, lambda_collision, weights, clearance, limits = terms
     band = smooth_feasible_band(q, n, dt, weights, limits)
@@ -185,18 +186,18 @@ def newton_steps(
     return lax.fori_loop(0, steps, step, q)
 
 
-def _stage_functions(terms: stages.RefineTerms | stages.ReboundTerms) -> tuple:
+def _stage_functions(terms: stage_objectives.RefineTerms | stage_objectives.ReboundTerms) -> tuple:
     """The stage's ``(value_and_grad, hessian)`` of one argument ``x``, its terms bound."""
-    if isinstance(terms, stages.RefineTerms):
-        value_and_grad, hessian = stages.refine_value_and_grad, refine_hessian
+    if isinstance(terms, stage_objectives.RefineTerms):
+        value_and_grad, hessian = stage_objectives.refine_value_and_grad, refine_hessian
     else:
-        value_and_grad, hessian = stages.rebound_value_and_grad, rebound_hessian
+        value_and_grad, hessian = stage_objectives.rebound_value_and_grad, rebound_hessian
     return (lambda x: value_and_grad(x, terms)), (lambda x: hessian(x, terms))
 
 
 def stage_start(
     q: jax.Array,
-    terms: stages.RefineTerms | stages.ReboundTerms,
+    terms: stage_objectives.RefineTerms | stage_objectives.ReboundTerms,
     free: jax.Array,
     steps: int,
     solve: banded.Solve = banded.banded_solve,
@@ -238,8 +239,10 @@ def round_start(
     """
     weights, limits = (cfg.lambda_smooth, cfg.lambda_feasibility), (cfg.max_vel, cfg.max_acc)
     pairs_t = costs.pairs_axis_major(pairs)
-    bounce = stages.ReboundTerms(n, dt, pairs_t, lambda_collision, weights, cfg.clearance, limits)
-    fit = stages.RefineTerms(n, dt, ref.T, cfg.lambda_fitness, weights, limits)
+    bounce = stage_objectives.ReboundTerms(
+        n, dt, pairs_t, lambda_collision, weights, cfg.clearance, limits
+    )
+    fit = stage_objectives.RefineTerms(n, dt, ref.T, cfg.lambda_fitness, weights, limits)
 
     (vg_rebound, h_rebound), (vg_refine, h_refine) = _stage_functions(bounce), _stage_functions(fit)
 

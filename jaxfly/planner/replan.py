@@ -40,10 +40,11 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
-from jaxfly.planner import bspline, masks
+from jaxfly.planner import bspline
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, InitMode, Status
 from jaxfly.planner.ego import PlanRequest, plan
+from jaxfly.planner.numerics import masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 
 

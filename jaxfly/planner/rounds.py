@@ -24,18 +24,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import (
-    branches,
-    bspline,
-    costs,
-    guide,
-    lbfgs,
-    masks,
-    newton,
-    segments,
-)
+from jaxfly.planner import bspline, costs, guide, lbfgs, newton, segments
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig, Status
+from jaxfly.planner.numerics import branches, masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 from jaxfly.planner.round_state import (  # noqa: F401 - the rounds' types, re-exported
     REBOUND,

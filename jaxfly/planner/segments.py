@@ -18,9 +18,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxfly.planner import costs, masks
+from jaxfly.planner import costs
 from jaxfly.planner.bspline import ORDER
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
 
 

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
-from jaxfly.planner import masks
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import masks
 from jaxfly.planner.occupancy import OccupancyGrid
 
 

@@ -14,7 +14,7 @@ slowest *problem*. The lanes run the same functions as :func:`jaxfly.planner.ego
 The batch-level loop and its round-change test are written over the whole batch (not vmapped),
 so the test is one scalar and the round change a real branch. The maps stay in one stack, one
 per grid however many problems share it, that the lanes read by index
-(:mod:`jaxfly.planner.shared_maps`); a lane holds only the small rest of its problem, so
+(:mod:`jaxfly.planner.batch.shared_maps`); a lane holds only the small rest of its problem, so
 changing or refilling lanes copies no map.
 """
 
@@ -29,10 +29,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.planner import ego, lbfgs, newton, rounds, searches, shared_maps
+from jaxfly.planner import ego, lbfgs, newton, rounds
+from jaxfly.planner.batch import searches, shared_maps
+from jaxfly.planner.batch.shared_maps import take, with_maps
 from jaxfly.planner.config import EgoConfig, Status
 from jaxfly.planner.occupancy import OccupancyGrid
-from jaxfly.planner.shared_maps import take, with_maps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +52,7 @@ class BatchConfig:
             for a fifth to a third of the steps). 1 never moves them.
         search_fraction: Guide-path searches per pass of a round change, as a fraction of its
             lanes' segment slots; a change with more real segments makes more passes
-            (:mod:`jaxfly.planner.searches`). 1 searches every slot in one pass.
+            (:mod:`jaxfly.planner.batch.searches`). 1 searches every slot in one pass.
         newton_fraction: Newton starts of rounds (``EgoConfig.rebound_newton_steps``,
             ``refine_newton_steps``) per pass of a round change, as a fraction of its lanes:
             only the lanes that begin a round run them, in as many passes as they need. 1 runs
@@ -84,7 +85,9 @@ class BatchConfig:
 class _Lanes(NamedTuple):
     """What each lane holds (leading lane axis)."""
 
-    problem: rounds.Problem  # without its maps (jaxfly.planner.shared_maps): a few dozen numbers
+    problem: (
+        rounds.Problem
+    )  # without its maps (jaxfly.planner.batch.shared_maps): a few dozen numbers
     state: rounds.Rounds
     layout: tuple  # the state's pairs in the cost's layout (rounds.objective_layout)
     solver: lbfgs.SolverState
@@ -129,7 +132,7 @@ def plan_batch(
             and a 32nd of 1,048,576 did best: ``docs/benchmarks.md``).
         grid_index: Which of ``grids`` each request plans on (int, shape (P,)); by default
             request p plans on grid p. Every grid is stored and read once however many
-            requests share it (:mod:`jaxfly.planner.shared_maps`), so a sweep of many
+            requests share it (:mod:`jaxfly.planner.batch.shared_maps`), so a sweep of many
             start/goal pairs through a few maps costs no copies of them. A traced index naming
             no grid makes that request ``INFEASIBLE``.
 
@@ -170,7 +173,7 @@ def plan_batch_with_steps(
     cfg.validate()
     batch_cfg.validate()
     # Every lane is vmapped, so the rounds' conditionals run both branches anyway; as selects
-    # they leave the shared maps unbroadcast (jaxfly.planner.branches).
+    # they leave the shared maps unbroadcast (jaxfly.planner.numerics.branches).
     cfg = dataclasses.replace(cfg, select_branches=True)
     # Checked before anything runs: outside jit the preparation below runs op by op.
     total = int(requests.start.shape[0])

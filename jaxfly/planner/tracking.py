@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.planner import bspline, masks
+from jaxfly.planner import bspline
 from jaxfly.planner.bspline import Spline
+from jaxfly.planner.numerics import masks
 from jaxfly.planner.replan import FsmOutput, Report
 
 

@@ -19,9 +19,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxfly.planner import bspline, masks
+from jaxfly.planner import bspline
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.numerics import masks
 
 
 class InitialPath(NamedTuple):
