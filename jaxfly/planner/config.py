@@ -6,6 +6,7 @@ import dataclasses
 import enum
 
 from jaxfly.planner.lbfgs import LbfgsConfig
+from jaxfly.planner.numerics import banded
 
 
 class Status(enum.IntEnum):
@@ -167,9 +168,6 @@ class EgoConfig:
                 "rebound_newton_steps and refine_newton_steps must be >= 0, got "
                 f"{self.rebound_newton_steps} and {self.refine_newton_steps}"
             )
-        # Imported here: banded is a leaf, but planner modules import this one first.
-        from jaxfly.planner.numerics import banded
-
         banded.solve_for(self.newton_solve, "cpu")  # raises for an unknown name
         if self.search_unroll < 1:
             raise ValueError(f"search_unroll must be >= 1, got {self.search_unroll}")
