@@ -18,8 +18,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxfly.dynamics import Airframe, QuadState, rotation_matrix
-from jaxfly.policy import Policy, Setpoint
+from jaxfly.dynamics import Airframe, QuadState, Setpoint, rotation_matrix
+from jaxfly.policy import Policy
 
 
 @dataclasses.dataclass(frozen=True)

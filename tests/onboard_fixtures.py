@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxfly.dynamics import Airframe, QuadState, rotation_matrix
-from jaxfly.hw.bridge_config import BridgeConfig, BridgeEvent
+from jaxfly.hw.bridge_config import BridgeEvent, MavlinkConfig
 from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.sitl.physics import Controller, Reference
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
@@ -160,7 +160,7 @@ def wait_until(predicate: Any, timeout: float, period: float = 0.02) -> bool:
 
 def make_pair(
     controller: Controller,
-    config: BridgeConfig | None = None,
+    config: MavlinkConfig | None = None,
     relay: bool = False,
     drop: Callable[[bytes], bool] | None = None,
     on_event: Callable[[BridgeEvent], None] | None = None,
@@ -169,7 +169,7 @@ def make_pair(
 
     With ``relay`` the vehicle talks through a :class:`UdpRelay` that ``drop`` can make lossy.
     """
-    bridge = MavlinkBridge("udpin:127.0.0.1:0", config or BridgeConfig(), on_event=on_event)
+    bridge = MavlinkBridge("udpin:127.0.0.1:0", config or MavlinkConfig(), on_event=on_event)
     bridge_addr = bridge.endpoint.transport.local_address
     link = UdpRelay(bridge_addr, drop) if relay else None
     target = link.vehicle_side if link else bridge_addr

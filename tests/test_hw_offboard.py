@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from jaxfly.dynamics import get_preset
 from jaxfly.hw import failsafe, frames, px4
 from jaxfly.hw.endpoint import new_parser
-from jaxfly.hw.mavlink import BridgeConfig, CommandError, MavlinkBridge
+from jaxfly.hw.mavlink import CommandError, MavlinkBridge, MavlinkConfig
 from jaxfly.hw.sitl.controllers import controller_from_policy, controller_names, get_controller
 from jaxfly.hw.sitl.physics import Controller
 from jaxfly.hw.sitl.vehicle import SitlConfig, SitlVehicle
@@ -37,7 +37,7 @@ def controller() -> Controller:
 @pytest.fixture
 def pair(controller: Controller) -> Iterator[tuple[MavlinkBridge, SitlVehicle]]:
     bridge, vehicle, _ = make_pair(
-        controller, BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0))
+        controller, MavlinkConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0))
     )
     yield bridge, vehicle
     bridge.close()
@@ -112,7 +112,7 @@ def test_offboard_refused_without_stream_and_arming_checks(
 
 
 def test_link_loss_vehicle_failsafe_and_bridge_report(controller: Controller) -> None:
-    cfg = BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0))
+    cfg = MavlinkConfig(failsafe=failsafe.FailsafeConfig(hold_s=1.0))
     bridge, vehicle, relay = make_pair(controller, cfg, relay=True)
     try:
         vehicle.params["COM_OF_LOSS_T"] = 0.5
@@ -155,7 +155,7 @@ def test_commands_are_retried_and_give_up_with_a_clear_error(controller: Control
             return len(arm_attempts) <= 2  # the first two arm commands are lost
         return px4.MAV_CMD_NAV_TAKEOFF in commands  # every takeoff command is lost
 
-    cfg = BridgeConfig(command_timeout_s=0.2, command_retries=3)
+    cfg = MavlinkConfig(command_timeout_s=0.2, command_retries=3)
     bridge, vehicle, relay = make_pair(controller, cfg, relay=True, drop=lossy)
     try:
         bridge.wait_vehicle(timeout=5.0)
@@ -215,7 +215,7 @@ def test_garbage_wrong_ids_and_truncated_frames_are_ignored(
 def test_abort_holds_then_lands(controller: Controller) -> None:
     # A longer hold than the fixture's, so that the vehicle is back at the hold point before the
     # landing starts however late (on a loaded machine) the abort catches it mid-acceleration.
-    config = BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=3.0))
+    config = MavlinkConfig(failsafe=failsafe.FailsafeConfig(hold_s=3.0))
     bridge, vehicle, _ = make_pair(controller, config)
     try:
         take_off(bridge, 1.0)

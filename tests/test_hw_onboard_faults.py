@@ -18,7 +18,7 @@ import pytest
 
 from jaxfly.dynamics import get_preset
 from jaxfly.hw import failsafe
-from jaxfly.hw.mavlink import BridgeConfig, MavlinkBridge
+from jaxfly.hw.mavlink import MavlinkBridge, MavlinkConfig
 from jaxfly.hw.onboard.runlog import RunLog
 from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
 from jaxfly.hw.onboard.stages import TickOutput
@@ -73,7 +73,7 @@ class FailingCamera:
 
 @pytest.fixture
 def pair() -> Iterator[tuple[MavlinkBridge, SitlVehicle]]:
-    config = BridgeConfig(failsafe=failsafe.FailsafeConfig(hold_s=0.5))
+    config = MavlinkConfig(failsafe=failsafe.FailsafeConfig(hold_s=0.5))
     bridge, vehicle, _ = make_pair(geometric_controller(get_preset("x500")), config)
     yield bridge, vehicle
     bridge.close()

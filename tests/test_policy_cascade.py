@@ -11,10 +11,10 @@ import pytest
 
 from jaxfly.dynamics import PRESETS, get_preset, hover_state, rotation_matrix, step
 from jaxfly.dynamics.analytic import action_to_command, rotor_forces
+from jaxfly.dynamics.setpoint import hold
 from jaxfly.policy import cascade
 from jaxfly.policy.attitude import quaternion_from_matrix
 from jaxfly.policy.mixer import make_mixer, rotor_thrusts, thrust_to_action
-from jaxfly.policy.setpoint import hold
 
 CONFIG = cascade.CascadeConfig()
 

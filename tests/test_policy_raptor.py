@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from jaxfly.dynamics import QuadState, crazyflie, quaternion_multiply, rotation_matrix
+from jaxfly.dynamics.setpoint import Setpoint, hold
 from jaxfly.policy import raptor
 from jaxfly.policy.raptor_checkpoint import load_checkpoint
-from jaxfly.policy.setpoint import Setpoint, hold
 from tests.policy_fixtures import raptor_params, shared_raptor_dir
 
 # float32 network, 500-step recurrences: the reference loader reaches 8.9e-7 in float64;

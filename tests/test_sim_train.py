@@ -13,8 +13,8 @@ from brax.training.agents.ppo import networks as ppo_networks
 
 from jaxfly.bench import train as bench_train
 from jaxfly.cli import main
+from jaxfly.dynamics.setpoint import hold
 from jaxfly.policy import trained
-from jaxfly.policy.setpoint import hold
 from jaxfly.policy.spec import load_policy
 from jaxfly.sim import train, train_options
 from jaxfly.sim.brax_env import HoverConfig, HoverEnv

@@ -39,10 +39,10 @@ from jaxfly import compile_cache, xla_cpu
 from jaxfly.bench.common import device_description, print_table, write_report
 from jaxfly.bench.onboard_load import ProcessLoads, start_loads
 from jaxfly.dynamics import get_preset, hover_state, step
+from jaxfly.dynamics.setpoint import hold
 from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.telemetry import make_setpoint
 from jaxfly.policy.registry import get_policy
-from jaxfly.policy.setpoint import hold
 
 COLUMNS = (
     "phase", "ticks", "policy_p50_us", "policy_p99_us", "jitter_p99_us", "tick_p99_us",

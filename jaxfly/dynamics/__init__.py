@@ -19,6 +19,7 @@ from jaxfly.dynamics.randomize import (
     sample_airframes,
     sample_disturbance,
 )
+from jaxfly.dynamics.setpoint import Setpoint, hold
 from jaxfly.dynamics.state import (
     QuadState,
     attitude_error,
@@ -29,6 +30,8 @@ from jaxfly.dynamics.state import (
 )
 
 __all__ = [
+    "Setpoint",
+    "hold",
     "DEFAULT_DT",
     "N_ROTORS",
     "PRESETS",

@@ -8,8 +8,8 @@ from jaxfly.hw import failsafe
 
 
 @dataclasses.dataclass(frozen=True)
-class BridgeConfig:
-    """Bridge settings (hashable, immutable).
+class MavlinkConfig:
+    """The MAVLink bridge's settings (hashable, immutable).
 
     Attributes:
         source_system: Our MAVLink system id (a companion shares the vehicle's, as MAVROS does).

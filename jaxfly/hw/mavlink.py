@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from jaxfly.dynamics import Setpoint
 from jaxfly.hw import failsafe, frames, px4
-from jaxfly.hw.bridge_config import BridgeConfig, BridgeEvent
+from jaxfly.hw.bridge_config import BridgeEvent, MavlinkConfig
 from jaxfly.hw.commands import CommandChannel, CommandError, mode_params
 from jaxfly.hw.endpoint import LinkCounters, MavEndpoint
 from jaxfly.hw.link import open_transport, parse_url
@@ -38,7 +39,6 @@ from jaxfly.hw.pose_out import encode_external_pose
 from jaxfly.hw.telemetry import (
     MAV_AUTOPILOT_INVALID,
     MAV_TYPE_ONBOARD_CONTROLLER,
-    Setpoint,
     Telemetry,
     apply_message,
     is_vehicle_heartbeat,
@@ -46,7 +46,7 @@ from jaxfly.hw.telemetry import (
 )
 
 MAV_STATE_ACTIVE = 4
-__all__ = ["BridgeConfig", "BridgeEvent", "CommandError", "MavlinkBridge"]
+__all__ = ["MavlinkConfig", "BridgeEvent", "CommandError", "MavlinkBridge"]
 
 
 class MavlinkBridge:
@@ -55,20 +55,20 @@ class MavlinkBridge:
     def __init__(
         self,
         url: str,
-        config: BridgeConfig | None = None,
+        config: MavlinkConfig | None = None,
         on_event: Callable[[BridgeEvent], None] | None = None,
     ) -> None:
         """Opens the link (no traffic until :meth:`start`, which ``with`` calls).
 
         Args:
             url: Connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``, serial).
-            config: Settings (default: :class:`BridgeConfig`).
+            config: Settings (default: :class:`MavlinkConfig`).
             on_event: Called (from the bridge threads) with every :class:`BridgeEvent`. If it
                 raises, the error is counted in :attr:`callback_errors` (the last one kept in
                 :attr:`last_callback_error`) and the bridge goes on: a caller's logging (a full
                 disk) must never stop the heartbeat and setpoint stream.
         """
-        config = BridgeConfig() if config is None else config
+        config = MavlinkConfig() if config is None else config
         self.config = config
         systems = None if config.vehicle_system is None else [config.vehicle_system]
         self.endpoint = MavEndpoint(
@@ -263,7 +263,7 @@ class MavlinkBridge:
             yaw = setpoint.yaw if setpoint is not None else self.telemetry().yaw
             return make_setpoint(fs.hold_position, (0.0, 0.0, 0.0), yaw)
         if setpoint is not None and now - set_time > self.config.setpoint_stale_s:
-            return setpoint._replace(velocity=np.zeros(3))
+            return setpoint.replace(velocity=np.zeros(3))
         return setpoint
 
     def _send_setpoint(self, now: float) -> None:

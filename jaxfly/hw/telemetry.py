@@ -12,6 +12,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jaxfly.dynamics import Setpoint
 from jaxfly.hw import frames, px4
 
 MAV_AUTOPILOT_INVALID = 8
@@ -19,20 +20,6 @@ MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 LANDED_STATES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 NEVER = -math.inf
-
-
-class Setpoint(NamedTuple):
-    """A tracking reference in the world ENU frame.
-
-    Attributes:
-        position: Position [m], shape (3,).
-        velocity: Velocity feed-forward [m/s], shape (3,).
-        yaw: Heading [rad], ENU (0 = east, counter-clockwise).
-    """
-
-    position: np.ndarray
-    velocity: np.ndarray
-    yaw: float
 
 
 def make_setpoint(position: Any, velocity: Any = (0.0, 0.0, 0.0), yaw: float = 0.0) -> Setpoint:
@@ -49,7 +36,7 @@ def make_setpoint(position: Any, velocity: Any = (0.0, 0.0, 0.0), yaw: float = 0
         )
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and math.isfinite(yaw)):
         raise ValueError(f"setpoint must be finite, got p={p}, v={v}, yaw={yaw}")
-    return Setpoint(p, v, float(yaw))
+    return Setpoint(position=p, velocity=v, acceleration=np.zeros(3), yaw=float(yaw))
 
 
 class Telemetry(NamedTuple):

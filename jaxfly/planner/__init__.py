@@ -38,7 +38,7 @@ from jaxfly.planner.replan import (
     fsm_init,
     fsm_step,
 )
-from jaxfly.planner.tracking import BridgeConfig, BridgeState, Setpoint, bridge_init, bridge_step
+from jaxfly.planner.tracking import BridgeConfig, BridgeState, bridge_init, bridge_step
 
 __all__ = [
     "BridgeConfig",
@@ -59,7 +59,6 @@ __all__ = [
     "PlanRequest",
     "PlanResult",
     "Report",
-    "Setpoint",
     "Spline",
     "Status",
     "bridge_init",

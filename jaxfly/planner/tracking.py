@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxfly.dynamics import Setpoint
 from jaxfly.planner import bspline
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.numerics import masks
@@ -66,16 +66,6 @@ class BridgeState:
 
     traj: Spline
     time: jax.Array
-    yaw: jax.Array
-    yaw_rate: jax.Array
-
-
-class Setpoint(NamedTuple):
-    """One tick's command for the tracking controller (world ENU)."""
-
-    position: jax.Array
-    velocity: jax.Array
-    acceleration: jax.Array
     yaw: jax.Array
     yaw_rate: jax.Array
 
@@ -147,9 +137,9 @@ def bridge_step(
         velocity=jnp.where(running, vel, zero),
         acceleration=jnp.where(running, acc, zero),
         yaw=setpoint_yaw,
-        yaw_rate=jnp.where(running, setpoint_rate, 0.0),
     )
-    st = st.replace(time=t + cfg.period, yaw=setpoint_yaw, yaw_rate=setpoint.yaw_rate)
+    yaw_rate = jnp.where(running, setpoint_rate, 0.0)
+    st = st.replace(time=t + cfg.period, yaw=setpoint_yaw, yaw_rate=yaw_rate)
     return st, setpoint, jnp.asarray(fsm.report, jnp.int32)
 
 
@@ -157,7 +147,6 @@ __all__ = [
     "BridgeConfig",
     "BridgeState",
     "Report",
-    "Setpoint",
     "bridge_init",
     "bridge_step",
     "load",

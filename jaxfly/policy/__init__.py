@@ -5,6 +5,5 @@ network, observation and 100/400 Hz modes, :mod:`jaxfly.policy.cascade` for the 
 """
 
 from jaxfly.policy.registry import POLICIES, Policy, get_policy
-from jaxfly.policy.setpoint import Setpoint, hold
 
-__all__ = ["POLICIES", "Policy", "Setpoint", "get_policy", "hold"]
+__all__ = ["POLICIES", "Policy", "get_policy"]

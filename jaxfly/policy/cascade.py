@@ -23,9 +23,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxfly.dynamics import Airframe, QuadState, rotation_matrix
+from jaxfly.dynamics.setpoint import Setpoint
 from jaxfly.policy.attitude import attitude_from_thrust_direction, attitude_rate_setpoint
 from jaxfly.policy.mixer import Mixer, make_mixer, rotor_thrusts, thrust_to_action
-from jaxfly.policy.setpoint import Setpoint
 
 
 @dataclasses.dataclass(frozen=True)

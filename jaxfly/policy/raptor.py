@@ -25,13 +25,13 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxfly.dynamics import Airframe, QuadState
+from jaxfly.dynamics.setpoint import Setpoint
 from jaxfly.policy.raptor_checkpoint import (
     ACTION_DIM,
     HIDDEN_DIM,
     RaptorCheckpoint,
     load_checkpoint,
 )
-from jaxfly.policy.setpoint import Setpoint
 
 NATIVE_RATE_HZ = 100  # RAPTOR was trained at 100 Hz; its recurrent state must advance at 100 Hz.
 NETWORKS = ("auto", "dense", "fused", "unrolled")

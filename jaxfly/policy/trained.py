@@ -30,8 +30,8 @@ from brax.training.agents.ppo import networks as ppo_networks
 from flax import serialization
 
 from jaxfly.dynamics import Airframe, QuadState, rotation_matrix
+from jaxfly.dynamics.setpoint import Setpoint
 from jaxfly.policy.registry import Policy
-from jaxfly.policy.setpoint import Setpoint
 
 OBSERVATION_SIZE = 18  # position error (3), rotation matrix (9), velocity error (3), rates (3)
 ACTION_SIZE = 4

@@ -36,9 +36,9 @@ from jaxfly.dynamics import (
     sample_airframes,
     step,
 )
+from jaxfly.dynamics.setpoint import hold
 from jaxfly.dynamics.termination import CrashLimits, crashed
 from jaxfly.policy import trained
-from jaxfly.policy.setpoint import hold
 from jaxfly.sim.initial_state import L2F_INIT, InitialStateDistribution, sample_initial_state
 
 OBSERVATION_SIZE = trained.OBSERVATION_SIZE

@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxfly.policy.setpoint import Setpoint
+from jaxfly.dynamics.setpoint import Setpoint
 
 Vector = tuple[float, float, float]
 

@@ -24,10 +24,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxfly.dynamics import Airframe, QuadState, step
+from jaxfly.dynamics import Airframe, QuadState, Setpoint, step
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.replan import FsmDecision
-from jaxfly.policy import Policy, Setpoint
+from jaxfly.policy import Policy
 from jaxfly.sim import vln_faults
 from jaxfly.sim.vln_faults import Detected, VehicleMode
 from jaxfly.sim.vln_metrics import TICK_S

@@ -42,8 +42,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxfly.dynamics import QuadState
-from jaxfly.policy import Setpoint
+from jaxfly.dynamics import QuadState, Setpoint
 from jaxfly.sim.vln_metrics import TICK_S
 from jaxfly.stack.supervisor_codes import EventKind, Stage
 from jaxfly.stack.supervisor_jax import SupervisorEvent, SupervisorParams

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxfly.dynamics import Airframe, QuadState, step
+from jaxfly.dynamics import Airframe, QuadState, Setpoint, step
 from jaxfly.grounding.grid import GridSpec
 from jaxfly.grounding.oracle import OracleParams, oracle_query
 from jaxfly.grounding.project import ProjectionParams, project_cell
@@ -27,7 +27,7 @@ from jaxfly.planner import OccupancyGrid, Status, bridge_step
 from jaxfly.planner.bspline import Spline
 from jaxfly.planner.ego import plan
 from jaxfly.planner.replan import FsmDecision, FsmInput, fsm_apply, fsm_decide
-from jaxfly.policy import Policy, Setpoint
+from jaxfly.policy import Policy
 from jaxfly.stack import flight
 from jaxfly.stack import tick as stack_tick
 from jaxfly.stack.supervisor_codes import EventKind, Stage
@@ -169,11 +169,8 @@ def stack_step(
     """
     obs = FsmInput(seen.position, seen.velocity, carry.stack.bridge.time, goal, new_goal)
     fsm, out = fsm_apply(cfg.fsm, cfg.ego, decision, obs, trajectory, status, ran)
-    bridge, sp, report = bridge_step(cfg.bridge, carry.stack.bridge, out, seen.position)
-    target = Setpoint(
-        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
-    )
-    return stack_tick.TickState(fsm=fsm, bridge=bridge), target, report, out
+    bridge, setpoint, report = bridge_step(cfg.bridge, carry.stack.bridge, out, seen.position)
+    return stack_tick.TickState(fsm=fsm, bridge=bridge), setpoint, report, out
 
 
 def tick_track(

@@ -20,7 +20,7 @@ from flax import struct
 from jaxfly.dynamics import Airframe, QuadState, step
 from jaxfly.planner import LogOddsMap, MapConfig, OccupancyGrid
 from jaxfly.planner.bspline import Spline
-from jaxfly.policy import Policy, Setpoint
+from jaxfly.policy import Policy
 from jaxfly.stack import fusion
 from jaxfly.stack import tick as stack_tick
 from jaxfly.world.camera import CameraMount, Intrinsics, mounted_pose
@@ -80,15 +80,13 @@ def tick(
     quad = carry.quad
     inputs = stack_tick.TickInputs(quad.position, quad.velocity, goal, new_goal, grid)
     stack, out = stack_tick.tick(cfg, carry.stack, inputs)
-    sp = out.setpoint
-    target = Setpoint(
-        position=sp.position, velocity=sp.velocity, acceleration=sp.acceleration, yaw=sp.yaw
+    policy_carry, action = policy.step(
+        policy.config, policy_params, carry.policy, quad, out.setpoint
     )
-    policy_carry, action = policy.step(policy.config, policy_params, carry.policy, quad, target)
     quad = step(airframe, quad, action, cfg.fsm.tick)
     trace = FlightTrace(
         position=quad.position,
-        setpoint=sp.position,
+        setpoint=out.setpoint.position,
         report=out.report,
         mode=out.mode,
         new_trajectory=out.new_trajectory,

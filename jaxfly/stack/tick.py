@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxfly.dynamics import Setpoint
 from jaxfly.planner import (
     BridgeConfig,
     BridgeState,
@@ -26,7 +27,6 @@ from jaxfly.planner import (
     FsmInput,
     FsmState,
     OccupancyGrid,
-    Setpoint,
     bridge_init,
     bridge_step,
     fsm_init,

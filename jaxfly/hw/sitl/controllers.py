@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from jaxfly.dynamics import Airframe, QuadState
+from jaxfly.dynamics.setpoint import Setpoint
 from jaxfly.hw.sitl.physics import Controller, Reference
 from jaxfly.policy.registry import POLICIES, get_policy
-from jaxfly.policy.setpoint import Setpoint
 
 
 @functools.lru_cache(maxsize=16)

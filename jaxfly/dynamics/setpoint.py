@@ -1,7 +1,8 @@
-"""The setpoint every low-level policy tracks: position, velocity and acceleration feedforward, yaw.
+"""The setpoint: position, velocity and acceleration feedforward, yaw. One type end to end.
 
-This is what PX4's ``trajectory_setpoint`` carries to RAPTOR (position + velocity; RAPTOR ignores
-acceleration) and what a position controller consumes. World ENU/FLU frame, z up.
+The tracking bridge samples the planner's B-spline into it, every low-level policy tracks it,
+and the MAVLink bridge streams it to PX4 (its ``trajectory_setpoint`` carries position and
+velocity to RAPTOR; RAPTOR ignores acceleration). World ENU/FLU frame, z up.
 """
 
 from __future__ import annotations
