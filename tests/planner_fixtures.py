@@ -6,7 +6,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxfly.planner import batch, bspline, ego, forest
 from jaxfly.planner.config import EgoConfig
@@ -94,8 +93,3 @@ def dense_samples(spline: bspline.Spline, count: int = 600) -> jnp.ndarray:
 def min_clearance(problem_scene: scene.Scene, spline: bspline.Spline) -> float:
     """Exact minimum distance from the sampled trajectory to the scene's primitives."""
     return float(jnp.min(geometry.distances(problem_scene, dense_samples(spline))))
-
-
-def path_length(spline: bspline.Spline) -> float:
-    pts = np.asarray(dense_samples(spline))
-    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))

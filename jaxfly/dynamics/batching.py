@@ -8,7 +8,6 @@ once on exit with :func:`to_batch_last` / :func:`to_batch_first` and vmap with `
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -23,8 +22,3 @@ def to_batch_last(tree: Any) -> Any:
 def to_batch_first(tree: Any) -> Any:
     """Moves the trailing (batch) axis of every leaf to the front (undoes :func:`to_batch_last`)."""
     return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), tree)
-
-
-def vmap_batch_last(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """``jax.vmap`` of ``fn`` over the trailing axis of every argument and output."""
-    return jax.vmap(fn, in_axes=-1, out_axes=-1)

@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxfly.dynamics.airframe import N_ROTORS, Airframe, validate_airframe
+from jaxfly.dynamics.airframe import N_ROTORS, Airframe
 from jaxfly.dynamics.presets import crazyflie
 
 
@@ -150,13 +150,6 @@ def sample_airframes(
 @functools.partial(jax.jit, static_argnums=2)
 def _sample_batch(keys: jax.Array, nominal: Airframe, ranges: RandomizationRanges) -> Airframe:
     return jax.vmap(_sample_one, in_axes=(0, None, None))(keys, nominal, ranges)
-
-
-def sample_airframes_checked(
-    key: jax.Array, n: int, ranges: RandomizationRanges = RAPTOR_RANGES
-) -> Airframe:
-    """:func:`sample_airframes`, then :func:`validate_airframe` on the batch (not traceable)."""
-    return validate_airframe(sample_airframes(key, n, ranges))
 
 
 def sample_disturbance(key: jax.Array, airframe: Airframe) -> jax.Array:

@@ -82,12 +82,6 @@ def quaternion_multiply(a: jax.Array, b: jax.Array) -> jax.Array:
     )
 
 
-def quaternion_from_axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    """Unit quaternion rotating by ``angle`` [rad] about the unit ``axis``."""
-    half = 0.5 * jnp.asarray(angle)[..., None]
-    return jnp.concatenate([jnp.cos(half), jnp.sin(half) * axis], axis=-1)
-
-
 def yaw_quaternion(yaw: jax.Array) -> jax.Array:
     """Quaternion of a pure rotation about world z by ``yaw`` [rad]."""
     half = 0.5 * jnp.asarray(yaw)

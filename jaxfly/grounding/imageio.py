@@ -97,8 +97,3 @@ def encode_jpeg(image: np.ndarray, quality: int = 90, max_side: int | None = Non
 def jpeg_base64(image: np.ndarray, quality: int = 90, max_side: int | None = None) -> str:
     """Base64 text of the JPEG of an RGB frame (Ollama's ``images`` entries)."""
     return base64.b64encode(encode_jpeg(image, quality, max_side)).decode("ascii")
-
-
-def jpeg_data_uri(image: np.ndarray, quality: int = 90, max_side: int | None = None) -> str:
-    """``data:image/jpeg;base64,...`` URI of an RGB frame (OpenAI ``image_url``)."""
-    return "data:image/jpeg;base64," + jpeg_base64(image, quality, max_side)

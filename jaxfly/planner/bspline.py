@@ -129,11 +129,6 @@ def acceleration_points(ctrl: jax.Array, dt: jax.Array) -> jax.Array:
     return derivative_points(derivative_points(ctrl, dt), dt)
 
 
-def jerk_points(ctrl: jax.Array, dt: jax.Array) -> jax.Array:
-    """Jerk control points (piecewise-constant jerk), shape (N-3, 3)."""
-    return derivative_points(acceleration_points(ctrl, dt), dt)
-
-
 def _banded_rows(first: jax.Array, coeffs: jax.Array, cols: int) -> jax.Array:
     """Dense rows with ``coeffs[r]`` at columns ``first[r] .. first[r] + 2`` (no scatter).
 
@@ -352,10 +347,3 @@ def _refit_on_knots(
     pts = jax.vmap(lambda t: evaluate_knots(spline.ctrl, knots, n, t))(times)
     ctrl = fit_waypoints(pts, n - 2, new_dt, start_vel, end_vel, start_acc, end_acc)
     return Spline(ctrl=ctrl, n=n, dt=new_dt)
-
-
-def arc_length(spline: Spline, samples: int = 256) -> jax.Array:
-    """Polyline length of ``samples`` uniform samples over the span."""
-    times = jnp.linspace(0.0, 1.0, samples, dtype=spline.dt.dtype) * spline.duration
-    pts = sample(spline, times)
-    return jnp.sum(jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1))

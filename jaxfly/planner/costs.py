@@ -357,14 +357,3 @@ def combined_value_and_grad(
     total = smooth + lambda_collision * j_c + feasible + lambda_fitness * j_f
     grad = g_smooth + lambda_collision * g_c + g_feasible + lambda_fitness * g_f
     return (total, j_s), grad
-
-
-def masked_value_and_grad(fun, mask: jax.Array):  # noqa: ANN001, ANN201 - thin helper
-    """``value_and_grad`` of ``fun(q) -> (cost, aux)`` with the gradient zeroed on fixed points."""
-    vg = jax.value_and_grad(fun, has_aux=True)
-
-    def wrapped(q: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
-        (value, aux), grad = vg(q)
-        return (value, aux), jnp.where(mask[:, None], grad, 0.0)
-
-    return wrapped

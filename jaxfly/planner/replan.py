@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 from typing import NamedTuple
 
 import jax
@@ -452,8 +451,3 @@ def fsm_step(
 
     new_traj, status = lax.cond(d.need_plan, run, idle, d.request)
     return fsm_apply(cfg, ego, d, obs, new_traj, status, d.need_plan)
-
-
-def ticks_for(duration_s: float, cfg: FsmConfig) -> int:
-    """Number of FSM ticks covering ``duration_s`` seconds."""
-    return int(math.ceil(duration_s / cfg.tick))

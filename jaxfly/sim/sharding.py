@@ -80,14 +80,6 @@ def replicated_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 
 
-def world_shardings(mesh: Mesh, in_axes: Any) -> Any:
-    """Shardings of backend parameters from their vmap ``in_axes``: 0 split, ``None`` copied."""
-    batch, replicated = batch_sharding(mesh), replicated_sharding(mesh)
-    return jax.tree_util.tree_map(
-        lambda axis: batch if axis == 0 else replicated, in_axes, is_leaf=lambda x: x is None
-    )
-
-
 def place(tree: Any, shardings: Any) -> Any:
     """Host arrays to global arrays with the given sharding (one, or a tree matching ``tree``).
 

@@ -260,46 +260,9 @@ def _assemble(
     )
 
 
-def scene_from_parts(
-    parts: Sequence[tuple[str, tuple[float, float, float], Part]],
-    capacity: Sequence[int] | None = None,
-) -> Scene:
-    """A scene from whole objects: ``(class name, rgb, Part)`` per instance (numpy, eager)."""
-    rows: dict[str, list[np.ndarray]] = {"cylinders": [], "boxes": [], "capsules": []}
-    owners: dict[str, list[np.ndarray]] = {k: [] for k in rows}
-    for index, (_, _, part) in enumerate(parts):
-        for field in rows:
-            arr = np.asarray(getattr(part, field), np.float32)
-            rows[field].append(arr.reshape(-1, arr.shape[-1] if arr.size else 1))
-            owners[field].append(np.full(len(arr), index, np.int32))
-    stacked = {k: np.concatenate(v) if v else None for k, v in rows.items()}
-    return make_scene(
-        stacked["cylinders"]
-        if stacked["cylinders"] is not None and stacked["cylinders"].size
-        else None,
-        stacked["boxes"] if stacked["boxes"] is not None and stacked["boxes"].size else None,
-        stacked["capsules"]
-        if stacked["capsules"] is not None and stacked["capsules"].size
-        else None,
-        capacity,
-        instances=[(name, rgb) for name, rgb, _ in parts],
-        cylinder_instance=np.concatenate(owners["cylinders"]) if parts else None,
-        box_instance=np.concatenate(owners["boxes"]) if parts else None,
-        capsule_instance=np.concatenate(owners["capsules"]) if parts else None,
-    )
-
-
 def instances_of(scene: Scene, name: str) -> jax.Array:
     """Mask of the instances of a class, (I,) bool (traceable: ``name`` is resolved eagerly)."""
     return scene.instance_mask & (scene.instance_class == class_id(name))
-
-
-def stack_scenes(scenes: Sequence[Scene]) -> Scene:
-    """Stacks scenes of one capacity along a new leading axis (for ``vmap``)."""
-    capacities = {s.capacity for s in scenes}
-    if len(capacities) != 1:
-        raise ValueError(f"scenes of different capacities cannot be stacked: {sorted(capacities)}")
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenes)
 
 
 def _empty_rows(width: int) -> tuple[jax.Array, jax.Array]:
