@@ -17,8 +17,9 @@ from jaxfly.hw.onboard.camera import (
     default_scene,
     open_camera,
 )
+from jaxfly.hw.onboard.grounding_stage import GroundingConfig, GroundingStage, standoff
+from jaxfly.hw.onboard.planner_stage import PlannerStage
 from jaxfly.hw.onboard.runlog import RunLog, read_log
-from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage, PlannerStage, standoff
 from jaxfly.planner.occupancy import is_occupied
 from jaxfly.world.camera import camera_extrinsic, from_pinhole, make_camera_pose
 

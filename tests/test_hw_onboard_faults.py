@@ -19,9 +19,9 @@ import pytest
 from jaxfly.dynamics import get_preset
 from jaxfly.hw import failsafe
 from jaxfly.hw.mavlink import MavlinkBridge, MavlinkConfig
+from jaxfly.hw.onboard.planner_stage import TickOutput
 from jaxfly.hw.onboard.runlog import RunLog
 from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
-from jaxfly.hw.onboard.stages import TickOutput
 from jaxfly.hw.sitl.vehicle import SitlVehicle
 from jaxfly.stack.supervisor import SupervisorConfig
 from jaxfly.world.camera import camera_extrinsic

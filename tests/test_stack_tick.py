@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfly.hw.onboard.stages import PlannerStage
+from jaxfly.hw.onboard.planner_stage import PlannerStage
 from jaxfly.planner import BridgeConfig, FsmConfig, Mode, Report, Status, occupancy
 from jaxfly.sim import vln
 from jaxfly.sim.episode import _programs

@@ -77,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
     from jaxfly.grounding.backends import make_backend
     from jaxfly.hw.mavlink import MavlinkBridge
     from jaxfly.hw.onboard.camera import FrameRecorder, open_camera
+    from jaxfly.hw.onboard.grounding_stage import GroundingConfig, GroundingStage
     from jaxfly.hw.onboard.runlog import RunLog
     from jaxfly.hw.onboard.runtime import OnboardRuntime, RuntimeConfig
-    from jaxfly.hw.onboard.stages import GroundingConfig, GroundingStage
     from jaxfly.stack.supervisor import SupervisorConfig
     from jaxfly.world.camera import camera_extrinsic
 

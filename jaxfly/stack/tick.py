@@ -4,7 +4,7 @@ One 100 Hz tick takes odometry, an optional new goal and the current inflated ma
 replan state machine (:func:`jaxfly.planner.fsm_step`, planning when it must) and turns its
 active B-spline into a setpoint (:func:`jaxfly.planner.bridge_step`). The same function flies
 in simulation (:mod:`jaxfly.stack.flight`, under ``lax.scan`` and ``vmap``) and on board
-(:class:`jaxfly.hw.onboard.stages.PlannerStage`, jitted once and called from the control
+(:class:`jaxfly.hw.onboard.planner_stage.PlannerStage`, jitted once and called from the control
 thread), so the two cannot drift apart. Pure: ``tick(cfg, state, inputs) -> (state, outputs)``;
 the configuration is static (hashable), the state and inputs are pytrees of arrays.
 """

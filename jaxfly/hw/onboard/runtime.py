@@ -36,8 +36,9 @@ import numpy as np
 from jaxfly.hw import failsafe
 from jaxfly.hw.mavlink import MavlinkBridge
 from jaxfly.hw.onboard.camera import Frame, FrameRecorder
+from jaxfly.hw.onboard.grounding_stage import GroundingStage
+from jaxfly.hw.onboard.planner_stage import PlannerStage
 from jaxfly.hw.onboard.runlog import RunLog
-from jaxfly.hw.onboard.stages import GroundingStage, PlannerStage
 from jaxfly.hw.telemetry import make_setpoint
 from jaxfly.planner import Report
 from jaxfly.stack.supervisor import PUBLISH, Abort, PlannerReport, init_supervisor, supervisor_step
