@@ -1,7 +1,5 @@
 """Guide searches of many lanes run only for their real segments (``planner.batch.searches``)."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +8,7 @@ from planner_fixtures import EGO, forest_set, index
 
 from jaxfly.planner import ego, rounds
 from jaxfly.planner.batch import searches
+from jaxfly.planner.config import selecting
 from jaxfly.planner.occupancy import OccupancyGrid
 
 
@@ -36,7 +35,7 @@ def test_compact_map_with_nothing_real_is_zeros() -> None:
 
 def _first_rounds(count: int) -> tuple:
     """Mid forests' problems (with maps) and their rounds before the first round."""
-    cfg = dataclasses.replace(EGO, select_branches=True)
+    cfg = selecting(EGO)
     _, grids, requests = forest_set("mid", count, 7)
 
     @jax.jit  # op by op, the vmapped preparation takes ~4x as long to dispatch as to compile

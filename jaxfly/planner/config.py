@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from typing import ClassVar
 
 from jaxfly.planner.lbfgs import LbfgsConfig
 from jaxfly.planner.numerics import banded
@@ -98,10 +99,6 @@ class EgoConfig:
             objective has only gained terms for the new obstacle's points, so the old pairs
             still describe it (200 mid forests: mean evaluations per plan 343 -> 323, statuses
             within noise, 179 vs 176 OK; False is EGO's rule).
-        select_branches: The rounds' conditionals compute both branches and select
-            (:mod:`jaxfly.planner.numerics.branches`): what ``vmap`` makes of a ``lax.cond`` anyway,
-            without broadcasting the maps that the lanes of ``plan_batch`` share. ``plan_batch``
-            turns it on; a single plan leaves it off and runs only the branch taken.
     """
 
     capacity: int = 32
@@ -141,7 +138,8 @@ class EgoConfig:
     refine_newton_steps: int = 3
     newton_solve: str = "auto"
     rebound_keeps_memory: bool = True
-    select_branches: bool = False
+    # Not a setting: plan_batch turns it on for its lanes (SelectingEgoConfig, selecting()).
+    select_branches: ClassVar[bool] = False
 
     @property
     def knot_interval(self) -> float:
@@ -178,3 +176,20 @@ class EgoConfig:
         self.rebound.validate()
         self.refine.validate()
         return self
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectingEgoConfig(EgoConfig):
+    """An :class:`EgoConfig` whose rounds' conditionals compute both branches and select.
+
+    What ``vmap`` makes of a ``lax.cond`` anyway, without broadcasting the maps that the lanes
+    of ``plan_batch`` share (:mod:`jaxfly.planner.numerics.branches`); a single plan keeps
+    :class:`EgoConfig` and runs only the branch taken.
+    """
+
+    select_branches: ClassVar[bool] = True
+
+
+def selecting(cfg: EgoConfig) -> SelectingEgoConfig:
+    """``cfg``'s settings in a :class:`SelectingEgoConfig` (how ``plan_batch`` plans)."""
+    return SelectingEgoConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})

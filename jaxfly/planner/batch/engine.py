@@ -32,7 +32,7 @@ from jax import lax
 from jaxfly.planner import ego, lbfgs, newton, rounds
 from jaxfly.planner.batch import searches, shared_maps
 from jaxfly.planner.batch.shared_maps import take, with_maps
-from jaxfly.planner.config import EgoConfig, Status
+from jaxfly.planner.config import EgoConfig, Status, selecting
 from jaxfly.planner.occupancy import OccupancyGrid
 
 
@@ -174,7 +174,7 @@ def plan_batch_with_steps(
     batch_cfg.validate()
     # Every lane is vmapped, so the rounds' conditionals run both branches anyway; as selects
     # they leave the shared maps unbroadcast (jaxfly.planner.numerics.branches).
-    cfg = dataclasses.replace(cfg, select_branches=True)
+    cfg = selecting(cfg)
     # Checked before anything runs: outside jit the preparation below runs op by op.
     total = int(requests.start.shape[0])
     lanes = total if lanes is None else lanes
