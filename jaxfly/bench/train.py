@@ -64,6 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+# The sweep's figures kept at each point of the curve.
+POINT_METRICS = ("success_rate", "crash_rate", "pos_err_median_m", "pos_err_p90_m")
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} m"
+
+
 @contextlib.contextmanager
 def compile_clock() -> Iterator[list[float]]:
     """Sums JAX's compile time while open: a one-element list, the seconds so far."""
@@ -109,11 +117,6 @@ def sweep_summary(policy: Any, shared: Any, problem: tuple[Airframe, Any]) -> di
     return summarize({k: v[:, 0] for k, v in run.episodes.items()}, scenario)
 
 
-def success_rate(policy: Any, shared: Any, problem: tuple[Airframe, Any]) -> float:
-    """Share of the problem's recover episodes the policy flies to success."""
-    return float(sweep_summary(policy, shared, problem)["success_rate"])
-
-
 def measure(
     cfg: train.TrainConfig,
     eval_airframes: int,
@@ -137,7 +140,7 @@ def measure(
     if target_of_raptor is not None and target_of_raptor <= 0:
         raise ValueError(f"--target-of-raptor must be > 0, got {target_of_raptor}")
     problem = eval_problem(cfg.airframes, eval_airframes, cfg.seed)
-    raptor = success_rate(*get_policy("raptor"), problem)
+    raptor = float(sweep_summary(*get_policy("raptor"), problem)["success_rate"])
     if target_of_raptor is not None:
         target = target_of_raptor * raptor
     policy = trained.make_policy(train.network(cfg))
@@ -155,10 +158,7 @@ def measure(
                 "env_steps": steps,
                 "train_wall_s": t_in - t0 - spent["eval_s"],
                 "train_compile_s": c_in - spent["eval_compile_s"],
-                "success_rate": flown["success_rate"],
-                "crash_rate": flown["crash_rate"],
-                "pos_err_median_m": flown["pos_err_median_m"],
-                "pos_err_p90_m": flown["pos_err_p90_m"],
+                **{key: flown[key] for key in POINT_METRICS},
             }
             spent["eval_s"] += time.perf_counter() - t_in
             spent["eval_compile_s"] += compiled[0] - c_in
@@ -167,7 +167,8 @@ def measure(
             print(
                 f"{steps:>13,d} steps  {point['train_wall_s']:8.1f} s  "
                 f"success {point['success_rate']:.3f} (RAPTOR {raptor:.3f})  "
-                f"crash {point['crash_rate']:.3f}  median error {flown['pos_err_median_m']} m",
+                f"crash {point['crash_rate']:.3f}  "
+                f"median error {_metres(point['pos_err_median_m'])}",
                 flush=True,
             )
 
