@@ -6,7 +6,7 @@
 # problems through planner.plan_batch, with PLAN_LANES lanes (0: one per problem; fewer: lanes take problems from a
 # queue). Its defaults are the headline row of docs/benchmarks.md (1,048,576 mid problems, the bench's 1,024 tiled, on
 # 32,768 lanes: 1.06e5 plans/s on one H100; PLAN_BATCH=65536 PLAN_LANES=8192 is the smaller row), with the settings
-# that plan fastest on a GPU: --planner-config rebound_newton_steps=5 --batch-config
+# that plan fastest on a GPU: --planner-config solver.rebound_newton_steps=5 --batch-config
 # sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0; set PLAN_PLANNER_CONFIG= and PLAN_BATCH_CONFIG= (empty)
 # for the library's defaults, which the CPU prefers. PLAN_MAPS=copies gives each request a copy of its grid (default
 # shared: the call reads the 1,024 grids by index). PLAN_PROFILE=1 adds --profile;
@@ -14,8 +14,9 @@
 # XLA's while loops and conditionals into CUDA graphs (XLA_FLAGS, before JAX starts; 1.03x with unroll 4 on an H200).
 # PLAN_BATCH_CONFIG passes --batch-config (BatchConfig fields, e.g. search_fraction=1.0 to search every segment
 # slot) and PLAN_SOLVER_CONFIG --solver-config (LbfgsConfig fields of both stages, e.g.
-# products=fused_reduce), PLAN_PLANNER_CONFIG --planner-config (EgoConfig fields, e.g. refine_newton_steps=0 for
-# EGO's refinement start, rebound_newton_steps=0 for EGO's rebound start, newton_solve=banded for the CPU's solve);
+# products=fused_reduce), PLAN_PLANNER_CONFIG --planner-config (EgoConfig fields by dotted name, e.g.
+# solver.refine_newton_steps=0 for EGO's refinement start, solver.rebound_newton_steps=0 for EGO's
+# rebound start, solver.newton_solve=banded for the CPU's solve);
 # PLAN_TAG suffixes the JSON's name, so A/B runs of one call keep both.
 # PLAN_PROFILE_TOP sets --profile-top (0: every op), PLAN_PROBLEMS --problems (1024). PLAN_DUMP=1 also has XLA dump the
 # optimised HLO and keeps the largest module's (the batch) as $OUT/plan_hlo[_TAG].txt.gz, so a step's kernels can be
@@ -125,7 +126,7 @@ for job in "${@:-sim}"; do
         --lanes "${PLAN_LANES:-32768}" --search-unroll "${PLAN_UNROLL:-4}" --maps "${PLAN_MAPS:-shared}" \
         --batch "${PLAN_BATCH:-1048576}" --density "${PLAN_DENSITY:-mid}" --problems "${PLAN_PROBLEMS:-1024}" --repeats 2 \
         --optax-problems 0 --batch-config "${PLAN_BATCH_CONFIG-sync_fraction=0.5,change_fraction=0.5,newton_fraction=1.0}" \
-        --solver-config "${PLAN_SOLVER_CONFIG:-}" --planner-config "${PLAN_PLANNER_CONFIG-rebound_newton_steps=5}" \
+        --solver-config "${PLAN_SOLVER_CONFIG:-}" --planner-config "${PLAN_PLANNER_CONFIG-solver.rebound_newton_steps=5}" \
         --profile-top "${PLAN_PROFILE_TOP:-25}" \
         ${profile[@]+"${profile[@]}"} \
         --json "$out/plan_flat_lanes${PLAN_LANES:-32768}${PLAN_TAG:+_$PLAN_TAG}.json"

@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 
 from jaxfly.planner import batch, bspline, ego, forest
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import EgoConfig, EgoParameters
 from jaxfly.world import geometry, scene
 from jaxfly.world.forest import DENSITIES
 
 # Single-shot problems have no later replan, so check the whole trajectory (EGO checks 2/3).
-EGO = EgoConfig(check_fraction=1.0)
+EGO = EgoConfig(parameters=EgoParameters(check_fraction=1.0))
 MAP = forest.FOREST_MAP
 
 

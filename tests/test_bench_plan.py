@@ -50,20 +50,32 @@ def test_bad_bench_settings_raise_value_error() -> None:
         with pytest.raises(ValueError, match=message):
             bench_plan._parse(args)
     for text, message in [
-        ("rebound=3", "rebound is not a number, flag or string"),  # a nested config
-        ("refine_newton_steps=-1", "refine_newton_steps must be >= 0"),  # EgoConfig.validate
+        ("solver.rebound=3", "expected name=value"),  # a nested config is opened, not set
+        ("refine_newton_steps=0", "expected name=value"),  # a field is named with its group
+        ("capacities.search_window=3", "search_window is not a number, flag or string"),
+        ("solver.refine_newton_steps=-1", "refine_newton_steps must be >= 0"),  # validate()
     ]:
         args = argparse.Namespace(batch="1", density="mid", problems=4, planner_config=text)
         with pytest.raises(ValueError, match=message):
             bench_plan._parse(args)
     fused = argparse.Namespace(solver_config="products=fused_reduce")
     cfg = bench_plan.planner_config(fused)
-    assert cfg.rebound.products == cfg.refine.products == "fused_reduce"
-    assert cfg.refine.g_epsilon == EgoConfig().refine.g_epsilon  # each stage keeps the rest
-    both = argparse.Namespace(planner_config="refine_newton_steps=0", solver_config="memory=8")
+    assert cfg.solver.rebound.products == cfg.solver.refine.products == "fused_reduce"
+    # Each stage keeps the rest.
+    assert cfg.solver.refine.g_epsilon == EgoConfig().solver.refine.g_epsilon
+    both = argparse.Namespace(
+        planner_config="solver.refine_newton_steps=0,solver.rebound.max_iterations=50,"
+        "capacities.max_segments=6",
+        solver_config="memory=8",
+    )
     cfg = bench_plan.planner_config(both)
-    assert cfg.refine_newton_steps == 0 and cfg.rebound.memory == cfg.refine.memory == 8
-    assert cfg.check_fraction == 1.0  # the bench's own setting stays
+    assert (
+        cfg.solver.refine_newton_steps == 0
+        and cfg.solver.rebound.memory == cfg.solver.refine.memory == 8
+    )
+    assert cfg.solver.rebound.max_iterations == 50 and cfg.solver.refine.max_iterations == 200
+    assert cfg.capacities.max_segments == 6
+    assert cfg.parameters.check_fraction == 1.0  # the bench's own setting stays
 
 
 def test_batch_config_overrides_set_typed_fields() -> None:
@@ -145,6 +157,6 @@ def test_bench_solver_comparison_reaches_optax_lbfgs_minimum() -> None:
     out = compare_optax(requests, EGO, count=3)
     ours, theirs = out["jaxfly"], out["optax"]
     assert ours["cost_median"] == pytest.approx(theirs["cost_median"], rel=COST_RTOL)
-    assert 1 <= ours["iterations_median"] <= EGO.rebound.max_iterations
-    assert 1 <= theirs["iterations_median"] <= EGO.rebound.max_iterations
+    assert 1 <= ours["iterations_median"] <= EGO.solver.rebound.max_iterations
+    assert 1 <= theirs["iterations_median"] <= EGO.solver.rebound.max_iterations
     assert np.isfinite(out["optax_over_jaxfly_time"]) and out["optax_over_jaxfly_time"] > 0

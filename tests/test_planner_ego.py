@@ -9,7 +9,7 @@ import pytest
 from planner_fixtures import EGO, MAP, forest_set, index, plan_one
 
 from jaxfly.planner import bspline, ego, guide, occupancy, segments, wavefront
-from jaxfly.planner.config import EgoConfig, Status
+from jaxfly.planner.config import Capacities, EgoConfig, EgoParameters, SolverOptions, Status
 from jaxfly.world import geometry, scene
 
 N_FOREST = 16
@@ -41,7 +41,9 @@ def _quality(sc: scene.Scene, sp: bspline.Spline) -> tuple:
     clearance = jnp.min(geometry.distances(sc, pts))
     vel = jnp.max(jnp.abs(bspline.sample(sp, t, 1)))
     acc = jnp.max(jnp.abs(bspline.sample(sp, t, 2)))
-    feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)
+    feasible, _ = bspline.check_feasibility(
+        sp, EGO.parameters.max_vel, EGO.parameters.max_acc, EGO.parameters.feasibility_tolerance
+    )
     return pts, clearance, vel, acc, feasible
 
 
@@ -61,8 +63,12 @@ def test_successful_plans_keep_clearance_and_limits(batch: dict) -> None:
         assert float(clearance) >= MAP.inflation - MAP.resolution
         assert bool(feasible)
         # Convex hull: the curve's per-axis speed is bounded by its velocity control points.
-        assert float(vel) <= EGO.max_vel * (1 + EGO.feasibility_tolerance) + 1e-3
-        assert float(acc) <= EGO.max_acc * (1 + EGO.feasibility_tolerance) + 1e-3
+        assert (
+            float(vel) <= EGO.parameters.max_vel * (1 + EGO.parameters.feasibility_tolerance) + 1e-3
+        )
+        assert (
+            float(acc) <= EGO.parameters.max_acc * (1 + EGO.parameters.feasibility_tolerance) + 1e-3
+        )
 
 
 def test_obstacles_bend_the_path(batch: dict) -> None:
@@ -85,7 +91,10 @@ def test_obstacles_bend_the_path(batch: dict) -> None:
 
 def test_plan_result_reads_its_packed_counts_by_name(batch: dict) -> None:
     # Each count lands in its own column, for one result and for a stacked batch of them.
-    outcome = (bspline.hover_spline(jnp.zeros(3), EGO.capacity), jnp.int32(Status.OK))
+    outcome = (
+        bspline.hover_spline(jnp.zeros(3), EGO.capacities.control_points),
+        jnp.int32(Status.OK),
+    )
     outcome += ((jnp.int32(1), jnp.int32(2), jnp.int32(3), jnp.int32(4), jnp.int32(5)),)
     one = ego.to_result((*outcome, jnp.asarray(True)))
     got = [int(getattr(one, name)) for name in ego.COUNT_FIELDS]
@@ -208,7 +217,9 @@ def test_unrolled_wavefront_equals_the_plain_loop(unroll: int) -> None:
         )
 
     plain = run(EGO)
-    unrolled = run(dataclasses.replace(EGO, search_unroll=unroll))
+    unrolled = run(
+        dataclasses.replace(EGO, solver=dataclasses.replace(EGO.solver, search_unroll=unroll))
+    )
     for a, b in zip(plain, unrolled, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     ok, count = np.asarray(plain[2]), np.asarray(plain[1])
@@ -219,11 +230,12 @@ def test_unrolled_wavefront_equals_the_plain_loop(unroll: int) -> None:
 @pytest.mark.parametrize("products", ["fused", "fused_reduce"])
 def test_fused_solver_products_plan_the_same(pillar_grid, products: str) -> None:
     """The solver's fused memory passes (a GPU path) give the default solver's plan."""
-    other = dataclasses.replace(
-        EGO,
-        rebound=dataclasses.replace(EGO.rebound, products=products),
-        refine=dataclasses.replace(EGO.refine, products=products),
+    solver = dataclasses.replace(
+        EGO.solver,
+        rebound=dataclasses.replace(EGO.solver.rebound, products=products),
+        refine=dataclasses.replace(EGO.solver.refine, products=products),
     )
+    other = dataclasses.replace(EGO, solver=solver)
     request = ego.make_request(EGO, [0.0, 0.05, 1.0], [6.0, 0.0, 1.0])
     base = plan_one()(EGO, pillar_grid, request)
     got = plan_one()(other, pillar_grid, request)
@@ -238,11 +250,11 @@ def test_fused_solver_products_plan_the_same(pillar_grid, products: str) -> None
 def test_bad_planner_settings_raise_value_error() -> None:
 
     with pytest.raises(ValueError, match="search_window z"):
-        EgoConfig(search_window=(8, 8, 40)).validate()
+        EgoConfig(capacities=Capacities(search_window=(8, 8, 40))).validate()
     with pytest.raises(ValueError, match="search_unroll"):
-        EgoConfig(search_unroll=0).validate()
+        EgoConfig(solver=SolverOptions(search_unroll=0)).validate()
     with pytest.raises(ValueError, match="check_fraction"):
-        EgoConfig(check_fraction=0.0).validate()
+        EgoConfig(parameters=EgoParameters(check_fraction=0.0)).validate()
 
 
 @pytest.mark.parametrize(
@@ -258,7 +270,9 @@ def test_short_hops_plan_within_the_limits(hop: float, start_vel: float) -> None
     res = plan_one()(EGO, empty, req)
     assert int(res.status) == Status.OK, Status(int(res.status)).name
     sp = res.spline
-    feasible, _ = bspline.check_feasibility(sp, EGO.max_vel, EGO.max_acc, EGO.feasibility_tolerance)
+    feasible, _ = bspline.check_feasibility(
+        sp, EGO.parameters.max_vel, EGO.parameters.max_acc, EGO.parameters.feasibility_tolerance
+    )
     assert bool(feasible)
     p0, v0, _ = bspline.state_at(sp, 0.0)
     np.testing.assert_allclose(p0, start, atol=2e-2)  # least-squares refit, as EGO's

@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 
 from jaxfly.planner import costs, lbfgs, newton, stage_objectives
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import EgoConfig, SolverOptions
 from jaxfly.planner.numerics import banded
 
 CAP, N = 32, 27
 EGO = EgoConfig()
-WEIGHTS, LIMITS = (EGO.lambda_smooth, EGO.lambda_feasibility), (EGO.max_vel, EGO.max_acc)
+WEIGHTS, LIMITS = (
+    (EGO.parameters.lambda_smooth, EGO.parameters.lambda_feasibility),
+    (EGO.parameters.max_vel, EGO.parameters.max_acc),
+)
 SOLVE_RTOL = 1e-4  # float32 banded Cholesky against float64 LAPACK, condition number ~1e3
 
 
@@ -59,7 +62,7 @@ def _smooth_curve(speed: float = 2.1) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 
 def _terms(ref: jax.Array, dt: jax.Array) -> stage_objectives.RefineTerms:
-    return stage_objectives.RefineTerms(N, dt, ref, EGO.lambda_fitness, WEIGHTS, LIMITS)
+    return stage_objectives.RefineTerms(N, dt, ref, EGO.parameters.lambda_fitness, WEIGHTS, LIMITS)
 
 
 def _objective(q: jax.Array, ref: jax.Array, dt: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -142,10 +145,11 @@ def test_auto_picks_the_banded_solve_on_a_cpu_and_the_dense_one_elsewhere() -> N
 
 def test_refine_value_and_grad_is_the_combined_refine_stage() -> None:
     q, ref, dt = _curve()
-    none = jnp.zeros((3, EGO.pairs_per_point, CAP))
-    pairs = (none, none, jnp.zeros((EGO.pairs_per_point, CAP), bool))
+    none = jnp.zeros((3, EGO.capacities.pairs_per_point, CAP))
+    pairs = (none, none, jnp.zeros((EGO.capacities.pairs_per_point, CAP), bool))
     (total, _), grad = costs.combined_value_and_grad(
-        q, N, dt, pairs, ref, 0.0, EGO.lambda_fitness, WEIGHTS, EGO.clearance, LIMITS,
+        q, N, dt, pairs, ref, 0.0, EGO.parameters.lambda_fitness, WEIGHTS,
+        EGO.parameters.clearance, LIMITS,
         jnp.asarray(False), layout_axis_major=True,
     )  # fmt: skip
     value, grad_r = _objective(q, ref, dt)
@@ -161,7 +165,7 @@ def _pairs(q: jax.Array, seed: int = 2) -> tuple[jax.Array, jax.Array, jax.Array
     [-0.8, 0.6] put ``e`` in [-0.3, 1.1] around EGO's clearance of 0.5.
     """
     rng = np.random.default_rng(seed)
-    k = EGO.pairs_per_point
+    k = EGO.capacities.pairs_per_point
     v = rng.normal(size=(3, k, CAP))
     v /= np.linalg.norm(v, axis=0, keepdims=True)
     offset = rng.uniform(-0.8, 0.6, size=(k, CAP))
@@ -171,14 +175,17 @@ def _pairs(q: jax.Array, seed: int = 2) -> tuple[jax.Array, jax.Array, jax.Array
 
 
 def _rebound_terms(pairs: tuple, dt: jax.Array, lam: float = 2.0) -> stage_objectives.ReboundTerms:
-    return stage_objectives.ReboundTerms(N, dt, pairs, lam, WEIGHTS, EGO.clearance, LIMITS)
+    return stage_objectives.ReboundTerms(
+        N, dt, pairs, lam, WEIGHTS, EGO.parameters.clearance, LIMITS
+    )
 
 
 def test_rebound_value_and_grad_is_the_combined_rebound_stage() -> None:
     q, ref, dt = _curve()
     pairs = _pairs(q)
     (total, _), grad = costs.combined_value_and_grad(
-        q, N, dt, pairs, ref, 2.0, EGO.lambda_fitness, WEIGHTS, EGO.clearance, LIMITS,
+        q, N, dt, pairs, ref, 2.0, EGO.parameters.lambda_fitness, WEIGHTS,
+        EGO.parameters.clearance, LIMITS,
         jnp.asarray(True), layout_axis_major=True,
     )  # fmt: skip
     value, grad_r = stage_objectives.rebound_value_and_grad(q, _rebound_terms(pairs, dt))
@@ -189,10 +196,10 @@ def test_rebound_value_and_grad_is_the_combined_rebound_stage() -> None:
 def test_rebound_hessian_matches_autodiff_with_both_hinge_pieces() -> None:
     q, _, dt = _curve(speed=0.5)
     pairs = _pairs(q)
-    e, active = costs.collision_depths(q, N, pairs, EGO.clearance)
+    e, active = costs.collision_depths(q, N, pairs, EGO.parameters.clearance)
     # Both pieces of the collision hinge, and velocity hinges, are active somewhere.
-    assert int(jnp.sum(active & (e < EGO.clearance))) > 5
-    assert int(jnp.sum(active & (e > EGO.clearance))) > 5
+    assert int(jnp.sum(active & (e < EGO.parameters.clearance))) > 5
+    assert int(jnp.sum(active & (e > EGO.parameters.clearance))) > 5
     terms = _rebound_terms(pairs, dt)
     hessian = jax.jit(jax.hessian(lambda x: stage_objectives.rebound_value_and_grad(x, terms)[0]))(
         q
@@ -210,7 +217,9 @@ def test_rebound_newton_steps_converge_to_egos_tolerance() -> None:
     value, grad = stage_objectives.rebound_value_and_grad(x, terms)
     assert float(value) < float(stage_objectives.rebound_value_and_grad(q, terms)[0])
     g_free = np.asarray(grad)[:, np.asarray(free)]
-    assert np.linalg.norm(g_free) < EGO.rebound.g_epsilon * EGO.gradient_scale  # EGO's test
+    assert (
+        np.linalg.norm(g_free) < EGO.solver.rebound.g_epsilon * EGO.solver.gradient_scale
+    )  # EGO's test
     np.testing.assert_array_equal(
         np.asarray(x)[:, ~np.asarray(free)], np.asarray(q)[:, ~np.asarray(free)]
     )
@@ -219,7 +228,7 @@ def test_rebound_newton_steps_converge_to_egos_tolerance() -> None:
 def test_refine_hessian_matches_autodiff_with_active_hinges() -> None:
     q, ref, dt = _curve(speed=0.5)  # 2.5 m/s per axis on average: velocity hinges active
     vel = (q[:, 1:] - q[:, :-1]) / dt
-    assert int(jnp.sum(jnp.abs(vel[:, : N - 1]) > EGO.max_vel)) > 10
+    assert int(jnp.sum(jnp.abs(vel[:, : N - 1]) > EGO.parameters.max_vel)) > 10
     hessian = jax.jit(jax.hessian(lambda x: _objective(x, ref, dt)[0]))(q)  # (3, CAP, 3, CAP)
     expected = np.asarray(hessian).transpose(1, 0, 3, 2).reshape(CAP * 3, CAP * 3)
     band = newton.refine_hessian(q, _terms(ref, dt))
@@ -227,7 +236,7 @@ def test_refine_hessian_matches_autodiff_with_active_hinges() -> None:
     np.testing.assert_allclose(got, expected, atol=1e-5 * np.abs(expected).max())
 
 
-@pytest.mark.parametrize("curve, steps", [("smooth", EGO.refine_newton_steps), ("rough", 5)])
+@pytest.mark.parametrize("curve, steps", [("smooth", EGO.solver.refine_newton_steps), ("rough", 5)])
 def test_newton_steps_reach_the_minimiser_without_moving_fixed_points(
     curve: str, steps: int
 ) -> None:
@@ -240,7 +249,9 @@ def test_newton_steps_reach_the_minimiser_without_moving_fixed_points(
     value, grad = _objective(x, ref, dt)
     assert float(value) < float(value0)
     g_free = np.asarray(grad)[:, np.asarray(free)]
-    assert np.linalg.norm(g_free) < EGO.refine.g_epsilon * EGO.gradient_scale  # EGO's test
+    assert (
+        np.linalg.norm(g_free) < EGO.solver.refine.g_epsilon * EGO.solver.gradient_scale
+    )  # EGO's test
     np.testing.assert_array_equal(
         np.asarray(x)[:, ~np.asarray(free)], np.asarray(q)[:, ~np.asarray(free)]
     )
@@ -261,11 +272,13 @@ def test_the_refinement_solver_stops_almost_at_once_from_the_newton_start() -> N
             value, grad = _objective(x, ref, dt)
             return (value, value), grad
 
-        return lbfgs.minimize(vg, x0, EGO.refine, variables=mask, x_scale=EGO.gradient_scale)
+        return lbfgs.minimize(
+            vg, x0, EGO.solver.refine, variables=mask, x_scale=EGO.solver.gradient_scale
+        )
 
     from_refit = jax.jit(run)(q)
     from_newton = jax.jit(run)(
-        newton.stage_start(q, _terms(ref, dt), free, EGO.refine_newton_steps)
+        newton.stage_start(q, _terms(ref, dt), free, EGO.solver.refine_newton_steps)
     )
     assert int(from_refit.evaluations) > 20
     assert int(from_newton.evaluations) <= 3
@@ -283,8 +296,8 @@ def test_a_degenerate_reference_gives_finite_points() -> None:
 
 def test_bad_newton_settings_raise() -> None:
     with pytest.raises(ValueError, match="refine_newton_steps"):
-        EgoConfig(refine_newton_steps=-1).validate()
+        EgoConfig(solver=SolverOptions(refine_newton_steps=-1)).validate()
     with pytest.raises(ValueError, match="rebound_newton_steps"):
-        EgoConfig(rebound_newton_steps=-2).validate()
+        EgoConfig(solver=SolverOptions(rebound_newton_steps=-2)).validate()
     with pytest.raises(ValueError, match="unknown Newton solve 'cg'"):
-        EgoConfig(newton_solve="cg").validate()
+        EgoConfig(solver=SolverOptions(newton_solve="cg")).validate()

@@ -13,7 +13,7 @@ import pytest
 import scipy.ndimage
 
 from jaxfly.planner import occupancy, raycast, wavefront
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import Capacities, EgoConfig
 from jaxfly.planner.occupancy import MapConfig
 from jaxfly.world import camera, geometry, rendering, scene
 
@@ -237,7 +237,7 @@ def test_a_layer_of_a_shared_stack_reads_like_its_own_map() -> None:
     got = jax.jit(lookup)(points, layers)
     for k in range(3):
         np.testing.assert_array_equal(got[k], occupancy.is_occupied(grid(stack[k]), points[k]))
-    cfg = EgoConfig(search_window=(8, 8, 4))
+    cfg = EgoConfig(capacities=Capacities(search_window=(8, 8, 4)))
     coarse = jax.vmap(lambda occ: wavefront.coarse_map(cfg, grid(occ)))(stack)
     centers = points[:, 0]
 

@@ -15,7 +15,7 @@ from planner_fixtures import forest_set, index
 
 from jaxfly.planner import costs, ego, guide, occupancy, segments, wavefront
 from jaxfly.planner.bspline import ORDER
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import ENOUGH_INTERVAL, EgoConfig, EgoParameters, SolverOptions
 from jaxfly.planner.numerics import masks
 
 CASES = 24  # forest problems; each is checked on its initial polygon and two perturbed ones
@@ -90,8 +90,8 @@ def _polygons() -> list:
 @pytest.mark.parametrize("fraction", [2.0 / 3.0, 1.0])
 def test_polyline_segments_follow_init_control_points(fraction: float) -> None:
     """Same segments as EGO's sample loop, including debounced gaps, at 2/3 and full checks."""
-    cfg = EgoConfig(check_fraction=fraction)
-    m = cfg.samples_per_interval
+    cfg = EgoConfig(parameters=EgoParameters(check_fraction=fraction))
+    m = cfg.capacities.samples_per_interval
     detect = jax.jit(lambda g, q, n: segments.polyline_segments(cfg, q, n, g))
     a = 1.0 - jnp.arange(m) / m
     total = merged = 0
@@ -100,7 +100,7 @@ def test_polyline_segments_follow_init_control_points(fraction: float) -> None:
         pts = a[None, :, None] * q[:-1, None, :] + (1.0 - a)[None, :, None] * q[1:, None, :]
         occ = np.asarray(occupancy.is_occupied(grid, pts))
         i_end = count - ORDER - (int((count - 2 * ORDER) * (1.0 - fraction) + 1e-4))
-        ref = ego_init_segments(occ, count, i_end, cfg.enough_interval)[: cfg.max_segments]
+        ref = ego_init_segments(occ, count, i_end, ENOUGH_INTERVAL)[: cfg.capacities.max_segments]
         seg, ok = detect(grid, q, n)
         got = [tuple(int(v) for v in row) for row in np.asarray(seg)[np.asarray(ok)]]
         assert got == ref
@@ -108,7 +108,7 @@ def test_polyline_segments_follow_init_control_points(fraction: float) -> None:
         # Coverage: short free gaps inside an obstacle that EGO's debouncing merges.
         flat = occ[ORDER - 1 : i_end].reshape(-1)
         runs = np.diff(np.flatnonzero(np.diff(flat.astype(int))))
-        merged += int(np.any((runs <= cfg.enough_interval + 1) & (runs > 0)))
+        merged += int(np.any((runs <= ENOUGH_INTERVAL + 1) & (runs > 0)))
     assert total >= 20 and merged >= 3, (total, merged)
 
 
@@ -145,7 +145,7 @@ def test_new_obstacle_segments_follow_check_collision_and_rebound() -> None:
         assert bool(found) == bool(stop_test(grid, q, n, (p, v, valid))) == (len(ref) > 0)
         if not ref_terminal:
             got = [tuple(int(x) for x in row) for row in np.asarray(seg)[np.asarray(ok)]]
-            assert got == ref[: cfg.max_segments]
+            assert got == ref[: cfg.capacities.max_segments]
         total += len(ref)
         terminals += ref_terminal
     assert total >= 10 and terminals >= 1, (total, terminals)
@@ -213,7 +213,9 @@ def _bent_search(
 ) -> tuple:
     """The initial control points bent sideways, and the guide search between two of them."""
     prep = ego.prepare(cfg, grid, request)
-    bend = jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacity))[:, None]
+    bend = (
+        jnp.asarray([0.0, 0.15, 0.0]) * jnp.sin(jnp.arange(cfg.capacities.control_points))[:, None]
+    )
     q = prep.spline.ctrl + bend
     nodes, count, ok = wavefront.search(cfg, grid, q[seg_in], q[seg_out], prep.problem.coarse)
     return q, nodes, count, ok
@@ -272,7 +274,7 @@ def test_coarse_map_matches_a_block_any_in_numpy(stride: int) -> None:
         ground=jnp.asarray(0.0),
         ceiling=jnp.asarray(1.0),
     )
-    cfg = EgoConfig(search_stride=stride)
+    cfg = EgoConfig(solver=SolverOptions(search_stride=stride))
     got = np.asarray(jax.jit(wavefront.coarse_map, static_argnums=0)(cfg, grid).free)
     cells = tuple(s // stride for s in shape)
     blocks = occupied[: cells[0] * stride, : cells[1] * stride, : cells[2] * stride]

@@ -81,7 +81,7 @@ def test_a_goal_behind_a_pillar_is_planned_around_and_reached(pair) -> None:  # 
     clearance = np.asarray(geometry.distances(PILLAR, jnp.asarray(path)))
     assert clearance.min() > MAP.inflation - MAP.resolution  # kept off the inflated pillar
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    assert steps.max() <= CFG.ego.max_vel * np.sqrt(3) * CFG.fsm.tick * 1.05  # no jumps
+    assert steps.max() <= CFG.ego.parameters.max_vel * np.sqrt(3) * CFG.fsm.tick * 1.05  # no jumps
 
 
 def test_a_goal_inside_the_pillar_is_rejected_and_the_vehicle_holds(pair) -> None:  # noqa: ANN001
@@ -107,10 +107,14 @@ def test_the_bridge_must_run_at_the_fsm_rate() -> None:
 def test_the_simulator_and_the_onboard_stack_fly_the_same_indoor_limits():
 
     indoor = stack_tick.indoor_config()
-    assert (indoor.ego.max_vel, indoor.ego.max_acc, indoor.ego.max_refines) == (1.0, 2.0, 12)
+    assert (
+        indoor.ego.parameters.max_vel,
+        indoor.ego.parameters.max_acc,
+        indoor.ego.solver.max_refines,
+    ) == (1.0, 2.0, 12)
     assert VlnProgram(vln.VlnConfig()).fc == indoor
     assert _programs("crazyflie", "raptor", 0.25, 5.0).flight_cfg == indoor
     assert PlannerStage(np.zeros(3), 0.0).config == indoor
-    assert PlannerStage(np.zeros(3), 0.0, max_vel=0.5).config.ego.max_vel == 0.5
+    assert PlannerStage(np.zeros(3), 0.0, max_vel=0.5).config.ego.parameters.max_vel == 0.5
     assert stack_tick.indoor_config(0.5).fsm == FsmConfig()
     assert stack_tick.indoor_config(0.5).bridge == BridgeConfig(rate_hz=1.0 / FsmConfig().tick)

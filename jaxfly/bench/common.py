@@ -23,15 +23,57 @@ def parse_list(text: str, cast: Callable[[str], Any] = str) -> list[Any]:
     return items
 
 
+def _settable_fields(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """Every field of a frozen dataclass by dotted name, nested dataclasses opened."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out.update(_settable_fields(value, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = value
+    return out
+
+
+def _replaced(obj: Any, changes: dict[str, Any]) -> Any:
+    """``obj`` with dotted-name ``changes`` applied through its nested dataclasses."""
+    direct = {k: v for k, v in changes.items() if "." not in k}
+    nested: dict[str, dict[str, Any]] = {}
+    for key, value in changes.items():
+        if "." in key:
+            head, rest = key.split(".", 1)
+            nested.setdefault(head, {})[rest] = value
+    direct.update({head: _replaced(getattr(obj, head), sub) for head, sub in nested.items()})
+    return dataclasses.replace(obj, **direct)
+
+
+def _cast(flag: str, name: str, current: Any, value: str) -> Any:
+    """``value`` parsed as the type of ``current``; ValueError naming ``flag`` otherwise."""
+    if not isinstance(current, (bool, int, float, str)):
+        raise ValueError(f"{flag}: {name} is not a number, flag or string; set it in code")
+    try:
+        if isinstance(current, bool):
+            if value.strip().lower() not in ("true", "false", "1", "0"):
+                raise ValueError(value)
+            return value.strip().lower() in ("true", "1")
+        return type(current)(value.strip())
+    except ValueError as err:
+        kind = {bool: "true or false", int: "an integer", float: "a number"}.get(
+            type(current), "a string"
+        )
+        raise ValueError(f"{flag}: {name} takes {kind}, got {value!r}") from err
+
+
 def parse_overrides(default: Any, text: str, flag: str) -> Any:
     """``"name=value,name=value"`` applied to a frozen dataclass instance (``""``: unchanged).
 
-    Each value is cast to the type of the field's current value (int, float, bool or str; other
-    fields cannot be set this way); the result's ``validate()`` runs when it has one. Raises
-    ValueError naming ``flag`` and the fields on an unknown name, a field of another type or a
-    value that does not parse.
+    A field of a nested dataclass is named with dots (``solver.max_refines``). Each value is
+    cast to the type of the field's current value (int, float, bool or str; other fields cannot
+    be set this way); the result's ``validate()`` runs when it has one. Raises ValueError naming
+    ``flag`` and the fields on an unknown name, a field of another type or a value that does not
+    parse.
     """
-    fields = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)}
+    fields = _settable_fields(default)
     changes = {}
     for item in (i.strip() for i in text.split(",")):
         if not item:
@@ -42,22 +84,8 @@ def parse_overrides(default: Any, text: str, flag: str) -> Any:
             raise ValueError(
                 f"{flag}: expected name=value with a name among {sorted(fields)}, got {item!r}"
             )
-        current = fields[name]
-        if not isinstance(current, (bool, int, float, str)):
-            raise ValueError(f"{flag}: {name} is not a number, flag or string; set it in code")
-        try:
-            if isinstance(current, bool):
-                if value.strip().lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(value)
-                changes[name] = value.strip().lower() in ("true", "1")
-            else:
-                changes[name] = type(current)(value.strip())
-        except ValueError as err:
-            kind = {bool: "true or false", int: "an integer", float: "a number"}.get(
-                type(current), "a string"
-            )
-            raise ValueError(f"{flag}: {name} takes {kind}, got {value!r}") from err
-    out = dataclasses.replace(default, **changes)
+        changes[name] = _cast(flag, name, fields[name], value)
+    out = _replaced(default, changes)
     if hasattr(out, "validate"):
         out.validate()
     return out

@@ -28,7 +28,7 @@ from jaxfly.bench.profile import kernel_profile
 from jaxfly.planner import batch as flat
 from jaxfly.planner import ego, forest
 from jaxfly.planner.batch import BatchConfig, take
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import EgoConfig, EgoParameters
 from jaxfly.world.forest import DENSITIES
 
 
@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--search-unroll",
         type=int,
         default=1,
-        help="batch > 1: guarded wavefront steps per loop iteration (EgoConfig.search_unroll;"
+        help="batch > 1: guarded wavefront steps per loop iteration (SolverOptions.search_unroll;"
         " the same plans for any value; a GPU waits for the host once per iteration)",
     )
     parser.add_argument(
@@ -92,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--planner-config",
         default="",
         help="planner.config.EgoConfig fields (numbers and flags) as name=value,... (e.g."
-        " refine_newton_steps=0 for EGO's refinement start; recorded in the JSON's config)",
+        " solver.refine_newton_steps=0 for EGO's refinement start; recorded in the JSON's config)",
     )
     parser.add_argument(
         "--solver-config",
@@ -164,14 +164,16 @@ def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner 
 
 def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
     """The bench's ``EgoConfig``: ``--planner-config``, then ``--solver-config`` on both stages."""
-    cfg = EgoConfig(check_fraction=1.0)  # single-shot problems: check the whole trajectory
+    # Single-shot problems: check the whole trajectory.
+    cfg = EgoConfig(parameters=EgoParameters(check_fraction=1.0))
     cfg = parse_overrides(cfg, getattr(args, "planner_config", ""), "--planner-config")
     text = getattr(args, "solver_config", "")
     stages = {
-        name: parse_overrides(getattr(cfg, name), text, "--solver-config")
+        name: parse_overrides(getattr(cfg.solver, name), text, "--solver-config")
         for name in ("rebound", "refine")
     }
-    return dataclasses.replace(cfg, **stages).validate()
+    solver = dataclasses.replace(cfg.solver, **stages)
+    return dataclasses.replace(cfg, solver=solver).validate()
 
 
 def _lanes(args: argparse.Namespace, problems: int) -> int:
@@ -254,7 +256,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = planner_config(args)
     single = jax.jit(lambda g, r: ego.plan(cfg, _take(g, 0), _take(r, 0)))
     shared = args.batched == "flat" and args.maps == "shared"
-    many = dataclasses.replace(cfg, search_unroll=args.search_unroll)  # same plans, any value
+    # The same plans for any value.
+    many = dataclasses.replace(
+        cfg, solver=dataclasses.replace(cfg.solver, search_unroll=args.search_unroll)
+    )
     batch_cfg = batch_config(args) if args.batched == "flat" else None  # the one recorded, too
     if args.batched == "flat":
         # Also returns the batch steps (the timed rows report them; _solve_all drops them).

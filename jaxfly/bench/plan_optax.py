@@ -27,13 +27,13 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
     and gradient tolerance; both get the objective through ``jax.value_and_grad``, so only the
     solvers differ. Returns median single-problem times, iterations and the final-cost ratio.
     """
-    tol = cfg.rebound.g_epsilon * (cfg.gradient_scale or 1.0)
+    tol = cfg.solver.rebound.g_epsilon * (cfg.solver.gradient_scale or 1.0)
 
     def setup(req):  # noqa: ANN001, ANN202
         sp, _ = ego.initial_spline(cfg, req)
-        free = costs.free_mask(sp.n, cfg.capacity)[:, None]
+        free = costs.free_mask(sp.n, cfg.capacities.control_points)[:, None]
         pairs = round_state.empty_pairs(cfg, sp.ctrl.dtype)[:3]
-        ref = jnp.zeros((cfg.capacity - 2, 3), sp.ctrl.dtype)
+        ref = jnp.zeros((cfg.capacities.control_points - 2, 3), sp.ctrl.dtype)
 
         def fun(x):  # noqa: ANN001, ANN202
             q = jnp.where(free, x, sp.ctrl)
@@ -45,9 +45,9 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
                 ref,
                 0.0,
                 0.0,
-                (cfg.lambda_smooth, cfg.lambda_feasibility),
-                cfg.clearance,
-                (cfg.max_vel, cfg.max_acc),
+                (cfg.parameters.lambda_smooth, cfg.parameters.lambda_feasibility),
+                cfg.parameters.clearance,
+                (cfg.parameters.max_vel, cfg.parameters.max_acc),
             )[0]
 
         return sp.ctrl, free, fun
@@ -60,12 +60,14 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
             return value, value
 
         vg = jax.value_and_grad(value_and_aux, has_aux=True)
-        res = lbfgs.minimize(vg, x0, cfg.rebound, variables=free, x_scale=cfg.gradient_scale)
+        res = lbfgs.minimize(
+            vg, x0, cfg.solver.rebound, variables=free, x_scale=cfg.solver.gradient_scale
+        )
         return fun(res.x), res.iterations
 
     def theirs(req):  # noqa: ANN001, ANN202
         x0, _, fun = setup(req)
-        opt = optax.lbfgs(memory_size=cfg.rebound.memory)
+        opt = optax.lbfgs(memory_size=cfg.solver.rebound.memory)
         vg = optax.value_and_grad_from_state(fun)
 
         def step(carry):  # noqa: ANN001, ANN202
@@ -78,7 +80,7 @@ def compare_optax(problems, cfg, count: int = 32) -> dict:  # noqa: ANN001
             _, state = carry
             k = otu.tree_get(state, "count")
             err = otu.tree_norm(otu.tree_get(state, "grad"))
-            return (k == 0) | ((k < cfg.rebound.max_iterations) & (err >= tol))
+            return (k == 0) | ((k < cfg.solver.rebound.max_iterations) & (err >= tol))
 
         x, state = jax.lax.while_loop(going, step, (x0, opt.init(x0)))
         return fun(x), otu.tree_get(state, "count")

@@ -13,7 +13,14 @@ Typical use::
 
 from jaxfly.planner.batch import BatchConfig, plan_batch
 from jaxfly.planner.bspline import Spline, hover_spline, make_spline
-from jaxfly.planner.config import EgoConfig, InitMode, Status
+from jaxfly.planner.config import (
+    Capacities,
+    EgoConfig,
+    EgoParameters,
+    InitMode,
+    SolverOptions,
+    Status,
+)
 from jaxfly.planner.ego import PlanRequest, PlanResult, make_request, plan
 from jaxfly.planner.forest import ForestProblem, forest_problems
 from jaxfly.planner.lbfgs import LbfgsConfig
@@ -43,7 +50,9 @@ from jaxfly.planner.tracking import BridgeConfig, BridgeState, bridge_init, brid
 __all__ = [
     "BridgeConfig",
     "BridgeState",
+    "Capacities",
     "EgoConfig",
+    "EgoParameters",
     "ForestProblem",
     "FsmConfig",
     "FsmInput",
@@ -58,6 +67,7 @@ __all__ = [
     "OccupancyGrid",
     "PlanRequest",
     "PlanResult",
+    "SolverOptions",
     "Report",
     "Spline",
     "Status",

@@ -14,7 +14,7 @@ occupancy grid and returns a B-spline and a :class:`~jaxfly.planner.config.Statu
 4. if velocity or acceleration exceed the limits, time is stretched by
    ``max(V/v_max, sqrt(A/a_max))``, the curve refitted and refined on ``ls Js + lf Jf + ld Jd``.
 
-Fixed shapes throughout (``EgoConfig.capacity`` control points, masks), so ``jax.vmap(plan)``
+Fixed shapes throughout (``Capacities.control_points`` control points, masks), so ``jax.vmap(plan)``
 plans thousands of problems at once; each loop is a ``lax.while_loop`` with a done flag.
 """
 
@@ -30,7 +30,7 @@ from jax import lax
 from jaxfly import xla_cpu
 from jaxfly.planner import bspline, initial_path, rounds, wavefront
 from jaxfly.planner.bspline import Spline
-from jaxfly.planner.config import EgoConfig, InitMode, Status
+from jaxfly.planner.config import MIN_DISTANCE_M, EgoConfig, InitMode, Status
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 
 
@@ -118,7 +118,7 @@ def make_request(
         return zero if x is None else jnp.asarray(x, start_pos.dtype)
 
     if previous is None:
-        previous = bspline.hover_spline(start_pos, cfg.capacity)
+        previous = bspline.hover_spline(start_pos, cfg.capacities.control_points)
     return PlanRequest(
         start=jnp.stack([start_pos, vec(start_vel), vec(start_acc)]),
         target=jnp.stack([jnp.asarray(goal_pos, start_pos.dtype), vec(goal_vel)]),
@@ -145,7 +145,7 @@ def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]
 
     def previous() -> initial_path.InitialPath:
         prev = initial_path.from_previous(
-            cfg, req.previous, req.previous_time, req.target, cfg.planning_horizon
+            cfg, req.previous, req.previous_time, req.target, cfg.parameters.planning_horizon
         )
         # EGO's fallback when the previous path is too long: the polynomial.
         return jax.tree_util.tree_map(lambda a, b: jnp.where(prev.ok, a, b), prev, path)
@@ -159,7 +159,7 @@ def initial_spline(cfg: EgoConfig, req: PlanRequest) -> tuple[Spline, jax.Array]
 def _validity(cfg: EgoConfig, grid: OccupancyGrid, req: PlanRequest) -> jax.Array:
     """Status of the request before any optimisation (OK when it may be planned)."""
     finite = jnp.all(jnp.isfinite(req.start)) & jnp.all(jnp.isfinite(req.target))
-    close = jnp.linalg.norm(req.target[0] - req.start[0]) < cfg.min_distance
+    close = jnp.linalg.norm(req.target[0] - req.start[0]) < MIN_DISTANCE_M
     start_blocked = is_occupied(grid, req.start[0])
     goal_blocked = is_occupied(grid, req.target[0])
     status = jnp.where(goal_blocked, Status.GOAL_IN_OBSTACLE, Status.OK)
@@ -203,7 +203,7 @@ def prepare(
 def rejected_outcome(cfg: EgoConfig, prep: Prepared) -> tuple:
     """The outcome of a request :func:`prepare` rejected: hover at the start, no work done."""
     zero = jnp.asarray(0, jnp.int32)
-    hover = bspline.hover_spline(prep.start[0], cfg.capacity)
+    hover = bspline.hover_spline(prep.start[0], cfg.capacities.control_points)
     hover = hover.replace(dt=prep.spline.dt * 0 + 1.0)
     return hover, prep.pre, (zero,) * 5, jnp.asarray(False)
 

@@ -62,7 +62,7 @@ def _anchor(
     res = grid.resolution
     diff = cut - point
     length = jnp.linalg.norm(diff)
-    a = length - jnp.arange(cfg.march_steps, dtype=point.dtype) * res
+    a = length - jnp.arange(cfg.capacities.march_steps, dtype=point.dtype) * res
     frac = a / jnp.maximum(length, 1e-9)
     # Axis-major (3, steps): each coordinate a contiguous row, so the lookups vectorise.
     pts = frac[None, :] * cut[:, None] + (1.0 - frac)[None, :] * point[:, None]

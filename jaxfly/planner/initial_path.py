@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from jaxfly.planner import bspline
 from jaxfly.planner.bspline import Spline
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import MAX_DT_HALVINGS, MIN_WAYPOINTS, EgoConfig
 from jaxfly.planner.numerics import masks
 
 
@@ -84,7 +84,7 @@ def poly_eval(coeffs: jax.Array, t: jax.Array, derivative: int = 0) -> jax.Array
 
 def trapezoid_time(cfg: EgoConfig, dist: jax.Array) -> jax.Array:
     """EGO's duration guess: ``v^2/a > d ? sqrt(d/a) : (d - v^2/a)/v + 2v/a``."""
-    v, a = cfg.max_vel, cfg.max_acc
+    v, a = cfg.parameters.max_vel, cfg.parameters.max_acc
     return jnp.where(v * v / a > dist, jnp.sqrt(dist / a), (dist - v * v / a) / v + 2.0 * v / a)
 
 
@@ -98,10 +98,10 @@ def _sample_uniform(
     """
     kmax = cfg.max_waypoints
     ts0 = cfg.knot_interval
-    halvings = jnp.arange(cfg.max_dt_halvings + 1)
+    halvings = jnp.arange(MAX_DT_HALVINGS + 1)
     ts_try = ts0 / 1.5**halvings
     k_try = jnp.ceil(duration / ts_try - 1e-6).astype(jnp.int32) + 1
-    k_try = jnp.clip(jnp.maximum(k_try, cfg.min_waypoints), 2, kmax)
+    k_try = jnp.clip(jnp.maximum(k_try, MIN_WAYPOINTS), 2, kmax)
     idx = jnp.arange(kmax)
 
     def candidate(k: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -111,9 +111,9 @@ def _sample_uniform(
         return pts, step
 
     pts, steps = jax.vmap(candidate)(k_try)
-    good = steps <= 1.5 * cfg.ctrl_pt_dist
+    good = steps <= 1.5 * cfg.parameters.ctrl_pt_dist
     # First try that passes; if none fits the capacity, the densest one (coarser spacing).
-    pick = masks.first_index(good, missing=cfg.max_dt_halvings)
+    pick = masks.first_index(good, missing=MAX_DT_HALVINGS)
     k = k_try[pick]
     return pts[pick], k, duration / (k - 1)
 
@@ -218,7 +218,7 @@ def from_previous(
     has more points than ``3 horizon / ctrl_pt_dist`` (EGO's fallback) or the capacity.
     """
     ts = cfg.knot_interval
-    m = 2 * cfg.capacity
+    m = 2 * cfg.capacities.control_points
     dur = previous.duration
     t_old = t_cur + jnp.arange(m) * ts
     old_ok = t_old < dur + 1e-3
@@ -226,7 +226,7 @@ def from_previous(
     t_last = t_cur + (n_old - 1) * ts
     old_pts = bspline.sample(previous, jnp.minimum(t_old, t_last))
     p_last, v_last, a_last = bspline.state_at(previous, t_last)
-    poly_time = jnp.linalg.norm(p_last - target[0]) / cfg.max_vel * 2.0
+    poly_time = jnp.linalg.norm(p_last - target[0]) / cfg.parameters.max_vel * 2.0
     coeffs = quintic(
         p_last,
         v_last,
@@ -252,9 +252,9 @@ def from_previous(
     total = cum[n_pts - 1]
     kmax = cfg.max_waypoints
     idx = jnp.arange(kmax)
-    spacings = cfg.ctrl_pt_dist / 1.5 ** jnp.arange(cfg.max_dt_halvings + 1)
+    spacings = cfg.parameters.ctrl_pt_dist / 1.5 ** jnp.arange(MAX_DT_HALVINGS + 1)
     counts = jnp.floor(total / spacings + 1e-9).astype(jnp.int32) + 2  # samples + the target
-    pick = masks.first_index(counts >= cfg.min_waypoints, missing=cfg.max_dt_halvings)
+    pick = masks.first_index(counts >= MIN_WAYPOINTS, missing=MAX_DT_HALVINGS)
     spacing, count = spacings[pick], counts[pick]
     s = jnp.minimum(idx, count - 2) * spacing
     seg_id = jnp.clip(jnp.searchsorted(cum, s, side="right") - 1, 0, pts.shape[0] - 2)
@@ -265,7 +265,7 @@ def from_previous(
     samples = bspline.pad_after(samples, jnp.minimum(count, kmax))
     _, v_cur, a_cur = bspline.state_at(previous, t_cur)
     derivs = jnp.stack([v_cur, target[1], a_cur, jnp.zeros(3, v_cur.dtype)])
-    fits = (count <= horizon / cfg.ctrl_pt_dist * 3.0) & (count <= kmax)
+    fits = (count <= horizon / cfg.parameters.ctrl_pt_dist * 3.0) & (count <= kmax)
     return InitialPath(
         samples, jnp.minimum(count, kmax), jnp.asarray(ts, samples.dtype), derivs, fits
     )

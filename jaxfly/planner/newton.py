@@ -14,7 +14,7 @@ round (300 mid forests), 98 % of them in the rebound stage once the refinement s
 Newton point. The solver's run and stopping tests stay EGO's; from the Newton iterate it usually
 stops at its first evaluation, and a rebound round then ends by convergence, where EGO's would
 more often have been stopped by a new obstacle after its fourth evaluation
-(``EgoConfig.rebound_newton_steps``, ``docs/planner.md`` for what that changes).
+(``SolverOptions.rebound_newton_steps``, ``docs/planner.md`` for what that changes).
 """
 
 from __future__ import annotations
@@ -208,7 +208,7 @@ def stage_start(
 
 def takes_steps(cfg: EgoConfig) -> bool:
     """Whether any round starts at a Newton point (``EgoConfig.*_newton_steps``)."""
-    return cfg.rebound_newton_steps > 0 or cfg.refine_newton_steps > 0
+    return cfg.solver.rebound_newton_steps > 0 or cfg.solver.refine_newton_steps > 0
 
 
 def round_start(
@@ -237,12 +237,15 @@ def round_start(
     Returns:
         The start point, (N, 3).
     """
-    weights, limits = (cfg.lambda_smooth, cfg.lambda_feasibility), (cfg.max_vel, cfg.max_acc)
+    weights, limits = (
+        (cfg.parameters.lambda_smooth, cfg.parameters.lambda_feasibility),
+        (cfg.parameters.max_vel, cfg.parameters.max_acc),
+    )
     pairs_t = costs.pairs_axis_major(pairs)
     bounce = stage_objectives.ReboundTerms(
-        n, dt, pairs_t, lambda_collision, weights, cfg.clearance, limits
+        n, dt, pairs_t, lambda_collision, weights, cfg.parameters.clearance, limits
     )
-    fit = stage_objectives.RefineTerms(n, dt, ref.T, cfg.lambda_fitness, weights, limits)
+    fit = stage_objectives.RefineTerms(n, dt, ref.T, cfg.parameters.lambda_fitness, weights, limits)
 
     (vg_rebound, h_rebound), (vg_refine, h_refine) = _stage_functions(bounce), _stage_functions(fit)
 
@@ -252,8 +255,8 @@ def round_start(
     def hessian(x: jax.Array) -> jax.Array:
         return branches.cond(cfg.select_branches, rebound, h_rebound, h_refine, x)
 
-    steps = jnp.where(rebound, cfg.rebound_newton_steps, cfg.refine_newton_steps)
-    free = costs.free_mask(n, cfg.capacity)
-    solve = banded.solve_for(cfg.newton_solve)
+    steps = jnp.where(rebound, cfg.solver.rebound_newton_steps, cfg.solver.refine_newton_steps)
+    free = costs.free_mask(n, cfg.capacities.control_points)
+    solve = banded.solve_for(cfg.solver.newton_solve)
     x = newton_steps(q.T, value_and_grad, hessian, free, steps, solve)
     return x.T

@@ -180,7 +180,7 @@ def fsm_init(ego: EgoConfig, position: jax.Array, key: jax.Array) -> FsmState:
         goal=position,
         line_start=position,
         line_param=jnp.zeros((), position.dtype),
-        traj=bspline.hover_spline(position, ego.capacity),
+        traj=bspline.hover_spline(position, ego.capacities.control_points),
         traj_start=position,
         traj_to_goal=jnp.asarray(False),
         failures=jnp.asarray(0, i32),
@@ -207,14 +207,14 @@ def local_target(
     rel = start - st.line_start
     along = jnp.dot(rel, u)
     perp_sq = jnp.maximum(jnp.dot(rel, rel) - along * along, 0.0)
-    h = ego.planning_horizon
+    h = ego.parameters.planning_horizon
     root = along + jnp.sqrt(jnp.maximum(h * h - perp_sq, 0.0))
     s = jnp.maximum(st.line_param, root)
     is_goal = s >= length
     s = jnp.minimum(s, length)
     pos = st.line_start + s * u
-    braking = ego.max_vel**2 / (2.0 * ego.max_acc)
-    vel = jnp.where(is_goal | (length - s < braking), 0.0, ego.max_vel) * u
+    braking = ego.parameters.max_vel**2 / (2.0 * ego.parameters.max_acc)
+    vel = jnp.where(is_goal | (length - s < braking), 0.0, ego.parameters.max_vel) * u
     return pos, vel, is_goal, s
 
 
@@ -404,7 +404,9 @@ def fsm_apply(
     # Emergency stop: one hover trajectory at the odometry position, then wait to slow down.
     in_stop = mode_after == Mode.EMERGENCY_STOP
     send_stop = in_stop & ~st.stop_sent
-    hover = bspline.hover_spline(obs.position, ego.capacity).replace(dt=st.traj.dt * 0.0 + 1.0)
+    hover = bspline.hover_spline(obs.position, ego.capacities.control_points).replace(
+        dt=st.traj.dt * 0.0 + 1.0
+    )
     settled = in_stop & st.stop_sent & (jnp.linalg.norm(obs.velocity) < cfg.stop_speed)
     mode_after = jnp.where(settled, Mode.GEN_NEW_TRAJ, mode_after).astype(i32)
     hold = send_stop | rejected | give_up

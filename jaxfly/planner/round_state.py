@@ -65,7 +65,7 @@ class Rounds(NamedTuple):
 
 def empty_pairs(cfg: EgoConfig, dtype: jnp.dtype) -> tuple:
     """No {p, v} anchor pairs: (points, directions, valid, count per point), fixed shapes."""
-    cap, k = cfg.capacity, cfg.pairs_per_point
+    cap, k = cfg.capacities.control_points, cfg.capacities.pairs_per_point
     return (
         jnp.zeros((cap, k, 3), dtype),
         jnp.zeros((cap, k, 3), dtype),
@@ -83,9 +83,9 @@ def initial_rounds(cfg: EgoConfig, problem: Problem, spline: Spline) -> Rounds:
     return Rounds(
         q=spline.ctrl,
         dt=spline.dt,
-        ref=jnp.zeros((cfg.capacity - 2, 3), dtype),
+        ref=jnp.zeros((cfg.capacities.control_points - 2, 3), dtype),
         pairs=empty_pairs(cfg, dtype),
-        lam=jnp.asarray(cfg.lambda_collision, dtype),
+        lam=jnp.asarray(cfg.parameters.lambda_collision, dtype),
         stage=jnp.asarray(REBOUND, i32),
         rebounds=zero,
         restarts=zero,

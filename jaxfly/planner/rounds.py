@@ -26,7 +26,7 @@ from jax import lax
 
 from jaxfly.planner import bspline, costs, guide, lbfgs, newton, segments
 from jaxfly.planner.bspline import Spline
-from jaxfly.planner.config import EgoConfig, Status
+from jaxfly.planner.config import REBOUND_MIN_EVALUATIONS, REBOUND_SMOOTHNESS, EgoConfig, Status
 from jaxfly.planner.numerics import branches, masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied
 from jaxfly.planner.round_state import (  # noqa: F401 - the rounds' types, re-exported
@@ -41,8 +41,10 @@ from jaxfly.planner.round_state import (  # noqa: F401 - the rounds' types, re-e
 
 def first_hit(cfg: EgoConfig, grid: OccupancyGrid, spline: Spline) -> tuple[jax.Array, jax.Array]:
     """Samples ``[0, check_fraction T)`` densely; returns (any hit, time of the first hit)."""
-    m = cfg.check_samples
-    times = jnp.arange(m, dtype=spline.dt.dtype) / m * (cfg.check_fraction * spline.duration)
+    m = cfg.capacities.check_samples
+    times = (
+        jnp.arange(m, dtype=spline.dt.dtype) / m * (cfg.parameters.check_fraction * spline.duration)
+    )
     occ = is_occupied(grid, bspline.sample(spline, times))
     return jnp.any(occ), times[masks.first_index(occ)]
 
@@ -66,7 +68,7 @@ def _refine_setup(
         lambda: bspline.reallocate(spline, ratio, *derivs),
         lambda: bspline.stretch_uniformly(spline, ratio, ends[0], ends[1]),
     )
-    j = jnp.arange(cfg.capacity - 2)
+    j = jnp.arange(cfg.capacities.control_points - 2)
     times = jnp.minimum(j, stretched.n - 3).astype(stretched.dt.dtype) * stretched.dt
     return stretched.ctrl, stretched.dt, bspline.sample(stretched, times)
 
@@ -81,7 +83,9 @@ def newton_start(cfg: EgoConfig, n: jax.Array, st: Rounds) -> jax.Array:
 
 
 def _feasible(cfg: EgoConfig, spline: Spline) -> tuple[jax.Array, jax.Array]:
-    return bspline.check_feasibility(spline, cfg.max_vel, cfg.max_acc, cfg.feasibility_tolerance)
+    return bspline.check_feasibility(
+        spline, cfg.parameters.max_vel, cfg.parameters.max_acc, cfg.parameters.feasibility_tolerance
+    )
 
 
 def objective_layout(st: Rounds) -> tuple:
@@ -99,21 +103,31 @@ def objective(cfg: EgoConfig, problem: Problem, st: Rounds, layout: tuple | None
     n, grid = problem.n, problem.grid
     rebound = st.stage == REBOUND
     pv_t, ref_t = objective_layout(st) if layout is None else layout
-    weights = (cfg.lambda_smooth, cfg.lambda_feasibility)
-    limits = (cfg.max_vel, cfg.max_acc)
+    weights = (cfg.parameters.lambda_smooth, cfg.parameters.lambda_feasibility)
+    limits = (cfg.parameters.max_vel, cfg.parameters.max_acc)
 
     def vg(x: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
         # The stage picks the term: collision (weight lam) or fitness, never both. The fixed
         # points' gradient is left to the solver, which zeroes it with its flat variable mask.
-        lams = (st.lam, cfg.lambda_fitness)
+        lams = (st.lam, cfg.parameters.lambda_fitness)
         return costs.combined_value_and_grad(
-            x, n, st.dt, pv_t, ref_t, *lams, weights, cfg.clearance, limits, rebound, True
+            x,
+            n,
+            st.dt,
+            pv_t,
+            ref_t,
+            *lams,
+            weights,
+            cfg.parameters.clearance,
+            limits,
+            rebound,
+            True,
         )
 
     def stop(x: jax.Array, smooth: jax.Array, evals: jax.Array) -> jax.Array:
         per_point = smooth / jnp.maximum(n - 6, 1).astype(smooth.dtype)
-        ready = rebound & (evals > cfg.rebound_min_evaluations)
-        ready = ready & (per_point < cfg.rebound_smoothness)
+        ready = rebound & (evals > REBOUND_MIN_EVALUATIONS)
+        ready = ready & (per_point < REBOUND_SMOOTHNESS)
         # The map lookups only when the test can pass (one problem skips them; a batch selects).
         return branches.cond(
             cfg.select_branches,
@@ -175,16 +189,17 @@ def start_round(
     """The round's solver before its first evaluation (pairs added: :func:`add_round_pairs`).
 
     ``memory`` is the previous run's L-BFGS memory: kept when that run ended in a rebound
-    (``st.short`` False) and ``cfg.rebound_keeps_memory``, emptied otherwise; None starts empty.
+    (``st.short`` False) and ``cfg.solver.rebound_keeps_memory``, emptied otherwise; None
+    starts empty.
     ``start``: :func:`newton_start` of ``st`` when the caller computed it; None computes it
     here (when the round's stage takes Newton steps).
     """
     rebound = st.stage == REBOUND
     vg, _ = objective(cfg, problem, st)
-    g_eps = jnp.where(rebound, cfg.rebound.g_epsilon, cfg.refine.g_epsilon)
-    free = costs.free_mask(problem.n, cfg.capacity)
+    g_eps = jnp.where(rebound, cfg.solver.rebound.g_epsilon, cfg.solver.refine.g_epsilon)
+    free = costs.free_mask(problem.n, cfg.capacities.control_points)
     if memory is not None:
-        keep = ~st.short & cfg.rebound_keeps_memory
+        keep = ~st.short & cfg.solver.rebound_keeps_memory
         memory = memory._replace(count=jnp.where(keep, memory.count, 0))
     q0 = st.q
     if newton.takes_steps(cfg):
@@ -192,7 +207,7 @@ def start_round(
             start = newton_start(cfg, problem.n, st)
         q0 = start
     x0 = q0.T  # the solver's variables are axis-major (see costs.combined_value_and_grad)
-    return lbfgs.start(vg, x0, cfg.rebound, variables=free, g_epsilon=g_eps, memory=memory)
+    return lbfgs.start(vg, x0, cfg.solver.rebound, variables=free, g_epsilon=g_eps, memory=memory)
 
 
 def begin_round(
@@ -225,7 +240,9 @@ def solver_step(
     """
     vg, stop = round_objective
     shape = (3, solver.x.shape[0] // 3)
-    return lbfgs.trial_step(vg, solver, cfg.rebound, shape, stop, cfg.gradient_scale, active)
+    return lbfgs.trial_step(
+        vg, solver, cfg.solver.rebound, shape, stop, cfg.solver.gradient_scale, active
+    )
 
 
 def solver_result(solver: lbfgs.SolverState) -> lbfgs.LbfgsResult:
@@ -254,7 +271,7 @@ def _new_obstacle_stop(
         is not stopped).
     """
     look = res.stopped
-    if cfg.rebound_newton_steps > 0:
+    if cfg.solver.rebound_newton_steps > 0:
         look = look | (st.stage == REBOUND)
 
     def detect() -> tuple:
@@ -267,8 +284,8 @@ def _new_obstacle_stop(
         no = jnp.asarray(False)
         return (
             no,
-            jnp.zeros((cfg.max_segments, 2), jnp.int32),
-            jnp.zeros(cfg.max_segments, bool),
+            jnp.zeros((cfg.capacities.max_segments, 2), jnp.int32),
+            jnp.zeros(cfg.capacities.max_segments, bool),
             no,
         )
 
@@ -307,15 +324,15 @@ def end_round(cfg: EgoConfig, problem: Problem, st: Rounds, res: lbfgs.LbfgsResu
     restarts = st.restarts + restart.astype(i32)
     rebound_fail = jnp.where(
         stopped,
-        terminal | (rebounds > cfg.max_rebounds),
-        hit & ((t_hit <= st.dt) | (restarts >= cfg.max_restarts)),
+        terminal | (rebounds > cfg.parameters.max_rebounds),
+        hit & ((t_hit <= st.dt) | (restarts >= cfg.parameters.max_restarts)),
     )
     clear = rebound & ~stopped & ~hit
     feasible, ratio = _feasible(cfg, current)
     # The fitness term pulls a refined curve back toward its reference, so one refinement
     # can leave the limits exceeded (short hops: up to 2.5x a_max); reallocate again from
     # the refined curve, a bounded number of times, before calling the plan infeasible.
-    again = ~rebound & ~hit & ~feasible & (st.refines < cfg.max_refines)
+    again = ~rebound & ~hit & ~feasible & (st.refines < cfg.solver.max_refines)
     to_refine = (clear & ~feasible) | again
     ctrl_r, dt_r, ref_r = lax.cond(
         to_refine,
@@ -379,7 +396,7 @@ def optimize_problem(cfg: EgoConfig, problem: Problem, spline: Spline) -> tuple:
         solver = lax.while_loop(lambda s: ~s.done, lambda s: solver_step(cfg, fns, s), solver)
         return end_round(cfg, problem, st, solver_result(solver)), solver.mem
 
-    mem0 = lbfgs.empty_memory(cfg.rebound.memory, spline.ctrl.size, spline.ctrl.dtype)
+    mem0 = lbfgs.empty_memory(cfg.solver.rebound.memory, spline.ctrl.size, spline.ctrl.dtype)
     st, _ = lax.while_loop(
         lambda c: ~c[0].done, one_round, (initial_rounds(cfg, problem, spline), mem0)
     )

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from jaxfly.planner import costs
 from jaxfly.planner.bspline import ORDER
-from jaxfly.planner.config import EgoConfig
+from jaxfly.planner.config import ENOUGH_INTERVAL, EgoConfig
 from jaxfly.planner.numerics import masks
 from jaxfly.planner.occupancy import OccupancyGrid, is_occupied_axis_major
 
@@ -41,18 +41,18 @@ def polyline_segments(
         ``(segments, valid)``: (S, 2) int32 ``[in_id, out_id]`` and (S,) bool.
     """
     cap = q.shape[0]
-    m = cfg.samples_per_interval
+    m = cfg.capacities.samples_per_interval
     a = 1.0 - jnp.arange(m, dtype=q.dtype) / m  # EGO walks a = 1 -> 0 (excluded)
     # Axis-major samples (3, intervals, m): each coordinate contiguous, so the lookups vectorise.
     qt = q.T
     pts = a[None, None, :] * qt[:, :-1, None] + (1.0 - a)[None, None, :] * qt[:, 1:, None]
     interval = jnp.arange(1, cap)  # block b holds interval i = b + 1: [Q_{i-1}, Q_i]
-    i_end = check_end(n, cfg.check_fraction)
+    i_end = check_end(n, cfg.parameters.check_fraction)
     in_range = jnp.repeat((interval >= ORDER) & (interval <= i_end), m)
     occ = is_occupied_axis_major(grid, pts).reshape(-1) & in_range
     length = occ.shape[0]
     idx = jnp.arange(length)
-    gap = cfg.enough_interval + 1
+    gap = ENOUGH_INTERVAL + 1
     # A free sample is filled when the free run holding it is bounded by occupied samples on
     # both sides and at most `gap` long: occupied at i - u and i + v with u + v - 1 <= gap.
     filled = jnp.zeros_like(occ)
@@ -72,8 +72,8 @@ def polyline_segments(
         free_ahead = free_ahead & ~masks.shift(occ, -k, False)
     long_gap = free_ahead & (idx + gap < range_stop)
     closed = ends & (long_gap | (block == n - ORDER))
-    s_pos, s_ok = masks.first_true(starts, cfg.max_segments)
-    e_pos, e_ok = masks.first_true(ends, cfg.max_segments)
+    s_pos, s_ok = masks.first_true(starts, cfg.capacities.max_segments)
+    e_pos, e_ok = masks.first_true(ends, cfg.capacities.max_segments)
     seg_in = s_pos // m  # interval i = s // m + 1, in_id = i - 1
     seg_out = e_pos // m + 1
     # Drop everything after the first unclosed segment (EGO stops recording there).
@@ -99,7 +99,7 @@ def _new_obstacles(
     occ = is_occupied_axis_major(grid, x) & (idx < n)
     d = sum((x[k][None, :] - pair_p[k]) * pair_v[k] for k in range(3))  # (K, N)
     handled = jnp.any(pair_valid & (d < grid.resolution), axis=0)
-    in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.check_fraction))
+    in_range = (idx >= ORDER - 1) & (idx <= check_end(n, cfg.parameters.check_fraction))
     return occ, occ & ~handled & in_range
 
 
@@ -146,7 +146,7 @@ def new_obstacle_segments(
     next_free = masks.nearest_after(free)  # strictly after
     rows, valid, terminal = [], [], jnp.asarray(False)
     resume = jnp.asarray(0)
-    for _ in range(cfg.max_segments):
+    for _ in range(cfg.capacities.max_segments):
         first = jnp.min(jnp.where(new & (idx >= resume), idx, cap))
         found = first < cap
         i = jnp.minimum(first, cap - 1)

@@ -70,7 +70,7 @@ def _occupied_cells(fine: jax.Array, st: int) -> jax.Array:
 
 def coarse_map(cfg: EgoConfig, grid: OccupancyGrid) -> CoarseMap:
     """Free search cells: a cell is occupied if any of its voxels is (conservative)."""
-    st = cfg.search_stride
+    st = cfg.solver.search_stride
     cells = tuple(s // st for s in grid.shape)
     fine = grid.occupied[: cells[0] * st, : cells[1] * st, : cells[2] * st]
     occupied = _occupied_cells(fine, st)
@@ -87,7 +87,7 @@ def free_window(
 ) -> tuple[jax.Array, jax.Array, float]:
     """Free cells of the search window centred on ``center``: (cells, world min corner, size)."""
     shape = coarse.free.shape[-3:]
-    dims = tuple(min(w, s) for w, s in zip(cfg.search_window, shape, strict=True))
+    dims = tuple(min(w, s) for w, s in zip(cfg.capacities.search_window, shape, strict=True))
     start = jnp.floor((center - coarse.origin) / coarse.cell).astype(jnp.int32)
     start = start - jnp.asarray(dims) // 2
     start = jnp.clip(start, 0, jnp.asarray(shape) - jnp.asarray(dims))
@@ -189,7 +189,7 @@ def search(
     words = pack(free)
     dtype = words.dtype
     mask = jnp.asarray((1 << free.shape[2]) - 1, dtype)
-    steps = cfg.search_steps
+    steps = cfg.capacities.search_steps
     seed = (
         jnp.zeros_like(words)
         .at[g_cell[0], g_cell[1]]
@@ -211,11 +211,13 @@ def search(
         return k + 1, visited | new, new, jnp.where(on_plane, planes | new[None], planes)
 
     k_end, visited, _, planes = _unrolled_while(
-        growing, grow, (jnp.asarray(0), seed, seed, planes), cfg.search_unroll
+        growing, grow, (jnp.asarray(0), seed, seed, planes), cfg.solver.search_unroll
     )
     reached = inside & _bit(visited, s_cell)
     depth = jnp.where(reached, k_end, 0)  # the start lies k_end steps from the goal
-    nodes = _descend(planes, s_cell, g_cell, depth, free.shape[2], steps + 1, cfg.search_unroll)
+    nodes = _descend(
+        planes, s_cell, g_cell, depth, free.shape[2], steps + 1, cfg.solver.search_unroll
+    )
     world = corner + (nodes.astype(start.dtype) + 0.5) * cell
     count = depth + 1
     k = jnp.arange(steps + 1)

@@ -23,10 +23,12 @@ from jaxfly.planner import (
     BridgeConfig,
     BridgeState,
     EgoConfig,
+    EgoParameters,
     FsmConfig,
     FsmInput,
     FsmState,
     OccupancyGrid,
+    SolverOptions,
     bridge_init,
     bridge_step,
     fsm_init,
@@ -83,7 +85,10 @@ def indoor_config(
     """
     fsm = FsmConfig()
     return TickConfig(
-        ego=EgoConfig(max_vel=max_vel, max_acc=max_acc, max_refines=INDOOR_MAX_REFINES),
+        ego=EgoConfig(
+            parameters=EgoParameters(max_vel=max_vel, max_acc=max_acc),
+            solver=SolverOptions(max_refines=INDOOR_MAX_REFINES),
+        ),
         fsm=fsm,
         bridge=BridgeConfig(rate_hz=1.0 / fsm.tick),
     )

@@ -53,7 +53,7 @@ class BatchConfig:
         search_fraction: Guide-path searches per pass of a round change, as a fraction of its
             lanes' segment slots; a change with more real segments makes more passes
             (:mod:`jaxfly.planner.batch.searches`). 1 searches every slot in one pass.
-        newton_fraction: Newton starts of rounds (``EgoConfig.rebound_newton_steps``,
+        newton_fraction: Newton starts of rounds (``SolverOptions.rebound_newton_steps``,
             ``refine_newton_steps``) per pass of a round change, as a fraction of its lanes:
             only the lanes that begin a round run them, in as many passes as they need. 1 runs
             every lane in one.

@@ -2,7 +2,7 @@
 
 A system couples each control point (3 unknowns) to ``BAND`` points on either side; it comes
 as its lower band of 3 x 3 blocks, ``blocks[d, p] = H[p + d, p]``, (BAND + 1, P, 3, 3). Two
-solves (``SOLVES``, ``EgoConfig.newton_solve``): :func:`banded_solve` is written in plain JAX
+solves (``SOLVES``, ``SolverOptions.newton_solve``): :func:`banded_solve` is written in plain JAX
 (no LAPACK call, no matrix product), so a loop on a CPU compiles to one native function
 (``jaxfly.xla_cpu``) and costs ~3 P x WINDOW^2 flops; but it is a loop of 2 x 3 P dependent
 iterations, each a few tiny kernels on a GPU, where a batch pays every kernel.
