@@ -157,12 +157,12 @@ def _parse(args: argparse.Namespace) -> tuple[list[int], list[str]]:
     return batches, densities
 
 
-def batch_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
+def batch_config(args: argparse.Namespace) -> BatchConfig:
     """``--batch-config`` applied to ``planner.batch.BatchConfig()``."""
     return parse_overrides(BatchConfig(), getattr(args, "batch_config", ""), "--batch-config")
 
 
-def planner_config(args: argparse.Namespace):  # noqa: ANN201 - keeps the planner import lazy
+def planner_config(args: argparse.Namespace) -> EgoConfig:
     """The bench's ``EgoConfig``: ``--planner-config``, then ``--solver-config`` on both stages."""
     # Single-shot problems: check the whole trajectory.
     cfg = EgoConfig(parameters=EgoParameters(check_fraction=1.0))
