@@ -63,19 +63,24 @@ RAPTOR_RANGES = RandomizationRanges()
 
 
 def _sample_one(key: jax.Array, nominal: Airframe, ranges: RandomizationRanges) -> Airframe:
-    """One airframe from the distribution (unbatched; vmapped by :func:`sample_airframes`)."""
-    keys = jax.random.split(key, 8)
+    """One airframe from the distribution (unbatched; vmapped by :func:`sample_airframes`).
+
+    The seven uniform draws come from one PRNG call and the size deviation's normal from one
+    more: each call is a threefry expansion that XLA compiles separately, so a call per draw made
+    the sampler of a sweep compile ~4x longer than the sweep's own rollout took to run.
+    """
+    k_uniform, k_normal = jax.random.split(key)
+    u = jax.random.uniform(k_uniform, (7,), nominal.mass.dtype)
     g = jnp.linalg.norm(nominal.gravity)
 
+    def between(i: int, bounds: tuple[float, float]) -> jax.Array:
+        return bounds[0] + (bounds[1] - bounds[0]) * u[i]
+
     # 1. thrust-to-weight ~ U(min, max), relative to the nominal airframe's.
-    tw = jax.random.uniform(
-        keys[0], minval=ranges.thrust_to_weight[0], maxval=ranges.thrust_to_weight[1]
-    )
+    tw = between(0, ranges.thrust_to_weight)
     factor_tw = tw / nominal.thrust_to_weight()
     # 2. mass: linear size ~ U(cbrt(m_min), cbrt(m_max)), mass = size^3.
-    size = jax.random.uniform(
-        keys[1], minval=ranges.mass[0] ** (1 / 3), maxval=ranges.mass[1] ** (1 / 3)
-    )
+    size = between(1, (ranges.mass[0] ** (1 / 3), ranges.mass[1] ** (1 / 3)))
     mass = jnp.clip(size**3, ranges.mass[0], ranges.mass[1])
     scale_relative = jnp.cbrt(mass / nominal.mass)
     # 3. thrust curve scaled by both factors.
@@ -84,29 +89,21 @@ def _sample_one(key: jax.Array, nominal: Airframe, ranges: RandomizationRanges) 
     max_thrust_rotor = tw * mass * g / N_ROTORS
     tti_nominal = jnp.abs(nominal.rotor_positions[0, 0]) * jnp.sqrt(2.0) * max_thrust_rotor
     tti_nominal = tti_nominal / nominal.inertia[0]
-    tti = jax.random.uniform(
-        keys[2], minval=ranges.torque_to_inertia[0], maxval=ranges.torque_to_inertia[1]
-    )
+    tti = between(2, ranges.torque_to_inertia)
     factor_tti = tti / tti_nominal
     # 5. arm length: cube-root mass scaling times a reciprocal-mapped size deviation.
     sigma = ranges.mass_size_deviation
-    deviation = -sigma + sigma * jax.random.normal(keys[3], dtype=mass.dtype)
+    deviation = -sigma + sigma * jax.random.normal(k_normal, dtype=mass.dtype)
     size_factor = jnp.where(deviation < 0, 1.0 / (1.0 - deviation), 1.0 + deviation)
     rotor_distance_factor = scale_relative * size_factor
     # 6. inertia rescaled so the sampled torque-to-inertia holds with the new arm.
     inertia = nominal.inertia / (factor_tti / rotor_distance_factor)
     # 7. torque constant, disturbance force and motor time constants.
-    torque_constant = jax.random.uniform(
-        keys[4], minval=ranges.torque_constant[0], maxval=ranges.torque_constant[1]
-    )
+    torque_constant = between(3, ranges.torque_constant)
     surplus = jnp.maximum(tw - 1.0, 0.0)
-    disturbance_multiple = jax.random.uniform(keys[5]) * surplus * ranges.disturbance_force_max
-    tau_rise = jax.random.uniform(
-        keys[6], minval=ranges.motor_tau_rise[0], maxval=ranges.motor_tau_rise[1]
-    )
-    tau_fall = jax.random.uniform(
-        keys[7], minval=ranges.motor_tau_fall[0], maxval=ranges.motor_tau_fall[1]
-    )
+    disturbance_multiple = u[4] * surplus * ranges.disturbance_force_max
+    tau_rise = between(5, ranges.motor_tau_rise)
+    tau_fall = between(6, ranges.motor_tau_fall)
     return nominal.replace(
         mass=mass,
         inertia=inertia,

@@ -60,15 +60,23 @@ class InitialStateDistribution:
 L2F_INIT = InitialStateDistribution()
 
 
-def random_attitude(key: jax.Array, max_angle: float, dtype: jnp.dtype) -> jax.Array:
-    """Rotation by U(0, max_angle) about an axis uniform on the sphere (l2f's construction)."""
-    k_axis_phi, k_axis_z, k_angle = jax.random.split(key, 3)
-    phi = 2.0 * math.pi * jax.random.uniform(k_axis_phi, dtype=dtype)
-    cos_theta = 1.0 - 2.0 * jax.random.uniform(k_axis_z, dtype=dtype)
+def attitude_from_uniforms(u: jax.Array, max_angle: float) -> jax.Array:
+    """Rotation by U(0, max_angle) about an axis uniform on the sphere (l2f's construction).
+
+    Args:
+        u: Three U(0, 1) draws: the axis's azimuth, its height, the angle.
+        max_angle: Largest rotation angle [rad].
+    """
+    phi = 2.0 * math.pi * u[0]
+    cos_theta = 1.0 - 2.0 * u[1]
     sin_theta = jnp.sqrt(jnp.maximum(1.0 - cos_theta * cos_theta, 0.0))
     axis = jnp.stack([sin_theta * jnp.cos(phi), sin_theta * jnp.sin(phi), cos_theta])
-    half = 0.5 * max_angle * jax.random.uniform(k_angle, dtype=dtype)
+    half = 0.5 * max_angle * u[2]
     return jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axis])
+
+
+# Where each uniform draw of one initial state sits in its one PRNG call.
+_GUIDED, _POSITION, _ATTITUDE, _VELOCITY, _OMEGA, _ROTORS, _DRAWS = 0, 1, 4, 7, 10, 13, 17
 
 
 def sample_initial_state(
@@ -78,6 +86,9 @@ def sample_initial_state(
     target: jax.Array | None = None,
 ) -> QuadState:
     """One initial state around ``target`` (default: the origin).
+
+    Every uniform draw comes from one PRNG call (and the disturbance from one more): each call
+    is a threefry expansion that XLA compiles on its own.
 
     Args:
         key: PRNG key.
@@ -89,24 +100,26 @@ def sample_initial_state(
         The state.
     """
     dtype = airframe.mass.dtype
-    keys = jax.random.split(key, 7)
-    guided = jax.random.uniform(keys[0], dtype=dtype) < distribution.guidance
+    k_uniform, k_force = jax.random.split(key)
+    u = jax.random.uniform(k_uniform, (_DRAWS,), dtype)
     d = distribution
+    guided = u[_GUIDED] < d.guidance
 
-    def uniform(k: jax.Array, half_range: float) -> jax.Array:
-        return jax.random.uniform(k, (3,), dtype, -half_range, half_range)
+    def symmetric(start: int, half_range: float) -> jax.Array:
+        return half_range * (2.0 * u[start : start + 3] - 1.0)
 
     zeros = jnp.zeros(3, dtype)
-    offset = jnp.where(guided, zeros, uniform(keys[1], d.max_position))
+    offset = jnp.where(guided, zeros, symmetric(_POSITION, d.max_position))
     level = jnp.array([1.0, 0.0, 0.0, 0.0], dtype)
-    quaternion = jnp.where(guided, level, random_attitude(keys[2], d.max_angle, dtype))
-    velocity = jnp.where(guided, zeros, uniform(keys[3], d.max_linear_velocity))
-    omega = jnp.where(guided, zeros, uniform(keys[4], d.max_angular_velocity))
+    tilted = attitude_from_uniforms(u[_ATTITUDE : _ATTITUDE + 3], d.max_angle)
+    quaternion = jnp.where(guided, level, tilted)
+    velocity = jnp.where(guided, zeros, symmetric(_VELOCITY, d.max_linear_velocity))
+    omega = jnp.where(guided, zeros, symmetric(_OMEGA, d.max_angular_velocity))
     span = airframe.action_max - airframe.action_min
     rotor_lo = airframe.action_min + d.rotor_min * span
     rotor_hi = airframe.action_min + d.rotor_max * span
-    rotors = jax.random.uniform(keys[5], (4,), dtype, rotor_lo, rotor_hi)
-    force = sample_disturbance(keys[6], airframe) if d.disturbance else zeros
+    rotors = rotor_lo + (rotor_hi - rotor_lo) * u[_ROTORS:_DRAWS]
+    force = sample_disturbance(k_force, airframe) if d.disturbance else zeros
     target = zeros if target is None else jnp.asarray(target, dtype)
     return QuadState(
         position=target + offset,
