@@ -35,7 +35,9 @@ from jaxfly.policy.raptor_checkpoint import (
 
 NATIVE_RATE_HZ = 100  # RAPTOR was trained at 100 Hz; its recurrent state must advance at 100 Hz.
 NETWORKS = ("auto", "dense", "fused", "unrolled")
-AUTO_GPU = "dense"  # what "auto" means on a GPU: the fastest measured there (docs/benchmarks.md)
+# What "auto" means on a GPU: the fastest measured there (one H200, 1,048,576 airframes: fused
+# 9.30e8 policy steps/s, flax's dense layers 8.84e8; docs/benchmarks.md).
+AUTO_GPU = "fused"
 
 
 class RaptorNetwork(nn.Module):

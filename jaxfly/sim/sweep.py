@@ -29,8 +29,9 @@ from jaxfly.sim.metrics import success_mask, summarize
 from jaxfly.sim.scenarios import Scenario, get_scenario
 
 Progress = Callable[[int, int], None]  # (steps done, steps total)
-# Closed-loop steps per loop trip and drone-axis layout on a GPU (measured: docs/benchmarks.md).
-GPU_UNROLL = 1
+# Closed-loop steps per loop trip and drone-axis layout on a GPU (measured: docs/benchmarks.md;
+# one H200, 1,048,576 airframes: two steps per trip 9.90e8 policy steps/s, one 9.30e8, four 9.74e8).
+GPU_UNROLL = 2
 GPU_LAYOUT = "first"
 LAYOUTS = ("auto", "first", "last")
 
