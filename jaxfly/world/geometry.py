@@ -16,10 +16,10 @@ from jax import lax
 from jaxfly.world.scene import Scene
 
 FAR = 1e6  # "no primitive" distance; finite so that min/max and gradients stay NaN-free
-_EPS_T = 1e-6  # smallest accepted ray parameter (a hit behind or at the origin is no hit)
+MIN_RAY_T = 1e-6  # smallest accepted ray parameter (a hit behind or at the origin is no hit)
 
 
-def _box_local(boxes: jax.Array, p: jax.Array) -> jax.Array:
+def box_local(boxes: jax.Array, p: jax.Array) -> jax.Array:
     """Point p (3,) in each box's frame, shape (B, 3)."""
     c, s = jnp.cos(boxes[:, 6]), jnp.sin(boxes[:, 6])
     d = p[None, :] - boxes[:, :3]
@@ -42,7 +42,7 @@ def primitive_distances(scene: Scene, p: jax.Array) -> tuple[jax.Array, jax.Arra
     vertical = jnp.maximum(cyl[:, 3] - p[2], p[2] - cyl[:, 4])
     outside = jnp.hypot(jnp.maximum(radial, 0.0), jnp.maximum(vertical, 0.0))
     d_cyl = outside + jnp.minimum(jnp.maximum(radial, vertical), 0.0)
-    q = jnp.abs(_box_local(scene.boxes, p)) - scene.boxes[:, 3:6]
+    q = jnp.abs(box_local(scene.boxes, p)) - scene.boxes[:, 3:6]
     d_box = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=1) + jnp.minimum(jnp.max(q, axis=1), 0.0)
     d_cap = jnp.linalg.norm(p[None, :] - _capsule_closest(scene.capsules, p), axis=1)
     d_cap = d_cap - scene.capsules[:, 6]
@@ -82,21 +82,21 @@ def _ray_cylinders(cyl: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
     for sign in (-1.0, 1.0):
         t = (-b + sign * sq) / (2.0 * a_safe)
         z = o[2] + t * d[2]
-        ok = (disc >= 0.0) & (a > 1e-12) & (t > _EPS_T) & (z >= cyl[:, 3]) & (z <= cyl[:, 4])
+        ok = (disc >= 0.0) & (a > 1e-12) & (t > MIN_RAY_T) & (z >= cyl[:, 3]) & (z <= cyl[:, 4])
         t_best = jnp.minimum(t_best, jnp.where(ok, t, inf))
     dz_safe = jnp.where(jnp.abs(d[2]) > 1e-12, d[2], 1.0)
     for col in (3, 4):
         t = (cyl[:, col] - o[2]) / dz_safe
         xy = o[None, :2] + t[:, None] * d[None, :2]
         inside = jnp.sum((xy - cyl[:, :2]) ** 2, axis=1) <= cyl[:, 2] ** 2
-        ok = (jnp.abs(d[2]) > 1e-12) & (t > _EPS_T) & inside
+        ok = (jnp.abs(d[2]) > 1e-12) & (t > MIN_RAY_T) & inside
         t_best = jnp.minimum(t_best, jnp.where(ok, t, inf))
     return t_best
 
 
 def _ray_boxes(box: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
     """First positive hit of the ray on each yawed box (slab test in the box frame), (B,)."""
-    lo = _box_local(box, o)
+    lo = box_local(box, o)
     cs, sn = jnp.cos(box[:, 6]), jnp.sin(box[:, 6])
     ld = jnp.stack(
         [cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], jnp.broadcast_to(d[2], cs.shape)], 1
@@ -106,8 +106,8 @@ def _ray_boxes(box: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
     t2 = (box[:, 3:6] - lo) / ld_safe
     t_near = jnp.max(jnp.minimum(t1, t2), axis=1)
     t_far = jnp.min(jnp.maximum(t1, t2), axis=1)
-    t_box = jnp.where(t_near > _EPS_T, t_near, t_far)
-    ok = (t_far >= jnp.maximum(t_near, 0.0)) & (t_box > _EPS_T)
+    t_box = jnp.where(t_near > MIN_RAY_T, t_near, t_far)
+    ok = (t_far >= jnp.maximum(t_near, 0.0)) & (t_box > MIN_RAY_T)
     return jnp.where(ok, t_box, jnp.inf)
 
 
@@ -119,8 +119,8 @@ def _ray_spheres(centres: jax.Array, radius: jax.Array, o: jax.Array, u: jax.Arr
     h = b * b - c
     sq = jnp.sqrt(jnp.maximum(h, 0.0))
     t0, t1 = -b - sq, -b + sq
-    t = jnp.where(t0 > _EPS_T, t0, t1)
-    return jnp.where((h >= 0.0) & (t > _EPS_T), t, jnp.inf)
+    t = jnp.where(t0 > MIN_RAY_T, t0, t1)
+    return jnp.where((h >= 0.0) & (t > MIN_RAY_T), t, jnp.inf)
 
 
 def _ray_capsules(cap: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
@@ -150,7 +150,7 @@ def _ray_capsules(cap: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
     for sign in (-1.0, 1.0):
         t = (-qb + sign * sq) / qa_safe
         y = baoa + t * bard
-        ok = (qa > 1e-12) & (h >= 0.0) & (t > _EPS_T) & (y > 0.0) & (y < baba)
+        ok = (qa > 1e-12) & (h >= 0.0) & (t > MIN_RAY_T) & (y > 0.0) & (y < baba)
         t_side = jnp.minimum(t_side, jnp.where(ok, t, jnp.inf))
     t_caps = jnp.minimum(_ray_spheres(a, r, o, u), _ray_spheres(b, r, o, u))
     return jnp.minimum(t_side, t_caps) / norm
@@ -286,7 +286,7 @@ def normal_at(scene: Scene, point: jax.Array, which: jax.Array) -> jax.Array:
         side <= jnp.minimum(top, bottom), radial, jnp.where(top < bottom, 1.0, -1.0) * jnp.eye(3)[2]
     )
     box = scene.boxes[jnp.clip(which - n_c, 0, n_b - 1)]
-    local = _box_local(box[None], point)[0]
+    local = box_local(box[None], point)[0]
     axis = jnp.argmax(jnp.abs(local) / jnp.maximum(box[3:6], 1e-9))
     n_local = jnp.eye(3)[axis] * jnp.sign(local[axis])
     c, s = jnp.cos(box[6]), jnp.sin(box[6])

@@ -11,13 +11,14 @@ JAX with fixed shapes: ``vmap`` over cameras and layouts, one compile per image 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxfly.world import geometry
+from jaxfly.world import geometry, ray_fan
 from jaxfly.world.camera import CameraPose, Intrinsics, camera_frame, check_pose, pixel_rays
 from jaxfly.world.scene import Scene
 
@@ -92,23 +93,25 @@ def cast_pixels(
 ) -> Frame:
     """Renders from a camera origin (3,) and rotation optical -> world (3, 3)."""
     rays = pixel_rays(intrinsics, origin.dtype).reshape(-1, 3) @ r_world_optical.T
-
-    def one(d: jax.Array) -> tuple[jax.Array, ...]:
-        t, which, inst = geometry.raycast_instance(scene, origin, d)
-        hit = jnp.isfinite(t)
-        t_safe = jnp.where(hit, t, 0.0)
-        point = origin + t_safe * d
-        rgb = _shade(scene, cfg, point, which, inst, t_safe, d) if cfg.rgb else jnp.zeros(3)
-        if cfg.stereo_shadow:
-            right = origin + cfg.baseline_m * r_world_optical[:, 0]
-            # The hit point is seen by the right imager iff nothing lies on the segment to it.
-            t_block = geometry.raycast(scene, right, point - right)
-            shadow = hit & (t_block < 1.0 - 1e-4)
-        else:
-            shadow = jnp.zeros((), bool)
-        return jnp.where(hit, t, 0.0), inst, rgb, shadow
-
-    depth, inst, rgb, shadow = jax.vmap(one)(rays)
+    # All rays at once, rays on the minor axis (:mod:`jaxfly.world.ray_fan`): several times faster
+    # on a CPU than the one-ray functions vmapped, whose minor axis is the primitives.
+    t, which, inst = ray_fan.fan_first_hits(scene, origin, rays.T)
+    hit = jnp.isfinite(t)
+    t_safe = jnp.where(hit, t, 0.0)
+    point = origin + t_safe[:, None] * rays
+    if cfg.rgb:
+        shade = functools.partial(_shade, scene, cfg)
+        rgb = jax.vmap(shade)(point, which, inst, t_safe, rays)
+    else:
+        rgb = jnp.zeros(rays.shape, rays.dtype)
+    if cfg.stereo_shadow:
+        right = origin + cfg.baseline_m * r_world_optical[:, 0]
+        # A hit point is seen by the right imager iff nothing lies on the segment to it.
+        t_block = ray_fan.fan_nearest(scene, right, (point - right).T)
+        shadow = hit & (t_block < 1.0 - 1e-4)
+    else:
+        shadow = jnp.zeros(t.shape, bool)
+    depth = jnp.where(hit, t, 0.0)
     h, w = intrinsics.height, intrinsics.width
     return Frame(
         depth=depth.reshape(h, w),
