@@ -73,6 +73,12 @@ for job in "${@:-sim}"; do
           --min-seconds 0.5 --json "$out/sim_mjx_$b.json"
       done
       ;;
+    camera)
+      # CAMERA_BATCH cameras per call at CAMERA_RESOLUTION (WxH list); MuJoCo's mj_multiRay casts
+      # the same rays on one core in the same run.
+      timeout "$limit" python3 -m jaxfly bench camera --batch "${CAMERA_BATCH:-1,256,4096}" \
+        --resolution "${CAMERA_RESOLUTION:-160x120,640x480}" --json "$out/camera${CAMERA_TAG:-}.json"
+      ;;
     vln)
       # VLN_EPISODES: batch sizes of 30 s lab episodes; VLN_STAGES=0 leaves out the per-stage table (--stages).
       stages=$([ "${VLN_STAGES:-1}" = 0 ] || echo --stages)
