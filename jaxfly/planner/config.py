@@ -192,8 +192,8 @@ class SolverOptions:
             raise ValueError(f"search_unroll must be >= 1, got {self.search_unroll}")
         if self.search_stride < 1:
             raise ValueError(f"search_stride must be >= 1, got {self.search_stride}")
-        if self.max_refines < 1:
-            raise ValueError(f"max_refines must be >= 1, got {self.max_refines}")
+        if self.max_refines < 0:
+            raise ValueError(f"max_refines must be >= 0, got {self.max_refines}")
         self.rebound.validate()
         self.refine.validate()
         return self
