@@ -52,11 +52,8 @@ def _boxes(box: jax.Array, o: jax.Array, d: jax.Array) -> jax.Array:
     """First positive hit on each yawed box (slab test in the box frame), (B, R) or inf."""
     lo = box_local(box, o)
     cs, sn = jnp.cos(box[:, 6:7]), jnp.sin(box[:, 6:7])
-    local = (
-        cs * d[0] + sn * d[1],
-        -sn * d[0] + cs * d[1],
-        jnp.broadcast_to(d[2], cs.shape[:1] + d[2].shape),
-    )
+    # The z component needs no rotation: its (R,) row broadcasts against the (B, 1) bounds.
+    local = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], d[2])
     t_near, t_far = -jnp.inf, jnp.inf
     for k, ld in enumerate(local):
         ld_safe = jnp.where(jnp.abs(ld) > 1e-12, ld, 1e-12)
