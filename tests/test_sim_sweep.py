@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 
 import jax
@@ -16,6 +17,7 @@ from jaxfly.dynamics import crazyflie, hover_state, sample_airframes, stack_airf
 from jaxfly.dynamics.backends import get_backend
 from jaxfly.dynamics.geometry import EMPTY
 from jaxfly.dynamics.presets import PRESETS, get_preset
+from jaxfly.policy.raptor import load_params
 from jaxfly.policy.registry import get_policy
 from jaxfly.sim import rollout
 from jaxfly.sim.initial_state import L2F_INIT, sample_initial_state
@@ -23,7 +25,14 @@ from jaxfly.sim.metrics import summarize
 from jaxfly.sim.references import Lissajous
 from jaxfly.sim.report import SUMMARY_KEYS
 from jaxfly.sim.scenarios import RECOVER, get_scenario
-from jaxfly.sim.sweep import run_episodes
+from jaxfly.sim.sweep import (
+    SweepConfig,
+    compile_episodes,
+    fly_episodes,
+    run_episodes,
+    run_sweep,
+    sample_problem,
+)
 from tests.policy_fixtures import shared_raptor_dir
 
 BACKEND = get_backend("analytic")
@@ -239,3 +248,38 @@ def test_one_drone_episode_equals_the_sweep_runner_for_the_cascade(name: str) ->
 
 def _with_episode_axis(tree):  # noqa: ANN001, ANN202
     return jax.tree_util.tree_map(lambda x: x[:, None], tree)
+
+
+def test_the_sweep_compiled_beside_its_sampler_flies_as_run_episodes(raptor_policy) -> None:
+    # run_sweep compiles the closed loop on stand-ins (the nominal airframe repeated, zero
+    # states) while the sampler runs in a worker: the same episodes as compiling on the samples.
+    checkpoint = str(shared_raptor_dir() / "raptor_checkpoint.h5")
+    config = SweepConfig(airframes=5, initial_states=2, seed=7, checkpoint=checkpoint)
+    result = run_sweep(config)
+    scenario = get_scenario(config.scenario)
+    airframes, states = sample_problem(config, scenario)
+    run = run_episodes(*raptor_policy, BACKEND, scenario, airframes, states)
+    np.testing.assert_array_equal(result.airframes.mass, airframes.mass)
+    for field, values in run.episodes.items():
+        np.testing.assert_array_equal(result.episodes[field], values, err_msg=field)
+    # Programs compiled for 5 x 2 refuse another batch with a message, never fly it.
+    programs = compile_episodes(*raptor_policy, BACKEND, scenario, airframes, states)
+    fewer = jax.tree_util.tree_map(lambda x: x[:4], (airframes, states))
+    with pytest.raises(ValueError, match="not the one the programs were compiled for"):
+        fly_episodes(programs, *fewer)
+
+
+def test_presets_and_raptor_weights_load_without_compiling(caplog) -> None:
+    # Each eager jax.numpy call on the host would compile a program (tens of ms on a first
+    # run); presets, their validation and the checkpoint's weights stay in NumPy.
+    caplog.set_level(logging.DEBUG, logger="jax")
+    with jax.log_compiles(True):
+        airframe = crazyflie()
+        get_preset("x500")
+        load_params(shared_raptor_dir() / "raptor_checkpoint.h5")
+        host = jax.tree_util.tree_map(np.asarray, airframe)
+        ratio = host.thrust_to_weight()
+    compiled = [r.getMessage() for r in caplog.records if "XLA compilation" in r.getMessage()]
+    assert compiled == []
+    assert isinstance(ratio, np.generic) and isinstance(airframe.mass, jax.Array)
+    np.testing.assert_allclose(ratio, jax.jit(lambda a: a.thrust_to_weight())(airframe), 1e-6)

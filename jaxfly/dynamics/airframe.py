@@ -20,6 +20,16 @@ from flax import struct
 N_ROTORS = 4
 
 
+def _array_module(*arrays: object) -> object:
+    """NumPy for host values, ``jax.numpy`` once any value is a JAX array or tracer.
+
+    Presets, validation and reports evaluate the derived quantities below on host airframes:
+    in NumPy they run at once, where ``jax.numpy`` would compile a small program per operation
+    and shape (tens of milliseconds each on a first run).
+    """
+    return jnp if any(isinstance(x, jax.Array) for x in arrays) else np
+
+
 @struct.dataclass
 class Airframe:
     """Physical parameters of one quadrotor (or a batch, with a leading axis on every leaf).
@@ -64,36 +74,42 @@ class Airframe:
     def max_thrust(self) -> jax.Array:
         """Sum of the rotors' thrust at full command [N]."""
         c = self.thrust_coefficients
-        u = self.action_max[..., None]
-        return jnp.sum(c[..., 0] + c[..., 1] * u + c[..., 2] * u * u, axis=-1)
+        xp = _array_module(c, self.action_max)
+        u = xp.asarray(self.action_max)[..., None]
+        return xp.sum(c[..., 0] + c[..., 1] * u + c[..., 2] * u * u, axis=-1)
 
     def thrust_to_weight(self) -> jax.Array:
         """Full-command thrust over weight."""
-        return self.max_thrust() / (self.mass * jnp.linalg.norm(self.gravity, axis=-1))
+        return self.max_thrust() / (self.mass * self._gravity_norm())
+
+    def _gravity_norm(self) -> jax.Array:
+        xp = _array_module(self.gravity)
+        return xp.linalg.norm(self.gravity, axis=-1)
 
     def torque_to_inertia(self) -> jax.Array:
         """l2f's torque-to-inertia ratio [rad/s^2]: |r_x| sqrt(2) T_rotor,max / J_xx."""
-        per_rotor = self.thrust_to_weight() * self.mass * jnp.linalg.norm(self.gravity, axis=-1)
-        per_rotor = per_rotor / N_ROTORS
-        arm = jnp.abs(self.rotor_positions[..., 0, 0])
+        per_rotor = self.thrust_to_weight() * self.mass * self._gravity_norm() / N_ROTORS
+        arm = abs(self.rotor_positions[..., 0, 0])
         return arm * math.sqrt(2.0) * per_rotor / self.inertia[..., 0]
 
     def hover_command(self) -> jax.Array:
         """Normalised motor state that hovers (all rotors equal), per airframe."""
         c = self.thrust_coefficients[..., 0, :]
-        weight_per_rotor = self.mass * jnp.linalg.norm(self.gravity, axis=-1) / N_ROTORS
+        xp = _array_module(c, self.mass, self.gravity)
+        weight_per_rotor = self.mass * self._gravity_norm() / N_ROTORS
         c0, c1, c2 = c[..., 0] - weight_per_rotor, c[..., 1], c[..., 2]
         # Positive root of c2 u^2 + c1 u + c0 = 0; falls back to the linear case when c2 == 0.
-        disc = jnp.sqrt(jnp.maximum(c1 * c1 - 4.0 * c2 * c0, 0.0))
-        safe_c2 = jnp.where(c2 == 0, 1.0, c2)
+        disc = xp.sqrt(xp.maximum(c1 * c1 - 4.0 * c2 * c0, 0.0))
+        safe_c2 = xp.where(c2 == 0, 1.0, c2)
         quad = (-c1 + disc) / (2.0 * safe_c2)
-        return jnp.where(c2 == 0, -c0 / jnp.where(c1 == 0, 1.0, c1), quad)
+        return xp.where(c2 == 0, -c0 / xp.where(c1 == 0, 1.0, c1), quad)
 
     def hover_action(self) -> jax.Array:
         """The action in [-1, 1] that maps to :meth:`hover_command` (all four rotors)."""
         u = self.hover_command()
+        xp = _array_module(u, self.action_min, self.action_max)
         a = 2.0 * (u - self.action_min) / (self.action_max - self.action_min) - 1.0
-        return jnp.broadcast_to(a[..., None], (*np.shape(a), N_ROTORS))
+        return xp.broadcast_to(xp.asarray(a)[..., None], (*np.shape(a), N_ROTORS))
 
 
 _FIELD_SHAPES: dict[str, tuple[int, ...]] = {
@@ -132,7 +148,9 @@ def make_airframe(**fields: object) -> Airframe:
     unknown = sorted(set(fields) - set(_FIELD_SHAPES))
     if missing or unknown:
         raise ValueError(f"Airframe fields missing: {missing}, unknown: {unknown}")
-    airframe = Airframe(**{k: jnp.asarray(v, dtype=float) for k, v in fields.items()})
+    # Converted on the host and transferred: jnp.asarray would compile a program per field.
+    dtype = jnp.result_type(float)
+    airframe = Airframe(**{k: jax.device_put(np.asarray(v, dtype)) for k, v in fields.items()})
     validate_airframe(airframe)
     return airframe
 
@@ -151,9 +169,10 @@ def validate_airframe(airframe: Airframe) -> Airframe:
     Raises:
         ValueError: With a message naming the offending field.
     """
-    batch = np.shape(airframe.mass)
+    host = jax.tree_util.tree_map(np.asarray, airframe)  # checked on the host, in NumPy
+    batch = np.shape(host.mass)
     for name, shape in _FIELD_SHAPES.items():
-        value = np.asarray(getattr(airframe, name))
+        value = np.asarray(getattr(host, name))
         if value.shape != (*batch, *shape):
             raise ValueError(
                 f"Airframe.{name} must have shape {(*batch, *shape)} "
@@ -162,26 +181,26 @@ def validate_airframe(airframe: Airframe) -> Airframe:
         if not np.all(np.isfinite(value)):
             raise ValueError(f"Airframe.{name} contains NaN or inf: {value}")
     for name in _POSITIVE_FIELDS:
-        value = np.asarray(getattr(airframe, name))
+        value = np.asarray(getattr(host, name))
         if np.any(value <= 0):
             raise ValueError(f"Airframe.{name} must be > 0, got {value}")
     for name in _NONNEGATIVE_FIELDS:
-        value = np.asarray(getattr(airframe, name))
+        value = np.asarray(getattr(host, name))
         if np.any(value < 0):
             raise ValueError(f"Airframe.{name} must be >= 0, got {value}")
-    if np.any(np.asarray(airframe.action_min) >= np.asarray(airframe.action_max)):
+    if np.any(np.asarray(host.action_min) >= np.asarray(host.action_max)):
         raise ValueError(
             "Airframe.action_min must be < Airframe.action_max (inverted or empty action limits), "
-            f"got min={np.asarray(airframe.action_min)}, max={np.asarray(airframe.action_max)}"
+            f"got min={np.asarray(host.action_min)}, max={np.asarray(host.action_max)}"
         )
     for name in ("rotor_thrust_directions", "rotor_torque_directions"):
-        norms = np.linalg.norm(np.asarray(getattr(airframe, name)), axis=-1)
+        norms = np.linalg.norm(np.asarray(getattr(host, name)), axis=-1)
         if np.any(np.abs(norms - 1.0) > 1e-6):
             raise ValueError(f"Airframe.{name} rows must be unit vectors, got norms {norms}")
-    if np.any(np.asarray(airframe.thrust_to_weight()) <= 1.0):
+    if np.any(np.asarray(host.thrust_to_weight()) <= 1.0):
         raise ValueError(
             "Airframe.thrust_coefficients give a thrust-to-weight ratio <= 1: the airframe "
-            f"cannot hover (got {np.asarray(airframe.thrust_to_weight())})"
+            f"cannot hover (got {np.asarray(host.thrust_to_weight())})"
         )
     return airframe
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxfly.dynamics import Airframe, QuadState
@@ -77,10 +78,15 @@ def params_from_checkpoint(checkpoint: RaptorCheckpoint) -> dict:
     h = HIDDEN_DIM
     c = checkpoint
 
-    def dense(w: jax.Array, b: jax.Array | None) -> dict:
-        out = {"kernel": jnp.asarray(w.T)}  # flax kernels are (in, out)
+    def to_device(x: np.ndarray) -> jax.Array:
+        # Converted on the host and transferred: jnp.asarray would compile a program per array.
+        x = np.asarray(x)
+        return jax.device_put(x.astype(jax.dtypes.canonicalize_dtype(x.dtype)))
+
+    def dense(w: np.ndarray, b: np.ndarray | None) -> dict:
+        out = {"kernel": to_device(w.T)}  # flax kernels are (in, out)
         if b is not None:
-            out["bias"] = jnp.asarray(b)
+            out["bias"] = to_device(b)
         return out
 
     gates = {}
@@ -94,7 +100,7 @@ def params_from_checkpoint(checkpoint: RaptorCheckpoint) -> dict:
             "input_layer": dense(c.dense0_w, c.dense0_b),
             "gru": gates,
             "output_layer": dense(c.dense2_w, c.dense2_b),
-            "initial_hidden_state": jnp.asarray(c.gru_h0),
+            "initial_hidden_state": to_device(c.gru_h0),
         }
     }
 

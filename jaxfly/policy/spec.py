@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxfly.policy import trained
 from jaxfly.policy.registry import POLICIES, Policy, get_policy, make_raptor
 
 EXPECTED = (
@@ -116,6 +115,9 @@ def load_policy(
     if spec.endswith(".h5"):
         return (spec, *_checkpoint(spec, control_rate_hz))
     if Path(spec).expanduser().is_dir():
+        # Imported here: brax (and MuJoCo with it) add ~0.8 s to every start that names none.
+        from jaxfly.policy import trained
+
         return (spec, *trained.load(Path(spec).expanduser()))
     if ":" in spec:
         return (spec, *_from_function(spec))
