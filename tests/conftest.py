@@ -48,7 +48,6 @@ SLOW_FILES = (
     "test_planner_batch.py",
     "test_sim_vln_faults.py",
     "test_eval_paper.py",
-    "test_sim_vln_profile.py",
     "test_sim_vln.py",
     "test_sim_vln_trace.py",
     "test_sim_episode.py",

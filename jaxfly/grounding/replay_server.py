@@ -21,6 +21,7 @@ import base64
 import binascii
 import dataclasses
 import json
+import signal
 import socket
 import threading
 import time
@@ -456,6 +457,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ScriptedReply(content=text, delay_s=args.delay, token_delay_s=args.token_delay)
         for text in (args.reply or [GOOD_REPLY])
     ]
+    # Ctrl-C and SIGTERM stop it cleanly even when started in the background, where the shell
+    # hands a child SIGINT ignored and Python then installs no handler for it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     server = ReplayServer(replies, host=args.host, port=args.port).start()
     print(f"replaying {len(replies)} repl(y/ies) at {server.openai_url} and {server.url}/api/chat")
     try:
