@@ -168,7 +168,8 @@ class _Programs:
     ) -> None:
         airframe = get_preset(airframe_name)
         policy, shared = get_policy(policy_name)
-        params = policy.bind(policy.config, shared, airframe)
+        # Jitted, as everything below: run eagerly, every jax.numpy call would compile alone.
+        params = jax.jit(lambda s, a: policy.bind(policy.config, s, a))(shared, airframe)
         self.airframe, self.policy, self.params = airframe, policy, params
         self.flight_cfg = flight.indoor_config()
         self.intr = camera.D435I_COLOUR_640X480.scaled(image_scale)
@@ -186,6 +187,12 @@ class _Programs:
             pose = camera.mounted_pose(quad.position, quad.quaternion, mount)
             return depth_model.sensed_frame(key, scene, pose, fusion_intr, rgb=False)[1]
 
+        def start(start: jax.Array, key: jax.Array) -> tuple:
+            quad = hover_state(airframe, start)
+            carry = flight.init(fc, policy, params, airframe, quad, key)
+            return quad, carry, *fusion.empty(LAB_MAP, start)
+
+        self.start = jax.jit(start)
         self.sense = jax.jit(sense)
         self.sense_for_map = jax.jit(sense_for_map)
         self.fuse = jax.jit(
@@ -220,14 +227,11 @@ def run_episode(cfg: EpisodeConfig, backend: Any = None) -> dict:
     k_layout, k_sense = jax.random.split(key)
     layout = jax.jit(_generator(cfg))(k_layout)
     progs = _programs(cfg.airframe, cfg.policy, cfg.image_scale, cfg.camera_hz)
-    airframe, policy, params = progs.airframe, progs.policy, progs.params
     takeoff = np.asarray(layout.takeoff[:3], np.float64)
     start = takeoff + [0.0, 0.0, cfg.altitude_m]
-    quad = hover_state(airframe, jnp.asarray(start, jnp.float32))
-    carry = flight.init(
-        progs.flight_cfg, policy, params, airframe, quad, jax.random.key(cfg.seed + 1)
+    quad, carry, log_map, grid = progs.start(
+        jnp.asarray(start, jnp.float32), jax.random.key(cfg.seed + 1)
     )
-    log_map, grid = fusion.empty(LAB_MAP, jnp.asarray(start, jnp.float32))
     backend = backend or make_backend(cfg.grounder, **({"url": cfg.url} if cfg.url else {}))
     bounds = tuple(float(b) + cfg.bounds_margin_m for b in np.asarray(layout.bounds_half))
     sup_cfg = SupervisorConfig(bounds_m=bounds)
