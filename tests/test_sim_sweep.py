@@ -283,3 +283,14 @@ def test_presets_and_raptor_weights_load_without_compiling(caplog) -> None:
     assert compiled == []
     assert isinstance(ratio, np.generic) and isinstance(airframe.mass, jax.Array)
     np.testing.assert_allclose(ratio, jax.jit(lambda a: a.thrust_to_weight())(airframe), 1e-6)
+
+
+def test_an_mjx_sweep_compiles_on_its_samples() -> None:
+    # MJX's model keeps the first airframe's values as static data: its loop cannot be compiled
+    # on stand-ins before sampling (fly_episodes would refuse the samples), so run_sweep samples
+    # first for such a backend.
+    checkpoint = str(shared_raptor_dir() / "raptor_checkpoint.h5")
+    assert not get_backend("mjx").shape_only_params and BACKEND.shape_only_params
+    result = run_sweep(SweepConfig(backend="mjx", airframes=2, seed=1, checkpoint=checkpoint))
+    assert result.summary["airframes"] == 2 and 0.0 <= result.summary["success_rate"] <= 1.0
+    assert result.episodes["crashed"].shape == (2, 1)

@@ -47,6 +47,10 @@ class Backend(NamedTuple):
     step: Callable[[Any, Any, jax.Array], Any]
     observe: Callable[[Any], QuadState]
     batch_axis: int = 0
+    # Whether a program over the parameters depends on their shapes only. MJX's model keeps the
+    # first airframe's values as static data, so its programs can only be compiled once the
+    # airframes are known; the analytic parameters are arrays throughout.
+    shape_only_params: bool = True
 
 
 def _analytic_params(airframes: Airframe, layout: Geometry, dt: float) -> AnalyticParams:
@@ -83,6 +87,7 @@ def _mjx_backend() -> Backend:
         init=mjx_backend.init_state,
         step=mjx_backend.step,
         observe=mjx_backend.quad_state,
+        shape_only_params=False,
     )
 
 

@@ -252,7 +252,7 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
     runs = {}
     for i, (label, policy, shared) in enumerate(policies):
         options = (config.devices, config.segment_steps, config.unroll, config.layout)
-        if i == 0:
+        if i == 0 and backend.shape_only_params:
             # The first closed loop compiles on stand-ins while the sampler compiles and runs
             # in a worker: on a first run the two compiles overlap (XLA releases the GIL).
             with ThreadPoolExecutor(max_workers=1) as pool:
@@ -261,6 +261,8 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
                 programs = compile_episodes(policy, shared, backend, scenario, *stand_ins, *options)
                 airframes, states = sampled.result()
         else:
+            if i == 0:
+                airframes, states = sampler.run()
             programs = compile_episodes(
                 policy, shared, backend, scenario, airframes, states, *options
             )

@@ -233,6 +233,73 @@ def _shapes(tree: Any) -> Any:
     return treedef, [(np.shape(x), np.asarray(x).dtype) for x in leaves]
 
 
+@dataclasses.dataclass
+class _Batch:
+    """A host batch laid out for the loop: its inputs and where they go."""
+
+    host: tuple
+    world_axes: Any
+    mesh: Mesh
+    axis: int
+    n: int
+    k: int
+    drones: int
+
+
+def _batch(
+    policy: Policy, shared: Any, backend: Backend, airframes: Airframe, states: Any,
+    devices: str, layout: str,
+) -> _Batch:  # fmt: skip
+    mesh = sharding.make_mesh(sharding.resolve_devices(devices))
+    axis = batch_axis(backend, layout)
+    n = int(np.shape(airframes.mass)[0])
+    k = int(np.shape(states.position)[1])
+    drones = sharding.padded_size(n * k, mesh)
+    host, world_axes = _host_inputs(policy, shared, backend, airframes, states, drones, axis)
+    return _Batch(host, world_axes, mesh, axis, n, k, drones)
+
+
+def _avals(tree: Any, shardings: Any) -> Any:
+    """What :func:`jaxfly.sim.sharding.place` makes of host ``tree``, as shapes only."""
+
+    def aval(x: Any, s: NamedSharding) -> jax.ShapeDtypeStruct:
+        dtype = jax.dtypes.canonicalize_dtype(np.asarray(x).dtype)
+        return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=s)
+
+    if isinstance(shardings, NamedSharding):  # one sharding for the whole tree, as place takes
+        return jax.tree_util.tree_map(lambda x: aval(x, shardings), tree)
+    return jax.tree_util.tree_map(aval, tree, shardings)
+
+
+def _compile(
+    batch: _Batch, policy: Policy, shared: Any, backend: Backend, scenario: Scenario,
+    segment_steps: int, unroll: int | None,
+) -> EpisodePrograms:  # fmt: skip
+    t0 = time.perf_counter()
+    unroll = default_unroll() if unroll is None else unroll
+    n_steps = scenario.n_steps(policy.control_rate_hz)
+    segment = _segment_length(n_steps, segment_steps)
+    start_b, advance_b, finish_b, shardings = _build_fns(
+        policy, backend, scenario, segment, unroll, batch.mesh, batch.host, batch.world_axes,
+        batch.axis,
+    )  # fmt: skip
+    # Lowered on shapes: nothing is transferred to compile.
+    args = tuple(_avals(x, s) for x, s in zip(batch.host, shardings, strict=True))
+    carry = jax.eval_shape(start_b, *args)
+    start_l = start_b.lower(*args)
+    finish_l = finish_b.lower(carry)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        side = pool.submit(lambda: (start_l.compile(), finish_l.compile()))
+        advance_c = advance_b.lower(*args[:3], carry).compile()
+        start_c, finish_c = side.result()
+    return EpisodePrograms(
+        policy=policy, shared=shared, backend=backend, n=batch.n, k=batch.k, n_steps=n_steps,
+        segment=segment, axis=batch.axis, mesh=batch.mesh, drones=batch.drones,
+        world_axes=batch.world_axes, start=start_c, advance=advance_c, finish=finish_c,
+        shardings=shardings, inputs=_shapes(batch.host), compile_s=time.perf_counter() - t0,
+    )  # fmt: skip
+
+
 def compile_episodes(
     policy: Policy,
     shared: Any,
@@ -247,8 +314,9 @@ def compile_episodes(
 ) -> EpisodePrograms:
     """Compiles the closed loop for batches shaped like ``airframes`` (N,) and ``states`` (N, K).
 
-    Only shapes, dtypes and pytree structure of the two are used: stand-ins (e.g. a nominal
-    airframe repeated N times, zero states) compile the programs the sampled batch flies. The
+    Where the backend's parameters are shape-only (``Backend.shape_only_params``), only the
+    shapes, dtypes and pytree structure of the two are used: stand-ins (e.g. a nominal airframe
+    repeated N times, zero states) compile the programs the sampled batch flies. The
     ``start`` and ``finish`` programs compile in a worker thread beside ``advance`` (XLA
     releases the interpreter lock while it compiles).
 
@@ -264,34 +332,8 @@ def compile_episodes(
         unroll: Closed-loop steps per loop trip (None: :func:`default_unroll`).
         layout: The drone axis's place (:func:`batch_axis`).
     """
-    t0 = time.perf_counter()
-    mesh = sharding.make_mesh(sharding.resolve_devices(devices))
-    axis = batch_axis(backend, layout)
-    unroll = default_unroll() if unroll is None else unroll
-    n = int(np.shape(airframes.mass)[0])
-    k = int(np.shape(states.position)[1])
-    drones = sharding.padded_size(n * k, mesh)
-    host, world_axes = _host_inputs(policy, shared, backend, airframes, states, drones, axis)
-    n_steps = scenario.n_steps(policy.control_rate_hz)
-    segment = _segment_length(n_steps, segment_steps)
-    start_b, advance_b, finish_b, shardings = _build_fns(
-        policy, backend, scenario, segment, unroll, mesh, host, world_axes, axis
-    )
-    # Lowered on the (stand-in) inputs placed as the flight places its own: same avals.
-    args = tuple(sharding.place(x, s) for x, s in zip(host, shardings, strict=True))
-    carry = jax.eval_shape(start_b, *args)
-    start_l = start_b.lower(*args)
-    finish_l = finish_b.lower(carry)
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        side = pool.submit(lambda: (start_l.compile(), finish_l.compile()))
-        advance_c = advance_b.lower(*args[:3], carry).compile()
-        start_c, finish_c = side.result()
-    return EpisodePrograms(
-        policy=policy, shared=shared, backend=backend, n=n, k=k, n_steps=n_steps,
-        segment=segment, axis=axis, mesh=mesh, drones=drones, world_axes=world_axes,
-        start=start_c, advance=advance_c, finish=finish_c, shardings=shardings,
-        inputs=_shapes(host), compile_s=time.perf_counter() - t0,
-    )  # fmt: skip
+    batch = _batch(policy, shared, backend, airframes, states, devices, layout)
+    return _compile(batch, policy, shared, backend, scenario, segment_steps, unroll)
 
 
 def fly_episodes(
@@ -318,6 +360,10 @@ def fly_episodes(
             f"the batch ({n} airframes x {k} states, or its fields) is not the one the programs "
             f"were compiled for ({p.n} x {p.k}); compile_episodes for it first"
         )
+    return _fly(p, host, progress)
+
+
+def _fly(p: EpisodePrograms, host: tuple, progress: Progress | None) -> EpisodeRun:
     world, airframes_dev, shared_dev, states_dev = (
         sharding.place(x, s) for x, s in zip(host, p.shardings, strict=True)
     )
@@ -357,7 +403,7 @@ def run_episodes(
     """Flies every (airframe, initial state) pair of a host batch through the scenario.
 
     The N x K episodes are flown as one batch of N K drones (each airframe repeated K times):
-    :func:`compile_episodes` for the batch, then :func:`fly_episodes`.
+    laid out once, compiled (:func:`compile_episodes`) and flown (:func:`fly_episodes`).
 
     Args:
         policy: The policy (static) and ``shared`` its weights.
@@ -376,8 +422,6 @@ def run_episodes(
     Returns:
         Metrics for the N airframes (padding for the device count dropped) and timings.
     """
-    programs = compile_episodes(
-        policy, shared, backend, scenario, airframes, states, devices, segment_steps, unroll,
-        layout,
-    )  # fmt: skip
-    return fly_episodes(programs, airframes, states, progress)
+    batch = _batch(policy, shared, backend, airframes, states, devices, layout)
+    programs = _compile(batch, policy, shared, backend, scenario, segment_steps, unroll)
+    return _fly(programs, batch.host, progress)
