@@ -16,6 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxfly import program_cache
 from jaxfly.dynamics import Airframe, crazyflie, sample_airframes, validate_airframe
 from jaxfly.dynamics.backends import get_backend
 from jaxfly.policy.spec import load_policies
@@ -167,17 +168,28 @@ def _seed_array(seed: int) -> np.ndarray:
 
 @dataclasses.dataclass
 class _Sampler:
-    """The sampling program, traced (``lowered``), with its two array arguments."""
+    """The sampling program, traced (``lowered``) or loaded (``compiled``), with its arguments.
 
-    lowered: Any
+    Attributes:
+        args: The seed and the nominal airframe (array arguments).
+        out_info: The samples' shapes.
+        entry: Its :mod:`jaxfly.program_cache` key (None: not kept).
+        lowered: The traced program (None when loaded).
+        compiled: The loaded program (None until compiled).
+    """
+
     args: tuple
+    out_info: Any
+    entry: str | None
+    lowered: Any = None
+    compiled: Any = None
 
     def stand_ins(self) -> tuple[Airframe, Any]:
         """Host arrays shaped like the samples: the nominal airframe repeated, zero states.
 
         What the closed loop is compiled on while the sampler itself compiles and runs.
         """
-        airframes_shape, states_shape = self.lowered.out_info
+        airframes_shape, states_shape = self.out_info
         n = airframes_shape.mass.shape[0]
         nominal = self.args[1]
         airframes = jax.tree_util.tree_map(
@@ -188,17 +200,38 @@ class _Sampler:
 
     def run(self) -> tuple[Airframe, Any]:
         """Compiles (without LLVM's optimisations on a CPU) and runs it: host samples."""
-        on_cpu = jax.devices()[0].platform == "cpu"
-        compiled = self.lowered.compile(_SAMPLER_OPTIONS if on_cpu else None)
-        airframes, states = jax.tree_util.tree_map(np.asarray, compiled(*self.args))
+        if self.compiled is None:
+            on_cpu = jax.devices()[0].platform == "cpu"
+            options = _SAMPLER_OPTIONS if on_cpu else None
+            if self.entry is not None and program_cache.directory() is not None:
+                self.compiled = program_cache.compile_fresh(self.lowered, options)
+                shapes = [jax.tree_util.tree_map(_shape_of, self.args)]
+                program_cache.store(self.entry, [self.compiled], self.out_info, shapes)
+            else:
+                self.compiled = self.lowered.compile(options)
+        airframes, states = jax.tree_util.tree_map(np.asarray, self.compiled(*self.args))
         validate_airframe(airframes)
         return airframes, states
 
 
+def _shape_of(x: Any) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.canonicalize_dtype(np.asarray(x).dtype))
+
+
 def _sampler(config: SweepConfig, scenario: Scenario) -> _Sampler:
-    sampler = jax.jit(_sample, static_argnums=(2, 3, 4))
     args = (_seed_array(config.seed), crazyflie())
-    return _Sampler(sampler.lower(*args, scenario, config.airframes, config.initial_states), args)
+    static = (scenario, config.airframes, config.initial_states)
+    shapes = jax.tree_util.tree_map(_shape_of, args)
+    entry = program_cache.key("sweep-sampler", _sample, static, shapes, _SAMPLER_OPTIONS)
+    loaded = program_cache.load(entry, jax.devices()[:1])
+    if loaded is not None:
+        (compiled,), out_info = loaded
+        return _Sampler(args, out_info, entry, compiled=compiled)
+    lowered = jax.jit(_sample, static_argnums=(2, 3, 4)).lower(*args, *static)
+    out_info = jax.tree_util.tree_map(
+        lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype), lowered.out_info
+    )
+    return _Sampler(args, out_info, entry, lowered=lowered)
 
 
 def sample_problem(config: SweepConfig, scenario: Scenario) -> tuple[Airframe, Any]:
@@ -272,6 +305,8 @@ def run_sweep(config: SweepConfig, progress: Progress | None = None) -> SweepRes
             **summarize(run.episodes, scenario),
             "wall_s": run.wall_s,
             "env_steps_per_s": n_episodes * run.n_steps / run.wall_s,
+            # Nothing traced: every program of this run came from jaxfly.program_cache.
+            "programs_loaded": run.programs_loaded and (i > 0 or sampler.lowered is None),
         }
         success = success_mask(run.episodes, scenario)
         runs[label] = PolicyRun(summary, run.episodes, success, run.compile_s)

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxfly import program_cache
 from jaxfly.dynamics import Airframe
 from jaxfly.dynamics.backends import Backend
 from jaxfly.dynamics.geometry import EMPTY
@@ -103,20 +104,11 @@ def _build_fns(
     advance_v = advance_last if axis == -1 else jax.vmap(advance_first, in_axes=per_drone)
     finish_v = jax.vmap(finish_one, in_axes=axis, out_axes=axis)
 
-    # Explicit shardings: every per-drone array is split along its drone axis, shared weights
-    # are replicated, so the three programs agree on layouts (and donation works).
-    world, airframes, shared, states = args
-    replicated = sharding.replicated_sharding(mesh)
-    world_s = jax.tree_util.tree_map(
-        lambda a, x: replicated if a is None else _layout_shardings(mesh, x, axis),
-        world_axes,
-        world,
-        is_leaf=lambda a: a is None,
-    )
+    inputs = _input_shardings(mesh, args, world_axes, axis)[:3]
     drone = functools.partial(_layout_shardings, mesh, axis=axis)
     carry = jax.eval_shape(start_v, *args)
     metrics = jax.eval_shape(finish_v, carry)
-    inputs = (world_s, drone(airframes), replicated)
+    states = args[3]
     start_b = jax.jit(start_v, in_shardings=(*inputs, drone(states)), out_shardings=drone(carry))
     advance_b = jax.jit(
         advance_v,
@@ -126,6 +118,24 @@ def _build_fns(
     )
     finish_b = jax.jit(finish_v, in_shardings=(drone(carry),), out_shardings=drone(metrics))
     return start_b, advance_b, finish_b, (*inputs, drone(states))
+
+
+def _input_shardings(mesh: Mesh, args: tuple, world_axes: Any, axis: int) -> tuple:
+    """Shardings of ``(world params, airframes, shared, states)``.
+
+    Explicit shardings: every per-drone array is split along its drone axis, shared weights
+    are replicated, so the three programs agree on layouts (and donation works).
+    """
+    world, airframes, _, states = args
+    replicated = sharding.replicated_sharding(mesh)
+    world_s = jax.tree_util.tree_map(
+        lambda a, x: replicated if a is None else _layout_shardings(mesh, x, axis),
+        world_axes,
+        world,
+        is_leaf=lambda a: a is None,
+    )
+    drone = functools.partial(_layout_shardings, mesh, axis=axis)
+    return world_s, drone(airframes), replicated, drone(states)
 
 
 def _segment_length(n_steps: int, requested: int) -> int:
@@ -142,13 +152,17 @@ def _to_layout(tree: Any, axis: int) -> Any:
 
 @dataclasses.dataclass
 class EpisodeRun:
-    """Episode metrics (host NumPy, each (N, K)) and timings of :func:`run_episodes`."""
+    """Episode metrics (host NumPy, each (N, K)) and timings of :func:`run_episodes`.
+
+    ``programs_loaded``: the compiled programs came from :mod:`jaxfly.program_cache`.
+    """
 
     episodes: dict[str, np.ndarray]
     n_steps: int
     compile_s: float
     wall_s: float
     n_devices: int
+    programs_loaded: bool = False
 
 
 @dataclasses.dataclass
@@ -172,7 +186,8 @@ class EpisodePrograms:
         finish: Compiled ``finish``.
         shardings: Shardings of ``(world params, airframes, shared, initial states)``.
         inputs: The input shapes the programs were compiled for (checked when flying).
-        compile_s: Tracing and compile time [s].
+        compile_s: Tracing and compile time [s] (loading time where ``loaded``).
+        loaded: The programs came from :mod:`jaxfly.program_cache` (nothing was traced).
     """
 
     policy: Policy
@@ -192,6 +207,7 @@ class EpisodePrograms:
     shardings: tuple
     inputs: Any
     compile_s: float
+    loaded: bool = False
 
 
 def _host_inputs(
@@ -271,6 +287,25 @@ def _avals(tree: Any, shardings: Any) -> Any:
     return jax.tree_util.tree_map(aval, tree, shardings)
 
 
+def _loop_key(
+    batch: _Batch, policy: Policy, backend: Backend, scenario: Scenario, segment: int,
+    unroll: int,
+) -> str | None:  # fmt: skip
+    """The closed loop's :mod:`jaxfly.program_cache` key: everything its three programs use.
+
+    None (never kept) for a backend whose programs hold parameter values (MJX's model).
+    """
+    if not backend.shape_only_params:
+        return None
+    treedef, leaves = _shapes(batch.host)
+    mesh = (batch.mesh.axis_names, [d.id for d in batch.mesh.devices.flat])
+    return program_cache.key(
+        "sweep-loop", policy, backend, scenario, segment, unroll, batch.axis, mesh,
+        str(treedef), leaves, str(jax.tree_util.tree_structure(batch.world_axes)),
+        jax.tree_util.tree_leaves(batch.world_axes, is_leaf=lambda a: a is None),
+    )  # fmt: skip
+
+
 def _compile(
     batch: _Batch, policy: Policy, shared: Any, backend: Backend, scenario: Scenario,
     segment_steps: int, unroll: int | None,
@@ -279,6 +314,40 @@ def _compile(
     unroll = default_unroll() if unroll is None else unroll
     n_steps = scenario.n_steps(policy.control_rate_hz)
     segment = _segment_length(n_steps, segment_steps)
+    entry = _loop_key(batch, policy, backend, scenario, segment, unroll)
+    loaded = program_cache.load(entry, list(batch.mesh.devices.flat))
+    if loaded is not None:
+        (start_c, advance_c, finish_c), _ = loaded
+        shardings = _input_shardings(batch.mesh, batch.host, batch.world_axes, batch.axis)
+    else:
+        keep = entry is not None and program_cache.directory() is not None
+        start_c, advance_c, finish_c, shardings, arg_shapes = _compile_programs(
+            batch, policy, backend, scenario, segment, unroll, keep
+        )
+        if keep:
+            devices = list(batch.mesh.devices.flat)
+            programs = [start_c, advance_c, finish_c]
+            program_cache.store(entry, programs, arg_shapes=arg_shapes, devices=devices)
+    return EpisodePrograms(
+        policy=policy, shared=shared, backend=backend, n=batch.n, k=batch.k, n_steps=n_steps,
+        segment=segment, axis=batch.axis, mesh=batch.mesh, drones=batch.drones,
+        world_axes=batch.world_axes, start=start_c, advance=advance_c, finish=finish_c,
+        shardings=shardings, inputs=_shapes(batch.host), compile_s=time.perf_counter() - t0,
+        loaded=loaded is not None,
+    )  # fmt: skip
+
+
+def _compile_programs(
+    batch: _Batch, policy: Policy, backend: Backend, scenario: Scenario, segment: int,
+    unroll: int, fresh: bool = False,
+) -> tuple[Any, Any, Any, tuple, list]:  # fmt: skip
+    """Traces and compiles ``start``, ``advance`` and ``finish``.
+
+    Returns the three, the inputs' shardings, and each program's argument shapes.
+
+    ``fresh``: compiled by XLA, not loaded from JAX's cache (for :func:`program_cache.store`).
+    """
+    compile_ = program_cache.compile_fresh if fresh else lambda lowered: lowered.compile()
     start_b, advance_b, finish_b, shardings = _build_fns(
         policy, backend, scenario, segment, unroll, batch.mesh, batch.host, batch.world_axes,
         batch.axis,
@@ -289,15 +358,11 @@ def _compile(
     start_l = start_b.lower(*args)
     finish_l = finish_b.lower(carry)
     with ThreadPoolExecutor(max_workers=1) as pool:
-        side = pool.submit(lambda: (start_l.compile(), finish_l.compile()))
-        advance_c = advance_b.lower(*args[:3], carry).compile()
+        side = pool.submit(lambda: (compile_(start_l), compile_(finish_l)))
+        advance_c = compile_(advance_b.lower(*args[:3], carry))
         start_c, finish_c = side.result()
-    return EpisodePrograms(
-        policy=policy, shared=shared, backend=backend, n=batch.n, k=batch.k, n_steps=n_steps,
-        segment=segment, axis=batch.axis, mesh=batch.mesh, drones=batch.drones,
-        world_axes=batch.world_axes, start=start_c, advance=advance_c, finish=finish_c,
-        shardings=shardings, inputs=_shapes(batch.host), compile_s=time.perf_counter() - t0,
-    )  # fmt: skip
+    arg_shapes = [args, (*args[:3], carry), (carry,)]
+    return start_c, advance_c, finish_c, shardings, arg_shapes
 
 
 def compile_episodes(
@@ -383,7 +448,7 @@ def _fly(p: EpisodePrograms, host: tuple, progress: Progress | None) -> EpisodeR
     }
     return EpisodeRun(
         episodes=episodes, n_steps=p.n_steps, compile_s=p.compile_s, wall_s=wall_s,
-        n_devices=p.mesh.size,
+        n_devices=p.mesh.size, programs_loaded=p.loaded,
     )  # fmt: skip
 
 
