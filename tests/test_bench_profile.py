@@ -7,6 +7,7 @@ import sys
 from typing import NamedTuple
 
 from jaxfly.bench.profile import _leaves
+from tests.policy_fixtures import shared_raptor_dir
 
 
 class _Event(NamedTuple):
@@ -48,3 +49,21 @@ def test_kernel_profile_sums_a_loops_ops_over_its_iterations() -> None:
     # The loop body's ops run once per iteration; the loop's own thunk is not counted on top.
     assert max(op["count"] for op in report["top_ops"]) == 7
     assert not any(op["op"].startswith("while") for op in report["top_ops"])
+
+
+def test_bench_sweep_profile_splits_a_segment_over_jaxfly_modules(tmp_path) -> None:
+    """``jaxfly bench sweep --profile``: one segment's device time by op and by module."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = tmp_path / "sweep.json"
+    checkpoint = str(shared_raptor_dir() / "raptor_checkpoint.h5")
+    command = [sys.executable, "-m", "jaxfly", "--compile-cache", "off", "bench", "sweep"]
+    command += ["--skip-reference", "--scale", "64", "--profile", "--checkpoint", checkpoint]
+    subprocess.run([*command, "--out", str(out)], env=env, capture_output=True, check=True)
+    profile = json.loads(out.read_text())["profile"]
+    assert profile["airframes"] == 64 and profile["segment_steps"] == 50
+    modules = profile["by_module_ms"]
+    for module in ("jaxfly/dynamics/analytic.py", "jaxfly/sim/rollout.py"):
+        assert modules[module] > 0.0, module
+    assert abs(sum(modules.values()) - profile["busy_ms"]) < 1e-6 * profile["busy_ms"] + 1e-9
+    assert abs(sum(profile["by_module_share"].values()) - 1.0) < 1e-6

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import glob
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from typing import Any
@@ -94,3 +95,133 @@ def kernel_profile(fn: Callable[..., Any], *args: Any, top: int | None = 25) -> 
             for op, (count, total) in ranked
         ],
     }
+
+
+def _section(lines: list[str], name: str) -> list[str]:
+    """The lines of one of the HLO text's location tables (up to the next heading)."""
+    if name not in lines:
+        return []
+    out = []
+    for line in lines[lines.index(name) + 1 :]:
+        if not line.startswith(tuple("0123456789")):
+            break
+        out.append(line)
+    return out
+
+
+def _frame_files(lines: list[str]) -> dict[int, list[str]]:
+    """Stack frame id -> its chain of source files, innermost first."""
+    names = _section(lines, "FileNames")
+    files = {int(x.split()[0]): x.split(None, 1)[1].strip('"') for x in names}
+    locations = {}
+    for x in _section(lines, "FileLocations"):
+        m = re.match(r"(\d+) \{file_name_id=(\d+)", x)
+        if m:
+            locations[int(m[1])] = files.get(int(m[2]), "?")
+    parents = {}
+    for x in _section(lines, "StackFrames"):
+        m = re.match(r"(\d+) \{file_location_id=(\d+)(?: parent_frame_id=(\d+))?", x)
+        if m:
+            parents[int(m[1])] = (locations.get(int(m[2]), "?"), int(m[3]) if m[3] else None)
+    chains = {}
+    for frame in parents:
+        chain, seen, at = [], set(), frame
+        while at in parents and at not in seen:
+            seen.add(at)
+            file, parent = parents[at]
+            chain.append(file)
+            at = parent
+        chains[frame] = chain
+    return chains
+
+
+def _module(chain: list[str]) -> str:
+    """The innermost jaxfly module in a frame chain (``jaxfly/dynamics/analytic.py``).
+
+    A chain without one (JAX keeps a few frames per operation, e.g. only flax's own for its
+    layers) names its innermost file, as a package path (``flax/linen/linear.py``).
+    """
+    for file in chain:
+        if "/jaxfly/" in file:
+            return "jaxfly/" + file.split("/jaxfly/")[-1]
+    if not chain:
+        return "other"
+    return chain[0].split("site-packages/")[-1]
+
+
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = ")
+_COMPUTATION = re.compile(r"^%?([\w.\-]+) .*\{$")
+
+
+def hlo_sources(hlo_text: str) -> dict[str, collections.Counter]:
+    """For every instruction of a compiled module, the jaxfly modules of the operations it runs.
+
+    A fusion counts the operations of the computation it calls (and of those that one calls);
+    other instructions count themselves. Keys are instruction names as the profiler's
+    ``hlo_op`` gives them; values count operations per module (:func:`_module`).
+
+    Args:
+        hlo_text: ``compiled.as_text()`` of a program lowered from jaxfly code.
+    """
+    lines = hlo_text.splitlines()
+    chains = _frame_files(lines)
+    own: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    calls: dict[str, list[str]] = collections.defaultdict(list)
+    instruction_calls: dict[str, list[str]] = {}
+    instruction_module: dict[str, str] = {}
+    computation = None
+    for line in lines:
+        header = _COMPUTATION.match(line)
+        if header and " = " not in line:
+            computation = header[1]
+            continue
+        m = _INSTRUCTION.match(line)
+        if not m or computation is None:
+            continue
+        frame = re.search(r"stack_frame_id=(\d+)", line)
+        module = _module(chains.get(int(frame[1]), [])) if frame else None
+        called = re.findall(r"(?:calls|to_apply|body|condition)=%?([\w.\-]+)", line)
+        if module is not None and "parameter(" not in line:
+            own[computation][module] += 1
+            instruction_module[m[1]] = module
+        calls[computation].extend(called)
+        instruction_calls[m[1]] = called
+
+    def total(comp: str, seen: frozenset = frozenset()) -> collections.Counter:
+        out = collections.Counter(own.get(comp, {}))
+        for sub in calls.get(comp, []):
+            if sub not in seen:
+                out.update(total(sub, seen | {comp}))
+        return out
+
+    sources = {}
+    for name, called in instruction_calls.items():
+        counter = collections.Counter()
+        for comp in called:
+            counter.update(total(comp))
+        if not counter and name in instruction_module:
+            counter[instruction_module[name]] = 1
+        sources[name] = counter
+    return sources
+
+
+def time_by_module(profile: dict, sources: dict[str, collections.Counter]) -> dict[str, float]:
+    """A profile's device time [ms] split over jaxfly modules.
+
+    Each op's time is shared among the modules of the operations it runs, in proportion to
+    their counts (ops without source information: ``unattributed``).
+
+    Args:
+        profile: From :func:`kernel_profile` (with every op: ``top=None``).
+        sources: From :func:`hlo_sources` of the same program.
+    """
+    out: dict[str, float] = collections.defaultdict(float)
+    for row in profile["top_ops"]:
+        counter = sources.get(row["op"]) or sources.get(row["op"].split("/")[-1])
+        if not counter:
+            out["unattributed"] += row["total_ms"]
+            continue
+        n = sum(counter.values())
+        for module, count in counter.items():
+            out[module] += row["total_ms"] * count / n
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))

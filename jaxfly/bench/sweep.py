@@ -28,15 +28,18 @@ import sys
 import tempfile
 import time
 
+import jax
 import jax.numpy as jnp
 
 from jaxfly import compile_cache
 from jaxfly.bench.common import device_description, parse_list, print_table, write_report
 from jaxfly.bench.fidelity import compare
+from jaxfly.bench.profile import hlo_sources, kernel_profile, time_by_module
 from jaxfly.dynamics.backends import get_backend
 from jaxfly.policy.registry import get_policy
 from jaxfly.sim.scenarios import get_scenario
-from jaxfly.sim.sweep import SweepConfig, run_episodes, run_sweep, sample_problem
+from jaxfly.sim.sweep import SweepConfig, compile_episodes, run_episodes, run_sweep, sample_problem
+from jaxfly.sim.sweep_loop import place_batch
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,6 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also time the default `jaxfly sweep` (--airframes) in fresh processes: once with an "
         "empty compile cache (cold), once with the cache it left (warm)",
     )
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also run one segment of the default closed loop at the largest --scale count under "
+        "jax.profiler: device time per op and per jaxfly module (policy, dynamics, loop); on a "
+        "GPU set XLA_FLAGS=--xla_gpu_enable_command_buffer= to see every kernel by its op",
+    )
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
@@ -104,6 +114,35 @@ def _scaling_row(n: int, args: argparse.Namespace, devices: str | None = None) -
         "policy_steps_per_s": s["env_steps_per_s"],
         "success_rate": s["success_rate"],
         "devices": result.n_devices,
+    }
+
+
+def _profile_row(n: int, args: argparse.Namespace) -> dict:
+    """One ``advance`` segment of the default sweep's loop under the profiler, by op and module."""
+    config = SweepConfig(airframes=n, seed=args.seed, checkpoint=args.checkpoint)
+    scenario = get_scenario(config.scenario)
+    policy, shared = get_policy("raptor", checkpoint=args.checkpoint)
+    backend = get_backend("analytic")
+    airframes, states = sample_problem(config, scenario)
+    programs = compile_episodes(policy, shared, backend, scenario, airframes, states, args.devices)
+    world, placed, weights, initial = place_batch(programs, airframes, states)
+    carry = programs.start(world, placed, weights, initial)
+    carry = programs.advance(world, placed, weights, carry)  # once first: nothing left to load
+    start = time.perf_counter()
+    carry = jax.block_until_ready(programs.advance(world, placed, weights, carry))
+    segment_s = time.perf_counter() - start
+    profile = kernel_profile(programs.advance, world, placed, weights, carry, top=None)
+    by_module = time_by_module(profile, hlo_sources(programs.advance.as_text()))
+    busy = profile["busy_ms"]
+    return {
+        "airframes": n,
+        "segment_steps": programs.segment,
+        "segment_s": segment_s,
+        "busy_ms": busy,
+        "kernels": profile["events"],
+        "by_module_ms": by_module,
+        "by_module_share": {k: v / busy for k, v in by_module.items()} if busy else {},
+        "top_ops": profile["top_ops"][:15],
     }
 
 
@@ -260,6 +299,9 @@ def run(args: argparse.Namespace) -> int:
                 "devices",
             ],
         )
+    if args.profile:
+        report["profile"] = _profile_row(max(parse_list(args.scale, int)), args)
+        print(json.dumps({k: v for k, v in report["profile"].items() if k != "top_ops"}, indent=1))
     if args.scaling_devices:
         weak = [
             _scaling_row(d * args.per_device, args, str(d))

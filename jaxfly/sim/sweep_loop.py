@@ -415,7 +415,10 @@ def fly_episodes(
     Raises:
         ValueError: If the batch is not shaped like the one the programs were compiled for.
     """
-    p = programs
+    return _fly(programs, _checked_host(programs, airframes, states), progress)
+
+
+def _checked_host(p: EpisodePrograms, airframes: Airframe, states: Any) -> tuple:
     n, k = np.shape(airframes.mass)[0], np.shape(states.position)[1]
     host = None
     if (n, k) == (p.n, p.k):
@@ -425,13 +428,27 @@ def fly_episodes(
             f"the batch ({n} airframes x {k} states, or its fields) is not the one the programs "
             f"were compiled for ({p.n} x {p.k}); compile_episodes for it first"
         )
-    return _fly(p, host, progress)
+    return host
+
+
+def place_batch(programs: EpisodePrograms, airframes: Airframe, states: Any) -> tuple:
+    """A host batch laid out and placed for the programs: ``(world, airframes, shared, states)``.
+
+    The arguments of ``programs.start``; ``programs.advance`` takes the first three and the
+    carry (for profiling a segment; :func:`fly_episodes` does this itself).
+
+    Raises:
+        ValueError: If the batch is not shaped like the one the programs were compiled for.
+    """
+    return _place(programs, _checked_host(programs, airframes, states))
+
+
+def _place(p: EpisodePrograms, host: tuple) -> tuple:
+    return tuple(sharding.place(x, s) for x, s in zip(host, p.shardings, strict=True))
 
 
 def _fly(p: EpisodePrograms, host: tuple, progress: Progress | None) -> EpisodeRun:
-    world, airframes_dev, shared_dev, states_dev = (
-        sharding.place(x, s) for x, s in zip(host, p.shardings, strict=True)
-    )
+    world, airframes_dev, shared_dev, states_dev = _place(p, host)
     t0 = time.perf_counter()
     carry = p.start(world, airframes_dev, shared_dev, states_dev)
     for done in range(p.segment, p.n_steps + 1, p.segment):
