@@ -11,9 +11,10 @@ jaxfly's own source files. A warm start loads the executable without tracing any
 
 Programs are kept only when JAX's persistent cache is on (in ``<cache dir>/programs``), and
 only when every function they are built from is jaxfly's own (code defined elsewhere is not
-in the source digest, so its programs are always traced). A missing, unreadable or stale
-entry is compiled again and rewritten; a failed write only costs the cache (a warning). Like
-JAX's cache, entries are loaded with ``pickle``: keep the directory private.
+in the source digest, so its programs are always traced). Values a program holds as
+constants (weights it closes over) must be among the described inputs. A missing, unreadable
+or stale entry is compiled again and rewritten; a failed write only costs the cache (a
+warning). Like JAX's cache, entries are loaded with ``pickle``: keep the directory private.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import hashlib
 import importlib.metadata
 import os
 import pickle
+import secrets
 import sys
 import tempfile
 import types
@@ -33,7 +35,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax._src import config as jax_config  # the per-thread switch of compile_fresh
+from jax._src import config as jax_config  # compile_fresh's per-thread setting
 from jax.experimental import serialize_executable
 
 from jaxfly import compile_cache
@@ -48,9 +50,11 @@ class Uncacheable(Exception):
 
 @functools.cache
 def source_digest() -> str:
-    """SHA-256 of every ``.py`` file of the jaxfly package (paths and contents)."""
+    """SHA-256 of the jaxfly package's files (paths and contents: code and data files)."""
     h = hashlib.sha256()
-    for path in sorted(PACKAGE.rglob("*.py")):
+    for path in sorted(PACKAGE.rglob("*")):
+        if not path.is_file() or "__pycache__" in path.parts or path.suffix == ".pyc":
+            continue
         h.update(str(path.relative_to(PACKAGE)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
@@ -95,9 +99,20 @@ def describe(obj: Any) -> str:
         return "{" + ", ".join(f"{k}: {v}" for k, v in items) + "}"
     if isinstance(obj, jax.ShapeDtypeStruct):
         return f"aval({obj.shape}, {obj.dtype}, {obj.sharding})"
-    if isinstance(obj, np.ndarray):
-        return f"array({obj.shape}, {obj.dtype}, {hashlib.sha256(obj.tobytes()).hexdigest()})"
+    if isinstance(obj, np.ndarray | jax.Array) and not isinstance(obj, jax.core.Tracer):
+        a = np.asarray(obj)
+        return f"array({a.shape}, {a.dtype}, {hashlib.sha256(a.tobytes()).hexdigest()})"
     raise Uncacheable(f"cannot describe a {type(obj).__qualname__} by value")
+
+
+def shapes_of(tree: Any) -> Any:
+    """Each leaf (array or scalar) as the ``jax.ShapeDtypeStruct`` JAX would trace it as."""
+
+    def one(x: Any) -> jax.ShapeDtypeStruct:
+        dtype = jax.dtypes.canonicalize_dtype(np.asarray(x).dtype)
+        return jax.ShapeDtypeStruct(np.shape(x), dtype)
+
+    return jax.tree_util.tree_map(one, tree)
 
 
 def key(name: str, *parts: Any) -> str | None:
@@ -124,12 +139,15 @@ def key(name: str, *parts: Any) -> str | None:
 def compile_fresh(lowered: Any, options: dict | None = None) -> Any:
     """``lowered.compile(options)`` by XLA itself, never taken from JAX's persistent cache.
 
-    An XLA:CPU executable that JAX loaded from its own cache serializes incompletely (loaded
-    again it fails with "Function ... not found"), so programs meant for :func:`store` are
-    compiled afresh. The switch is JAX's per-thread configuration: other threads keep the cache.
+    An XLA:CPU executable that JAX loaded from its own cache serializes without its kernels
+    (loaded again it fails with "Function ... not found"), so programs meant for :func:`store`
+    are compiled afresh: a debug option that only bounds a debug printout, set to a value of
+    its own, gives the compile a cache key nothing else has, and JAX's per-thread minimum
+    compile time keeps that one-off entry out of its cache.
     """
-    with jax_config.enable_compilation_cache(False):
-        return lowered.compile(options)
+    nonce = {"xla_debug_buffer_assignment_show_max": 10**9 + secrets.randbelow(10**9)}
+    with jax_config.persistent_cache_min_compile_time_secs(1e12):
+        return lowered.compile({**(options or {}), **nonce})
 
 
 def _version(package: str) -> str:
@@ -180,28 +198,31 @@ def _zeros(shapes: Any) -> Any:
     """Host zeros placed like ``shapes`` (``jax.ShapeDtypeStruct`` leaves with shardings)."""
 
     def one(s: jax.ShapeDtypeStruct) -> jax.Array:
-        x = np.zeros(s.shape, s.dtype)
+        if jax.dtypes.issubdtype(s.dtype, jax.dtypes.prng_key):  # typed keys: zero key data
+            data = jax.random.key_data(jax.random.key(0))
+            x = jax.random.wrap_key_data(np.zeros((*s.shape, *data.shape), data.dtype))
+        else:
+            x = np.zeros(s.shape, s.dtype)
         return jax.device_put(x, s.sharding) if s.sharding is not None else jax.device_put(x)
 
     return jax.tree_util.tree_map(one, shapes)
 
 
-def _runs(entry: str, devices: list | None, arg_shapes: list) -> bool:
-    """Whether the stored entry loads back and each program runs on zeros of its arguments.
+def _check(entry: str, devices: list | None, arg_shapes: list) -> str | None:
+    """Why the stored entry does not load back and run each program on zeros (None: it does).
 
-    XLA:CPU can serialize an executable without some of its kernels (one JAX loaded from its
-    own cache; others compiled in a process that compiled the same kernels before): such an
-    entry loads but fails to run ("Function ... not found"), so it is tried once here.
+    An executable that serialized without its kernels (see :func:`compile_fresh`) loads but
+    fails to run ("Function ... not found"): each entry is tried once before it is trusted.
     """
     loaded = load(entry, devices)
     if loaded is None:
-        return False
+        return "it did not load"
     try:
         for program, shapes in zip(loaded[0], arg_shapes, strict=True):
             jax.block_until_ready(program(*_zeros(shapes)))
-    except Exception:  # noqa: BLE001 - any failure: the entry is not kept
-        return False
-    return True
+    except Exception as err:  # noqa: BLE001 - any failure: the entry is not kept
+        return str(err).splitlines()[0][:200]
+    return None
 
 
 def store(
@@ -239,8 +260,9 @@ def store(
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
         return False
-    if arg_shapes is not None and not _runs(entry, devices, arg_shapes):
+    failure = None if arg_shapes is None else _check(entry, devices, arg_shapes)
+    if failure is not None:
         path.unlink(missing_ok=True)
-        _warn(f"the compiled program {entry} did not run when loaded back; not kept")
+        _warn(f"the compiled program {entry} did not run when loaded back ({failure}); not kept")
         return False
     return True

@@ -12,7 +12,7 @@ import pytest
 from jaxfly import compile_cache, program_cache
 from jaxfly.dynamics.backends import get_backend
 from jaxfly.policy.registry import get_policy
-from jaxfly.sim import sweep_loop
+from jaxfly.sim import sweep_loop, vln
 from jaxfly.sim.scenarios import get_scenario
 from jaxfly.sim.sweep import SweepConfig, run_sweep, sample_problem
 from tests.policy_fixtures import shared_raptor_dir
@@ -131,3 +131,19 @@ def test_a_loop_holding_parameter_values_is_never_kept() -> None:
         batch = sweep_loop._batch(policy, shared, backend, airframes, states, "1", "auto")
         keys[name] = sweep_loop._loop_key(batch, policy, backend, scenario, 50, 1)
     assert keys["analytic"] is not None and keys["mjx"] is None
+
+
+def test_a_second_vln_run_loads_the_batch_programs_and_flies_the_same(cache_dir: Path) -> None:
+    cfg = vln.VlnConfig(duration_s=4.0, plan_lanes=2)
+    episodes = vln.make_episodes([0, 3])
+    vln._cached_program.cache_clear()  # a process's first run of this config
+    first = vln.run_vln(cfg, episodes)
+    assert len(list((cache_dir / "programs").glob("vln-*.pkl"))) == 1
+    vln._cached_program.cache_clear()  # as a new process would: nothing compiled in memory
+    second = vln.run_vln(cfg, episodes)
+    assert not first["programs_loaded"] and second["programs_loaded"]
+    assert vln.records(first) == vln.records(second)
+    longer = vln._program(dataclasses.replace(cfg, duration_s=6.0))  # the same programs
+    longer.compiled(episodes, vln._normalised(None))
+    assert longer.loaded(episodes, vln._normalised(None))
+    assert len(list((cache_dir / "programs").glob("vln-*.pkl"))) == 1

@@ -61,7 +61,7 @@ def test_the_batch_equals_its_episodes_flown_one_by_one(batch):
     for i in (2,):
         alone = vln.run_vln(CFG, vln.make_episodes([SEEDS[i]] * 3, absent=[ABSENT[i]] * 3), PERFECT)
         for name, value in batch.items():
-            if name in ("periods", "ended", "compile_s", "run_s", "frames"):
+            if name in ("periods", "ended", "compile_s", "run_s", "programs_loaded", "frames"):
                 continue
             np.testing.assert_allclose(
                 np.asarray(alone[name][0], float), np.asarray(value[i], float), atol=1e-5,
@@ -91,18 +91,22 @@ def test_the_frame_log_holds_the_first_grounding_frames(batch):
     assert f["pose"].position.shape == (n, slots, 3)
 
 
-def test_configs_that_differ_only_in_the_timeout_share_one_loop_program():
+def test_configs_that_differ_only_in_the_timeout_share_their_programs():
     # The host ends the run at the timeout, so the loop's program (and its entry in the compile
     # cache) is the same for every duration; the trace's arrays are sized by it and do differ.
-    def loop_text(cfg: vln.VlnConfig) -> str:
-        program = VlnProgram(cfg)
-        spec, state = jax.eval_shape(program._start, vln.make_episodes([0, 1]))
+    # jaxfly.sim.vln_compile keys the kept programs on it: start and finish do not depend on
+    # the duration either.
+    def texts(cfg: vln.VlnConfig) -> tuple[str, str, str]:
+        program, episodes = VlnProgram(cfg), vln.make_episodes([0, 1])
+        spec, state = jax.eval_shape(program._start, episodes)
         k_end = jax.ShapeDtypeStruct((), jnp.int32)
-        return jax.jit(program._advance).lower(vln._normalised(None), spec, state, k_end).as_text()
+        loop = jax.jit(program._advance).lower(vln._normalised(None), spec, state, k_end)
+        start, finish = jax.jit(program._start).lower(episodes), jax.jit(program._finish)
+        return loop.as_text(), start.as_text(), finish.lower(spec, state).as_text()
 
     short, long = (vln.VlnConfig(duration_s=d, plan_lanes=2) for d in (4.0, 30.0))
     assert short.periods != long.periods
-    assert loop_text(short) == loop_text(long)
+    assert texts(short) == texts(long)
 
 
 def test_the_fsm_halves_are_importable_for_other_batched_callers():

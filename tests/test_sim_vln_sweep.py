@@ -37,8 +37,8 @@ SUMMARY_KEYS = {
     "scenario", "scene", "policy", "instruction", "oracle", "airframes", "layouts_per_airframe",
     "episodes", "seed", "duration_s", "success_rate", "crash_rate", "failure_rates",
     "goal_error_median_m", "goal_error_p90_m", "tracking_error_mean_m", "tracking_error_p90_m",
-    "time_to_goal_median_s", "periods", "device", "compile_s", "wall_s", "episodes_per_s",
-    "sim_s_per_wall_s",
+    "time_to_goal_median_s", "periods", "device", "compile_s", "programs_loaded", "wall_s",
+    "episodes_per_s", "sim_s_per_wall_s",
 }  # fmt: skip
 CSV_COLUMNS = {
     "episode", "airframe", "layout", "layout_seed", "mass_kg", "thrust_to_weight",

@@ -77,7 +77,7 @@ def test_the_profiled_flight_equals_run_vln(batch):
     )
     assert outputs["compile_s"] == 0.0  # the program run_vln compiled
     for name, value in batch.items():
-        if name in ("compile_s", "run_s"):
+        if name in ("compile_s", "run_s", "programs_loaded"):
             continue
         got = outputs[name]
         if name == "traces":

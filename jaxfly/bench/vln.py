@@ -64,6 +64,7 @@ def _row(args: argparse.Namespace, n: int) -> dict:
         "episodes": n,
         "first_call_s": first,
         "compile_s": float(first_out["compile_s"]),
+        "programs_loaded": bool(first_out["programs_loaded"]),
         "run_s": wall,
         "episodes_per_s": n / wall,
         "sim_s_per_wall_s": simulated / wall,

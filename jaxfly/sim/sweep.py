@@ -205,7 +205,7 @@ class _Sampler:
             options = _SAMPLER_OPTIONS if on_cpu else None
             if self.entry is not None and program_cache.directory() is not None:
                 self.compiled = program_cache.compile_fresh(self.lowered, options)
-                shapes = [jax.tree_util.tree_map(_shape_of, self.args)]
+                shapes = [program_cache.shapes_of(self.args)]
                 program_cache.store(self.entry, [self.compiled], self.out_info, shapes)
             else:
                 self.compiled = self.lowered.compile(options)
@@ -214,14 +214,10 @@ class _Sampler:
         return airframes, states
 
 
-def _shape_of(x: Any) -> jax.ShapeDtypeStruct:
-    return jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.canonicalize_dtype(np.asarray(x).dtype))
-
-
 def _sampler(config: SweepConfig, scenario: Scenario) -> _Sampler:
     args = (_seed_array(config.seed), crazyflie())
     static = (scenario, config.airframes, config.initial_states)
-    shapes = jax.tree_util.tree_map(_shape_of, args)
+    shapes = program_cache.shapes_of(args)
     entry = program_cache.key("sweep-sampler", _sample, static, shapes, _SAMPLER_OPTIONS)
     loaded = program_cache.load(entry, jax.devices()[:1])
     if loaded is not None:

@@ -76,7 +76,8 @@ def run_vln(
     Returns:
         numpy arrays with a leading axis N (names of :func:`jaxfly.sim.vln_metrics.finish`,
         plus ``ended``); ``periods``, the camera periods the batch ran; ``compile_s`` (0 when
-        the programs were compiled by an earlier call) and ``run_s``, wall times [s]; with
+        the programs were compiled by an earlier call) and ``run_s``, wall times [s];
+        ``programs_loaded``, whether the programs came from :mod:`jaxfly.program_cache`; with
         ``cfg.log_queries``, ``frames`` (see :class:`VlnConfig`).
 
     Raises:
@@ -85,7 +86,8 @@ def run_vln(
     if segment_periods < 1:
         raise ValueError(f"segment_periods must be >= 1, got {segment_periods}")
     oracle = _normalised(oracle)
-    start, advance, finish, compile_s = _program(cfg).compiled(episodes, oracle)
+    program = _program(cfg)
+    start, advance, finish, compile_s = program.compiled(episodes, oracle)
     t0 = time.perf_counter()
     spec, state = start(episodes)
     total = cfg.periods
@@ -98,7 +100,9 @@ def run_vln(
         if k < k_end or k >= total:  # every episode ended early, or the timeout
             break
     out = jax.device_get(finish(spec, state))
-    return {**out, "compile_s": compile_s, "run_s": time.perf_counter() - t0}
+    run_s = time.perf_counter() - t0
+    loaded = program.loaded(episodes, oracle)
+    return {**out, "compile_s": compile_s, "run_s": run_s, "programs_loaded": loaded}
 
 
 __all__ = ["Episodes", "VlnConfig", "compile_program", "make_episodes", "records", "run_vln"]

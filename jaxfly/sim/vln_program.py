@@ -24,7 +24,6 @@ state is frozen from then on), or at the timeout.
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import math
 import time
@@ -38,7 +37,7 @@ from jaxfly.grounding.grid import GRID_MODES
 from jaxfly.grounding.oracle import OracleParams
 from jaxfly.grounding.project import make_projection_params
 from jaxfly.policy import get_policy
-from jaxfly.sim import vln_failsafe, vln_faults, vln_log, vln_metrics, vln_trace
+from jaxfly.sim import vln_compile, vln_failsafe, vln_faults, vln_log, vln_metrics, vln_trace
 from jaxfly.sim.episode import FUSION_MAP, LAB_MAP, TICK_HZ, fused_pixels, fusion_intrinsics
 from jaxfly.sim.vln_config import Episodes, VlnConfig
 from jaxfly.sim.vln_stages import (
@@ -73,6 +72,7 @@ class VlnProgram:
         self.generate = layouts.generator(cfg.scene)
         self.hold_periods = max(1, int(math.ceil(cfg.hold_s * cfg.camera_hz - 1e-9)))
         self._compiled: dict = {}
+        self._loaded: dict = {}
 
     def _init(self, ep: Episodes) -> tuple[Spec, Lane]:
         cfg, policy = self.cfg, self.policy
@@ -412,24 +412,23 @@ class VlnProgram:
             out["traces"] = {**state.trace, "scene": kept[0], "referent": kept[1]}
         return out
 
+    @staticmethod
+    def _shape_key(episodes: Episodes, oracle: OracleParams) -> tuple:
+        shapes = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (episodes, oracle))
+        return jax.tree.structure((episodes, oracle)), tuple(jax.tree.leaves(shapes))
+
     def compiled(self, episodes: Episodes, oracle: OracleParams) -> tuple[Any, Any, Any, float]:
-        """The three programs for these shapes, compiled ahead of time once.
+        """The three programs for these shapes, compiled ahead of time once (or loaded).
 
         The last item is the compile time of this call: 0 when an earlier call compiled them.
         """
-        shapes = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (episodes, oracle))
-        key = (jax.tree.structure((episodes, oracle)), tuple(jax.tree.leaves(shapes)))
+        key = self._shape_key(episodes, oracle)
         if key not in self._compiled:
             t0 = time.perf_counter()
-            # XLA releases the GIL while it compiles: the small start and finish programs
-            # compile in threads beside the loop's tracing and compile, not before and after.
-            with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-                start = pool.submit(jax.jit(self._start).lower(episodes).compile)
-                spec, state = jax.eval_shape(self._start, episodes)
-                finish = pool.submit(jax.jit(self._finish).lower(spec, state).compile)
-                k = jax.ShapeDtypeStruct((), jnp.int32)
-                lowered = jax.jit(self._advance, donate_argnums=2).lower(oracle, spec, state, k)
-                advance = lowered.compile()
-                self._compiled[key] = (start.result(), advance, finish.result())
+            self._compiled[key], self._loaded[key] = vln_compile.programs(self, episodes, oracle)
             return (*self._compiled[key], time.perf_counter() - t0)
         return (*self._compiled[key], 0.0)
+
+    def loaded(self, episodes: Episodes, oracle: OracleParams) -> bool:
+        """Whether :meth:`compiled` took these shapes' programs from :mod:`jaxfly.program_cache`."""
+        return self._loaded.get(self._shape_key(episodes, oracle), False)

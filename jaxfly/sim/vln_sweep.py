@@ -206,6 +206,7 @@ def summarize(config: VlnSweepConfig, out: dict[str, Any], device: str) -> dict[
         "periods": int(out["periods"]),
         "device": device,
         "compile_s": float(out["compile_s"]),
+        "programs_loaded": bool(out["programs_loaded"]),
         "wall_s": run_s,
         "episodes_per_s": n / run_s,
         "sim_s_per_wall_s": float(np.sum(out["flight_time_s"])) / run_s,
