@@ -20,7 +20,7 @@ import jax
 
 ENV = "JAXFLY_COMPILE_CACHE"
 DEFAULT_DIR = Path("~/.cache/jaxfly/xla")
-_OFF = frozenset({"off", "none", "0", "false", "no"})
+OFF_VALUES = frozenset({"off", "none", "0", "false", "no"})
 
 
 def resolve(setting: str | None, env: Mapping[str, str] = os.environ) -> Path | None:
@@ -37,7 +37,7 @@ def resolve(setting: str | None, env: Mapping[str, str] = os.environ) -> Path | 
     value = (setting if setting is not None else env.get(ENV, "")).strip()
     if not value:
         return DEFAULT_DIR.expanduser()
-    if value.lower() in _OFF:
+    if value.lower() in OFF_VALUES:
         return None
     return Path(value).expanduser()
 

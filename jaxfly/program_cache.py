@@ -42,6 +42,7 @@ from jaxfly import compile_cache
 
 PACKAGE = Path(__file__).resolve().parent
 SUBDIR = "programs"
+ENV = "JAXFLY_PROGRAM_CACHE"
 
 
 class Uncacheable(Exception):
@@ -158,7 +159,12 @@ def _version(package: str) -> str:
 
 
 def directory() -> Path | None:
-    """Where entries are kept: inside JAX's persistent cache directory, or None (off)."""
+    """Where entries are kept: inside JAX's persistent cache directory, or None (off).
+
+    ``JAXFLY_PROGRAM_CACHE=off`` turns it off while JAX's cache stays on.
+    """
+    if os.environ.get(ENV, "").strip().lower() in compile_cache.OFF_VALUES:
+        return None
     base = compile_cache.in_use()
     return Path(base) / SUBDIR if base else None
 

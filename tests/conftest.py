@@ -17,6 +17,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Tests that call the CLI in-process would otherwise turn on its persistent compilation cache
 # (jaxfly.compile_cache) for the rest of the worker and write to the user's home directory.
 os.environ.setdefault("JAXFLY_COMPILE_CACHE", "off")
+# The compiled-program cache (jaxfly.program_cache) compiles what it keeps past JAX's cache, so
+# with it on the run-wide cache below would no longer share programs between test files; its
+# own tests turn it on in a directory of their own.
+os.environ.setdefault("JAXFLY_PROGRAM_CACHE", "off")
 # One persistent compilation cache for the whole run instead, in a directory of its own: made by
 # the first process (pytest, or xdist's controller) and inherited by its workers through the
 # environment, so a program that several test files compile (the single plan, ...) compiles once

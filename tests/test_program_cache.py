@@ -27,6 +27,7 @@ def cache_dir(tmp_path: Path, monkeypatch) -> Path:
     Only what jaxfly reads of it is patched: JAX's own cache (process-wide) stays as it is.
     """
     monkeypatch.setattr(compile_cache, "in_use", lambda: str(tmp_path))
+    monkeypatch.delenv(program_cache.ENV, raising=False)  # the test run turns it off
     return tmp_path
 
 
@@ -85,7 +86,11 @@ def test_an_entry_that_does_not_run_loaded_back_is_not_kept(cache_dir: Path, cap
     np.testing.assert_array_equal(loaded(np.ones(3, np.float32)), np.full(3, 2.0, np.float32))
 
 
-def test_nothing_is_kept_without_a_persistent_cache(monkeypatch) -> None:
+def test_nothing_is_kept_without_a_persistent_cache(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setenv(program_cache.ENV, "off")
+    monkeypatch.setattr(compile_cache, "in_use", lambda: str(tmp_path))
+    assert program_cache.directory() is None  # switched off on its own
+    monkeypatch.delenv(program_cache.ENV)
     monkeypatch.setattr(compile_cache, "in_use", lambda: None)
     assert program_cache.directory() is None
     assert not _sweep().summary["programs_loaded"]
