@@ -151,6 +151,16 @@ def compile_fresh(lowered: Any, options: dict | None = None) -> Any:
         return lowered.compile({**(options or {}), **nonce})
 
 
+def keeps(entry: str | None) -> bool:
+    """Whether :func:`store` would keep programs under ``entry`` (a key, the cache on)."""
+    return entry is not None and directory() is not None
+
+
+def compile_for(entry: str | None, lowered: Any, options: dict | None = None) -> Any:
+    """``lowered.compile(options)``, afresh (:func:`compile_fresh`) where ``entry`` is kept."""
+    return compile_fresh(lowered, options) if keeps(entry) else lowered.compile(options)
+
+
 def _version(package: str) -> str:
     try:
         return importlib.metadata.version(package)
@@ -249,9 +259,9 @@ def store(
             removed if that fails. None: not checked.
         devices: The devices the programs run on (for the check).
     """
-    root = directory()
-    if entry is None or root is None:
+    if not keeps(entry):
         return False
+    root = directory()
     path, tmp = root / f"{entry}.pkl", None
     try:
         blob = pickle.dumps(([serialize_executable.serialize(c) for c in programs], extra))

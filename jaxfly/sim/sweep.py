@@ -203,12 +203,9 @@ class _Sampler:
         if self.compiled is None:
             on_cpu = jax.devices()[0].platform == "cpu"
             options = _SAMPLER_OPTIONS if on_cpu else None
-            if self.entry is not None and program_cache.directory() is not None:
-                self.compiled = program_cache.compile_fresh(self.lowered, options)
-                shapes = [program_cache.shapes_of(self.args)]
-                program_cache.store(self.entry, [self.compiled], self.out_info, shapes)
-            else:
-                self.compiled = self.lowered.compile(options)
+            self.compiled = program_cache.compile_for(self.entry, self.lowered, options)
+            shapes = [program_cache.shapes_of(self.args)]
+            program_cache.store(self.entry, [self.compiled], self.out_info, shapes)
         airframes, states = jax.tree_util.tree_map(np.asarray, self.compiled(*self.args))
         validate_airframe(airframes)
         return airframes, states

@@ -320,14 +320,12 @@ def _compile(
         (start_c, advance_c, finish_c), _ = loaded
         shardings = _input_shardings(batch.mesh, batch.host, batch.world_axes, batch.axis)
     else:
-        keep = entry is not None and program_cache.directory() is not None
         start_c, advance_c, finish_c, shardings, arg_shapes = _compile_programs(
-            batch, policy, backend, scenario, segment, unroll, keep
+            batch, policy, backend, scenario, segment, unroll, entry
         )
-        if keep:
-            devices = list(batch.mesh.devices.flat)
-            programs = [start_c, advance_c, finish_c]
-            program_cache.store(entry, programs, arg_shapes=arg_shapes, devices=devices)
+        devices = list(batch.mesh.devices.flat)
+        programs = [start_c, advance_c, finish_c]
+        program_cache.store(entry, programs, arg_shapes=arg_shapes, devices=devices)
     return EpisodePrograms(
         policy=policy, shared=shared, backend=backend, n=batch.n, k=batch.k, n_steps=n_steps,
         segment=segment, axis=batch.axis, mesh=batch.mesh, drones=batch.drones,
@@ -339,15 +337,14 @@ def _compile(
 
 def _compile_programs(
     batch: _Batch, policy: Policy, backend: Backend, scenario: Scenario, segment: int,
-    unroll: int, fresh: bool = False,
+    unroll: int, entry: str | None = None,
 ) -> tuple[Any, Any, Any, tuple, list]:  # fmt: skip
     """Traces and compiles ``start``, ``advance`` and ``finish``.
 
-    Returns the three, the inputs' shardings, and each program's argument shapes.
-
-    ``fresh``: compiled by XLA, not loaded from JAX's cache (for :func:`program_cache.store`).
+    Returns the three, the inputs' shardings, and each program's argument shapes. ``entry``:
+    their :mod:`jaxfly.program_cache` key (compiled afresh where they will be kept).
     """
-    compile_ = program_cache.compile_fresh if fresh else lambda lowered: lowered.compile()
+    compile_ = functools.partial(program_cache.compile_for, entry)
     start_b, advance_b, finish_b, shardings = _build_fns(
         policy, backend, scenario, segment, unroll, batch.mesh, batch.host, batch.world_axes,
         batch.axis,

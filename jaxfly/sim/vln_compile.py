@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 from typing import TYPE_CHECKING
 
 import jax
@@ -36,8 +37,7 @@ def programs(program: VlnProgram, episodes: Episodes, oracle: OracleParams) -> t
     loaded = program_cache.load(entry, devices)
     if loaded is not None:
         return tuple(loaded[0]), True
-    keep = entry is not None and program_cache.directory() is not None
-    compile_ = program_cache.compile_fresh if keep else lambda lowered: lowered.compile()
+    compile_ = functools.partial(program_cache.compile_for, entry)
     # XLA releases the GIL while it compiles: the small start and finish programs compile in
     # threads beside the loop's tracing and compile, not before and after.
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
@@ -47,7 +47,6 @@ def programs(program: VlnProgram, episodes: Episodes, oracle: OracleParams) -> t
         k = jax.ShapeDtypeStruct((), jnp.int32)
         lowered = jax.jit(program._advance, donate_argnums=2).lower(oracle, spec, state, k)
         compiled = (start.result(), compile_(lowered), finish.result())
-    if keep:  # checked on zeros: k_end 0 ends the loop at once
-        checks = [(inputs[0],), (inputs[1], spec, state, k), (spec, state)]
-        program_cache.store(entry, list(compiled), arg_shapes=checks, devices=devices)
+    checks = [(inputs[0],), (inputs[1], spec, state, k), (spec, state)]  # k_end 0: no period
+    program_cache.store(entry, list(compiled), arg_shapes=checks, devices=devices)
     return compiled, False
